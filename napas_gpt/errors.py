@@ -1,0 +1,37 @@
+"""User-facing errors.
+
+Every problem caused by the user's input or configuration is raised as a
+:class:`NapasError` whose message is one line naming *what* is wrong and *where*
+(file, key, row). Entry scripts catch it, print the line and exit with code 2, so a
+user never sees a deep traceback for bad input.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class NapasError(ValueError):
+    """A one-line, user-actionable error (bad input, bad config, bad file)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
+
+
+def exit_on_user_error(func: F) -> F:
+    """Decorate a script's ``main``: print a :class:`NapasError` as one line and exit 2."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except NapasError as err:
+            print(f"error: {err}", file=sys.stderr)
+            sys.exit(2)
+
+    return wrapper  # type: ignore[return-value]

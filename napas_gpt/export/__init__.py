@@ -1,0 +1,1 @@
+"""napas_gpt.export"""
