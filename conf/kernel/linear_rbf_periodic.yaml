@@ -1,0 +1,1 @@
+name: linear_rbf_periodic

@@ -1,0 +1,3 @@
+name: exact
+num_inducing: null
+selection: null

@@ -1,0 +1,19 @@
+# Train one GP disturbance model. Kernel ablation (paper Table 1):
+#   python scripts/train.py -m kernel=rbf,linear_rbf,linear_rbf_periodic
+defaults:
+  - twin: napas
+  - grid: paper
+  - data: grid
+  - kernel: linear_rbf_periodic
+  - model: exact
+  - train: adam
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

@@ -1,0 +1,24 @@
+"""Where a dataset comes from: a user's file (``data.path``) or a fresh twin experiment."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from napas_gpt.data.dataset import GridDataset, load_dataset
+
+
+def dataset_from_config(cfg: Mapping[str, Any]) -> GridDataset:
+    """``cfg.data.path`` set: load that file (measured or twin-made, same format).
+    Otherwise run the paper's grid experiment on the twin described by ``cfg.twin``."""
+    data = cfg.get("data") or {}
+    path = data.get("path")
+    if path:
+        return load_dataset(Path(str(path)).expanduser())
+    from napas_gpt.twin.grid import GridSpec, grid_experiment
+    from napas_gpt.twin.plant import build_twin
+
+    twin = build_twin(cfg["twin"])
+    grid = GridSpec(**dict(cfg["grid"]))
+    return grid_experiment(twin, grid, seed=int(cfg["twin"].get("seed", 0)))

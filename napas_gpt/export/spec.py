@@ -1,0 +1,675 @@
+"""The predictor spec: a plain, framework-free description of a GP posterior-mean predictor.
+
+A :class:`PredictorSpec` is what the GP stage hands to the exporters. It holds only
+numbers, strings and lists (no gpytorch objects), so it can be saved with
+``torch.save(spec.to_dict())`` and read back with ``torch.load(..., weights_only=True)``.
+
+Kernel (paper eq. 9) in standardised coordinates ``z = (w - input_mean) / input_scale``,
+with ``s = input_scale``::
+
+    k(z, z') = sigma1^2 exp( -1/2 sum_v ((z_v - z'_v) / lambda_v)^2
+                             - sum_v sin^2(pi (z_v - z'_v) s_v / p) / (2 lambda_sin^2) )
+               + sum_{v in {0, 1}} sigma_v^2 (z_v - c_v) (z'_v - c_v)
+
+The periodic term (all 8 inputs, physical period ``p`` in metres) exists only for
+``kernel="linear_rbf_periodic"``; the linear term (dims 0 and 1, i.e. ``x_T_M`` and
+``y_T_M``) only for ``"linear_rbf"`` and ``"linear_rbf_periodic"``. The predictor is::
+
+    prediction(w) = output_mean + sum_m weights_m k(z(w), Z_m)
+
+:func:`reference_predict` implements this literally in float64 numpy and is the parity
+oracle for every exported format. :func:`fold_constants` precomputes the fast form that
+the exporters share (see :class:`FoldedPredictor`), and :func:`export_meta` /
+:func:`check_meta` build and verify the ``meta.json`` stored in every exported file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import MISSING, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from napas_gpt.errors import NapasError
+
+KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
+"""Supported kernel names."""
+
+INPUT_NAMES: tuple[str, ...] = (
+    "x_T_M",
+    "y_T_M",
+    "x_M_C",
+    "y_M_C",
+    "z_M_C",
+    "chi_M_C",
+    "psi_M_C",
+    "zeta_M_C",
+)
+"""The canonical input order ``w`` of every predictor (paper eq. 8)."""
+
+INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
+"""SI units of :data:`INPUT_NAMES`."""
+
+N_INPUTS = 8
+LINEAR_DIMS: tuple[int, ...] = (0, 1)
+"""Input dimensions of the linear kernel term (``x_T_M``, ``y_T_M``)."""
+
+SPEC_FORMAT = "napas_gpt.predictor_spec"
+SPEC_VERSION = 1
+META_FORMAT = "napas_gpt.predictor"
+META_FORMAT_VERSION = 1
+"""``meta.json`` ``format_version`` written by this package; loaders accept only this."""
+
+_ARRAY_FIELDS: tuple[str, ...] = (
+    "input_mean",
+    "input_scale",
+    "inducing",
+    "weights",
+    "rbf_lengthscale",
+    "linear_variance",
+    "linear_offset",
+    "variance_matrix",
+    "domain_low",
+    "domain_high",
+)
+_FLOAT_FIELDS: tuple[str, ...] = (
+    "output_mean",
+    "outputscale",
+    "period",
+    "periodic_lengthscale",
+    "std_threshold",
+    "clamp",
+)
+
+
+def _has_linear(kernel: str) -> bool:
+    return kernel in ("linear_rbf", "linear_rbf_periodic")
+
+
+def _has_periodic(kernel: str) -> bool:
+    return kernel == "linear_rbf_periodic"
+
+
+def _to_array(value: Any, name: str) -> np.ndarray:
+    """Convert a tensor / array / list to a float64 numpy array (copy)."""
+    if hasattr(value, "detach"):  # torch.Tensor, without importing torch
+        value = value.detach().cpu().double().numpy()
+    try:
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise NapasError(f"predictor spec field {name} is not numeric ({err})") from None
+
+
+def _to_float(value: Any, name: str) -> float:
+    if hasattr(value, "detach"):
+        if value.numel() != 1:
+            raise NapasError(f"predictor spec field {name} must be a scalar, got shape {tuple(value.shape)}")
+        value = value.item()
+    if isinstance(value, np.ndarray):
+        if value.size != 1:
+            raise NapasError(f"predictor spec field {name} must be a scalar, got shape {value.shape}")
+        value = value.item()
+    if isinstance(value, bool):
+        raise NapasError(f"predictor spec field {name} must be a number, got bool")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise NapasError(f"predictor spec field {name} must be a number, got {value!r}") from None
+
+
+def _check_json_value(value: Any, where: str) -> None:
+    """Metadata must be JSON-able: str, int, finite float, bool, None, lists and dicts thereof."""
+    if value is None or isinstance(value, (str, bool, int)):
+        return
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise NapasError(f"predictor spec metadata {where} is not finite ({value})")
+        return
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check_json_value(item, f"{where}[{i}]")
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise NapasError(f"predictor spec metadata {where} has a non-string key {key!r}")
+            _check_json_value(item, f"{where}.{key}")
+        return
+    raise NapasError(
+        f"predictor spec metadata {where} has unsupported type {type(value).__name__}"
+        " (use str, int, float, bool, list or dict)"
+    )
+
+
+def _plain_metadata(value: Any) -> Any:
+    """Copy metadata, turning numpy scalars / tuples into plain Python values."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_plain_metadata(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain_metadata(v) for k, v in value.items()}
+    return value
+
+
+@dataclass
+class PredictorSpec:
+    """A GP posterior-mean predictor in plain numbers (see the module docstring).
+
+    Arrays are stored as float64 numpy arrays; tensors, arrays or nested lists are
+    accepted and converted. The spec validates itself on construction
+    (:meth:`validate`); bad values raise :class:`~napas_gpt.errors.NapasError`.
+
+    Attributes:
+        kernel: ``"rbf"``, ``"linear_rbf"`` or ``"linear_rbf_periodic"``.
+        input_mean, input_scale: (8,) standardisation ``z = (w - input_mean) / input_scale``
+            in physical units (m, rad); ``input_scale > 0``.
+        output_mean: N, added to the prediction.
+        inducing: (M, 8) inducing / subset points in standardised units, ``M >= 1``.
+        weights: (M,) posterior-mean weights.
+        outputscale: ``sigma1^2 > 0``.
+        rbf_lengthscale: (8,) ``lambda_v > 0`` in standardised units.
+        domain_low, domain_high: (8,) physical training-domain box (``low <= high``).
+        clamp: N, bound on ``|output|`` (``> 0``).
+        period: ``p`` in metres (periodic kernel only, else ``None``).
+        periodic_lengthscale: ``lambda_sin`` (periodic kernel only, else ``None``).
+        linear_variance: (2,) ``sigma_v^2 >= 0`` on dims (0, 1) (linear kernels only).
+        linear_offset: (2,) ``c_v`` in standardised units (linear kernels only).
+        variance_matrix: optional (M, M) ``V`` with latent predictive variance
+            ``k_*^T V k_*``; requires ``std_threshold`` (N) and vice versa.
+        input_names, input_units: must equal :data:`INPUT_NAMES` / :data:`INPUT_UNITS`.
+        metadata: JSON-able dict (``package_version``, ``dataset_sha256``, ``model``,
+            ``hyperparameters``, ``created``, ...).
+    """
+
+    kernel: str
+    input_mean: np.ndarray
+    input_scale: np.ndarray
+    output_mean: float
+    inducing: np.ndarray
+    weights: np.ndarray
+    outputscale: float
+    rbf_lengthscale: np.ndarray
+    domain_low: np.ndarray
+    domain_high: np.ndarray
+    clamp: float
+    period: float | None = None
+    periodic_lengthscale: float | None = None
+    linear_variance: np.ndarray | None = None
+    linear_offset: np.ndarray | None = None
+    variance_matrix: np.ndarray | None = None
+    std_threshold: float | None = None
+    input_names: list[str] = field(default_factory=lambda: list(INPUT_NAMES))
+    input_units: list[str] = field(default_factory=lambda: list(INPUT_UNITS))
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in _ARRAY_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, _to_array(value, name))
+        for name in _FLOAT_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, _to_float(value, name))
+        self.input_names = list(self.input_names)
+        self.input_units = list(self.input_units)
+        if not isinstance(self.metadata, dict):
+            raise NapasError(
+                f"predictor spec field metadata must be a dict, got {type(self.metadata).__name__}"
+            )
+        self.metadata = _plain_metadata(dict(self.metadata))
+        self.validate()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_inducing(self) -> int:
+        """Number of inducing points M."""
+        return int(self.inducing.shape[0])
+
+    @property
+    def has_linear(self) -> bool:
+        """Whether the kernel has the linear term on dims (0, 1)."""
+        return _has_linear(self.kernel)
+
+    @property
+    def has_periodic(self) -> bool:
+        """Whether the kernel has the periodic term."""
+        return _has_periodic(self.kernel)
+
+    @property
+    def has_variance(self) -> bool:
+        """Whether a predictive-variance matrix (and std threshold) is exported."""
+        return self.variance_matrix is not None
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> None:
+        """Check kernel name, shapes, finiteness and positivity; raise NapasError if bad."""
+        if not isinstance(self.kernel, str) or self.kernel not in KERNELS:
+            raise NapasError(
+                f"predictor spec kernel must be one of {list(KERNELS)}, got {self.kernel!r}"
+            )
+        if self.input_names != list(INPUT_NAMES):
+            raise NapasError(
+                f"predictor spec input_names must be the canonical order {list(INPUT_NAMES)},"
+                f" got {self.input_names}"
+            )
+        if self.input_units != list(INPUT_UNITS):
+            raise NapasError(
+                f"predictor spec input_units must be {list(INPUT_UNITS)}, got {self.input_units}"
+            )
+        if self.inducing.ndim != 2 or self.inducing.shape[1] != N_INPUTS:
+            raise NapasError(
+                f"predictor spec field inducing must have shape (M, {N_INPUTS}),"
+                f" got {self.inducing.shape}"
+            )
+        m = self.inducing.shape[0]
+        if m == 0:
+            raise NapasError("predictor spec has no inducing points (inducing has M=0 rows)")
+        shapes: dict[str, tuple[int, ...]] = {
+            "input_mean": (N_INPUTS,),
+            "input_scale": (N_INPUTS,),
+            "weights": (m,),
+            "rbf_lengthscale": (N_INPUTS,),
+            "domain_low": (N_INPUTS,),
+            "domain_high": (N_INPUTS,),
+        }
+        linear, periodic = self.has_linear, self.has_periodic
+        optional = {
+            "linear_variance": (linear, (len(LINEAR_DIMS),)),
+            "linear_offset": (linear, (len(LINEAR_DIMS),)),
+            "period": (periodic, ()),
+            "periodic_lengthscale": (periodic, ()),
+        }
+        for name, (needed, shape) in optional.items():
+            present = getattr(self, name) is not None
+            if needed and not present:
+                raise NapasError(f"predictor spec kernel {self.kernel!r} needs field {name}")
+            if present and not needed:
+                raise NapasError(
+                    f"predictor spec field {name} is set but kernel {self.kernel!r} does not use it"
+                )
+            if present and shape:
+                shapes[name] = shape
+        if (self.variance_matrix is None) != (self.std_threshold is None):
+            raise NapasError(
+                "predictor spec fields variance_matrix and std_threshold must be given together"
+            )
+        if self.variance_matrix is not None:
+            shapes["variance_matrix"] = (m, m)
+        for name, shape in shapes.items():
+            arr = getattr(self, name)
+            if arr.shape != shape:
+                raise NapasError(f"predictor spec field {name} must have shape {shape}, got {arr.shape}")
+        for name in _ARRAY_FIELDS + _FLOAT_FIELDS:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            if np.isnan(arr).any():
+                raise NapasError(f"predictor spec has NaN in {name}")
+            if not np.isfinite(arr).all():
+                raise NapasError(f"predictor spec has a non-finite value in {name}")
+        positive = ["input_scale", "rbf_lengthscale", "outputscale", "clamp"]
+        positive += ["period", "periodic_lengthscale", "std_threshold"]
+        for name in positive:
+            value = getattr(self, name)
+            if value is not None and not (np.asarray(value) > 0).all():
+                raise NapasError(f"predictor spec field {name} must be > 0, got {value}")
+        if self.linear_variance is not None and (self.linear_variance < 0).any():
+            raise NapasError(
+                f"predictor spec field linear_variance must be >= 0, got {self.linear_variance}"
+            )
+        bad = np.flatnonzero(self.domain_low > self.domain_high)
+        if bad.size:
+            v = int(bad[0])
+            raise NapasError(
+                f"predictor spec domain_low > domain_high for input {INPUT_NAMES[v]}"
+                f" ({self.domain_low[v]} > {self.domain_high[v]})"
+            )
+        _check_json_value(self.metadata, "metadata")
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (float64 tensors, floats, strings, lists, None) for ``torch.save``.
+
+        Loadable with ``torch.load(path, weights_only=True)``.
+        """
+        import torch
+
+        out: dict[str, Any] = {
+            "spec_format": SPEC_FORMAT,
+            "spec_version": SPEC_VERSION,
+            "kernel": self.kernel,
+            "input_names": list(self.input_names),
+            "input_units": list(self.input_units),
+            "metadata": json.loads(json.dumps(self.metadata)),
+        }
+        for name in _ARRAY_FIELDS:
+            value = getattr(self, name)
+            out[name] = None if value is None else torch.tensor(value, dtype=torch.float64)
+        for name in _FLOAT_FIELDS:
+            value = getattr(self, name)
+            out[name] = None if value is None else float(value)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PredictorSpec:
+        """Inverse of :meth:`to_dict` (also accepts numpy arrays or lists)."""
+        if not isinstance(data, dict):
+            raise NapasError(f"predictor spec must be a dict, got {type(data).__name__}")
+        fmt = data.get("spec_format", SPEC_FORMAT)
+        if fmt != SPEC_FORMAT:
+            raise NapasError(f"predictor spec has spec_format {fmt!r}, expected {SPEC_FORMAT!r}")
+        version = data.get("spec_version", SPEC_VERSION)
+        if version != SPEC_VERSION:
+            raise NapasError(
+                f"predictor spec has spec_version {version!r}; this napas_gpt reads {SPEC_VERSION}"
+            )
+        names = [f for f in cls.__dataclass_fields__ if f in data]
+        unknown = sorted(set(data) - set(cls.__dataclass_fields__) - {"spec_format", "spec_version"})
+        if unknown:
+            raise NapasError(f"predictor spec has unknown fields {unknown}")
+        required = [
+            f
+            for f, fld in cls.__dataclass_fields__.items()
+            if fld.default is MISSING and fld.default_factory is MISSING
+        ]
+        missing = [f for f in required if f not in data]
+        if missing:
+            raise NapasError(f"predictor spec is missing fields {missing}")
+        return cls(**{name: data[name] for name in names})
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """Kernel hyperparameters as plain JSON-able values (standardised units, p in m)."""
+        hp: dict[str, Any] = {
+            "outputscale": self.outputscale,
+            "rbf_lengthscale": self.rbf_lengthscale.tolist(),
+        }
+        if self.has_periodic:
+            hp["period"] = self.period
+            hp["periodic_lengthscale"] = self.periodic_lengthscale
+        if self.has_linear:
+            assert self.linear_variance is not None and self.linear_offset is not None
+            hp["linear_variance"] = self.linear_variance.tolist()
+            hp["linear_offset"] = self.linear_offset.tolist()
+        return hp
+
+
+# ---------------------------------------------------------------------- file I/O
+def save_spec(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
+    """Write ``spec.to_dict()`` with ``torch.save`` (atomically); return the path."""
+    import torch
+
+    from napas_gpt.io import atomic_path
+
+    spec.validate()
+    with atomic_path(path) as tmp:
+        torch.save(spec.to_dict(), tmp)
+    return Path(path)
+
+
+def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
+    """Read a spec written by :func:`save_spec` (``weights_only=True``: no code is run)."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise NapasError(f"predictor spec file {path} does not exist")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, bad pickle, disallowed global ...
+        raise NapasError(
+            f"predictor spec file {path} is corrupted or not a spec ({_first_line(err)})"
+        ) from None
+    try:
+        return PredictorSpec.from_dict(data)
+    except NapasError as err:
+        raise NapasError(f"{path}: {err}") from None
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"[:300]
+
+
+# ---------------------------------------------------------------------- oracle
+def _as_inputs(w: Any) -> np.ndarray:
+    arr = _to_array(w, "w")
+    if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
+        raise NapasError(f"predictor expects inputs of shape (B, {N_INPUTS}), got {arr.shape}")
+    return arr
+
+
+def reference_kernel(spec: PredictorSpec, w: Any) -> np.ndarray:
+    """Kernel matrix ``k(z(w_b), Z_m)`` (B, M), literally from the formula (float64)."""
+    wn = _as_inputs(w)
+    s = spec.input_scale
+    z = (wn - spec.input_mean) / s
+    zi = spec.inducing
+    out = np.empty((z.shape[0], zi.shape[0]))
+    for start in range(0, z.shape[0], 256):
+        zb = z[start : start + 256]
+        d = zb[:, None, :] - zi[None, :, :]  # (b, M, 8)
+        expo = -0.5 * np.sum((d / spec.rbf_lengthscale) ** 2, axis=-1)
+        if spec.has_periodic:
+            assert spec.period is not None and spec.periodic_lengthscale is not None
+            sin2 = np.sin(np.pi * d * s / spec.period) ** 2
+            expo = expo - np.sum(sin2, axis=-1) / (2.0 * spec.periodic_lengthscale**2)
+        k = spec.outputscale * np.exp(expo)
+        if spec.has_linear:
+            assert spec.linear_variance is not None and spec.linear_offset is not None
+            for i, v in enumerate(LINEAR_DIMS):
+                c = spec.linear_offset[i]
+                k = k + spec.linear_variance[i] * np.outer(zb[:, v] - c, zi[:, v] - c)
+        out[start : start + 256] = k
+    return out
+
+
+def reference_predict(spec: PredictorSpec, w: Any, *, apply_clamp: bool = False) -> np.ndarray:
+    """Slow, literal float64 posterior mean ``output_mean + k(z(w), Z) @ weights`` (B,).
+
+    With ``apply_clamp`` the result is clipped to ``[-clamp, clamp]`` as the exported
+    predictors do (non-finite inputs are not special-cased here).
+    """
+    y = spec.output_mean + reference_kernel(spec, w) @ spec.weights
+    if apply_clamp:
+        y = np.clip(y, -spec.clamp, spec.clamp)
+    return y
+
+
+def reference_std(spec: PredictorSpec, w: Any) -> np.ndarray:
+    """Latent predictive std ``sqrt(max(k_*^T V k_*, 0))`` (B,); needs ``variance_matrix``."""
+    if spec.variance_matrix is None:
+        raise NapasError("predictor spec has no variance_matrix: predictive std is unavailable")
+    k = reference_kernel(spec, w)
+    var = np.einsum("bm,mn,bn->b", k, spec.variance_matrix, k)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def reference_out_of_domain(spec: PredictorSpec, w: Any) -> np.ndarray:
+    """Boolean (B,): outside the domain box, non-finite, or std above ``std_threshold``."""
+    wn = _as_inputs(w)
+    with np.errstate(invalid="ignore"):
+        ood = (wn < spec.domain_low).any(1) | (wn > spec.domain_high).any(1)
+    ood |= ~np.isfinite(wn).all(1)
+    if spec.variance_matrix is not None:
+        assert spec.std_threshold is not None
+        finite = ~ood
+        std = np.zeros(wn.shape[0])
+        if finite.any():
+            std[finite] = reference_std(spec, wn[finite])
+        ood |= std > spec.std_threshold
+    return ood
+
+
+# ---------------------------------------------------------------------- fast form
+@dataclass(frozen=True)
+class FoldedPredictor:
+    """Precomputed constants of the fast predictor, shared by the torch and C exporters.
+
+    With features ``g(w) = [u, cos(theta), sin(theta)]`` (F = 8, or 24 for the periodic
+    kernel), ``u = (w - rbf_shift) * rbf_inv`` and ``theta = (w - input_mean) * omega``::
+
+        a_m(w)  = b_m + g(w) . G_m - |u|^2 / 2                 (one exponent per point)
+        y_raw   = output_mean + sum_m weights_m exp(a_m)
+                  + sum_{v<2} (w_v - lin_shift_v) lin_coef_v      (linear kernels)
+        k_m     = exp(a_m) + sum_{v<2} (w_v - lin_shift_v) lin_basis[v, m]
+
+    This is the kernel written as ``-|u - U_m|^2 / 2`` expanded (the inducing points are
+    centred first, which keeps the cancellation error of the expansion at a few ulp of
+    ``|u|^2``) and ``sin^2(x) = (1 - cos 2x) / 2`` with the cosine difference expanded.
+    """
+
+    n_inducing: int
+    n_features: int
+    periodic: bool
+    linear: bool
+    rbf_shift: np.ndarray  # (8,)
+    rbf_inv: np.ndarray  # (8,)
+    input_mean: np.ndarray  # (8,)
+    omega: float  # 2 pi / p (0 when not periodic)
+    G: np.ndarray  # (M, F)
+    b: np.ndarray  # (M,)
+    weights: np.ndarray  # (M,)
+    output_mean: float
+    lin_shift: np.ndarray  # (2,)
+    lin_coef: np.ndarray  # (2,)
+    lin_basis: np.ndarray  # (2, M)
+    domain_low: np.ndarray
+    domain_high: np.ndarray
+    clamp: float
+    variance_matrix: np.ndarray | None  # (M, M)
+    var_threshold: float  # std_threshold ** 2 (inf when no variance)
+
+
+def fold_constants(spec: PredictorSpec) -> FoldedPredictor:
+    """Precompute the fast form of ``spec`` (see :class:`FoldedPredictor`)."""
+    spec.validate()
+    s, lam = spec.input_scale, spec.rbf_lengthscale
+    zi = spec.inducing
+    centre = zi.mean(axis=0)  # RBF part is translation invariant: centre to cut cancellation
+    rbf_shift = spec.input_mean + s * centre
+    rbf_inv = 1.0 / (s * lam)
+    U = (zi - centre) / lam
+    b = math.log(spec.outputscale) - 0.5 * np.sum(U * U, axis=1)
+    feats = [U]
+    omega = 0.0
+    if spec.has_periodic:
+        assert spec.period is not None and spec.periodic_lengthscale is not None
+        omega = 2.0 * math.pi / spec.period
+        kappa = 1.0 / (4.0 * spec.periodic_lengthscale**2)
+        theta = zi * s * omega  # = (w_m - input_mean) * omega
+        feats += [kappa * np.cos(theta), kappa * np.sin(theta)]
+        b = b - N_INPUTS * kappa
+    G = np.ascontiguousarray(np.concatenate(feats, axis=1))
+    m = spec.n_inducing
+    lin_shift = np.zeros(len(LINEAR_DIMS))
+    lin_coef = np.zeros(len(LINEAR_DIMS))
+    lin_basis = np.zeros((len(LINEAR_DIMS), m))
+    if spec.has_linear:
+        assert spec.linear_variance is not None and spec.linear_offset is not None
+        for i, v in enumerate(LINEAR_DIMS):
+            c = spec.linear_offset[i]
+            lin_shift[i] = spec.input_mean[v] + c * s[v]
+            lin_basis[i] = spec.linear_variance[i] * (zi[:, v] - c) / s[v]
+            lin_coef[i] = float(lin_basis[i] @ spec.weights)
+    return FoldedPredictor(
+        n_inducing=m,
+        n_features=G.shape[1],
+        periodic=spec.has_periodic,
+        linear=spec.has_linear,
+        rbf_shift=rbf_shift,
+        rbf_inv=rbf_inv,
+        input_mean=spec.input_mean.copy(),
+        omega=omega,
+        G=G,
+        b=b,
+        weights=spec.weights.copy(),
+        output_mean=spec.output_mean,
+        lin_shift=lin_shift,
+        lin_coef=lin_coef,
+        lin_basis=lin_basis,
+        domain_low=spec.domain_low.copy(),
+        domain_high=spec.domain_high.copy(),
+        clamp=spec.clamp,
+        variance_matrix=None if spec.variance_matrix is None else spec.variance_matrix.copy(),
+        var_threshold=math.inf if spec.std_threshold is None else spec.std_threshold**2,
+    )
+
+
+# ---------------------------------------------------------------------- meta.json
+def export_meta(spec: PredictorSpec, fmt: str, **extra: Any) -> dict[str, Any]:
+    """The ``meta.json`` stored in every exported predictor (JSON-able dict)."""
+    from napas_gpt import __version__
+
+    md = spec.metadata
+    meta: dict[str, Any] = {
+        "format": META_FORMAT,
+        "format_version": META_FORMAT_VERSION,
+        "artifact": fmt,
+        "kernel": spec.kernel,
+        "hyperparameters": spec.hyperparameters(),
+        "input_names": list(spec.input_names),
+        "input_units": list(spec.input_units),
+        "input_mean": spec.input_mean.tolist(),
+        "input_scale": spec.input_scale.tolist(),
+        "standardisation": "z = (w - input_mean) / input_scale",
+        "output_mean": spec.output_mean,
+        "output": "F_z disturbance feedforward [N], clamped to +-clamp",
+        "domain_low": spec.domain_low.tolist(),
+        "domain_high": spec.domain_high.tolist(),
+        "clamp": spec.clamp,
+        "has_variance": spec.has_variance,
+        "std_threshold": spec.std_threshold,
+        "n_inducing": spec.n_inducing,
+        "package_version": str(md.get("package_version", __version__)),
+        "exporter_version": __version__,
+        "dataset_sha256": str(md.get("dataset_sha256", "unknown")),
+        "model": str(md.get("model", "unknown")),
+        "metadata": json.loads(json.dumps(md)),
+    }
+    meta.update(extra)
+    return meta
+
+
+def check_meta(meta: Any, source: str) -> dict[str, Any]:
+    """Verify a loaded ``meta.json``: format, ``format_version`` and input layout.
+
+    ``source`` names the file in the error message.
+    """
+    if not isinstance(meta, dict):
+        raise NapasError(f"{source}: meta.json is not a JSON object")
+    if meta.get("format") != META_FORMAT:
+        raise NapasError(
+            f"{source}: meta.json format is {meta.get('format')!r}, expected {META_FORMAT!r}"
+        )
+    version = meta.get("format_version")
+    if version != META_FORMAT_VERSION:
+        raise NapasError(
+            f"{source}: incompatible format_version {version!r}"
+            f" (this napas_gpt reads version {META_FORMAT_VERSION}; re-export the predictor)"
+        )
+    if meta.get("input_names") != list(INPUT_NAMES):
+        raise NapasError(
+            f"{source}: input layout {meta.get('input_names')!r} is not the expected"
+            f" {N_INPUTS} inputs {list(INPUT_NAMES)}"
+        )
+    if meta.get("input_units") != list(INPUT_UNITS):
+        raise NapasError(
+            f"{source}: input units {meta.get('input_units')!r} are not {list(INPUT_UNITS)}"
+        )
+    return meta
+
+
+def parse_meta(text: str | bytes, source: str) -> dict[str, Any]:
+    """Parse and :func:`check_meta` a ``meta.json`` payload."""
+    try:
+        meta = json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise NapasError(f"{source}: meta.json is not valid JSON ({err})") from None
+    return check_meta(meta, source)

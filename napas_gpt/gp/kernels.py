@@ -1,0 +1,543 @@
+r"""Kernels of the planar-motor z-disturbance GP (paper Section 3, eq. 9).
+
+The paper's kernel on the 8-dimensional input :math:`\mathbf w` (x, y and six pose
+inputs) is
+
+.. math::
+
+    k(\mathbf w, \mathbf w') = \sigma_1^2 \exp\Big(
+        - \sum_{\nu=1}^{8} \frac{(w_\nu - w'_\nu)^2}{2 \lambda_{\nu,\mathrm{rbf}}^2}
+        - \sum_{\nu=1}^{8} \frac{\sin^2\big(\pi (w_\nu - w'_\nu) / p_{\sin}\big)}
+                                {2 \lambda_{\sin}^2}
+    \Big)
+    + \sum_{\nu=1}^{2} \sigma_{\nu,2}^2 (w_\nu - c_{\nu,\mathrm{lin}})(w'_\nu - c_{\nu,\mathrm{lin}}).
+
+It is split into two :class:`gpytorch.kernels.Kernel` classes, one concept each:
+
+* :class:`RBFPeriodicKernel` -- the first line (ARD RBF times a shared-period periodic
+  term, with its own output scale :math:`\sigma_1^2`); ``periodic=False`` drops the sine
+  term and gives the plain ARD RBF kernel.
+* :class:`OffsetLinearKernel` -- the second line (a linear kernel with a per-dimension
+  variance and offset), used on the x and y inputs.
+
+:func:`build_kernel` composes the three structures of the paper (``rbf``, ``linear_rbf``,
+``linear_rbf_periodic``, with 10, 14 and 16 hyperparameters including the Gaussian noise).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from gpytorch.constraints import Interval, Positive
+from gpytorch.kernels import Kernel
+from gpytorch.priors import Prior
+from torch import Tensor
+
+from napas_gpt.errors import NapasError
+
+__all__ = [
+    "KERNEL_NAMES",
+    "OffsetLinearKernel",
+    "RBFPeriodicKernel",
+    "build_kernel",
+    "count_hyperparameters",
+]
+
+KERNEL_NAMES: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
+
+
+def _as_like(value: Tensor | float, like: Tensor) -> Tensor:
+    # Straight to like's dtype: torch.as_tensor(1.7) would round through float32 first.
+    return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+
+
+def _check_prior(prior: Prior | None) -> None:
+    if prior is not None and not isinstance(prior, Prior):
+        raise TypeError("Expected gpytorch.priors.Prior but got " + type(prior).__name__)
+
+
+class RBFPeriodicKernel(Kernel):
+    r"""ARD RBF kernel times a shared-period periodic kernel, with an output scale (eq. 9).
+
+    .. math::
+
+        k(\mathbf x, \mathbf x') = \sigma_1^2 \exp\Big(
+            - \sum_{v=1}^{D} \frac{(x_v - x'_v)^2}{2 \lambda_v^2}
+            - \sum_{v=1}^{D} \frac{\sin^2\big(\pi (x_v - x'_v)\, s_v / p\big)}{2 \lambda_{\sin}^2}
+        \Big)
+
+    where
+
+    * :math:`\sigma_1^2` is :attr:`outputscale` (shape ``batch_shape``),
+    * :math:`\lambda_v` is :attr:`lengthscale` (``... x 1 x D`` with ARD, else ``... x 1 x 1``),
+    * :math:`p` is :attr:`period_length` (``... x 1 x 1``), **one** period shared by all
+      dimensions,
+    * :math:`\lambda_{\sin}` is :attr:`periodic_lengthscale` (``... x 1 x 1``), shared,
+    * :math:`s_v` is the non-trainable buffer :attr:`input_scale` (``... x 1 x D``, default 1).
+
+    This is exactly the paper's parametrisation, *not* gpytorch's
+    :class:`~gpytorch.kernels.PeriodicKernel` one (which uses
+    :math:`\exp(-2 \sum_v \sin^2(\pi d_v/p)/\lambda)` with a per-dimension period).
+
+    **Physical units of the period.** The GP model standardises its inputs,
+    :math:`z_v = (w_v - \mu_v)/s_v`, before they reach the kernel, but the coil-array period
+    :math:`p` is a length in metres acting on the physical inputs :math:`w`. Setting
+    :attr:`input_scale` to :math:`s` (via :meth:`set_input_scale`) makes the sine term act on
+    physical differences, since :math:`z_v - z'_v = (w_v - w'_v)/s_v`:
+
+    .. math::
+
+        \sin^2\big(\pi (z_v - z'_v)\, s_v / p\big) = \sin^2\big(\pi (w_v - w'_v) / p\big).
+
+    The RBF lengthscales :math:`\lambda_v` stay in standardised units.
+
+    With ``periodic=False`` the sine term and its two parameters are not registered at all
+    (so hyperparameter counts are right) and the kernel is the ARD RBF
+    :math:`\sigma_1^2 \exp(-\sum_v (x_v - x'_v)^2 / 2\lambda_v^2)`.
+
+    **Cost.** No ``D x N x M`` intermediate is formed: the RBF part is one matmul-based squared
+    distance of the lengthscale-scaled inputs, and the periodic part uses
+    :math:`\sum_v \sin^2(\theta_v - \theta'_v) = \tfrac12\big(D - F(\mathbf x) F(\mathbf x')^\top\big)`
+    with :math:`F = [\cos 2\theta, \sin 2\theta]` (``N x 2D``), :math:`\theta_v = \pi x_v s_v / p`.
+
+    :param ard_num_dims: number of input dimensions ``D`` for separate RBF lengthscales;
+        ``None`` shares one lengthscale (and one input scale) over all dimensions.
+    :param periodic: include the periodic (sine) term.
+    :param outputscale_prior: optional prior on :math:`\sigma_1^2`.
+    :param outputscale_constraint: constraint on :math:`\sigma_1^2` (default ``Positive()``).
+    :param period_length_prior: optional prior on :math:`p`.
+    :param period_length_constraint: constraint on :math:`p` (default ``Positive()``).
+    :param periodic_lengthscale_prior: optional prior on :math:`\lambda_{\sin}`.
+    :param periodic_lengthscale_constraint: constraint on :math:`\lambda_{\sin}`
+        (default ``Positive()``).
+    :param kernel_kwargs: passed to :class:`gpytorch.kernels.Kernel` (``batch_shape``,
+        ``active_dims``, ``lengthscale_prior``, ``lengthscale_constraint``).
+    """
+
+    has_lengthscale = True
+    is_stationary = True
+
+    def __init__(
+        self,
+        ard_num_dims: int | None = None,
+        periodic: bool = True,
+        outputscale_prior: Prior | None = None,
+        outputscale_constraint: Interval | None = None,
+        period_length_prior: Prior | None = None,
+        period_length_constraint: Interval | None = None,
+        periodic_lengthscale_prior: Prior | None = None,
+        periodic_lengthscale_constraint: Interval | None = None,
+        **kernel_kwargs,
+    ) -> None:
+        super().__init__(ard_num_dims=ard_num_dims, **kernel_kwargs)
+        self.periodic = bool(periodic)
+        batch_shape = self.batch_shape
+
+        self.register_parameter("raw_outputscale", torch.nn.Parameter(torch.zeros(batch_shape)))
+        self.register_constraint(
+            "raw_outputscale", Positive() if outputscale_constraint is None else outputscale_constraint
+        )
+        if outputscale_prior is not None:
+            _check_prior(outputscale_prior)
+            self.register_prior(
+                "outputscale_prior",
+                outputscale_prior,
+                RBFPeriodicKernel._outputscale_param,
+                RBFPeriodicKernel._outputscale_closure,
+            )
+
+        # A buffer, not a parameter: it is a fixed property of the data standardisation. It
+        # carries the batch shape (like the lengthscale) so Kernel.__getitem__/expand_batch,
+        # which index every buffer by the batch index, keep working.
+        num_scale_dims = 1 if ard_num_dims is None else ard_num_dims
+        self.register_buffer("input_scale", torch.ones(*batch_shape, 1, num_scale_dims))
+
+        if self.periodic:
+            self.register_parameter(
+                "raw_period_length", torch.nn.Parameter(torch.zeros(*batch_shape, 1, 1))
+            )
+            self.register_constraint(
+                "raw_period_length",
+                Positive() if period_length_constraint is None else period_length_constraint,
+            )
+            if period_length_prior is not None:
+                _check_prior(period_length_prior)
+                self.register_prior(
+                    "period_length_prior",
+                    period_length_prior,
+                    RBFPeriodicKernel._period_length_param,
+                    RBFPeriodicKernel._period_length_closure,
+                )
+            self.register_parameter(
+                "raw_periodic_lengthscale", torch.nn.Parameter(torch.zeros(*batch_shape, 1, 1))
+            )
+            self.register_constraint(
+                "raw_periodic_lengthscale",
+                Positive()
+                if periodic_lengthscale_constraint is None
+                else periodic_lengthscale_constraint,
+            )
+            if periodic_lengthscale_prior is not None:
+                _check_prior(periodic_lengthscale_prior)
+                self.register_prior(
+                    "periodic_lengthscale_prior",
+                    periodic_lengthscale_prior,
+                    RBFPeriodicKernel._periodic_lengthscale_param,
+                    RBFPeriodicKernel._periodic_lengthscale_closure,
+                )
+        elif any(
+            p is not None
+            for p in (
+                period_length_prior,
+                period_length_constraint,
+                periodic_lengthscale_prior,
+                periodic_lengthscale_constraint,
+            )
+        ):
+            raise ValueError("period/periodic-lengthscale options given with periodic=False")
+
+    # Static closures (not lambdas) keep the kernel picklable when priors are set.
+    @staticmethod
+    def _outputscale_param(m: RBFPeriodicKernel) -> Tensor:
+        return m.outputscale
+
+    @staticmethod
+    def _outputscale_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
+        m._set_outputscale(v)
+
+    @staticmethod
+    def _period_length_param(m: RBFPeriodicKernel) -> Tensor:
+        return m.period_length
+
+    @staticmethod
+    def _period_length_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
+        m._set_period_length(v)
+
+    @staticmethod
+    def _periodic_lengthscale_param(m: RBFPeriodicKernel) -> Tensor:
+        return m.periodic_lengthscale
+
+    @staticmethod
+    def _periodic_lengthscale_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
+        m._set_periodic_lengthscale(v)
+
+    def _set_lengthscale(self, value: Tensor | float) -> None:
+        # Override only to avoid gpytorch's float32 round trip of a Python float.
+        value = _as_like(value, self.raw_lengthscale)
+        self.initialize(raw_lengthscale=self.raw_lengthscale_constraint.inverse_transform(value))
+
+    # --- outputscale -------------------------------------------------------------------
+    @property
+    def outputscale(self) -> Tensor:
+        """:math:`\\sigma_1^2`, shape ``batch_shape``."""
+        return self.raw_outputscale_constraint.transform(self.raw_outputscale)
+
+    @outputscale.setter
+    def outputscale(self, value: Tensor | float) -> None:
+        self._set_outputscale(value)
+
+    def _set_outputscale(self, value: Tensor | float) -> None:
+        value = _as_like(value, self.raw_outputscale)
+        self.initialize(raw_outputscale=self.raw_outputscale_constraint.inverse_transform(value))
+
+    # --- period length -----------------------------------------------------------------
+    def _require_periodic(self, what: str) -> None:
+        if not self.periodic:
+            raise AttributeError(f"{what} is not defined for RBFPeriodicKernel(periodic=False)")
+
+    @property
+    def period_length(self) -> Tensor:
+        """Shared period :math:`p` in physical input units, shape ``... x 1 x 1``."""
+        self._require_periodic("period_length")
+        return self.raw_period_length_constraint.transform(self.raw_period_length)
+
+    @period_length.setter
+    def period_length(self, value: Tensor | float) -> None:
+        self._set_period_length(value)
+
+    def _set_period_length(self, value: Tensor | float) -> None:
+        self._require_periodic("period_length")
+        value = _as_like(value, self.raw_period_length)
+        self.initialize(
+            raw_period_length=self.raw_period_length_constraint.inverse_transform(value)
+        )
+
+    # --- periodic lengthscale ----------------------------------------------------------
+    @property
+    def periodic_lengthscale(self) -> Tensor:
+        """Shared :math:`\\lambda_{\\sin}`, shape ``... x 1 x 1``."""
+        self._require_periodic("periodic_lengthscale")
+        return self.raw_periodic_lengthscale_constraint.transform(self.raw_periodic_lengthscale)
+
+    @periodic_lengthscale.setter
+    def periodic_lengthscale(self, value: Tensor | float) -> None:
+        self._set_periodic_lengthscale(value)
+
+    def _set_periodic_lengthscale(self, value: Tensor | float) -> None:
+        self._require_periodic("periodic_lengthscale")
+        value = _as_like(value, self.raw_periodic_lengthscale)
+        self.initialize(
+            raw_periodic_lengthscale=self.raw_periodic_lengthscale_constraint.inverse_transform(
+                value
+            )
+        )
+
+    # --- input scale -------------------------------------------------------------------
+    def set_input_scale(self, scale: Tensor) -> None:
+        r"""Set :math:`s` (the standardisation scale of the inputs, physical units per unit).
+
+        :param scale: positive, finite, shape ``(D,)`` (or anything broadcastable to
+            ``batch_shape x 1 x D``); a scalar applies to every dimension. With
+            ``ard_num_dims`` set, ``D`` must equal it.
+        """
+        scale = torch.as_tensor(scale, dtype=self.input_scale.dtype, device=self.input_scale.device)
+        if not bool(torch.isfinite(scale).all()) or not bool((scale > 0).all()):
+            raise ValueError("input_scale must be positive and finite")
+        num_dims = scale.shape[-1] if scale.dim() > 0 else self.input_scale.shape[-1]
+        if self.ard_num_dims is not None and num_dims not in (1, self.ard_num_dims):
+            raise ValueError(
+                f"input_scale has {num_dims} dimensions but the kernel has "
+                f"ard_num_dims={self.ard_num_dims}"
+            )
+        num_dims = max(num_dims, self.input_scale.shape[-1])
+        # Re-assigning the registered buffer keeps it in state_dict and .to(); the shape may
+        # grow from 1 to D for a kernel without ARD.
+        self.input_scale = scale.expand(*self.batch_shape, 1, num_dims).clone()
+
+    # --- evaluation --------------------------------------------------------------------
+    def forward(
+        self,
+        x1: Tensor,
+        x2: Tensor,
+        diag: bool = False,
+        last_dim_is_batch: bool = False,
+        **params,
+    ) -> Tensor:
+        if last_dim_is_batch:
+            # Deprecated in gpytorch >= 1.12 (removed in 2.0); the additive-structure use case
+            # does not apply to this kernel.
+            raise NotImplementedError("RBFPeriodicKernel does not support last_dim_is_batch")
+        if diag:
+            return self._forward_diag(x1, x2)
+
+        # The whole exponent of eq. 9 (log sigma_1^2 included) is ONE matmul of two
+        # N x (3D + 2) feature matrices, so the only N x M work is that matmul and one exp,
+        # forward and backward (autograd then only needs `grad * K` and two skinny matmuls):
+        #   -|a - b|^2 / 2          = a.b - |a|^2/2 - |b|^2/2        (a = x / lambda, centred)
+        #   -sum_v sin^2 / 2 lsin^2 = (F(x).F(x') - D) / (4 lsin^2)  (F = [cos 2t, sin 2t]).
+        # No clamp: rounding can push a squared distance O(eps |a|^2) below zero, which here
+        # only scales k by 1 + O(1e-14) (there is no square root to break).
+        # Centre on the mean of x1: |a|^2 + |b|^2 - 2 a.b loses digits far from the origin.
+        shift = x1.mean(-2, keepdim=True)
+        a = (x1 - shift).div(self.lengthscale)
+        b = (x2 - shift).div(self.lengthscale)
+        const = self.outputscale.log()[..., None, None] - 0.5 * a.pow(2).sum(-1, keepdim=True)
+        left = [a, const, torch.ones_like(const)]
+        right = [b, torch.ones_like(b[..., :1]), -0.5 * b.pow(2).sum(-1, keepdim=True)]
+        if self.periodic:
+            omega = self._angular_frequency()
+            inv = self.periodic_lengthscale.pow(2).mul(4.0).reciprocal()
+            t1 = x1.mul(omega)
+            t2 = x2.mul(omega)
+            left[1] = left[1] - x1.shape[-1] * inv
+            left += [t1.cos().mul(inv), t1.sin().mul(inv)]
+            right += [t2.cos(), t2.sin()]
+        return _cat_last(left).matmul(_cat_last(right).transpose(-2, -1)).exp()
+
+    def _angular_frequency(self) -> Tensor:
+        r""":math:`2\pi s_v / p`, shape ``... x 1 x D`` (or ``... x 1 x 1``)."""
+        return self.input_scale.mul(2.0 * math.pi).div(self.period_length)
+
+    def _forward_diag(self, x1: Tensor, x2: Tensor) -> Tensor:
+        # Direct elementwise formula: only N x D work.
+        exponent = (x1 - x2).div(self.lengthscale).pow(2).sum(-1).mul(-0.5)
+        if self.periodic:
+            half_angle = (x1 - x2).mul(self._angular_frequency()).mul(0.5)
+            sin2_sum = half_angle.sin().pow(2).sum(-1)
+            lam2 = self.periodic_lengthscale[..., 0].pow(2)
+            exponent = exponent - sin2_sum.div(lam2.mul(2.0))
+        return exponent.exp().mul(self.outputscale.unsqueeze(-1))
+
+
+def _cat_last(parts: list[Tensor]) -> Tensor:
+    """Concatenate along the last dim after broadcasting the batch dims (``torch.cat`` won't)."""
+    batch = torch.broadcast_shapes(*(p.shape[:-2] for p in parts))
+    return torch.cat([p.expand(*batch, *p.shape[-2:]) for p in parts], dim=-1)
+
+
+class OffsetLinearKernel(Kernel):
+    r"""Linear kernel with a per-dimension variance and offset (second line of eq. 9).
+
+    .. math::
+
+        k(\mathbf x, \mathbf x') = \sum_{v=1}^{D} \sigma_v^2 (x_v - c_v)(x'_v - c_v)
+        = \big((\mathbf x - \mathbf c) \odot \boldsymbol\sigma\big)
+          \big((\mathbf x' - \mathbf c) \odot \boldsymbol\sigma\big)^\top
+
+    where :math:`\sigma_v^2` is :attr:`variance` (positive, shape ``... x 1 x num_dims``, backed
+    by ``raw_variance``) and :math:`c_v` is :attr:`offset` (unconstrained real, shape
+    ``... x 1 x num_dims``, backed by ``raw_offset`` with no transform). The model
+    uses it on the x and y inputs (``active_dims=(0, 1)``). With ``num_dims=1`` one variance
+    and one offset are shared by all input dimensions.
+
+    :param num_dims: number of (active) input dimensions with their own variance and offset.
+    :param variance_prior: optional prior on :math:`\sigma_v^2`.
+    :param variance_constraint: constraint on :math:`\sigma_v^2` (default ``Positive()``).
+    :param offset_prior: optional prior on :math:`c_v`.
+    :param kernel_kwargs: passed to :class:`gpytorch.kernels.Kernel` (``batch_shape``,
+        ``active_dims``).
+    """
+
+    has_lengthscale = False
+
+    def __init__(
+        self,
+        num_dims: int,
+        variance_prior: Prior | None = None,
+        variance_constraint: Interval | None = None,
+        offset_prior: Prior | None = None,
+        **kernel_kwargs,
+    ) -> None:
+        if int(num_dims) < 1:
+            raise ValueError(f"num_dims must be >= 1, got {num_dims}")
+        if "ard_num_dims" in kernel_kwargs:
+            raise TypeError("OffsetLinearKernel takes num_dims, not ard_num_dims")
+        # ard_num_dims drives gpytorch's debug shape check; a shared (num_dims=1) parameter
+        # broadcasts over any D, so leave it unset then.
+        super().__init__(ard_num_dims=int(num_dims) if num_dims > 1 else None, **kernel_kwargs)
+        self.num_dims = int(num_dims)
+        batch_shape = self.batch_shape
+        self.register_parameter(
+            "raw_variance", torch.nn.Parameter(torch.zeros(*batch_shape, 1, self.num_dims))
+        )
+        self.register_constraint(
+            "raw_variance", Positive() if variance_constraint is None else variance_constraint
+        )
+        if variance_prior is not None:
+            _check_prior(variance_prior)
+            self.register_prior(
+                "variance_prior",
+                variance_prior,
+                OffsetLinearKernel._variance_param,
+                OffsetLinearKernel._variance_closure,
+            )
+        # Unconstrained: raw_offset *is* the offset (raw_ + property, like ConstantMean).
+        self.register_parameter(
+            "raw_offset", torch.nn.Parameter(torch.zeros(*batch_shape, 1, self.num_dims))
+        )
+        if offset_prior is not None:
+            _check_prior(offset_prior)
+            self.register_prior(
+                "offset_prior",
+                offset_prior,
+                OffsetLinearKernel._offset_param,
+                OffsetLinearKernel._offset_closure,
+            )
+
+    @staticmethod
+    def _variance_param(m: OffsetLinearKernel) -> Tensor:
+        return m.variance
+
+    @staticmethod
+    def _variance_closure(m: OffsetLinearKernel, v: Tensor) -> None:
+        m._set_variance(v)
+
+    @staticmethod
+    def _offset_param(m: OffsetLinearKernel) -> Tensor:
+        return m.offset
+
+    @staticmethod
+    def _offset_closure(m: OffsetLinearKernel, v: Tensor) -> None:
+        m._set_offset(v)
+
+    @property
+    def offset(self) -> Tensor:
+        """:math:`c_v` (unconstrained), shape ``... x 1 x num_dims``."""
+        return self.raw_offset
+
+    @offset.setter
+    def offset(self, value: Tensor | float) -> None:
+        self._set_offset(value)
+
+    def _set_offset(self, value: Tensor | float) -> None:
+        self.initialize(raw_offset=_as_like(value, self.raw_offset))
+
+    @property
+    def variance(self) -> Tensor:
+        """:math:`\\sigma_v^2`, shape ``... x 1 x num_dims``."""
+        return self.raw_variance_constraint.transform(self.raw_variance)
+
+    @variance.setter
+    def variance(self, value: Tensor | float) -> None:
+        self._set_variance(value)
+
+    def _set_variance(self, value: Tensor | float) -> None:
+        value = _as_like(value, self.raw_variance)
+        self.initialize(raw_variance=self.raw_variance_constraint.inverse_transform(value))
+
+    def forward(
+        self,
+        x1: Tensor,
+        x2: Tensor,
+        diag: bool = False,
+        last_dim_is_batch: bool = False,
+        **params,
+    ) -> Tensor:
+        if last_dim_is_batch:
+            raise NotImplementedError("OffsetLinearKernel does not support last_dim_is_batch")
+        if self.num_dims > 1 and x1.shape[-1] != self.num_dims:
+            raise RuntimeError(
+                f"OffsetLinearKernel(num_dims={self.num_dims}) got inputs with "
+                f"{x1.shape[-1]} dimensions"
+            )
+        root_var = self.variance.sqrt()
+        u1 = (x1 - self.offset).mul(root_var)
+        u2 = (x2 - self.offset).mul(root_var)
+        if diag:
+            return u1.mul(u2).sum(-1)
+        return u1.matmul(u2.transpose(-2, -1))
+
+
+def build_kernel(
+    name: str,
+    num_dims: int = 8,
+    linear_dims: Sequence[int] = (0, 1),
+    dtype: torch.dtype = torch.float64,
+) -> Kernel:
+    """Build one of the paper's kernel structures.
+
+    * ``rbf``: :class:`RBFPeriodicKernel` (ARD over ``num_dims``, ``periodic=False``).
+    * ``linear_rbf``: :class:`OffsetLinearKernel` on ``linear_dims`` + ``rbf``.
+    * ``linear_rbf_periodic``: :class:`OffsetLinearKernel` + :class:`RBFPeriodicKernel`
+      (``periodic=True``) -- eq. 9.
+
+    With a :class:`~gpytorch.likelihoods.GaussianLikelihood` these have 10, 14 and 16
+    hyperparameters for ``num_dims=8`` and two linear dimensions.
+
+    :param name: one of :data:`KERNEL_NAMES`.
+    :param num_dims: input dimension ``D`` (RBF ARD lengthscales).
+    :param linear_dims: input columns of the linear term.
+    :param dtype: parameter dtype (float64 by default: the whole GP runs in double).
+    :raises NapasError: unknown ``name``.
+    """
+    if name not in KERNEL_NAMES:
+        raise NapasError(f"unknown kernel {name!r}; valid kernels: {', '.join(KERNEL_NAMES)}")
+    linear_dims = tuple(int(d) for d in linear_dims)
+    if name == "rbf":
+        kernel: Kernel = RBFPeriodicKernel(ard_num_dims=num_dims, periodic=False)
+    else:
+        linear = OffsetLinearKernel(len(linear_dims), active_dims=linear_dims)
+        rbf = RBFPeriodicKernel(ard_num_dims=num_dims, periodic=name == "linear_rbf_periodic")
+        kernel = linear + rbf
+    return kernel.to(dtype=dtype)
+
+
+def count_hyperparameters(model_or_kernel: torch.nn.Module) -> int:
+    """Number of scalar trainable hyperparameters (sum of ``numel`` of the parameters).
+
+    Shared parameters are counted once (``Module.parameters`` de-duplicates); parameters with
+    ``requires_grad=False`` are not counted.
+    """
+    return sum(p.numel() for p in model_or_kernel.parameters() if p.requires_grad)

@@ -1,0 +1,211 @@
+"""Training of the GP hyperparameters: Adam on the exact marginal likelihood.
+
+Convergence: stop when the loss (negative log marginal likelihood per point) improved by
+less than ``tol`` over the last ``window`` iterations, or at ``max_iter``. Seeds, a progress
+bar, safe checkpoints (state dict + config, ``torch.load(weights_only=True)``), and a NaN
+loss stops training with a clear error while the last good checkpoint stays on disk.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from napas_gpt import __version__
+from napas_gpt.errors import NapasError
+from napas_gpt.gp.models import DTYPE, DisturbanceGP
+from napas_gpt.io import atomic_path
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 0.05
+    max_iter: int = 150
+    min_iter: int = 15
+    window: int = 10
+    tol: float = 2e-4
+    seed: int = 0
+    device: str = "cpu"
+    progress: bool = True
+    checkpoint_every: int = 10
+    #: First optimise on a random subset of this many points (0 = off). The likelihood
+    #: surface of a 1000-point subset has its optimum close to the full one at a tenth of
+    #: the cost per step, so the expensive full-size steps only polish.
+    warm_start_points: int = 1000
+    warm_start_max_iter: int = 300
+
+
+@dataclass
+class TrainResult:
+    iterations: int
+    converged: bool
+    nll: float
+    fit_seconds: float
+    history: list[float] = field(default_factory=list)
+    warm_start_iterations: int = 0
+
+
+def resolve_device(name: str) -> torch.device:
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise NapasError(
+            f"train.device={name} but CUDA is not available on this machine (use train.device=cpu)"
+        )
+    return dev
+
+
+def train_exact(
+    model: DisturbanceGP,
+    cfg: TrainConfig,
+    *,
+    checkpoint_path: str | Path | None = None,
+    extra: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Maximise the exact marginal likelihood of ``model`` with Adam (in place).
+
+    With ``cfg.warm_start_points`` > 0 and a larger training set, Adam first runs on a
+    seeded random subset, then continues on all points from there.
+    """
+    n = model.train_z.shape[0]
+    t0 = time.perf_counter()
+    warm_iters = 0
+    if 0 < cfg.warm_start_points < n:
+        g = torch.Generator().manual_seed(cfg.seed)
+        idx = torch.randperm(n, generator=g)[: cfg.warm_start_points].sort().values
+        z_all, y_all = model.train_z, model.train_y_centered
+        model.set_train_data(z_all[idx], y_all[idx], strict=False)
+        try:
+            warm = _adam(
+                model, replace(cfg, max_iter=cfg.warm_start_max_iter), None, extra, "warm start"
+            )
+        finally:
+            model.set_train_data(z_all, y_all, strict=False)
+        warm_iters = warm.iterations
+    result = _adam(model, cfg, checkpoint_path, extra, "train")
+    result.fit_seconds = time.perf_counter() - t0
+    result.warm_start_iterations = warm_iters
+    return result
+
+
+def _adam(
+    model: DisturbanceGP,
+    cfg: TrainConfig,
+    checkpoint_path: str | Path | None,
+    extra: dict[str, Any] | None,
+    label: str,
+) -> TrainResult:
+    torch.manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
+    model.to(device)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history: list[float] = []
+    last_good = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    t0 = time.perf_counter()
+    converged = False
+    bar = tqdm(
+        range(cfg.max_iter),
+        desc=f"{label} {model.kernel_name} (N={model.train_z.shape[0]})",
+        disable=not cfg.progress,
+        leave=False,
+        mininterval=1.0,
+    )
+    for it in bar:
+        opt.zero_grad(set_to_none=True)
+        loss = -model.marginal_log_likelihood()
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            model.load_state_dict(last_good)
+            if checkpoint_path is not None:
+                save_checkpoint(model, checkpoint_path, extra=extra)
+            where = f"; last good checkpoint kept at {checkpoint_path}" if checkpoint_path else ""
+            raise NapasError(
+                f"training diverged: loss is {value} at iteration {it}{where} (try a smaller train.lr)"
+            )
+        history.append(value)
+        last_good = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        loss.backward()
+        opt.step()
+        bar.set_postfix(nll=f"{value:.4f}")
+        if (
+            checkpoint_path is not None
+            and cfg.checkpoint_every
+            and (it + 1) % cfg.checkpoint_every == 0
+        ):
+            save_checkpoint(model, checkpoint_path, extra=extra)
+        if (
+            it + 1 >= max(cfg.min_iter, cfg.window + 1)
+            and history[-cfg.window - 1] - value < cfg.tol
+        ):
+            converged = True
+            break
+    bar.close()
+    # Adam took one more step after the last evaluated loss; report the final state honestly.
+    with torch.no_grad():
+        final = float(-model.marginal_log_likelihood())
+    if not math.isfinite(final):
+        model.load_state_dict(last_good)
+        final = history[-1]
+    if checkpoint_path is not None:
+        save_checkpoint(model, checkpoint_path, extra=extra)
+    return TrainResult(len(history), converged, final, time.perf_counter() - t0, history)
+
+
+def save_checkpoint(
+    model: DisturbanceGP, path: str | Path, *, extra: dict[str, Any] | None = None
+) -> Path:
+    """State dict + what it takes to rebuild the model; tensors and plain types only."""
+    train_w = model.train_z * model.input_scale + model.input_mean
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "package_version": __version__,
+        "kernel": model.kernel_name,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "train_w": train_w.detach().cpu(),
+        "train_y": (model.train_y_centered + model.output_mean).detach().cpu(),
+        "extra": extra or {},
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> tuple[DisturbanceGP, dict[str, Any]]:
+    """Rebuild a :class:`DisturbanceGP` from a checkpoint (never unpickles code)."""
+    path = Path(path)
+    if not path.exists():
+        raise NapasError(f"{path}: checkpoint not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise NapasError(
+            f"{path}: not a readable napas_gpt checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:200]})"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise NapasError(
+            f"{path}: unsupported checkpoint format {payload.get('format') if isinstance(payload, dict) else '?'}"
+        )
+    model = DisturbanceGP(
+        payload["train_w"].to(DTYPE), payload["train_y"].to(DTYPE), payload["kernel"]
+    )
+    model.load_state_dict(payload["state_dict"])
+    model.rbf.set_input_scale(model.input_scale)
+    return model, payload.get("extra", {})
+
+
+def config_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def to_numpy(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()

@@ -1,0 +1,296 @@
+r"""Named physical effects: the terms the first-principles model misses.
+
+One :class:`Effect` idea serves the twin and the diagnosis alike: a named physical term with
+physical parameters. The twin evaluates it with its true parameters to make "measured"
+data; the gap diagnosis fits the same kind of term to a log.
+
+A *static* effect is a z force :math:`F(w)` in newtons that depends only on the GP input
+vector :math:`w \in \mathbb{R}^8`, in the paper's order (eq. 8, SI units)::
+
+    w = [x_T^M, y_T^M, x_M^C, y_M^C, z_M^C, chi_M^C, psi_M^C, zeta_M^C]   (m, m, m, m, m, rad, rad, rad)
+
+The first two are the translator position in the metrology frame; the last six are the pose
+of the metrology frame relative to the coil array (air-mount motion, um / urad scale).
+
+Writing your own effect
+-----------------------
+Subclass :class:`StaticEffect`, implement :meth:`StaticEffect.force` (a torch function of
+``w`` with shape ``(..., 8)`` returning ``(...)`` newtons, float64, differentiable) and list
+it in the twin config with a ``_target_``::
+
+    twin:
+      effects:
+        my_effect:
+          _target_: mylab.effects.CableSlab
+          enabled: true
+          scale: 1.0
+          stiffness: 120.0
+
+or from the command line ``+twin.effects.my_effect._target_=mylab.effects.CableSlab``.
+The keyword arguments ``enabled`` and ``scale`` are handled by the base class; ``scale=1``
+means the effect's default, realistic magnitude.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from napas_gpt.errors import NapasError
+
+#: Input order of the GP (paper eq. 8).
+INPUT_NAMES: tuple[str, ...] = (
+    "x_T_M",
+    "y_T_M",
+    "x_M_C",
+    "y_M_C",
+    "z_M_C",
+    "chi_M_C",
+    "psi_M_C",
+    "zeta_M_C",
+)
+INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
+
+
+def translator_in_coil_frame(w: Tensor) -> tuple[Tensor, Tensor]:
+    """In-plane translator position relative to the coil array, small-angle kinematics.
+
+    p_T^C = p_M^C + R(zeta) p_T^M  ~  (x + x_c - zeta y,  y + y_c + zeta x).
+    This is why a drift of the coil/metrology pose shifts every coil-fixed effect.
+    """
+    x, y = w[..., 0], w[..., 1]
+    xc, yc, zeta = w[..., 2], w[..., 3], w[..., 7]
+    return x + xc - zeta * y, y + yc + zeta * x
+
+
+class Effect(nn.Module):
+    """A named physical term with parameters, switchable and scalable.
+
+    Args:
+        enabled: whether the effect acts at all.
+        scale: multiplier on the effect's default (realistic) magnitude.
+    """
+
+    name: str = "effect"
+    #: ``static`` (force from w), ``dynamic`` (force from motion) or ``sensor``.
+    kind: str = "static"
+
+    def __init__(self, *, enabled: bool = True, scale: float = 1.0) -> None:
+        super().__init__()
+        if not math.isfinite(float(scale)):
+            raise NapasError(f"effect {self.name}: scale must be finite, got {scale}")
+        self.enabled = bool(enabled)
+        self.scale = float(scale)
+
+    def extra_repr(self) -> str:
+        return f"enabled={self.enabled}, scale={self.scale}"
+
+
+class StaticEffect(Effect):
+    """A static z force F(w) in newtons. Subclasses implement :meth:`force`."""
+
+    kind = "static"
+
+    def force(self, w: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def forward(self, w: Tensor) -> Tensor:
+        if not self.enabled or self.scale == 0.0:
+            return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
+        return self.scale * self.force(w)
+
+
+class MagnetPitchRipple(StaticEffect):
+    r"""Force ripple periodic in the translator position relative to the coil array.
+
+    .. math::
+        F = A_1 [\cos k u + \cos k v] + A_{11} \cos k u \cos k v
+            + \sum_h A_h [\cos(h k u + \phi_h) + \cos(h k v + \phi_h)],
+        \quad k = 2\pi / p
+
+    with (u, v) from :func:`translator_in_coil_frame`, so a pose drift shifts the ripple.
+    The pitch p (m) is the magnet pitch seen by the coils, 2.5-3 cm on NAPAS (paper Fig. 4).
+    An optional amplitude field (set by :class:`MagnetInconsistency`) modulates A_1.
+    """
+
+    name = "magnet_pitch_ripple"
+
+    def __init__(
+        self,
+        *,
+        pitch: float = 0.027,
+        amplitude: float = 2.4,
+        cross_amplitude: float = 1.0,
+        harmonics: tuple[tuple[float, float, float], ...] | list = ((2, 0.35, 0.6), (3, 0.45, 1.3)),
+        phase_x: float = 0.4,
+        phase_y: float = -0.9,
+        enabled: bool = True,
+        scale: float = 1.0,
+    ) -> None:
+        super().__init__(enabled=enabled, scale=scale)
+        if not pitch > 0:
+            raise NapasError(f"effect {self.name}: pitch must be > 0 m, got {pitch}")
+        self.pitch = float(pitch)
+        self.amplitude = float(amplitude)
+        self.cross_amplitude = float(cross_amplitude)
+        self.harmonics = [(float(h), float(a), float(ph)) for h, a, ph in harmonics]
+        self.phase_x = float(phase_x)
+        self.phase_y = float(phase_y)
+
+    def force(self, w: Tensor) -> Tensor:
+        u, v = translator_in_coil_frame(w)
+        k = 2.0 * math.pi / self.pitch
+        ku, kv = k * u + self.phase_x, k * v + self.phase_y
+        f = self.amplitude * (torch.cos(ku) + torch.cos(kv))
+        f = f + self.cross_amplitude * torch.cos(ku) * torch.cos(kv)
+        for h, a, ph in self.harmonics:
+            f = f + a * (torch.cos(h * ku + ph) + torch.cos(h * kv + ph))
+        return f
+
+
+class MagnetInconsistency(StaticEffect):
+    r"""Magnet-to-magnet inconsistency: a smooth random spatial field (seeded).
+
+    Two parts, both random Fourier-feature fields of correlation length ``length`` (m) in
+    the coil-frame position (u, v):
+
+    * an additive field a(u, v) of standard deviation ``std`` (N);
+    * a relative modulation m(u, v) of the pitch ripple's fundamental (std
+      ``modulation_std``), because inconsistent magnets change the ripple amplitude
+      locally: :math:`F = a(u,v) + m(u,v)\, A_1 [\cos k u + \cos k v]`.
+
+    The modulated part is what a product RBF x Periodic kernel describes naturally.
+    """
+
+    name = "magnet_inconsistency"
+
+    def __init__(
+        self,
+        *,
+        std: float = 0.9,
+        length: float = 0.02,
+        modulation_std: float = 0.25,
+        pitch: float = 0.027,
+        ripple_amplitude: float = 2.4,
+        phase_x: float = 0.4,
+        phase_y: float = -0.9,
+        num_features: int = 256,
+        seed: int = 7,
+        enabled: bool = True,
+        scale: float = 1.0,
+    ) -> None:
+        super().__init__(enabled=enabled, scale=scale)
+        if not length > 0:
+            raise NapasError(f"effect {self.name}: length must be > 0 m, got {length}")
+        g = torch.Generator().manual_seed(int(seed))
+        n = int(num_features)
+        # Random Fourier features of a squared-exponential field: frequencies ~ N(0, 1/l^2).
+        self.register_buffer(
+            "freq", torch.randn(2, n, 2, generator=g, dtype=torch.float64) / length
+        )
+        self.register_buffer(
+            "phase", 2 * math.pi * torch.rand(2, n, generator=g, dtype=torch.float64)
+        )
+        self.std = float(std)
+        self.modulation_std = float(modulation_std)
+        self.pitch = float(pitch)
+        self.ripple_amplitude = float(ripple_amplitude)
+        self.phase_x = float(phase_x)
+        self.phase_y = float(phase_y)
+        self.num_features = n
+
+    def _field(self, i: int, u: Tensor, v: Tensor) -> Tensor:
+        arg = u[..., None] * self.freq[i, :, 0] + v[..., None] * self.freq[i, :, 1] + self.phase[i]
+        return math.sqrt(2.0 / self.num_features) * torch.cos(arg).sum(-1)
+
+    def force(self, w: Tensor) -> Tensor:
+        u, v = translator_in_coil_frame(w)
+        k = 2.0 * math.pi / self.pitch
+        ripple = self.ripple_amplitude * (
+            torch.cos(k * u + self.phase_x) + torch.cos(k * v + self.phase_y)
+        )
+        return self.std * self._field(0, u, v) + self.modulation_std * self._field(1, u, v) * ripple
+
+
+class TiltTrend(StaticEffect):
+    r"""Linear trend in x, y from the tilt of the coil array (paper: linear kernel term).
+
+    A tilted coil array changes the airgap linearly over the stroke; the levitation force
+    changes with the airgap through the magnetic stiffness :math:`k_g` (N/m):
+
+    .. math:: F = k_g [(\psi_0 + \psi) (u - u_0) - (\chi_0 + \chi) (v - v_0)]
+
+    with the static tilts chi_0, psi_0 (rad) plus the measured drifts chi, psi (w[5], w[6]).
+    """
+
+    name = "tilt_trend"
+
+    def __init__(
+        self,
+        *,
+        gap_stiffness: float = 4.0e4,
+        chi0: float = -120e-6,
+        psi0: float = 180e-6,
+        center: tuple[float, float] | list = (0.055, 0.055),
+        enabled: bool = True,
+        scale: float = 1.0,
+    ) -> None:
+        super().__init__(enabled=enabled, scale=scale)
+        self.gap_stiffness = float(gap_stiffness)
+        self.chi0 = float(chi0)
+        self.psi0 = float(psi0)
+        self.center = (float(center[0]), float(center[1]))
+
+    def force(self, w: Tensor) -> Tensor:
+        u, v = translator_in_coil_frame(w)
+        chi, psi = w[..., 5], w[..., 6]
+        gap = (self.psi0 + psi) * (u - self.center[0]) - (self.chi0 + chi) * (v - self.center[1])
+        return self.gap_stiffness * gap
+
+
+class FrameCoupling(StaticEffect):
+    r"""Dependence on the coil/metrology translation: airgap z and in-plane offsets.
+
+    .. math:: F = k_z z_M^C + k_x x_M^C + k_y y_M^C
+
+    (N/m each). The airgap term is the levitation stiffness; the in-plane terms come from
+    the commutation being computed for a coil position that is off by the air-mount motion.
+    """
+
+    name = "frame_coupling"
+
+    def __init__(
+        self,
+        *,
+        gap_stiffness: float = 1.0e5,
+        x_stiffness: float = 1.5e4,
+        y_stiffness: float = -1.0e4,
+        enabled: bool = True,
+        scale: float = 1.0,
+    ) -> None:
+        super().__init__(enabled=enabled, scale=scale)
+        self.gap_stiffness = float(gap_stiffness)
+        self.x_stiffness = float(x_stiffness)
+        self.y_stiffness = float(y_stiffness)
+
+    def force(self, w: Tensor) -> Tensor:
+        return (
+            self.gap_stiffness * w[..., 4]
+            + self.x_stiffness * w[..., 2]
+            + self.y_stiffness * w[..., 3]
+        )
+
+
+__all__ = [
+    "INPUT_NAMES",
+    "INPUT_UNITS",
+    "Effect",
+    "FrameCoupling",
+    "MagnetInconsistency",
+    "MagnetPitchRipple",
+    "StaticEffect",
+    "TiltTrend",
+    "translator_in_coil_frame",
+]

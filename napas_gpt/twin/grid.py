@@ -1,0 +1,132 @@
+"""Grid experiments on the twin (paper Section 3.1): settle at each x-y grid point, record.
+
+At each grid point the stage settles; the integral action then makes the z force command
+equal to the feedforward minus the static disturbance (paper eq. 5), which is recorded
+with measurement noise, together with the estimated coil/metrology pose.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from napas_gpt.data.dataset import GridDataset
+from napas_gpt.errors import NapasError
+from napas_gpt.twin.plant import Twin
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The paper's grid: x, y in [0.01, 0.1] m, 2 mm step, 6 repetitions.
+
+    ``dwell`` (s) is the time spent per point (settling + averaging); it sets how far the
+    air mounts drift within one repetition. ``serpentine`` scans rows back and forth.
+    """
+
+    x_min: float = 0.01
+    x_max: float = 0.1
+    y_min: float = 0.01
+    y_max: float = 0.1
+    step: float = 0.002
+    repetitions: int = 6
+    dwell: float = 1.5
+    serpentine: bool = True
+
+    def points(self) -> np.ndarray:
+        """Grid points (P x 2) in scan order."""
+        if not self.step > 0:
+            raise NapasError(f"grid.step must be > 0 m, got {self.step}")
+        if not (self.x_max > self.x_min and self.y_max > self.y_min):
+            raise NapasError("grid: need x_max > x_min and y_max > y_min")
+        if self.repetitions < 1:
+            raise NapasError(f"grid.repetitions must be >= 1, got {self.repetitions}")
+        # Round the count so 0.01..0.1 at 2 mm gives 46 points, immune to float drift.
+        nx = int(round((self.x_max - self.x_min) / self.step)) + 1
+        ny = int(round((self.y_max - self.y_min) / self.step)) + 1
+        xs = self.x_min + self.step * np.arange(nx)
+        ys = self.y_min + self.step * np.arange(ny)
+        rows = []
+        for j, y in enumerate(ys):
+            xr = xs[::-1] if (self.serpentine and j % 2) else xs
+            rows.append(np.column_stack([xr, np.full(nx, y)]))
+        return np.vstack(rows)
+
+
+def grid_experiment(
+    twin: Twin, grid: GridSpec, *, seed: int = 0, offsets: np.ndarray | None = None
+) -> GridDataset:
+    """Run ``grid.repetitions`` grid experiments on the twin; return the canonical dataset.
+
+    ``offsets`` (repetitions x 6) fixes the per-repetition air-mount offsets (tests use it);
+    by default they are drawn from the twin's drift model.
+    """
+    rng = np.random.default_rng(seed)
+    xy = grid.points()
+    p = len(xy)
+    t = grid.dwell * np.arange(p)
+    w_all, fz_all, ffz_all, exp_all = [], [], [], []
+    fz_ff = twin.mass * twin.gravity
+    for r in range(grid.repetitions):
+        off = None if offsets is None else np.asarray(offsets[r], dtype=float)
+        q_true = twin.drift.sample(t, rng, offset=off)
+        w_true = np.column_stack([xy, q_true])
+        dist = twin.static_disturbance(w_true).numpy()
+        # What the machine records: estimated pose, measured position, noisy settled force.
+        w_meas = w_true.copy()
+        w_meas[:, :2] += twin.sensors.position_noise * rng.standard_normal((p, 2))
+        w_meas[:, 2:] += np.asarray(twin.sensors.pose_noise) * rng.standard_normal((p, 6))
+        fz = fz_ff - dist + twin.sensors.force_noise * rng.standard_normal(p)
+        w_all.append(w_meas)
+        fz_all.append(fz)
+        ffz_all.append(np.full(p, fz_ff))
+        exp_all.append(np.full(p, r))
+    meta = {
+        "source": "napas_gpt twin grid experiment",
+        "units": {"w": "m, m, m, m, m, rad, rad, rad", "fz": "N", "fz_ff": "N"},
+        "input_names": list(_input_names()),
+        "seed": seed,
+        "grid": grid.__dict__,
+        "mass": twin.mass,
+        "gravity": twin.gravity,
+        # Ground truth, for the report's noise ceiling only; analysis tools never read it.
+        "twin_ground_truth": {
+            "effects": twin.ground_truth(),
+            "force_noise": twin.sensors.force_noise,
+        },
+    }
+    json.dumps(meta)  # fail here, not at save time, if a custom effect has odd parameters
+    return GridDataset(
+        w=np.vstack(w_all),
+        fz=np.concatenate(fz_all),
+        fz_ff=np.concatenate(ffz_all),
+        experiment=np.concatenate(exp_all),
+        meta=meta,
+        source="twin",
+    )
+
+
+def _input_names() -> tuple[str, ...]:
+    from napas_gpt.twin.effects import INPUT_NAMES
+
+    return INPUT_NAMES
+
+
+def repeat_deviation(ds: GridDataset, a: int = 0, b: int = 1) -> float:
+    """Mean absolute deviation of y between two repetitions of the same grid (N).
+
+    The paper reports 0.46 N for NAPAS. Points are matched by their commanded x-y location
+    (rounded to 0.1 mm) so it works on measured data with position noise too.
+    """
+
+    def by_xy(e: int) -> dict[tuple[int, int], float]:
+        m = ds.experiment == e
+        keys = np.round(ds.w[m, :2] * 1e4).astype(np.int64)
+        return {(int(k[0]), int(k[1])): float(v) for k, v in zip(keys, ds.y[m])}
+
+    ya, yb = by_xy(a), by_xy(b)
+    common = sorted(set(ya) & set(yb))
+    if not common:
+        raise NapasError(f"repetitions {a} and {b} share no grid points")
+    return float(np.mean([abs(ya[k] - yb[k]) for k in common]))

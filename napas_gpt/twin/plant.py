@@ -1,0 +1,169 @@
+"""The digital twin of the NAPAS stage: plant parameters, air-mount drift, sensors, effects.
+
+The twin stands in for the machine. It makes "measured" data in exactly the file formats a
+real stage's logs use (see :mod:`napas_gpt.data`), so every downstream tool runs unchanged
+on a user's own data. It knows the truth (effect parameters, true pose); tools never ask.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from napas_gpt.errors import NapasError
+from napas_gpt.twin.effects import Effect, StaticEffect
+
+POSE_NAMES = ("x_M_C", "y_M_C", "z_M_C", "chi_M_C", "psi_M_C", "zeta_M_C")
+
+
+@dataclass
+class AirMountDrift:
+    """Motion of the metrology frame on its passive air mounts, relative to the coil array.
+
+    Between repetitions the pose sits at a new offset (std ``between_std``); within one it
+    wanders as an Ornstein-Uhlenbeck process (std ``within_std``, correlation time
+    ``correlation_time`` s). Units: m for x, y, z; rad for chi, psi, zeta.
+    """
+
+    between_std: tuple[float, ...] = (5e-6, 5e-6, 2e-6, 5e-6, 5e-6, 10e-6)
+    within_std: tuple[float, ...] = (1e-6, 1e-6, 0.7e-6, 1e-6, 1e-6, 2e-6)
+    correlation_time: float = 900.0
+    nominal: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def sample(
+        self, t: np.ndarray, rng: np.random.Generator, offset: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Pose trajectory (len(t) x 6) at times ``t`` (s) for one repetition."""
+        between = np.asarray(self.between_std, dtype=float)
+        within = np.asarray(self.within_std, dtype=float)
+        if offset is None:
+            offset = np.asarray(self.nominal, dtype=float) + between * rng.standard_normal(6)
+        q = np.empty((len(t), 6))
+        state = within * rng.standard_normal(6)
+        prev = t[0] if len(t) else 0.0
+        for i, ti in enumerate(t):
+            # Exact OU discretisation: valid for any (irregular) sample spacing.
+            a = math.exp(-(ti - prev) / self.correlation_time)
+            state = a * state + within * math.sqrt(max(1.0 - a * a, 0.0)) * rng.standard_normal(6)
+            q[i] = offset + state
+            prev = ti
+        return q
+
+
+@dataclass
+class Sensors:
+    """Measurement noise of the twin's sensors (standard deviations, SI units).
+
+    ``pose_noise``: eddy-current estimate of the coil/metrology pose (m, m, m, rad, rad, rad).
+    ``force_noise``: the settled z force command averaged at one grid point (N).
+    ``position_noise``: interferometer noise on the translator position (m).
+    """
+
+    pose_noise: tuple[float, ...] = (0.1e-6, 0.1e-6, 0.1e-6, 0.2e-6, 0.2e-6, 0.2e-6)
+    force_noise: float = 0.36
+    position_noise: float = 5e-9
+
+
+@dataclass
+class Twin:
+    """The stand-in machine: rigid-body parameters plus a set of named effects.
+
+    Args:
+        effects: name -> :class:`Effect` (instantiated). Disabled effects stay listed.
+        mass: translator mass (kg). The paper's 0.46 N is ~0.5 % of m g at 9.4 kg.
+        inertia: (Jx, Jy, Jz) in kg m^2.
+        gravity: m/s^2.
+    """
+
+    effects: dict[str, Effect]
+    mass: float = 9.4
+    inertia: tuple[float, float, float] = (0.07, 0.07, 0.14)
+    gravity: float = 9.81
+    drift: AirMountDrift = field(default_factory=AirMountDrift)
+    sensors: Sensors = field(default_factory=Sensors)
+
+    def __post_init__(self) -> None:
+        if not self.mass > 0:
+            raise NapasError(f"twin.mass must be > 0 kg, got {self.mass}")
+        for name, eff in self.effects.items():
+            if not isinstance(eff, Effect):
+                raise NapasError(f"twin.effects.{name} is not an Effect (got {type(eff).__name__})")
+
+    @property
+    def static_effects(self) -> dict[str, StaticEffect]:
+        return {n: e for n, e in self.effects.items() if isinstance(e, StaticEffect)}
+
+    def static_disturbance(
+        self, w: Tensor | np.ndarray, *, only: list[str] | None = None
+    ) -> Tensor:
+        """True static z disturbance F_z^dist(w) in N, summed over the enabled static effects."""
+        w_t = torch.as_tensor(w, dtype=torch.float64)
+        total = torch.zeros(w_t.shape[:-1], dtype=torch.float64)
+        for name, eff in self.static_effects.items():
+            if only is not None and name not in only:
+                continue
+            total = total + eff(w_t)
+        return total
+
+    def ground_truth(self) -> dict[str, Any]:
+        """Effect names, switches and parameters (written to twin-made files' ``meta``)."""
+        out: dict[str, Any] = {}
+        for name, eff in self.effects.items():
+            params = {
+                k: v
+                for k, v in vars(eff).items()
+                if not k.startswith("_")
+                and k != "training"
+                and isinstance(v, (int, float, bool, str, list, tuple))
+            }
+            out[name] = {
+                "class": f"{type(eff).__module__}.{type(eff).__qualname__}",
+                "kind": eff.kind,
+                **params,
+            }
+        return out
+
+
+def build_twin(cfg: Mapping[str, Any]) -> Twin:
+    """Instantiate a :class:`Twin` from the ``twin`` config group (see ``conf/twin``)."""
+    from hydra.utils import instantiate
+    from omegaconf import DictConfig, OmegaConf
+
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.create(dict(cfg))
+    effects: dict[str, Effect] = {}
+    for name, ecfg in (cfg.get("effects") or {}).items():
+        if ecfg is None:
+            continue
+        if "_target_" not in ecfg:
+            raise NapasError(f"twin.effects.{name} has no _target_ (the Effect class to use)")
+        try:
+            eff = instantiate(ecfg)
+        except NapasError:
+            raise
+        except Exception as err:  # hydra wraps import/type errors in deep chains
+            cause = err.__cause__ or err
+            raise NapasError(
+                f"twin.effects.{name}: cannot instantiate {ecfg._target_}: {cause}"
+            ) from None
+        if not isinstance(eff, Effect):
+            raise NapasError(f"twin.effects.{name}: {ecfg._target_} is not a napas_gpt Effect")
+        effects[name] = eff
+    drift = (
+        AirMountDrift(**OmegaConf.to_container(cfg.drift)) if "drift" in cfg else AirMountDrift()
+    )
+    sensors = Sensors(**OmegaConf.to_container(cfg.sensors)) if "sensors" in cfg else Sensors()
+    return Twin(
+        effects=effects,
+        mass=float(cfg.get("mass", 9.4)),
+        inertia=tuple(cfg.get("inertia", (0.07, 0.07, 0.14))),
+        gravity=float(cfg.get("gravity", 9.81)),
+        drift=drift,
+        sensors=sensors,
+    )

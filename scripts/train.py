@@ -1,0 +1,26 @@
+"""Train a GP disturbance model. Kernel ablation (paper Table 1) as a Hydra multirun:
+
+python scripts/train.py -m kernel=rbf,linear_rbf,linear_rbf_periodic
+python scripts/train.py data.path=my_grid.mat kernel=linear_rbf_periodic train.device=cuda
+"""
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from napas_gpt.errors import exit_on_user_error
+from napas_gpt.gp.experiment import run_training
+
+
+@hydra.main(config_path="../conf", config_name="train", version_base="1.3")
+@exit_on_user_error
+def main(cfg: DictConfig) -> float:
+    metrics = run_training(cfg, HydraConfig.get().runtime.output_dir)
+    print(
+        f"{metrics['kernel']} ({metrics['model']}): BFR {metrics['bfr_val']:.2f} % on the held-out repetition"
+    )
+    return metrics["bfr_val"]
+
+
+if __name__ == "__main__":
+    main()
