@@ -23,22 +23,27 @@ class ForceMap:
         return float(np.median(np.diff(self.x)))
 
 
-def force_map(ds: GridDataset, experiment: int, *, resolution: float = 1e-4) -> ForceMap:
-    """Arrange one repetition's target y = fz_ff - fz on its x-y grid.
+def grid_values(xy: np.ndarray, values: np.ndarray, *, resolution: float = 1e-4) -> ForceMap:
+    """Arrange scattered values at grid positions ``xy`` (P x 2, m) on a regular grid.
 
-    Points are snapped to the grid by rounding to ``resolution`` (m), which absorbs the
-    interferometer noise of measured positions.
+    Points are snapped by rounding to ``resolution`` (m), which absorbs the interferometer
+    noise of measured positions.
     """
+    kx = np.round(xy[:, 0] / resolution).astype(np.int64)
+    ky = np.round(xy[:, 1] / resolution).astype(np.int64)
+    ux, ix = np.unique(kx, return_inverse=True)
+    uy, iy = np.unique(ky, return_inverse=True)
+    grid = np.full((len(uy), len(ux)), np.nan)
+    grid[iy, ix] = values
+    return ForceMap(ux * resolution, uy * resolution, grid)
+
+
+def force_map(ds: GridDataset, experiment: int, *, resolution: float = 1e-4) -> ForceMap:
+    """One repetition's target y = fz_ff - fz on its x-y grid."""
     m = ds.experiment == experiment
     if not m.any():
         raise NapasError(f"{ds.source}: no repetition {experiment} (has {ds.experiments.tolist()})")
-    kx = np.round(ds.w[m, 0] / resolution).astype(np.int64)
-    ky = np.round(ds.w[m, 1] / resolution).astype(np.int64)
-    ux, ix = np.unique(kx, return_inverse=True)
-    uy, iy = np.unique(ky, return_inverse=True)
-    values = np.full((len(uy), len(ux)), np.nan)
-    values[iy, ix] = ds.y[m]
-    return ForceMap(ux * resolution, uy * resolution, values)
+    return grid_values(ds.w[m, :2], ds.y[m], resolution=resolution)
 
 
 @dataclass

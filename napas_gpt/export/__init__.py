@@ -1,1 +1,77 @@
-"""napas_gpt.export"""
+"""napas_gpt.export: turn a trained GP into deployable posterior-mean predictors.
+
+The GP stage produces a :class:`PredictorSpec` (plain numbers; paper eq. 9 kernel). From
+it this package writes, all loadable without napas_gpt or gpytorch:
+
+* an eager :class:`GPMeanPredictor` (``nn.Module``, float64, buffers only),
+* TorchScript ``predictor.pt`` (:func:`save_torchscript` / :func:`load_torchscript`),
+* torch.export ``predictor.pt2`` (:func:`save_torch_export` / :func:`load_torch_export`),
+* C99 ``napas_ff.h`` / ``napas_ff.c`` (:func:`write_c_predictor`, :func:`compile_c_predictor`,
+  :class:`CPredictor`).
+
+Every predictor returns the clamped F_z feedforward and reports out-of-domain inputs; see
+:mod:`napas_gpt.export.torch_export` for the real-time API. :func:`reference_predict` is
+the literal numpy oracle used for parity tests.
+"""
+
+from napas_gpt.export.c_export import (
+    CPredictor,
+    compile_c_predictor,
+    find_c_compiler,
+    write_c_predictor,
+)
+from napas_gpt.export.spec import (
+    INPUT_NAMES,
+    INPUT_UNITS,
+    KERNELS,
+    META_FORMAT_VERSION,
+    FoldedPredictor,
+    PredictorSpec,
+    check_meta,
+    export_meta,
+    fold_constants,
+    load_spec,
+    reference_kernel,
+    reference_out_of_domain,
+    reference_predict,
+    reference_std,
+    save_spec,
+)
+from napas_gpt.export.torch_export import (
+    GPMeanPredictor,
+    LoadedPredictor,
+    load_predictor,
+    load_torch_export,
+    load_torchscript,
+    save_torch_export,
+    save_torchscript,
+)
+
+__all__ = [
+    "INPUT_NAMES",
+    "INPUT_UNITS",
+    "KERNELS",
+    "META_FORMAT_VERSION",
+    "CPredictor",
+    "FoldedPredictor",
+    "GPMeanPredictor",
+    "LoadedPredictor",
+    "PredictorSpec",
+    "check_meta",
+    "compile_c_predictor",
+    "export_meta",
+    "find_c_compiler",
+    "fold_constants",
+    "load_predictor",
+    "load_spec",
+    "load_torch_export",
+    "load_torchscript",
+    "reference_kernel",
+    "reference_out_of_domain",
+    "reference_predict",
+    "reference_std",
+    "save_spec",
+    "save_torch_export",
+    "save_torchscript",
+    "write_c_predictor",
+]

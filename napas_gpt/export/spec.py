@@ -25,9 +25,11 @@ the exporters share (see :class:`FoldedPredictor`), and :func:`export_meta` /
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
+import zipfile
 from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,11 +109,15 @@ def _to_array(value: Any, name: str) -> np.ndarray:
 def _to_float(value: Any, name: str) -> float:
     if hasattr(value, "detach"):
         if value.numel() != 1:
-            raise NapasError(f"predictor spec field {name} must be a scalar, got shape {tuple(value.shape)}")
+            raise NapasError(
+                f"predictor spec field {name} must be a scalar, got shape {tuple(value.shape)}"
+            )
         value = value.item()
     if isinstance(value, np.ndarray):
         if value.size != 1:
-            raise NapasError(f"predictor spec field {name} must be a scalar, got shape {value.shape}")
+            raise NapasError(
+                f"predictor spec field {name} must be a scalar, got shape {value.shape}"
+            )
         value = value.item()
     if isinstance(value, bool):
         raise NapasError(f"predictor spec field {name} must be a number, got bool")
@@ -304,7 +310,9 @@ class PredictorSpec:
         for name, shape in shapes.items():
             arr = getattr(self, name)
             if arr.shape != shape:
-                raise NapasError(f"predictor spec field {name} must have shape {shape}, got {arr.shape}")
+                raise NapasError(
+                    f"predictor spec field {name} must have shape {shape}, got {arr.shape}"
+                )
         for name in _ARRAY_FIELDS + _FLOAT_FIELDS:
             value = getattr(self, name)
             if value is None:
@@ -371,7 +379,9 @@ class PredictorSpec:
                 f"predictor spec has spec_version {version!r}; this napas_gpt reads {SPEC_VERSION}"
             )
         names = [f for f in cls.__dataclass_fields__ if f in data]
-        unknown = sorted(set(data) - set(cls.__dataclass_fields__) - {"spec_format", "spec_version"})
+        unknown = sorted(
+            set(data) - set(cls.__dataclass_fields__) - {"spec_format", "spec_version"}
+        )
         if unknown:
             raise NapasError(f"predictor spec has unknown fields {unknown}")
         required = [
@@ -408,9 +418,35 @@ def save_spec(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
     from napas_gpt.io import atomic_path
 
     spec.validate()
+    buf = io.BytesIO()
+    torch.save(spec.to_dict(), buf)
     with atomic_path(path) as tmp:
-        torch.save(spec.to_dict(), tmp)
+        tmp.write_bytes(buf.getvalue())
     return Path(path)
+
+
+def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile:
+    """Open a torch zip archive after checking every member's CRC.
+
+    Missing, truncated, non-zip or corrupted files raise NapasError naming ``what`` and
+    the file. The caller closes the returned archive.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise NapasError(f"{what} {path} does not exist")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError) as err:
+        raise NapasError(f"{what} {path} is truncated or not a zip archive ({err})") from None
+    try:
+        bad = zf.testzip()
+    except Exception as err:  # truncated data, bad local headers, bad deflate stream
+        zf.close()
+        raise NapasError(f"{what} {path} is corrupted ({_first_line(err)})") from None
+    if bad is not None:
+        zf.close()
+        raise NapasError(f"{what} {path} is corrupted (CRC mismatch in member {bad})")
+    return zf
 
 
 def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
@@ -418,8 +454,7 @@ def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
     import torch
 
     path = Path(path)
-    if not path.is_file():
-        raise NapasError(f"predictor spec file {path} does not exist")
+    open_checked_zip(path, "predictor spec file").close()
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, bad pickle, disallowed global ...

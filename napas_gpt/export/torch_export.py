@@ -30,8 +30,7 @@ truncated or corrupted file, an incompatible ``format_version`` or a foreign inp
 raises :class:`~napas_gpt.errors.NapasError`, and nothing in the file is unpickled.
 """
 
-from __future__ import annotations
-
+import io
 import json
 import os
 import re
@@ -52,6 +51,7 @@ from napas_gpt.export.spec import (
     N_INPUTS,
     PredictorSpec,
     fold_constants,
+    open_checked_zip,
     parse_meta,
 )
 from napas_gpt.io import atomic_path
@@ -93,7 +93,9 @@ class GPMeanPredictor(nn.Module):
         self.var_threshold = float(f.var_threshold) if self.has_variance else 0.0
 
         def buf(name: str, value: np.ndarray) -> None:
-            self.register_buffer(name, torch.tensor(np.ascontiguousarray(value), dtype=torch.float64))
+            self.register_buffer(
+                name, torch.tensor(np.ascontiguousarray(value), dtype=torch.float64)
+            )
 
         buf("rbf_shift", f.rbf_shift)
         buf("rbf_inv", f.rbf_inv)
@@ -194,26 +196,6 @@ def _quiet_torchscript() -> Iterator[None]:
 
 
 # ---------------------------------------------------------------------- archive checks
-def _open_zip(path: Path, what: str) -> zipfile.ZipFile:
-    if not path.is_file():
-        raise NapasError(f"{what} {path} does not exist")
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, ValueError) as err:
-        raise NapasError(
-            f"{what} {path} is truncated or not a {what} archive ({err})"
-        ) from None
-    try:
-        bad = zf.testzip()
-    except Exception as err:  # truncated data, bad headers, decompression errors
-        zf.close()
-        raise NapasError(f"{what} {path} is corrupted ({type(err).__name__}: {err})") from None
-    if bad is not None:
-        zf.close()
-        raise NapasError(f"{what} {path} is corrupted (CRC mismatch in member {bad})")
-    return zf
-
-
 def _archive_prefix(zf: zipfile.ZipFile, path: Path, what: str) -> str:
     """Common top-level folder of a torch zip archive (``'<name>/'``)."""
     names = zf.namelist()
@@ -242,10 +224,12 @@ def save_torchscript(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
     """Script :class:`GPMeanPredictor` and write it (atomically) with ``meta.json``."""
     module = GPMeanPredictor(spec).eval()
     meta = _meta(spec, "torchscript", ["y"], checked_method="forward_checked")
+    buf = io.BytesIO()  # in memory: the archive folder is "archive/", not the temp name
     with _quiet_torchscript():
         scripted = torch.jit.script(module)
-        with atomic_path(path) as tmp:
-            torch.jit.save(scripted, str(tmp), _extra_files={_META_NAME: json.dumps(meta)})
+        torch.jit.save(scripted, buf, _extra_files={_META_NAME: json.dumps(meta)})
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.getvalue())
     return Path(path)
 
 
@@ -257,16 +241,16 @@ def load_torchscript(path: str | os.PathLike[str]) -> tuple[torch.jit.ScriptModu
     """
     path = Path(path)
     what = "TorchScript predictor"
-    with _open_zip(path, what) as zf:
+    with open_checked_zip(path, what) as zf:
         prefix = _archive_prefix(zf, path, what)
         names = set(zf.namelist())
-        if prefix + "code/__torch__.py" not in names and not any(
-            n.startswith(prefix + "code/") for n in names
-        ):
+        if not any(n.startswith(prefix + "code/") for n in names):
             raise NapasError(f"{what} {path} is not a TorchScript archive (no code/)")
         meta = _read_meta(zf, prefix, path, what)
     if meta.get("artifact") != "torchscript":
-        raise NapasError(f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torchscript")
+        raise NapasError(
+            f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torchscript"
+        )
     try:
         with _quiet_torchscript():
             module = torch.jit.load(str(path), map_location="cpu")
@@ -301,8 +285,10 @@ def save_torch_export(
     batch = torch.export.Dim("batch", min=1, max=max_batch)
     with torch.no_grad():
         program = torch.export.export(module, (example,), dynamic_shapes={"w": {0: batch}})
+    buf = io.BytesIO()
+    torch.export.save(program, buf, extra_files={_META_NAME: json.dumps(meta)})
     with atomic_path(path) as tmp:
-        torch.export.save(program, str(tmp), extra_files={_META_NAME: json.dumps(meta)})
+        tmp.write_bytes(buf.getvalue())
     return Path(path)
 
 
@@ -310,7 +296,7 @@ _SAFE_MEMBER = re.compile(
     r"^(archive_format|archive_version|byteorder|\.data/version|\.data/serialization_id"
     r"|models/model\.json|data/sample_inputs/model\.pt"
     r"|data/weights/(model_weights_config\.json|weight_\d+)"
-    r"|data/constants/(model_constants_config\.json|tensor_\w+|constant_\d+)"
+    r"|data/constants/(model_constants_config\.json|tensor_\d+)"
     r"|extra/meta\.json)$"
 )
 
@@ -325,7 +311,10 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
     for r in rel:
         if not _SAFE_MEMBER.match(r):
             raise NapasError(f"{what} {path} has an unexpected member {r!r}; refusing to load it")
-    for cfg in ("data/weights/model_weights_config.json", "data/constants/model_constants_config.json"):
+    for cfg in (
+        "data/weights/model_weights_config.json",
+        "data/constants/model_constants_config.json",
+    ):
         if prefix + cfg not in names:
             raise NapasError(f"{what} {path} lacks {cfg}")
         try:
@@ -333,14 +322,16 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
         except (ValueError, KeyError, TypeError) as err:
             raise NapasError(f"{what} {path} has an unreadable {cfg} ({err})") from None
         for fqn, entry in config.items():
-            if not isinstance(entry, dict) or entry.get("use_pickle", True):
+            if (
+                not isinstance(entry, dict)
+                or entry.get("use_pickle", True)
+                or not re.fullmatch(r"(weight|tensor)_\d+", str(entry.get("path_name", "")))
+            ):
                 raise NapasError(
                     f"{what} {path} stores {fqn!r} as a pickle; refusing to unpickle it"
                 )
     sample = prefix + "data/sample_inputs/model.pt"
     if sample in names:
-        import io
-
         try:
             torch.load(io.BytesIO(zf.read(sample)), map_location="cpu", weights_only=True)
         except Exception as err:
@@ -357,12 +348,14 @@ def load_torch_export(path: str | os.PathLike[str]) -> tuple[Callable[..., Any],
     """
     path = Path(path)
     what = "torch.export predictor"
-    with _open_zip(path, what) as zf:
+    with open_checked_zip(path, what) as zf:
         prefix = _archive_prefix(zf, path, what)
         _check_pt2_archive(zf, prefix, path, what)
         meta = _read_meta(zf, prefix, path, what)
     if meta.get("artifact") != "torch_export":
-        raise NapasError(f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torch_export")
+        raise NapasError(
+            f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torch_export"
+        )
     try:
         program = torch.export.load(str(path))
         module = program.module()
@@ -417,7 +410,9 @@ class LoadedPredictor:
 
 def _torch_fns(
     fwd: Callable[[Tensor], Any], checked: Callable[[Tensor], Any] | None
-) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None]:
+) -> tuple[
+    Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None
+]:
     def predict(w: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             out = fwd(torch.from_numpy(w))
@@ -458,6 +453,7 @@ def load_predictor(path: str | os.PathLike[str]) -> LoadedPredictor:
 
         cp = CPredictor(path)
         return LoadedPredictor("c", path, cp.meta, cp, cp.predict_batch, cp.predict_checked_batch)
+    open_checked_zip(path, "predictor file").close()
     if _is_spec_archive(path):
         from napas_gpt.export.spec import export_meta, load_spec
 

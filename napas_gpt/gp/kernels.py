@@ -137,7 +137,8 @@ class RBFPeriodicKernel(Kernel):
 
         self.register_parameter("raw_outputscale", torch.nn.Parameter(torch.zeros(batch_shape)))
         self.register_constraint(
-            "raw_outputscale", Positive() if outputscale_constraint is None else outputscale_constraint
+            "raw_outputscale",
+            Positive() if outputscale_constraint is None else outputscale_constraint,
         )
         if outputscale_prior is not None:
             _check_prior(outputscale_prior)
@@ -344,7 +345,8 @@ class RBFPeriodicKernel(Kernel):
             left[1] = left[1] - x1.shape[-1] * inv
             left += [t1.cos().mul(inv), t1.sin().mul(inv)]
             right += [t2.cos(), t2.sin()]
-        return _cat_last(left).matmul(_cat_last(right).transpose(-2, -1)).exp()
+        # In place: the matmul's backward needs only its inputs, exp's only its output.
+        return _cat_last(left).matmul(_cat_last(right).transpose(-2, -1)).exp_()
 
     def _angular_frequency(self) -> Tensor:
         r""":math:`2\pi s_v / p`, shape ``... x 1 x D`` (or ``... x 1 x 1``)."""

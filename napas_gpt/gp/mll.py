@@ -43,6 +43,13 @@ class NumericalWarning(RuntimeWarning):
     """A numerical fix-up (e.g. diagonal jitter) was needed to proceed."""
 
 
+def _factor_ok(L: Tensor, info: Tensor) -> bool:
+    # LAPACK can return info == 0 for NaN/inf input, so also check the factor. The diagonal
+    # suffices: L[i, i] = sqrt(K[i, i] - sum_k L[i, k]^2) turns any non-finite entry of row i
+    # into NaN, and it costs N instead of N^2 work.
+    return not bool(info.any()) and bool(torch.isfinite(L.diagonal(dim1=-2, dim2=-1)).all())
+
+
 def cholesky_with_jitter(K: Tensor) -> tuple[Tensor, float]:
     r"""Lower Cholesky factor of ``K`` (``... x N x N``), adding diagonal jitter if needed.
 
@@ -58,8 +65,7 @@ def cholesky_with_jitter(K: Tensor) -> tuple[Tensor, float]:
     if K.dim() < 2 or K.shape[-1] != K.shape[-2]:
         raise ValueError(f"K must be a (batch of) square matrices, got shape {tuple(K.shape)}")
     L, info = torch.linalg.cholesky_ex(K)
-    # LAPACK can return info == 0 for NaN input, so also check the factor is finite.
-    if not bool(info.any()) and bool(torch.isfinite(L).all()):
+    if _factor_ok(L, info):
         return L, 0.0
 
     mean_diag = float(K.diagonal(dim1=-2, dim2=-1).mean())
@@ -68,7 +74,7 @@ def cholesky_with_jitter(K: Tensor) -> tuple[Tensor, float]:
         for factor in JITTER_FACTORS:
             jitter = factor * mean_diag
             L, info = torch.linalg.cholesky_ex(K + jitter * eye)
-            if not bool(info.any()) and bool(torch.isfinite(L).all()):
+            if _factor_ok(L, info):
                 warnings.warn(
                     f"covariance not positive definite; added jitter {jitter:.3g} "
                     f"({factor:g} x mean diagonal) to the diagonal",
@@ -105,8 +111,10 @@ class _ExactMLL(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             # potri returns an exactly symmetric K^{-1}; alpha alpha^T is symmetric too, so the
             # gradient is symmetric (the convention of torch's own cholesky backward).
-            grad_K = torch.cholesky_inverse(L)
-            grad_K = torch.addr(grad_K, alpha, alpha, beta=-1.0, alpha=1.0)
+            # In place on the fresh K^{-1}: each N x N temporary costs ~100 MB at N = 3600.
+            # Scale afterwards, not via addr_'s alpha: fma(c a_i, a_j, .) != fma(c a_j, a_i, .)
+            # would break the exact symmetry.
+            grad_K = torch.cholesky_inverse(L).addr_(alpha, alpha, beta=-1.0, alpha=1.0)
             grad_K.mul_(grad_out * (0.5 / n))
         if ctx.needs_input_grad[1]:
             grad_y = alpha * (-grad_out / n)

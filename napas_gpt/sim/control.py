@@ -279,7 +279,8 @@ def design_axis_controller(
     ``k = m wc^2 / |PI(j wc) lead(j wc) lowpass(j wc) / k|`` so that
     ``|C(j wc) P(j wc)| = 1`` in continuous time; ``C`` is then discretised with
     Tustin at ``fs`` (no prewarp, so the discrete crossover is close to, not exactly at,
-    ``bandwidth_hz``).
+    ``bandwidth_hz``). A low-pass placed above Nyquist is not rejected: Tustin maps it
+    below Nyquist, and the stability check judges the result.
 
     Raises:
         NapasError: non-positive / non-finite arguments, ``lead_ratio < 1``,
@@ -303,6 +304,7 @@ def design_axis_controller(
 
     wc = 2.0 * math.pi * fc
     wi, wz, wp, wlp = wc / ri, wc / rl, wc * rl, wc * rlp
+    # Continuous polynomials are highest power first, so np.polymul is the right product.
     num_shape = np.polymul([1.0, wi], [1.0 / wz, 1.0]) * wlp**2
     den = np.polymul(np.polymul([1.0, 0.0], [1.0 / wp, 1.0]), [1.0, 2.0 * zeta * wlp, wlp**2])
     shape_at_crossover = abs(np.polyval(num_shape, 1j * wc) / np.polyval(den, 1j * wc))
@@ -454,9 +456,20 @@ def closed_loop_poles(axis: AxisController, mass: float | None = None) -> Comple
     return np.roots(_characteristic_polynomial(axis, axis.mass if mass is None else mass))
 
 
+def _multiply(p: ArrayLike, q: ArrayLike) -> FloatArray:
+    """Product of two ``z^-1`` polynomials (keeps leading zeros, which are delays)."""
+    return np.convolve(np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64))
+
+
+def _add(p: FloatArray, q: FloatArray) -> FloatArray:
+    """Sum of two ``z^-1`` polynomials, aligned at the ``z^0`` coefficient."""
+    b, a = _padded(p, q)
+    return b + a
+
+
 def _characteristic_polynomial(axis: AxisController, mass: float) -> FloatArray:
     num_p, den_p = zoh_double_integrator(mass, axis.fs)
-    char = np.polyadd(np.polymul(axis.den, den_p), np.polymul(axis.num, num_p))
+    char = _add(_multiply(axis.den, den_p), _multiply(axis.num, num_p))
     # In z^-1 the trailing coefficients may vanish (pure delay); trim them so the
     # z-polynomial has no spurious roots at 0. Leading coefficient is den_C[0] = 1.
     return np.trim_zeros(char, "b")
@@ -466,7 +479,7 @@ def sensitivity(axis: AxisController, mass: float | None = None) -> tuple[FloatA
     """Discrete ``S = 1 / (1 + C P_d) = den_C den_P / char`` as ``(num, den)`` in ``z^-1``."""
     m = axis.mass if mass is None else mass
     num_p, den_p = zoh_double_integrator(m, axis.fs)
-    return np.polymul(axis.den, den_p), _characteristic_polynomial(axis, m)
+    return _multiply(axis.den, den_p), _characteristic_polynomial(axis, m)
 
 
 def complementary_sensitivity(
@@ -475,7 +488,7 @@ def complementary_sensitivity(
     """Discrete ``T = C P_d / (1 + C P_d)`` (reference to position) as ``(num, den)``."""
     m = axis.mass if mass is None else mass
     num_p, _ = zoh_double_integrator(m, axis.fs)
-    return np.polymul(axis.num, num_p), _characteristic_polynomial(axis, m)
+    return _multiply(axis.num, num_p), _characteristic_polynomial(axis, m)
 
 
 def process_sensitivity(
@@ -489,10 +502,12 @@ def process_sensitivity(
     """
     m = axis.mass if mass is None else mass
     num_p, _ = zoh_double_integrator(m, axis.fs)
-    return np.polymul(num_p, axis.den), _characteristic_polynomial(axis, m)
+    return _multiply(num_p, axis.den), _characteristic_polynomial(axis, m)
 
 
-def frequency_grid(axis: AxisController, n_freq: int = 4000, f_min_hz: float | None = None):
+def frequency_grid(
+    axis: AxisController, n_freq: int = 4000, f_min_hz: float | None = None
+) -> FloatArray:
     """Log-spaced analysis grid [Hz] from ``f_min_hz`` (default fc / 1000) up to Nyquist.
 
     Nyquist itself is excluded (``P_d`` has its zero at ``z = -1``, where the phase is
@@ -621,7 +636,9 @@ def loop_analysis(
         return float(abs(1.0 + open_loop(f)))
 
     brackets = np.nonzero(np.diff(np.sign(np.abs(response) - 1.0)))[0]
-    crossovers = [scipy.optimize.brentq(magnitude_minus_one, grid[i], grid[i + 1]) for i in brackets]
+    crossovers = [
+        scipy.optimize.brentq(magnitude_minus_one, grid[i], grid[i + 1]) for i in brackets
+    ]
     if crossovers:
         pm = np.remainder(np.angle(open_loop(np.array(crossovers)), deg=True), 360.0) - 180.0
         phase_margin = float(pm[np.argmin(np.abs(pm))])
@@ -645,9 +662,9 @@ def loop_analysis(
     lower_gm_db = max(lower)[0] if lower else -math.inf
 
     distance = np.abs(1.0 + response)
-    candidates = np.nonzero(
-        (distance[1:-1] <= distance[:-2]) & (distance[1:-1] <= distance[2:])
-    )[0] + 1
+    candidates = (
+        np.nonzero((distance[1:-1] <= distance[:-2]) & (distance[1:-1] <= distance[2:]))[0] + 1
+    )
     best_distance, best_f = float(distance.min()), float(grid[np.argmin(distance)])
     for i in candidates:
         result = scipy.optimize.minimize_scalar(
@@ -691,7 +708,10 @@ def check_stable(
             raise NapasError(
                 f"check_stable: need {len(controller.axes)} masses, got {len(stage_masses)}"
             )
-        items = list(zip(AXIS_NAMES, controller.axes, stage_masses))
+        items = [
+            (f"axis {name!r}", axis, m)
+            for name, axis, m in zip(AXIS_NAMES, controller.axes, stage_masses)
+        ]
     else:
         mass = controller.mass if masses is None else float(masses)  # type: ignore[arg-type]
         items = [("axis", controller, mass)]

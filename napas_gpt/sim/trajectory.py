@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from napas_gpt.errors import NapasError
 
 __all__ = [
+    "CONSTANT_VELOCITY_SEGMENT",
     "DEFAULT_STAGE_RANGE",
     "FourthOrderProfile",
     "PathSegment",
@@ -361,7 +362,7 @@ def _first_half_states(
     durations: tuple[float, float, float, float], snap: float
 ) -> tuple[FloatArray, FloatArray]:
     """Exact (p, v, a, j) at the starts of segments 1..8 (segment 8 cut at T/2)."""
-    t1, t2, t3, t4 = durations
+    t1, t2, t3, _ = durations
     lengths = [t1, t2, t1, t3, t1, t2, t1]
     starts = np.zeros(8)
     states = np.zeros((8, 4))
@@ -382,7 +383,6 @@ def _first_half_states(
     # Acceleration and jerk are zero here in exact arithmetic; drop the rounding residue
     # so the constant-velocity phase is exactly constant.
     states[7] = (p, v, 0.0, 0.0)
-    del t4
     return starts, states
 
 

@@ -186,12 +186,14 @@ def test_offset_linear_matches_formula():
     k = OffsetLinearKernel(2, active_dims=(0, 1)).to(DT)
     k.variance = torch.tensor([0.5, 2.0], dtype=DT)
     k.offset = torch.tensor([0.3, -0.2], dtype=DT)
-    want = 0.5 * (x1[:, None, 0] - 0.3) * (x2[None, :, 0] - 0.3) + 2.0 * (
-        x1[:, None, 1] + 0.2
-    ) * (x2[None, :, 1] + 0.2)
+    want = 0.5 * (x1[:, None, 0] - 0.3) * (x2[None, :, 0] - 0.3) + 2.0 * (x1[:, None, 1] + 0.2) * (
+        x2[None, :, 1] + 0.2
+    )
     with torch.no_grad():
         torch.testing.assert_close(k(x1, x2).to_dense(), want, rtol=0, atol=1e-12)
-        torch.testing.assert_close(k(x1, diag=True), k(x1).to_dense().diagonal(), atol=1e-12, rtol=0)
+        torch.testing.assert_close(
+            k(x1, diag=True), k(x1).to_dense().diagonal(), atol=1e-12, rtol=0
+        )
     with pytest.raises(RuntimeError):
         OffsetLinearKernel(2)(x1).to_dense()
 
@@ -222,7 +224,9 @@ def test_kernel_with_priors_pickles():
         periodic_lengthscale_prior=prior,
         lengthscale_prior=prior,
     )
-    lin = OffsetLinearKernel(2, variance_prior=prior, offset_prior=gpytorch.priors.NormalPrior(0, 1))
+    lin = OffsetLinearKernel(
+        2, variance_prior=prior, offset_prior=gpytorch.priors.NormalPrior(0, 1)
+    )
     for kern in (k, lin):
         clone = pickle.loads(pickle.dumps(kern))
         assert len(list(clone.named_priors())) == len(list(kern.named_priors()))
@@ -234,7 +238,9 @@ def test_periodic_options_rejected_without_periodic():
 
 
 # --- structures and hyperparameter counts ---------------------------------------------
-@pytest.mark.parametrize(("name", "count"), [("rbf", 10), ("linear_rbf", 14), ("linear_rbf_periodic", 16)])
+@pytest.mark.parametrize(
+    ("name", "count"), [("rbf", 10), ("linear_rbf", 14), ("linear_rbf_periodic", 16)]
+)
 def test_hyperparameter_counts_match_paper(name, count):
     kernel = build_kernel(name)
     likelihood = gpytorch.likelihoods.GaussianLikelihood()

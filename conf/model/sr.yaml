@@ -1,0 +1,17 @@
+# Subset of Regressors (paper Section 4) on M inducing points chosen from the training set.
+# python scripts/train.py model=sr model.selection=random_best_of model.num_inducing=200
+name: sr
+num_inducing: 200
+selection: greedy          # random_best_of (paper) | greedy | kmeans | sgpr
+n_candidates: 1000         # random_best_of: random subsets tried
+top_k: 5                   # random_best_of: best screened subsets re-fitted stably
+train_hypers: false        # false: the exact model's hyperparameters (paper); true: SR evidence
+sr_iter: 100               # Adam steps on the SR marginal likelihood (train_hypers: true)
+sr_lr: 0.01
+sgpr_iter: 300             # selection: sgpr only
+lr: 0.01
+sgpr_init: kmeans
+exact_checkpoint: null     # model.pt of an exact run on the same data/split; null: train here
+selection_points: 1000     # selection split: leftover training-repetition points
+seed: null                 # null: data.seed
+clamp_factor: 5.0          # exported |output| bound = clamp_factor * max |y_train|

@@ -1,0 +1,19 @@
+# The main job: the whole pipeline on the twin, report.md in the run directory.
+defaults:
+  - twin: napas
+  - grid: paper
+  - data: grid
+  - model: exact
+  - train: adam
+  - _self_
+
+kernel:
+  name: linear_rbf_periodic   # the kernel used downstream (SR, export, simulation)
+ablation:
+  kernels: [rbf, linear_rbf, linear_rbf_periodic]
+
+hydra:
+  run:
+    dir: outputs/reproduce/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

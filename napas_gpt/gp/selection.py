@@ -1,0 +1,372 @@
+r"""Choosing the M inducing points of the sparse predictors (all in standardised z).
+
+Four methods, all seeded (the same seed gives the same points) and returning M distinct
+points:
+
+``random_best_of``
+    The paper's heuristic (Section 4): draw ``n_candidates`` random M-subsets of the
+    training points, build each one's SR predictor with the exact model's
+    hyperparameters, keep the subset with the best BFR on a *selection split* -- data
+    distinct from the validation set, so the reported validation BFR was not selected on.
+    Screening is batched: :math:`K_{XX}`, :math:`P = K_{XX}^2`, :math:`K_{XX}\mathbf y`
+    and :math:`K_{X,\mathrm{sel}}` are formed once, and a candidate ``S`` only gathers
+    :math:`P_{SS} + s^2 K_{SS}` and solves one M x M Cholesky system (the SR normal
+    equations :math:`(K_{SX}K_{XS} + s^2 K_{SS})\mathbf w = K_{SX}\mathbf y`): O(M^3) per
+    candidate instead of O(N M^2). The normal equations square the conditioning, so the
+    ``top_k`` best screened subsets are re-fitted with the stable
+    :class:`~napas_gpt.gp.sparse.SubsetOfRegressors` factorisation and the best of those
+    (by the stable score) is returned.
+``greedy``
+    Pivoted Cholesky of the noise-free :math:`K_{XX}`: each step takes the training point
+    with the largest residual prior variance :math:`K_{ii} - Q_{ii}` given the points
+    already chosen (O(N M^2), only M kernel columns are formed). Deterministic; ties go
+    to the lowest index.
+``kmeans``
+    Seeded k-means++ / Lloyd on :math:`u = z / \lambda_{\mathrm{rbf}}` (standardised
+    inputs divided by the RBF lengthscales, so a unit of distance is one lengthscale in
+    every dimension: the long-lengthscale pose inputs hardly count and x, y dominate, as
+    they do in the kernel). Each centre is then snapped to the nearest not-yet-used
+    training point (closest pairs first), so the result is a subset of the data and can
+    be exported with the data's exact coordinates.
+``sgpr``
+    Inducing locations optimised by SGPR (Titsias' bound, :class:`~napas_gpt.gp.sparse.
+    SparseGPR`), started from the ``kmeans`` points (or ``sgpr_init``); not a subset.
+    The trained SGPR is returned too (its hyperparameters are learned as well).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from napas_gpt.errors import NapasError
+from napas_gpt.gp.metrics import best_fit_ratio
+from napas_gpt.gp.models import DTYPE, DisturbanceGP
+from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, check_num_inducing, fit_sgpr
+
+__all__ = ["SELECTION_METHODS", "SelectionResult", "select_inducing", "sr_score"]
+
+SELECTION_METHODS: tuple[str, ...] = ("random_best_of", "greedy", "kmeans", "sgpr")
+
+
+@dataclass
+class SelectionResult:
+    """Outcome of :func:`select_inducing`.
+
+    Attributes:
+        points: M x 8 inducing points, standardised like ``model.train_z``.
+        method: the method name.
+        seconds: wall time of the selection itself (not of the optional scoring).
+        score: BFR (%) on the selection split of the SR predictor with these points and the
+            exact model's hyperparameters; ``None`` when no selection split was given.
+        indices: (M,) training-point indices (``None`` for ``sgpr``, whose points move).
+        sgpr: the trained :class:`SparseGPR` (method ``sgpr`` only).
+        info: method-specific details (e.g. screened scores).
+    """
+
+    points: Tensor
+    method: str
+    seconds: float
+    score: float | None = None
+    indices: np.ndarray | None = None
+    sgpr: SparseGPR | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def sr_score(model: DisturbanceGP, points: Tensor, w: np.ndarray, y: np.ndarray) -> float:
+    """BFR (%) on (w, y) of the SR predictor with ``points`` and ``model``'s hyperparameters."""
+    sr = SubsetOfRegressors.from_exact(model, points, share=True)
+    return best_fit_ratio(y, sr.predict(w))
+
+
+def select_inducing(
+    method: str,
+    model: DisturbanceGP,
+    M: int,
+    *,
+    seed: int,
+    selection_w: np.ndarray | Tensor | None = None,
+    selection_y: np.ndarray | Tensor | None = None,
+    n_candidates: int = 1000,
+    progress: bool = True,
+    top_k: int = 5,
+    batch_size: int = 32,
+    kmeans_iter: int = 50,
+    sgpr_iter: int = 300,
+    sgpr_lr: float = 0.01,
+    sgpr_init: str = "kmeans",
+) -> SelectionResult:
+    """Choose M inducing points for ``model`` (a trained :class:`DisturbanceGP`).
+
+    Args:
+        method: one of :data:`SELECTION_METHODS` (see the module docstring).
+        model: supplies training inputs, kernel hyperparameters and noise (not modified).
+        M: number of points, ``1 <= M <= N``.
+        seed: seeds every random choice (greedy is deterministic and ignores it).
+        selection_w, selection_y: the selection split (physical w, B x 8, and targets);
+            required by ``random_best_of``, optional otherwise (then only used for
+            :attr:`SelectionResult.score`). Must not be the validation data.
+        n_candidates: random subsets tried by ``random_best_of``.
+        progress: tqdm progress bars.
+        top_k: ``random_best_of`` re-fits this many best screened subsets stably.
+        batch_size: candidates screened per batched solve.
+        kmeans_iter: maximum Lloyd iterations.
+        sgpr_iter, sgpr_lr, sgpr_init: SGPR Adam iterations, learning rate and the method
+            giving its starting points.
+
+    Raises:
+        NapasError: unknown method, M out of range, missing/bad selection split.
+    """
+    if method not in SELECTION_METHODS:
+        raise NapasError(
+            f"unknown selection method {method!r}; valid: {', '.join(SELECTION_METHODS)}"
+        )
+    n = model.train_z.shape[0]
+    M = check_num_inducing(M, n)
+    sel = _selection_split(selection_w, selection_y)
+    if method == "random_best_of" and sel is None:
+        raise NapasError(
+            "selection random_best_of needs a selection split (selection_w, selection_y) "
+            "of points outside the training subset and the validation repetition"
+        )
+    model.eval()
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        if method == "random_best_of":
+            assert sel is not None
+            result = _random_best_of(
+                model, M, seed, sel[0], sel[1], n_candidates, progress, top_k, batch_size
+            )
+        elif method == "greedy":
+            idx = _pivoted_cholesky(model, M)
+            result = SelectionResult(model.train_z[idx].clone(), method, 0.0, indices=idx)
+        elif method == "kmeans":
+            idx = _kmeans_snap(model, M, seed, kmeans_iter)
+            result = SelectionResult(model.train_z[idx].clone(), method, 0.0, indices=idx)
+    if method == "sgpr":
+        if sgpr_init == "sgpr":
+            raise NapasError("sgpr_init must be a non-sgpr selection method")
+        init = select_inducing(
+            sgpr_init,
+            model,
+            M,
+            seed=seed,
+            selection_w=selection_w,
+            selection_y=selection_y,
+            n_candidates=n_candidates,
+            progress=progress,
+            top_k=top_k,
+            batch_size=batch_size,
+            kmeans_iter=kmeans_iter,
+        )
+        sgpr = SparseGPR.from_exact(model, init.points)
+        torch.manual_seed(seed)
+        history, _ = fit_sgpr(sgpr, sgpr_iter, sgpr_lr, progress=progress)
+        result = SelectionResult(
+            sgpr.inducing_z.detach().clone(),
+            method,
+            0.0,
+            sgpr=sgpr,
+            info={
+                "init": sgpr_init,
+                "init_score": init.score,
+                "bound_history": history,
+                "sgpr_iter": sgpr_iter,
+            },
+        )
+    result.seconds = time.perf_counter() - t0
+    if result.score is None and sel is not None:
+        result.score = sr_score(model, result.points, *sel)
+    return result
+
+
+def _selection_split(
+    w: np.ndarray | Tensor | None, y: np.ndarray | Tensor | None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    if w is None and y is None:
+        return None
+    if w is None or y is None:
+        raise NapasError("give both selection_w and selection_y (or neither)")
+    w = np.asarray(w.detach().cpu() if isinstance(w, Tensor) else w, dtype=np.float64)
+    y = np.asarray(y.detach().cpu() if isinstance(y, Tensor) else y, dtype=np.float64).reshape(-1)
+    if w.ndim != 2 or w.shape[1] != 8 or w.shape[0] != y.shape[0] or w.shape[0] < 2:
+        raise NapasError(
+            f"selection split must be B x 8 inputs and B targets (B >= 2), got {w.shape} and {y.shape}"
+        )
+    if not (np.isfinite(w).all() and np.isfinite(y).all()):
+        raise NapasError("selection split contains NaN/Inf")
+    return w, y
+
+
+# ---------------------------------------------------------------------- random_best_of
+_SCREEN_JITTER: tuple[float, ...] = (0.0, 1e-12, 1e-10, 1e-8)
+
+
+def _random_best_of(
+    model: DisturbanceGP,
+    M: int,
+    seed: int,
+    sel_w: np.ndarray,
+    sel_y: np.ndarray,
+    n_candidates: int,
+    progress: bool,
+    top_k: int,
+    batch_size: int,
+) -> SelectionResult:
+    if n_candidates < 1:
+        raise NapasError(f"n_candidates must be >= 1, got {n_candidates}")
+    x, y = model.train_z, model.train_y_centered
+    n = x.shape[0]
+    s2 = model.noise_variance()
+    K = model.kernel_matrix(x)
+    P = K @ K  # K_XX^2 once (O(N^3)) so each candidate is an O(M^3) gather + solve
+    Ky = K @ y
+    # Rows = training points, so a candidate gathers an M x B block by one index.
+    K_xs = model.kernel_matrix(x, model.standardize(sel_w))
+    ys = torch.as_tensor(sel_y, dtype=DTYPE) - model.output_mean
+    denom = float((ys - ys.mean()).norm())
+    # Candidates are drawn up front, one randperm each, so they do not depend on batch_size.
+    g = torch.Generator().manual_seed(int(seed))
+    cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
+    scores = torch.full((n_candidates,), -torch.inf, dtype=DTYPE)
+    scale = float(P.diagonal().mean())
+    bar = tqdm(
+        range(0, n_candidates, batch_size),
+        desc=f"random_best_of M={M}",
+        disable=not progress,
+        leave=False,
+        mininterval=1.0,
+    )
+    for start in bar:
+        idx = cand[start : start + batch_size]
+        rows, cols = idx[:, :, None], idx[:, None, :]
+        G = P[rows, cols] + s2 * K[rows, cols]
+        b = Ky[idx].unsqueeze(-1)
+        w = torch.empty_like(b)
+        todo = torch.ones(idx.shape[0], dtype=torch.bool)
+        eye = torch.eye(M, dtype=DTYPE)
+        # A failed factorisation (a candidate with near-duplicate points) gets a little
+        # relative jitter; the final choice is re-fitted stably anyway.
+        for jitter in _SCREEN_JITTER:
+            L, info = torch.linalg.cholesky_ex(G[todo] + jitter * scale * eye)
+            ok = info == 0
+            sub = torch.nonzero(todo).squeeze(-1)
+            if bool(ok.any()):
+                w[sub[ok]] = torch.cholesky_solve(b[todo][ok], L[ok])
+            todo[sub[ok]] = False
+            if not bool(todo.any()):
+                break
+        pred = torch.einsum("bms,bm->bs", K_xs[idx], w.squeeze(-1))
+        resid = (ys - pred).norm(dim=-1)
+        sc = 100.0 * (1.0 - resid / denom)
+        sc[todo] = -torch.inf
+        sc[~torch.isfinite(sc)] = -torch.inf
+        scores[start : start + idx.shape[0]] = sc
+    bar.close()
+    if not bool(torch.isfinite(scores).any()):
+        raise NapasError(
+            "random_best_of: no candidate subset gave a solvable SR system; check the "
+            "hyperparameters and the data for duplicated rows"
+        )
+    order = torch.argsort(scores, descending=True)[: max(1, int(top_k))]
+    best_idx, best_score, refit = None, -np.inf, []
+    for c in order.tolist():
+        ids = cand[c].sort().values
+        stable = sr_score(model, x[ids], sel_w, sel_y)
+        refit.append({"candidate": c, "screened": float(scores[c]), "stable": stable})
+        if stable > best_score:
+            best_idx, best_score = ids, stable
+    assert best_idx is not None
+    finite = scores[torch.isfinite(scores)]
+    return SelectionResult(
+        x[best_idx].clone(),
+        "random_best_of",
+        0.0,
+        score=float(best_score),
+        indices=best_idx.numpy(),
+        info={
+            "n_candidates": n_candidates,
+            "n_failed": int(n_candidates - finite.numel()),
+            "screened_best": float(finite.max()),
+            "screened_median": float(finite.median()),
+            "screened_worst": float(finite.min()),
+            "refit": refit,
+        },
+    )
+
+
+# ---------------------------------------------------------------------- greedy
+def _pivoted_cholesky(model: DisturbanceGP, M: int) -> np.ndarray:
+    r"""Greedy max-residual-variance pivots of :math:`K_{XX}` (partial pivoted Cholesky).
+
+    Keeps the partial factor :math:`L` (M x N) with :math:`Q = L^\top L` the Nystrom
+    approximation on the pivots chosen so far and :math:`d = \mathrm{diag}(K - Q)`.
+    """
+    x = model.train_z
+    n = x.shape[0]
+    d = model.covar_module(x, diag=True).to_dense().clone()
+    d0 = float(d.max())
+    L = torch.zeros(M, n, dtype=DTYPE)
+    chosen = torch.zeros(n, dtype=torch.bool)
+    piv: list[int] = []
+    for m in range(M):
+        i = int(torch.argmax(torch.where(chosen, -torch.inf, d)))
+        piv.append(i)
+        chosen[i] = True
+        # Once the residual is at rounding level the remaining picks carry no information;
+        # still take distinct points, but stop updating the factor (sqrt of noise).
+        if float(d[i]) > 1e-13 * d0:
+            col = model.kernel_matrix(x, x[i : i + 1]).squeeze(-1)
+            row = (col - L[:m].mT @ L[:m, i]) / float(d[i]) ** 0.5
+            L[m] = row
+            d = d - row * row
+    return np.asarray(piv, dtype=np.int64)
+
+
+# ---------------------------------------------------------------------- kmeans
+def _kmeans_snap(model: DisturbanceGP, M: int, seed: int, iters: int) -> np.ndarray:
+    u = model.train_z / model.rbf.lengthscale.detach().reshape(1, -1)
+    n = u.shape[0]
+    g = torch.Generator().manual_seed(int(seed))
+    # k-means++ seeding: spreads the initial centres, so Lloyd rarely empties a cluster.
+    first = int(torch.randint(n, (1,), generator=g))
+    centres = [u[first]]
+    d2 = (u - u[first]).pow(2).sum(-1)
+    for _ in range(1, M):
+        p = d2.clamp_min(0.0)
+        j = int(torch.multinomial(p / p.sum(), 1, generator=g)) if float(p.sum()) > 0 else 0
+        centres.append(u[j])
+        d2 = torch.minimum(d2, (u - u[j]).pow(2).sum(-1))
+    C = torch.stack(centres)
+    assign = None
+    for _ in range(iters):
+        dist = torch.cdist(u, C)
+        new = dist.argmin(1)
+        if assign is not None and bool((new == assign).all()):
+            break
+        assign = new
+        counts = torch.bincount(assign, minlength=M).to(DTYPE)
+        sums = torch.zeros_like(C).index_add_(0, assign, u)
+        empty = counts == 0
+        C = torch.where(empty[:, None], C, sums / counts.clamp_min(1.0)[:, None])
+        if bool(empty.any()):
+            # An empty cluster restarts at the points worst served by the current centres.
+            far = dist.min(1).values.argsort(descending=True)[: int(empty.sum())]
+            C[empty] = u[far]
+    # Snap to distinct training points, closest centre-point pairs first, so no centre
+    # steals the natural representative of another.
+    dist = torch.cdist(C, u)
+    order = dist.min(1).values.argsort()
+    used = torch.zeros(n, dtype=torch.bool)
+    out = np.empty(M, dtype=np.int64)
+    for c in order.tolist():
+        j = int(torch.where(used, torch.inf, dist[c]).argmin())
+        used[j] = True
+        out[c] = j
+    return out

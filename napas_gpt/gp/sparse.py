@@ -1,0 +1,658 @@
+r"""Sparse GP predictors of the z disturbance: Subset of Regressors (SR) and SGPR, float64.
+
+Both work in the standardised coordinates of :class:`~napas_gpt.gp.models.DisturbanceGP`
+(``z = (w - input_mean) / input_scale``, target centred by ``output_mean``) and reuse its
+kernel (:mod:`napas_gpt.gp.kernels`). Notation: ``X`` (N x 8) training inputs, ``Z``
+(M x 8) inducing points, ``y`` centred targets, :math:`s^2` the noise variance,
+:math:`K_{AB} = k(A, B)`.
+
+**Subset of Regressors** (Rasmussen & Williams 2006, Section 8.3.1; the paper's Section 4
+predictor). The latent function is restricted to :math:`f(x) = k(x, Z)\,\mathbf w_u` with
+prior :math:`\mathbf w_u \sim N(0, K_{ZZ}^{-1})`, i.e. covariance
+:math:`Q_{ab} = K_{aZ} K_{ZZ}^{-1} K_{Zb}`. Its posterior is
+
+.. math::
+
+    m(x_*) = k(x_*, Z)\,\mathbf w, \qquad
+    \mathbf w = (K_{ZX} K_{XZ} + s^2 K_{ZZ})^{-1} K_{ZX}\mathbf y, \qquad
+    \operatorname{var} f(x_*) = k_*^\top V k_*, \quad
+    V = s^2 (K_{ZX} K_{XZ} + s^2 K_{ZZ})^{-1}.
+
+It is computed without forming that (badly conditioned) normal matrix: with
+:math:`L_Z L_Z^\top = K_{ZZ}` (+ jitter only if needed), :math:`A = L_Z^{-1} K_{ZX}` and
+:math:`L_B L_B^\top = B = A A^\top + s^2 I` (eigenvalues :math:`\ge s^2`, so always
+well conditioned),
+
+.. math::
+
+    K_{ZX} K_{XZ} + s^2 K_{ZZ} = L_Z B L_Z^\top
+    \;\Rightarrow\;
+    \mathbf w = L_Z^{-\top} L_B^{-\top} \mathbf c,\quad \mathbf c = L_B^{-1} A \mathbf y,
+    \qquad V = s^2 R^\top R,\quad R = L_B^{-1} L_Z^{-1}.
+
+The SR marginal likelihood :math:`\log N(\mathbf y \mid 0, Q_{XX} + s^2 I)` uses
+:math:`Q_{XX} = A^\top A`, Woodbury and the determinant lemma (O(N M^2)):
+
+.. math::
+
+    \mathbf y^\top (A^\top A + s^2 I)^{-1} \mathbf y = (\mathbf y^\top \mathbf y
+        - \mathbf c^\top \mathbf c) / s^2, \qquad
+    \log\det(A^\top A + s^2 I) = (N - M)\log s^2 + 2 \textstyle\sum_i \log (L_B)_{ii}.
+
+SR's predictive variance is *overconfident*: it goes to 0 (not to the prior variance) far
+from the inducing points, so :meth:`SubsetOfRegressors.predict` warns when asked for it and
+the exported spec leaves it out unless explicitly requested.
+
+**SGPR** (Titsias 2009) through :class:`gpytorch.kernels.InducingPointKernel`: with
+``ExactMarginalLogLikelihood`` in training mode it optimises the collapsed variational
+bound :math:`\log N(\mathbf y\mid 0, Q_{XX} + s^2 I) - \operatorname{tr}(K_{XX} - Q_{XX})/2s^2`
+over the hyperparameters *and* the inducing locations. Its posterior mean is the SR/DTC
+mean above with the learned ``Z`` and hyperparameters, which is how it is exported
+(:meth:`SparseGPR.to_subset_of_regressors`). gpytorch's default eval-mode prediction adds a
+diagonal (FITC-like) correction to the training covariance, which changes the mean
+slightly; :meth:`SparseGPR.predict_mean` switches it off so it returns the Titsias mean.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+import warnings
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+from gpytorch.kernels import Kernel
+from gpytorch.likelihoods import GaussianLikelihood
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from napas_gpt.errors import NapasError
+from napas_gpt.gp.kernels import OffsetLinearKernel, RBFPeriodicKernel
+from napas_gpt.gp.mll import cholesky_with_jitter
+from napas_gpt.gp.models import DTYPE, DisturbanceGP, _kernel_parts
+
+__all__ = [
+    "SparseGPR",
+    "SparseMeanPredictor",
+    "SubsetOfRegressors",
+    "check_num_inducing",
+    "fit_sgpr",
+    "fit_sr_hyperparameters",
+]
+
+
+def check_num_inducing(m: int, n: int) -> int:
+    """Validate the number of inducing points ``m`` against ``n`` training points."""
+    if isinstance(m, bool) or int(m) != m:
+        raise NapasError(f"num_inducing must be an integer, got {m!r}")
+    m = int(m)
+    if m < 1:
+        raise NapasError(f"num_inducing M={m} must be >= 1")
+    if m > n:
+        raise NapasError(f"num_inducing M={m} exceeds the N={n} training points")
+    return m
+
+
+def _check_finite_params(module: torch.nn.Module, what: str) -> None:
+    for name, p in module.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise NapasError(f"{what}: hyperparameter {name} is not finite ({p.detach().tolist()})")
+
+
+def _check_inducing(z: Tensor, n: int) -> Tensor:
+    z = torch.as_tensor(z, dtype=DTYPE)
+    if z.ndim != 2 or z.shape[1] != 8:
+        raise NapasError(f"inducing points must be M x 8 (standardised), got {tuple(z.shape)}")
+    check_num_inducing(z.shape[0], n)
+    if not bool(torch.isfinite(z).all()):
+        raise NapasError("inducing points contain NaN/Inf")
+    return z
+
+
+def _hyperparameters(
+    rbf: RBFPeriodicKernel,
+    linear: OffsetLinearKernel | None,
+    noise: Tensor,
+    input_scale: Tensor,
+) -> dict[str, object]:
+    """Same readable layout as :meth:`DisturbanceGP.hyperparameters`."""
+    s = input_scale.detach().cpu()
+    lam = rbf.lengthscale.detach().reshape(-1).cpu()
+    out: dict[str, object] = {
+        "noise_variance_N2": float(noise.detach()),
+        "outputscale_N2": float(rbf.outputscale.detach()),
+        "rbf_lengthscale_standardized": lam.tolist(),
+        "rbf_lengthscale_physical": (lam * s).tolist(),
+    }
+    if rbf.periodic:
+        out["period_m"] = float(rbf.period_length.detach())
+        out["periodic_lengthscale"] = float(rbf.periodic_lengthscale.detach())
+    if linear is not None:
+        out["linear_variance_standardized"] = linear.variance.detach().reshape(-1).cpu().tolist()
+        out["linear_offset_standardized"] = linear.offset.detach().reshape(-1).cpu().tolist()
+    return out
+
+
+class SparseMeanPredictor(torch.nn.Module):
+    r"""Frozen posterior-mean predictor ``output_mean + k(z(w), Z) @ weights`` (eager torch).
+
+    What gets deployed / timed: no solve at call time, only one ``B x M`` kernel block and a
+    matrix-vector product. Works for any weights, e.g. the exact GP with ``Z = X`` and
+    ``weights = alpha``.
+    """
+
+    def __init__(
+        self,
+        kernel: Kernel,
+        inducing_z: Tensor,
+        weights: Tensor,
+        *,
+        input_mean: Tensor,
+        input_scale: Tensor,
+        output_mean: Tensor,
+    ) -> None:
+        super().__init__()
+        self.kernel = copy.deepcopy(kernel)
+        for p in self.kernel.parameters():
+            p.requires_grad_(False)
+        self.register_buffer("inducing_z", inducing_z.detach().clone())
+        self.register_buffer("weights", weights.detach().clone())
+        self.register_buffer("input_mean", input_mean.detach().clone())
+        self.register_buffer("input_scale", input_scale.detach().clone())
+        self.register_buffer("output_mean", output_mean.detach().clone().reshape(()))
+
+    @torch.no_grad()
+    def forward(self, w: Tensor) -> Tensor:
+        """Posterior mean (B,) in N at physical inputs ``w`` (B x 8)."""
+        z = (w - self.input_mean) / self.input_scale
+        return self.kernel(z, self.inducing_z).to_dense() @ self.weights + self.output_mean
+
+
+class SubsetOfRegressors(torch.nn.Module):
+    r"""Subset-of-Regressors GP (see the module docstring for the math).
+
+    Args:
+        kernel: the covariance (a :func:`~napas_gpt.gp.kernels.build_kernel` structure);
+            used as is (copy it first if it must not change, see :meth:`from_exact`).
+        likelihood: Gaussian likelihood carrying the noise variance :math:`s^2`.
+        inducing_z: M x 8 inducing points, standardised.
+        train_z: N x 8 standardised training inputs.
+        train_y_centered: N centred targets.
+        input_mean, input_scale, output_mean: the standardisation (physical units).
+        kernel_name: ``rbf``, ``linear_rbf`` or ``linear_rbf_periodic``.
+
+    Raises:
+        NapasError: M < 1, M > N, bad shapes or non-finite hyperparameters.
+    """
+
+    def __init__(
+        self,
+        kernel: Kernel,
+        likelihood: GaussianLikelihood,
+        inducing_z: Tensor,
+        train_z: Tensor,
+        train_y_centered: Tensor,
+        *,
+        input_mean: Tensor,
+        input_scale: Tensor,
+        output_mean: Tensor,
+        kernel_name: str,
+    ) -> None:
+        super().__init__()
+        train_z = torch.as_tensor(train_z, dtype=DTYPE)
+        train_y_centered = torch.as_tensor(train_y_centered, dtype=DTYPE)
+        if (
+            train_z.ndim != 2
+            or train_z.shape[1] != 8
+            or train_y_centered.shape != train_z.shape[:1]
+        ):
+            raise NapasError(
+                f"SR training data must be N x 8 and N, got {tuple(train_z.shape)} and "
+                f"{tuple(train_y_centered.shape)}"
+            )
+        inducing_z = _check_inducing(inducing_z, train_z.shape[0])
+        self.covar_module = kernel
+        self.likelihood = likelihood
+        self.rbf, self.linear = _kernel_parts(kernel)
+        self.kernel_name = kernel_name
+        self.register_buffer("inducing_z", inducing_z.clone())
+        self.register_buffer("train_z", train_z.clone())
+        self.register_buffer("train_y_centered", train_y_centered.clone())
+        self.register_buffer("input_mean", torch.as_tensor(input_mean, dtype=DTYPE).clone())
+        self.register_buffer("input_scale", torch.as_tensor(input_scale, dtype=DTYPE).clone())
+        self.register_buffer(
+            "output_mean", torch.as_tensor(output_mean, dtype=DTYPE).clone().reshape(())
+        )
+        self._warned_std = False
+        _check_finite_params(self, "SR model")
+
+    # -- construction --------------------------------------------------------------------
+    @classmethod
+    def from_exact(
+        cls, model: DisturbanceGP, inducing_z: Tensor, *, share: bool = False
+    ) -> SubsetOfRegressors:
+        """SR with the exact model's hyperparameters, training data and standardisation.
+
+        ``share=False`` (default) deep-copies the kernel and likelihood, so training the SR
+        hyperparameters never alters ``model``; ``share=True`` uses them live.
+        """
+        kernel = model.covar_module if share else copy.deepcopy(model.covar_module)
+        lik = model.likelihood if share else copy.deepcopy(model.likelihood)
+        return cls(
+            kernel,
+            lik,
+            inducing_z,
+            model.train_z.detach(),
+            model.train_y_centered.detach(),
+            input_mean=model.input_mean,
+            input_scale=model.input_scale,
+            output_mean=model.output_mean,
+            kernel_name=model.kernel_name,
+        )
+
+    # -- basics --------------------------------------------------------------------------
+    @property
+    def num_inducing(self) -> int:
+        return int(self.inducing_z.shape[0])
+
+    def noise_variance(self) -> Tensor:
+        return self.likelihood.noise.reshape(())
+
+    def kernel_matrix(self, z1: Tensor, z2: Tensor | None = None) -> Tensor:
+        return self.covar_module(z1, z2 if z2 is not None else z1).to_dense()
+
+    def standardize(self, w: Tensor | np.ndarray) -> Tensor:
+        w = torch.as_tensor(w, dtype=DTYPE, device=self.input_mean.device)
+        if w.ndim != 2 or w.shape[-1] != 8:
+            raise NapasError(f"inputs must be B x 8 (w in paper order), got shape {tuple(w.shape)}")
+        return (w - self.input_mean) / self.input_scale
+
+    def hyperparameters(self) -> dict[str, object]:
+        return _hyperparameters(self.rbf, self.linear, self.noise_variance(), self.input_scale)
+
+    # -- the factorisation everything uses -----------------------------------------------
+    def _factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(L_Z, A, L_B, s^2)`` of the module docstring (differentiable)."""
+        _check_finite_params(self, "SR model")
+        z, x = self.inducing_z, self.train_z
+        L_z, _ = cholesky_with_jitter(self.kernel_matrix(z))
+        A = torch.linalg.solve_triangular(L_z, self.kernel_matrix(z, x), upper=False)
+        s2 = self.noise_variance()
+        eye = torch.eye(A.shape[0], dtype=A.dtype, device=A.device)
+        # B's eigenvalues are >= s^2 > 0: a plain Cholesky cannot fail here unless the
+        # hyperparameters are absurd, and then cholesky_with_jitter says so.
+        L_b, _ = cholesky_with_jitter(A @ A.mT + s2 * eye)
+        return L_z, A, L_b, s2
+
+    def marginal_log_likelihood(self) -> Tensor:
+        r"""SR log marginal likelihood per point, :math:`\log N(y\mid 0, Q_{XX}+s^2 I)/N`."""
+        L_z, A, L_b, s2 = self._factors()
+        y = self.train_y_centered
+        n, m = y.shape[0], A.shape[0]
+        c = torch.linalg.solve_triangular(L_b, (A @ y).unsqueeze(-1), upper=False).squeeze(-1)
+        quad = (y.dot(y) - c.dot(c)) / s2
+        logdet = (n - m) * s2.log() + 2.0 * L_b.diagonal().log().sum()
+        return (-0.5 * quad - 0.5 * logdet - 0.5 * n * math.log(2.0 * math.pi)) / n
+
+    @torch.no_grad()
+    def posterior_weights(self) -> Tensor:
+        r""":math:`\mathbf w = (K_{ZX}K_{XZ} + s^2 K_{ZZ})^{-1} K_{ZX}\mathbf y` (M,)."""
+        L_z, A, L_b, _ = self._factors()
+        c = torch.linalg.solve_triangular(
+            L_b, (A @ self.train_y_centered).unsqueeze(-1), upper=False
+        )
+        v = torch.linalg.solve_triangular(L_b.mT, c, upper=True)
+        return torch.linalg.solve_triangular(L_z.mT, v, upper=True).squeeze(-1)
+
+    @torch.no_grad()
+    def variance_matrix(self) -> Tensor:
+        r""":math:`V = s^2 (K_{ZX}K_{XZ} + s^2 K_{ZZ})^{-1} = s^2 R^\top R` (M x M, PSD)."""
+        L_z, _, L_b, s2 = self._factors()
+        eye = torch.eye(L_z.shape[0], dtype=DTYPE, device=L_z.device)
+        R = torch.linalg.solve_triangular(
+            L_b, torch.linalg.solve_triangular(L_z, eye, upper=False), upper=False
+        )
+        return s2 * (R.mT @ R)
+
+    # -- prediction ----------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(
+        self,
+        w: Tensor | np.ndarray,
+        *,
+        return_std: bool = False,
+        include_noise: bool = False,
+        batch_size: int = 4096,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (B,) in N at physical inputs ``w`` (B x 8); with ``return_std``
+        also the SR predictive std (latent, or of an observation with ``include_noise``).
+
+        The SR std is overconfident (-> 0 far from the inducing points, where the exact GP
+        returns to the prior std); a UserWarning says so once per model.
+        """
+        weights = self.posterior_weights()
+        V = self.variance_matrix() if return_std else None
+        if return_std and not self._warned_std:
+            warnings.warn(
+                "SR predictive variance is overconfident: it shrinks to 0 far from the "
+                "inducing points instead of returning to the prior variance; do not use it "
+                "for out-of-domain detection (use the training-domain box)",
+                UserWarning,
+                stacklevel=2,
+            )
+            self._warned_std = True
+        z = self.standardize(w)
+        means, stds = [], []
+        for i in range(0, z.shape[0], batch_size):
+            k = self.kernel_matrix(z[i : i + batch_size], self.inducing_z)
+            means.append(k @ weights)
+            if V is not None:
+                var = ((k @ V) * k).sum(-1).clamp_min(0.0)
+                if include_noise:
+                    var = var + self.noise_variance()
+                stds.append(var.sqrt())
+        mean = (torch.cat(means) + self.output_mean).cpu().numpy()
+        if not return_std:
+            return mean
+        return mean, torch.cat(stds).cpu().numpy()
+
+    def mean_predictor(self) -> SparseMeanPredictor:
+        """Frozen eager-torch predictor of the posterior mean (weights solved once)."""
+        return SparseMeanPredictor(
+            self.covar_module,
+            self.inducing_z,
+            self.posterior_weights(),
+            input_mean=self.input_mean,
+            input_scale=self.input_scale,
+            output_mean=self.output_mean,
+        )
+
+    # -- export --------------------------------------------------------------------------
+    @torch.no_grad()
+    def to_predictor_spec(
+        self,
+        domain_low: np.ndarray | Tensor,
+        domain_high: np.ndarray | Tensor,
+        clamp: float,
+        metadata: dict[str, Any] | None = None,
+        *,
+        include_variance: bool = False,
+        std_threshold: float | None = None,
+    ) -> Any:
+        """The :class:`~napas_gpt.export.spec.PredictorSpec` of this SR posterior mean.
+
+        ``include_variance`` adds ``V`` (needs ``std_threshold``, in N); off by default
+        because the SR variance cannot flag far-away inputs (see :meth:`predict`).
+        """
+        from napas_gpt.export.spec import LINEAR_DIMS, PredictorSpec
+
+        if include_variance and std_threshold is None:
+            raise NapasError("include_variance=True needs a std_threshold (N)")
+        rbf, lin = self.rbf, self.linear
+        # The spec's periodic term assumes the kernel's input_scale IS the standardisation.
+        if rbf.periodic and not torch.allclose(
+            rbf.input_scale.reshape(-1), self.input_scale.reshape(-1), rtol=1e-12, atol=0.0
+        ):
+            raise NapasError("kernel input_scale differs from the model's standardisation scale")
+        fields: dict[str, Any] = {}
+        if rbf.periodic:
+            fields["period"] = float(rbf.period_length)
+            fields["periodic_lengthscale"] = float(rbf.periodic_lengthscale)
+        if lin is not None:
+            dims = tuple(int(d) for d in lin.active_dims.tolist())
+            if dims != tuple(LINEAR_DIMS):
+                raise NapasError(
+                    f"linear kernel acts on dims {dims}, the spec expects {LINEAR_DIMS}"
+                )
+            fields["linear_variance"] = lin.variance.reshape(-1).expand(len(dims))
+            fields["linear_offset"] = lin.offset.reshape(-1).expand(len(dims))
+        if include_variance:
+            fields["variance_matrix"] = self.variance_matrix()
+            fields["std_threshold"] = float(std_threshold)  # type: ignore[arg-type]
+        md = {"model": "sr", "kernel": self.kernel_name, "num_inducing": self.num_inducing}
+        md["hyperparameters"] = self.hyperparameters()
+        md.update(metadata or {})
+        return PredictorSpec(
+            kernel=self.kernel_name,
+            input_mean=self.input_mean,
+            input_scale=self.input_scale,
+            output_mean=float(self.output_mean),
+            inducing=self.inducing_z,
+            weights=self.posterior_weights(),
+            outputscale=float(rbf.outputscale),
+            rbf_lengthscale=rbf.lengthscale.reshape(-1),
+            domain_low=domain_low,
+            domain_high=domain_high,
+            clamp=float(clamp),
+            metadata=md,
+            **fields,
+        )
+
+
+def _adam_loop(
+    params: list[Tensor],
+    loss_fn: Any,
+    steps: int,
+    lr: float,
+    *,
+    label: str,
+    progress: bool,
+    state_of: torch.nn.Module,
+) -> list[float]:
+    """Adam on ``loss_fn``; a non-finite loss restores the last good state and raises."""
+    if steps < 0 or not lr > 0:
+        raise NapasError(f"{label}: need steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
+    opt = torch.optim.Adam(params, lr=lr)
+    history: list[float] = []
+    last_good = copy.deepcopy(state_of.state_dict())
+    bar = tqdm(range(steps), desc=label, disable=not progress, leave=False, mininterval=1.0)
+    for it in bar:
+        opt.zero_grad(set_to_none=True)
+        try:
+            loss = loss_fn()
+        except RuntimeError as err:  # gpytorch's NotPSDError and LAPACK failures
+            state_of.load_state_dict(last_good)
+            raise NapasError(
+                f"{label} failed at iteration {it}: {str(err).splitlines()[0][:200]}"
+            ) from None
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            state_of.load_state_dict(last_good)
+            raise NapasError(
+                f"{label} diverged: loss is {value} at iteration {it} (try a smaller lr)"
+            )
+        history.append(value)
+        last_good = copy.deepcopy(state_of.state_dict())
+        loss.backward()
+        opt.step()
+        bar.set_postfix(loss=f"{value:.4f}")
+    bar.close()
+    # Adam stepped once past the last evaluated loss; keep that step only if it is finite.
+    with torch.no_grad():
+        try:
+            final = float(loss_fn())
+        except (NapasError, RuntimeError):
+            final = math.nan
+    if not math.isfinite(final):
+        state_of.load_state_dict(last_good)
+    return history
+
+
+def fit_sr_hyperparameters(
+    model: SubsetOfRegressors, steps: int = 100, lr: float = 0.01, *, progress: bool = False
+) -> list[float]:
+    """Maximise the SR marginal likelihood over the kernel and noise hyperparameters
+    (inducing points fixed) with Adam, in place. Returns the loss (-mll/N) history."""
+    model.train()
+    return _adam_loop(
+        [p for p in model.parameters() if p.requires_grad],
+        lambda: -model.marginal_log_likelihood(),
+        steps,
+        lr,
+        label=f"SR hypers (M={model.num_inducing})",
+        progress=progress,
+        state_of=model,
+    )
+
+
+class SparseGPR(gpytorch.models.ExactGP):
+    """SGPR (Titsias' collapsed bound) via :class:`gpytorch.kernels.InducingPointKernel`.
+
+    Args:
+        train_z: N x 8 standardised training inputs; ``train_y_centered`` (N).
+        base_kernel: the covariance being approximated (used as is).
+        likelihood: Gaussian likelihood (noise).
+        inducing_z: M x 8 initial inducing points (standardised; copied, then learned).
+        input_mean, input_scale, output_mean, kernel_name: as in :class:`DisturbanceGP`.
+    """
+
+    def __init__(
+        self,
+        train_z: Tensor,
+        train_y_centered: Tensor,
+        base_kernel: Kernel,
+        likelihood: GaussianLikelihood,
+        inducing_z: Tensor,
+        *,
+        input_mean: Tensor,
+        input_scale: Tensor,
+        output_mean: Tensor,
+        kernel_name: str,
+    ) -> None:
+        train_z = torch.as_tensor(train_z, dtype=DTYPE)
+        inducing_z = _check_inducing(inducing_z, train_z.shape[0])
+        super().__init__(train_z, torch.as_tensor(train_y_centered, dtype=DTYPE), likelihood)
+        self.mean_module = gpytorch.means.ZeroMean()
+        self.base_covar_module = base_kernel
+        self.covar_module = gpytorch.kernels.InducingPointKernel(
+            base_kernel, inducing_points=inducing_z.clone(), likelihood=likelihood
+        )
+        self.rbf, self.linear = _kernel_parts(base_kernel)
+        self.kernel_name = kernel_name
+        self.register_buffer("input_mean", torch.as_tensor(input_mean, dtype=DTYPE).clone())
+        self.register_buffer("input_scale", torch.as_tensor(input_scale, dtype=DTYPE).clone())
+        self.register_buffer(
+            "output_mean", torch.as_tensor(output_mean, dtype=DTYPE).clone().reshape(())
+        )
+        self.to(DTYPE)
+        _check_finite_params(self, "SGPR model")
+
+    @classmethod
+    def from_exact(cls, model: DisturbanceGP, inducing_z: Tensor) -> SparseGPR:
+        """SGPR started at the exact model's hyperparameters (copied, ``model`` unchanged)."""
+        return cls(
+            model.train_z.detach(),
+            model.train_y_centered.detach(),
+            copy.deepcopy(model.covar_module),
+            copy.deepcopy(model.likelihood),
+            inducing_z,
+            input_mean=model.input_mean,
+            input_scale=model.input_scale,
+            output_mean=model.output_mean,
+            kernel_name=model.kernel_name,
+        )
+
+    @classmethod
+    def from_physics(
+        cls,
+        train_w: Tensor | np.ndarray,
+        train_y: Tensor | np.ndarray,
+        kernel: str,
+        *,
+        pitch: float,
+        num_inducing: int,
+        seed: int = 0,
+    ) -> SparseGPR:
+        """SGPR from scratch: ``build_kernel`` + the physics initialisation of
+        :meth:`DisturbanceGP.initialize_from_physics`, inducing points started at a seeded
+        random subset of the training inputs."""
+        base = DisturbanceGP(train_w, train_y, kernel)
+        base.initialize_from_physics(pitch=pitch)
+        n = base.train_z.shape[0]
+        m = check_num_inducing(num_inducing, n)
+        g = torch.Generator().manual_seed(int(seed))
+        idx = torch.randperm(n, generator=g)[:m].sort().values
+        return cls.from_exact(base, base.train_z[idx])
+
+    @property
+    def train_z(self) -> Tensor:
+        return self.train_inputs[0]
+
+    @property
+    def inducing_z(self) -> Tensor:
+        return self.covar_module.inducing_points
+
+    @property
+    def num_inducing(self) -> int:
+        return int(self.inducing_z.shape[0])
+
+    def forward(self, z: Tensor) -> gpytorch.distributions.MultivariateNormal:
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(z), self.covar_module(z))
+
+    def noise_variance(self) -> Tensor:
+        return self.likelihood.noise.reshape(())
+
+    def hyperparameters(self) -> dict[str, object]:
+        return _hyperparameters(self.rbf, self.linear, self.noise_variance(), self.input_scale)
+
+    def collapsed_bound(self) -> Tensor:
+        """Titsias' collapsed lower bound on the log marginal likelihood, per point."""
+        self.train()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self)
+        return mll(self(self.train_z), self.train_targets)
+
+    @torch.no_grad()
+    def predict_mean(self, w: Tensor | np.ndarray) -> np.ndarray:
+        """gpytorch's eval-mode SGPR posterior mean at physical ``w`` (B x 8), in N
+        (diagonal correction off: the Titsias/DTC mean, which the SR export reproduces)."""
+        self.eval()
+        z = (torch.as_tensor(w, dtype=DTYPE) - self.input_mean) / self.input_scale
+        with (
+            gpytorch.settings.sgpr_diagonal_correction(False),
+            gpytorch.settings.fast_pred_var(False),
+        ):
+            mean = self(z).mean
+        return (mean + self.output_mean).cpu().numpy()
+
+    def to_subset_of_regressors(self) -> SubsetOfRegressors:
+        """The SR model with the learned inducing points and hyperparameters (copies)."""
+        return SubsetOfRegressors(
+            copy.deepcopy(self.base_covar_module),
+            copy.deepcopy(self.likelihood),
+            self.inducing_z.detach(),
+            self.train_z.detach(),
+            self.train_targets.detach(),
+            input_mean=self.input_mean,
+            input_scale=self.input_scale,
+            output_mean=self.output_mean,
+            kernel_name=self.kernel_name,
+        )
+
+
+def fit_sgpr(
+    model: SparseGPR,
+    iters: int = 300,
+    lr: float = 0.01,
+    *,
+    progress: bool = False,
+    train_inducing: bool = True,
+) -> tuple[list[float], float]:
+    """Maximise the collapsed bound over hyperparameters (and inducing points unless
+    ``train_inducing=False``) with Adam, in place. Returns (loss history, seconds)."""
+    t0 = time.perf_counter()
+    model.covar_module.inducing_points.requires_grad_(train_inducing)
+    params = [p for p in model.parameters() if p.requires_grad]
+    history = _adam_loop(
+        params,
+        lambda: -model.collapsed_bound(),
+        iters,
+        lr,
+        label=f"SGPR (M={model.num_inducing})",
+        progress=progress,
+        state_of=model,
+    )
+    model.eval()
+    return history, time.perf_counter() - t0

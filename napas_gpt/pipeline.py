@@ -1,0 +1,181 @@
+"""The main job (``scripts/reproduce.py``): the paper's pipeline end to end on the twin.
+
+twin grid experiment -> dataset file -> spatial FFT -> kernel ablation (paper Table 1)
+-> report.md with tables and figures in the run directory.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from napas_gpt.data.dataset import GridDataset, save_dataset
+from napas_gpt.data.source import dataset_from_config
+from napas_gpt.data.spatial import force_map, spatial_spectrum
+from napas_gpt.gp.experiment import run_training
+from napas_gpt.io import atomic_write_json
+from napas_gpt.report.figures import plot_ablation, plot_force_maps, plot_spectrum
+from napas_gpt.report.markdown import Report
+from napas_gpt.report.tables import write_tables
+from napas_gpt.twin.grid import repeat_deviation
+
+ABLATION_COLUMNS = (
+    "kernel",
+    "model",
+    "n_train",
+    "n_hyper",
+    "bfr_val",
+    "bfr_ceiling",
+    "rmse_val",
+    "nll",
+    "fit_seconds",
+    "iterations",
+)
+
+
+def _twin_truth(ds: GridDataset) -> dict[str, Any]:
+    return ds.meta.get("twin_ground_truth", {}) if isinstance(ds.meta, dict) else {}
+
+
+def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
+    exps = ds.experiments.tolist()
+    mads = [repeat_deviation(ds, a, b) for a, b in itertools.combinations(exps, 2)]
+    y_std = float(np.std(ds.y))
+    fz_ff = float(np.mean(ds.fz_ff))
+    truth = _twin_truth(ds)
+    lines = [
+        f"- dataset: `{ds.source}`, {len(ds)} points, {len(exps)} repetitions of the x-y grid",
+        f"- disturbance y = fz_ff - fz: std {y_std:.2f} N, range [{ds.y.min():.2f}, {ds.y.max():.2f}] N",
+        f"- mean absolute deviation between two repetitions of the same grid: {np.mean(mads):.3f} N "
+        f"(pairs: min {min(mads):.3f}, max {max(mads):.3f}); paper: 0.46 N",
+        f"- that is {100 * np.mean(mads) / fz_ff:.2f} % of the mass feedforward m g = {fz_ff:.1f} N (paper: ~0.5 %)",
+    ]
+    if truth:
+        lines.append(
+            f"- twin force measurement noise (ground truth, not used by any tool): {truth.get('force_noise')} N"
+        )
+    report.section("1. Grid experiment (paper Section 3.1)", "\n".join(lines))
+    maps = [force_map(ds, exps[0]), force_map(ds, exps[1] if len(exps) > 1 else exps[0])]
+    plot_force_maps(
+        maps,
+        [f"repetition {exps[0]}", f"repetition {exps[1] if len(exps) > 1 else exps[0]}"],
+        out / "fig_force_maps.png",
+    )
+    report.figure(
+        out / "fig_force_maps.png",
+        "Fig. 3 analogue: two repetitions of the settled z disturbance on the grid",
+    )
+    spec = spatial_spectrum(maps[0])
+    periods = [spatial_spectrum(force_map(ds, e)).dominant_period for e in exps]
+    plot_spectrum(spec, out / "fig_spectrum.png")
+    true_pitch = None
+    eff = truth.get("effects", {}).get("magnet_pitch_ripple") if truth else None
+    if eff and eff.get("enabled"):
+        true_pitch = float(eff["pitch"])
+    text = (
+        f"Dominant spatial period from the 2D FFT (plane-detrended, Hann window, 16x zero padding): "
+        f"**{np.median(periods) * 1e3:.2f} mm** (median over repetitions; per repetition "
+        f"{', '.join(f'{p * 1e3:.2f}' for p in periods)} mm). Paper: 2.5-3 cm."
+    )
+    if true_pitch:
+        err = 100 * abs(np.median(periods) - true_pitch) / true_pitch
+        text += f" The twin's magnet pitch is {true_pitch * 1e3:.2f} mm: error {err:.2f} % (requirement: within 5 %)."
+    report.section("2. Spatial analysis (paper Fig. 4)", text)
+    report.figure(out / "fig_spectrum.png", "Fig. 4 analogue: 2D spatial spectrum of the force map")
+    return {
+        "repeat_deviation_N": float(np.mean(mads)),
+        "pitch_fft_m": float(np.median(periods)),
+        "pitch_true_m": true_pitch,
+        "y_std_N": y_std,
+    }
+
+
+def ablation_section(
+    report: Report, cfg: DictConfig, data_path: Path, out: Path, ds: GridDataset
+) -> list[dict[str, Any]]:
+    rows = []
+    for kernel in cfg.ablation.kernels:
+        run_cfg = OmegaConf.merge(
+            cfg,
+            {
+                "kernel": {"name": kernel},
+                "data": {"path": str(data_path)},
+                "model": {"name": "exact"},
+            },
+        )
+        rows.append(run_training(run_cfg, out / "ablation" / f"kernel={kernel}"))
+    write_tables(rows, ABLATION_COLUMNS, out / "ablation_summary")
+    truth = _twin_truth(ds)
+    true_ceiling = None
+    if truth.get("force_noise"):
+        val = ds.y[ds.experiment == rows[0]["val_experiment"]]
+        true_ceiling = 100.0 * (1.0 - float(truth["force_noise"]) / float(np.std(val)))
+    plot_ablation(
+        rows,
+        out / "fig_ablation.png",
+        ceiling=true_ceiling if true_ceiling else rows[0]["bfr_ceiling"],
+    )
+    from napas_gpt.report.tables import markdown_table
+
+    best = max(rows, key=lambda r: r["bfr_val"])
+    paper = {"linear_rbf_periodic": 85.77, "linear_rbf": 77.60, "rbf": 77.62}
+    table_rows = [{**r, "paper_bfr": paper.get(r["kernel"])} for r in rows]
+    text = markdown_table(
+        table_rows,
+        (
+            "kernel",
+            "n_hyper",
+            "bfr_val",
+            "paper_bfr",
+            "rmse_val",
+            "nll",
+            "fit_seconds",
+            "iterations",
+            "converged",
+        ),
+    )
+    text += (
+        f"\nBFR ceiling 100 (1 - sigma_e / sigma_y) on the held-out repetition: "
+        f"{rows[0]['bfr_ceiling']:.2f} % with sigma_e estimated from repetition differences "
+        f"({rows[0]['noise_std_from_repetitions']:.3f} N; this also contains the pose-driven change between "
+        f"repetitions, so it under-states the ceiling)"
+    )
+    if true_ceiling:
+        text += f", {true_ceiling:.2f} % with the twin's true measurement noise {truth['force_noise']} N"
+    text += (
+        f".\n\nBest kernel: **{best['kernel']}** at {best['bfr_val']:.2f} %. "
+        "Held-out repetition = its own air-mount offsets, so a model must carry what it learned across pose offsets.\n\n"
+        "What makes the difference on the twin: the twin's disturbance is dominated by the magnet-pitch ripple, "
+        "whose amplitude is modulated by the smooth magnet-inconsistency field. The product RBF x Periodic "
+        "describes exactly that (a periodic shape with slowly varying amplitude) and shares the ripple's shape "
+        "across all pitches of the stroke; a plain RBF must resolve every period locally with a short "
+        "lengthscale (about a quarter pitch), so it spends its data on interpolation and generalises worse "
+        "between grid points and under the pose shift. The linear term adds little because the tilt trend is "
+        "small and the RBF captures linear trends too (as the paper observes)."
+    )
+    report.section("3. Kernel ablation (paper Table 1)", text)
+    report.figure(out / "fig_ablation.png", "Held-out BFR per kernel (dashed: noise ceiling)")
+    return rows
+
+
+def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    report = Report(out, title="napas_gpt: GP disturbance feedforward on the NAPAS twin")
+    ds = dataset_from_config(cfg)
+    data_path = save_dataset(ds, out / "grid.npz")
+    summary: dict[str, Any] = {"data": data_section(report, ds, out)}
+    summary["ablation"] = ablation_section(report, cfg, data_path, out, ds)
+    summary["total_seconds"] = time.perf_counter() - t0
+    report.section(
+        "Run",
+        f"Total time {summary['total_seconds']:.0f} s. Config: `.hydra/config.yaml` in this directory.",
+    )
+    report.write()
+    atomic_write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,1 @@
+"""Tables, figures and the markdown report of the main job."""
