@@ -1,0 +1,137 @@
+"""Closed-loop log format: what the machine's real-time target (or the twin) records.
+
+A log is a ``.npz`` file, or a MATLAB ``.mat`` file with the same variable names:
+
+=========  ======  ==========================================================================
+name       shape   meaning
+=========  ======  ==========================================================================
+``t``      T       time (s), uniformly sampled at ``meta.sample_rate``
+``ref``    T x 6   translator reference pose in the metrology frame x, y, z, rx, ry, rz (m, rad)
+``q``      T x 6   measured translator pose, same order (m, rad)
+``q_cm``   T x 6   estimated coil/metrology pose x, y, z, chi, psi, zeta = w[2:8] (m, rad)
+``f_fb``   T x 6   feedback wrench Fx, Fy, Fz, Tx, Ty, Tz (N, N m)
+``f_ff``   T x 6   feedforward wrench, same order (N, N m), gravity compensation included
+``meta``   str     JSON: ``sample_rate`` (Hz), ``units``, ``controller`` (its config),
+                   ``feedforward`` (its config), ``source``; twin-made logs also carry
+                   ``twin_ground_truth`` (the diagnosis never reads it)
+=========  ======  ==========================================================================
+
+The tracking error is ``ref - q``. NaN samples are allowed (dropouts) and reported by
+:func:`nan_segments`; nothing is silently interpolated.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from napas_gpt.data.dataset import parse_meta, read_arrays
+from napas_gpt.errors import NapasError
+from napas_gpt.io import atomic_path
+
+LOG_CHANNELS = ("t", "ref", "q", "q_cm", "f_fb", "f_ff")
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
+@dataclass
+class ClosedLoopLog:
+    t: np.ndarray
+    ref: np.ndarray
+    q: np.ndarray
+    q_cm: np.ndarray
+    f_fb: np.ndarray
+    f_ff: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        validate_log(self)
+
+    @property
+    def sample_rate(self) -> float:
+        return float(self.meta["sample_rate"])
+
+    @property
+    def error(self) -> np.ndarray:
+        """Tracking error ref - q (T x 6)."""
+        return self.ref - self.q
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def validate_log(log: ClosedLoopLog) -> None:
+    where = log.source
+    for name in LOG_CHANNELS:
+        setattr(log, name, np.asarray(getattr(log, name), dtype=np.float64))
+    if log.t.ndim != 1 or len(log.t) < 2:
+        raise NapasError(f"{where}: 't' must be a vector of >= 2 samples, got shape {log.t.shape}")
+    n = len(log.t)
+    for name in LOG_CHANNELS[1:]:
+        a = getattr(log, name)
+        if a.ndim != 2 or a.shape[1] != 6:
+            raise NapasError(f"{where}: '{name}' must have shape (T, 6), got {a.shape}")
+        if a.shape[0] != n:
+            raise NapasError(
+                f"{where}: '{name}' has {a.shape[0]} samples but 't' has {n} (mismatched lengths)"
+            )
+    if not np.all(np.isfinite(log.t)):
+        raise NapasError(f"{where}: 't' has non-finite values")
+    if "sample_rate" not in log.meta:
+        raise NapasError(f"{where}: meta has no 'sample_rate' (Hz)")
+    fs = float(log.meta["sample_rate"])
+    if not fs > 0:
+        raise NapasError(f"{where}: meta.sample_rate must be > 0 Hz, got {fs}")
+    dt = np.diff(log.t)
+    if np.any(np.abs(dt - 1.0 / fs) > 1e-6 / fs + 1e-9):
+        raise NapasError(f"{where}: 't' is not uniformly sampled at meta.sample_rate={fs:g} Hz")
+
+
+def nan_segments(log: ClosedLoopLog) -> list[tuple[int, int]]:
+    """Half-open sample ranges [start, stop) where any channel is NaN."""
+    bad = np.zeros(len(log.t), dtype=bool)
+    for name in LOG_CHANNELS[1:]:
+        bad |= ~np.isfinite(getattr(log, name)).all(axis=1)
+    edges = np.diff(np.r_[0, bad.astype(int), 0])
+    return list(zip(np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()))
+
+
+def load_log(path: str | Path) -> ClosedLoopLog:
+    arrays = read_arrays(path)
+    missing = [k for k in LOG_CHANNELS if k not in arrays]
+    if missing:
+        raise NapasError(
+            f"{path}: missing channel(s) {', '.join(missing)} (a log needs {', '.join(LOG_CHANNELS)}, meta)"
+        )
+    meta = parse_meta(arrays.get("meta"), str(path))
+    return ClosedLoopLog(
+        t=np.asarray(arrays["t"]).reshape(-1),
+        ref=arrays["ref"],
+        q=arrays["q"],
+        q_cm=arrays["q_cm"],
+        f_fb=arrays["f_fb"],
+        f_ff=arrays["f_ff"],
+        meta=meta,
+        source=str(path),
+    )
+
+
+def save_log(log: ClosedLoopLog, path: str | Path) -> Path:
+    path = Path(path)
+    arrays = {k: getattr(log, k) for k in LOG_CHANNELS}
+    arrays["meta"] = json.dumps(log.meta)
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".mat":
+            import scipy.io
+
+            scipy.io.savemat(str(tmp), arrays)
+        elif path.suffix.lower() == ".npz":
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+        else:
+            raise NapasError(f"{path}: unsupported log file type (use .npz or .mat)")
+    return path
