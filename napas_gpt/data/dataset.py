@@ -227,9 +227,25 @@ def load_dataset(path: str | Path) -> GridDataset:
     )
 
 
+def write_arrays(path: str | Path, arrays: dict[str, Any]) -> Path:
+    """Write named arrays atomically as ``.npz`` or MATLAB ``.mat`` (by suffix)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".npz", ".mat"):
+        raise NapasError(f"{path}: unsupported file type '{suffix}' (use .npz or .mat)")
+    with atomic_path(path) as tmp:
+        if suffix == ".mat":
+            import scipy.io
+
+            scipy.io.savemat(str(tmp), arrays)
+        else:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+    return path
+
+
 def save_dataset(ds: GridDataset, path: str | Path) -> Path:
     """Write a dataset atomically as ``.npz`` or ``.mat`` (by suffix)."""
-    path = Path(path)
     arrays = {
         "w": ds.w,
         "fz": ds.fz,
@@ -237,17 +253,7 @@ def save_dataset(ds: GridDataset, path: str | Path) -> Path:
         "experiment": ds.experiment,
         "meta": json.dumps(ds.meta),
     }
-    with atomic_path(path) as tmp:
-        if path.suffix.lower() == ".mat":
-            import scipy.io
-
-            scipy.io.savemat(str(tmp), arrays)
-        elif path.suffix.lower() == ".npz":
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-        else:
-            raise NapasError(f"{path}: unsupported file type (use .npz or .mat)")
-    return path
+    return write_arrays(path, arrays)
 
 
 @dataclass

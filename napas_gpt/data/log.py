@@ -29,9 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from napas_gpt.data.dataset import parse_meta, read_arrays
+from napas_gpt.data.dataset import parse_meta, read_arrays, write_arrays
 from napas_gpt.errors import NapasError
-from napas_gpt.io import atomic_path
 
 LOG_CHANNELS = ("t", "ref", "q", "q_cm", "f_fb", "f_ff")
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -121,17 +120,7 @@ def load_log(path: str | Path) -> ClosedLoopLog:
 
 
 def save_log(log: ClosedLoopLog, path: str | Path) -> Path:
-    path = Path(path)
-    arrays = {k: getattr(log, k) for k in LOG_CHANNELS}
+    """Write a log atomically as ``.npz`` or ``.mat`` (by suffix)."""
+    arrays: dict[str, Any] = {k: getattr(log, k) for k in LOG_CHANNELS}
     arrays["meta"] = json.dumps(log.meta)
-    with atomic_path(path) as tmp:
-        if path.suffix.lower() == ".mat":
-            import scipy.io
-
-            scipy.io.savemat(str(tmp), arrays)
-        elif path.suffix.lower() == ".npz":
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-        else:
-            raise NapasError(f"{path}: unsupported log file type (use .npz or .mat)")
-    return path
+    return write_arrays(path, arrays)
