@@ -17,3 +17,6 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+  callbacks:
+    sweep_summary:
+      _target_: napas_gpt.report.callbacks.SweepSummary

@@ -262,6 +262,20 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
         if f.periodic
         else ""
     )
+    # Exponents: the m-loops run over a local (provably unaliased) accumulator so they
+    # vectorise at -O2; 8 features per pass keep loads/stores of a[] to F/8 passes.
+    passes = []
+    for p0 in range(0, nf, 8):
+        terms = "\n            + ".join(
+            f"g[{j}] * nff_GT[{j}][m]" for j in range(p0, min(nf, p0 + 8))
+        )
+        lhs = "a[m] = (nff_b[m] + c0) + " if p0 == 0 else "a[m] += "
+        terms = f"({terms})" if p0 == 0 else terms
+        passes.append(f"    for (m = 0; m < NFF_M; ++m) {{\n        {lhs}{terms};\n    }}\n")
+    exponent_loops = (
+        "    /* a_m = b_m - |u|^2/2 + g . G_m, 8 features per pass over a local array */\n"
+        + "".join(passes)
+    )
     linear_mean = (
         "    y += (w[0] - nff_lin_shift[0]) * nff_lin_coef[0] + (w[1] - nff_lin_shift[1]) * nff_lin_coef[1];\n"
         if f.linear
@@ -311,23 +325,13 @@ static double nff_mean(const double w[NFF_D], double k[NFF_M])
     double a[NFF_M];
     double c0 = 0.0;
     double y = 0.0;
-    int v, m, j;
+    int v, m;
     for (v = 0; v < NFF_D; ++v) {{
         const double u = (w[v] - nff_rbf_shift[v]) * nff_rbf_inv[v];
         g[v] = u;
         c0 -= 0.5 * u * u;
     }}
-{periodic_feats}    /* local accumulator: provably unaliased, so the m-loops vectorise at -O2 */
-    for (m = 0; m < NFF_M; ++m) {{
-        a[m] = nff_b[m] + c0;
-    }}
-    for (j = 0; j < NFF_F; ++j) {{
-        const double gj = g[j];
-        for (m = 0; m < NFF_M; ++m) {{
-            a[m] += gj * nff_GT[j][m];
-        }}
-    }}
-    for (m = 0; m < NFF_M; ++m) {{
+{periodic_feats}{exponent_loops}    for (m = 0; m < NFF_M; ++m) {{
         const double e = a[m] > nff_exp_cutoff ? exp(a[m]) : 0.0;
         k[m] = e;
         y += nff_weights[m] * e;
@@ -355,15 +359,22 @@ static double nff_mean(const double w[NFF_D], double k[NFF_M])
 /* Latent predictive variance k^T V k; k is the full kernel vector (overwritten). */
 static double nff_variance(const double w[NFF_D], double k[NFF_M])
 {{
+    double t[NFF_M];
     double var = 0.0;
     int i, m;
-{lin_k}    for (i = 0; i < NFF_M; ++i) {{
-        const double *row = nff_V[i];
-        double s = 0.0;
-        for (m = 0; m < NFF_M; ++m) {{
-            s += row[m] * k[m];
+{lin_k}    for (m = 0; m < NFF_M; ++m) {{
+        t[m] = 0.0;
+    }}
+    for (i = 0; i < NFF_M; ++i) {{ /* t = V^T k, row by row (vectorisable axpy) */
+        const double ki = k[i];
+        if (ki != 0.0) {{
+            for (m = 0; m < NFF_M; ++m) {{
+                t[m] += ki * nff_V[i][m];
+            }}
         }}
-        var += k[i] * s;
+    }}
+    for (m = 0; m < NFF_M; ++m) {{
+        var += t[m] * k[m];
     }}
     (void)w;
     return var;

@@ -281,6 +281,30 @@ def test_c_constants_round_trip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(values, spec.weights)
 
 
+def test_parity_at_domain_corners(tmp_path: Path) -> None:
+    """Worst case for the expanded-square cancellation: short lengthscales, box corners."""
+    rng = np.random.default_rng(6)
+    z = rng.choice([-3.0, 3.0], (500, 8)) * rng.uniform(0.9, 1.0, (500, 8))
+    inducing = z[:200] + 0.1 * rng.standard_normal((200, 8))  # |u|^2 ~ 1800 near a point
+    spec = make_spec(
+        "linear_rbf_periodic",
+        seed=5,
+        rbf_lengthscale=np.full(8, 0.2),
+        inducing=inducing,
+        linear_variance=[0.0, 0.0],  # let the stationary (cancelling) part dominate
+        output_mean=0.0,
+    )
+    w = MEAN + z * SCALE
+    y_ref = reference_predict(spec, w)
+    assert np.max(np.abs(y_ref)) > 1.0  # the stationary part is not negligible here
+    with torch.no_grad():
+        assert_parity(GPMeanPredictor(spec)(torch.from_numpy(w)).numpy(), y_ref)
+    if CC is not None:
+        _, c_path = write_c_predictor(spec, tmp_path)
+        cp = CPredictor(compile_c_predictor(c_path, tmp_path / "corners.so"))
+        assert_parity(cp.predict_batch(w), y_ref)
+
+
 # ---------------------------------------------------------------------- out of domain, clamp
 @pytest.fixture(scope="module")
 def ood_case(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
