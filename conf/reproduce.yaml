@@ -17,3 +17,11 @@ hydra:
     dir: outputs/reproduce/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:
     chdir: false
+sparse:
+  methods: [random_best_of, greedy, kmeans, sgpr]
+  sizes: [50, 100, 200, 400]
+  model:             # keys of conf/model/sr.yaml; the exact model comes from the ablation
+    name: sr
+  deploy:
+    selection: greedy
+    num_inducing: 200

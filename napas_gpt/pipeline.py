@@ -163,6 +163,94 @@ def ablation_section(
     return rows
 
 
+SPARSE_COLUMNS = (
+    "selection",
+    "num_inducing",
+    "bfr_val",
+    "bfr_exact",
+    "selection_seconds",
+    "fit_seconds",
+    "latency_single_us",
+    "latency_batch_10k_ms",
+)
+
+
+def sparse_section(report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path) -> dict[str, Any]:
+    """Paper Section 4's real-time approximation: SR on M points, four ways to choose them."""
+    from napas_gpt.gp.experiment import run_training
+    from napas_gpt.report.figures import plot_bfr_vs_inducing
+    from napas_gpt.report.tables import markdown_table
+
+    rows = []
+    for method in cfg.sparse.methods:
+        for m in cfg.sparse.sizes:
+            run_cfg = OmegaConf.merge(
+                cfg,
+                {
+                    "kernel": {"name": cfg.kernel.name},
+                    "data": {"path": str(data_path)},
+                    "model": {
+                        **OmegaConf.to_container(cfg.sparse.model, resolve=True),
+                        "num_inducing": int(m),
+                        "selection": str(method),
+                        "exact_checkpoint": str(exact_run / "model.pt"),
+                    },
+                },
+            )
+            rows.append(run_training(run_cfg, out / "sparse" / f"{method}_M{m}"))
+    write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
+    plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
+    chosen = [r for r in rows if r["selection"] == cfg.sparse.deploy.selection and r["num_inducing"] == cfg.sparse.deploy.num_inducing]
+    deploy = chosen[0] if chosen else max(rows, key=lambda r: r["bfr_val"])
+    exact_bfr = deploy["bfr_exact"]
+    text = markdown_table(rows, SPARSE_COLUMNS)
+    text += (
+        f"\nExact GP with the same kernel ({cfg.kernel.name}, N={deploy['n_train']}): BFR {exact_bfr:.2f} %. "
+        f"Deployed: SR with M={deploy['num_inducing']} chosen by `{deploy['selection']}`: BFR {deploy['bfr_val']:.2f} % "
+        f"({exact_bfr - deploy['bfr_val']:.2f} points below exact; target <= 3; the paper lost 12.2 points, "
+        "77.60 -> 65.37 %, with the best of 1000 random subsets). `random_best_of` is scored on a selection split "
+        "of leftover training-repetition points, never on the validation repetition. Latency: eager torch mean "
+        "predictor, median of repeated calls."
+    )
+    report.section("4. Real-time predictor: Subset of Regressors (paper Section 4)", text)
+    report.figure(out / "fig_sparse_bfr.png", "Held-out BFR against the number of SR points, per selection method")
+    return {"rows": rows, "deploy": deploy, "deploy_dir": str(out / "sparse" / f"{deploy['selection']}_M{deploy['num_inducing']}")}
+
+
+def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]:
+    from napas_gpt.export.pipeline import export_all
+
+    result = export_all(spec_path, out / "predictor")
+    lines = [f"- `{Path(p).name}`" for k, p in result.items() if isinstance(p, (str, Path))]
+    parity = getattr(result, "parity", {})
+    text = (
+        "Posterior-mean predictor exported as plain artifacts that load without napas_gpt or gpytorch:\n"
+        + "\n".join(lines)
+        + "\n\nParity with the in-process reference on 10k random in-domain inputs (max error / max |y|): "
+        + ", ".join(f"{k} {v:.1e}" if isinstance(v, float) else f"{k} {v}" for k, v in parity.items())
+        + " (requirement 1e-10). Each artifact carries kernel, hyperparameters, input order/units, standardisation, "
+        "training-domain box, package version and dataset hash; it flags out-of-domain inputs and clamps its output."
+    )
+    report.section("5. Exported predictors", text)
+    return {"paths": {k: str(v) for k, v in result.items() if isinstance(v, (str, Path))}, "parity": parity}
+
+
+def simulation_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> dict[str, Any]:
+    from napas_gpt.sim.experiment import run_validation, validation_table
+
+    metrics = run_validation(cfg, out / "sim", predictor, verbose=False)
+    text = validation_table(metrics)
+    text += (
+        f"\n\nGP feedforward (exported `{predictor.name}`, loaded from file): l2/sqrt(N) reduction "
+        f"{metrics['reduction_l2_pct']:.1f} % (paper 47 %, target >= 47 %); the oracle (true static disturbance) "
+        f"reaches {metrics['oracle_reduction_l2_pct']:.1f} %, so the GP achieves "
+        f"{100 * metrics['reduction_l2_pct'] / metrics['oracle_reduction_l2_pct']:.0f} % of the achievable reduction (target >= 80 %)."
+    )
+    report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
+    report.figure(out / "sim" / "fig_validation.png", "Fig. 5 analogue: reference and z error with and without the GP feedforward")
+    return metrics
+
+
 def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     out = Path(out_dir)
     t0 = time.perf_counter()
@@ -171,6 +259,12 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     data_path = save_dataset(ds, out / "grid.npz")
     summary: dict[str, Any] = {"data": data_section(report, ds, out)}
     summary["ablation"] = ablation_section(report, cfg, data_path, out, ds)
+    exact_run = out / "ablation" / f"kernel={cfg.kernel.name}"
+    sparse = sparse_section(report, cfg, data_path, out, exact_run)
+    summary["sparse"] = sparse["rows"]
+    exported = export_section(report, Path(sparse["deploy_dir"]) / "predictor_spec.pt", out)
+    summary["export"] = exported
+    summary["simulation"] = simulation_section(report, cfg, Path(exported["paths"]["torchscript"]), out)
     summary["total_seconds"] = time.perf_counter() - t0
     report.section(
         "Run",

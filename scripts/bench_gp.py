@@ -4,8 +4,8 @@ Both sides see the same N x 8 float64 inputs (x, y uniform in [0.01, 0.1] m, six
 inputs ~1e-5 noise, standardised like the model does) and the same random targets, with
 default hyperparameters:
 
-* ours:  ``build_kernel("linear_rbf_periodic")`` -> dense K + noise -> :func:`exact_mll`
-  (dense Cholesky, custom backward);
+* ours:  ``build_kernel("linear_rbf_periodic")`` -> dense K -> ``exact_mll(K, y, noise)``
+  (noise added on the diagonal inside; dense Cholesky, custom backward);
 * stock: ``ScaleKernel(RBFKernel(ard_num_dims=8) * PeriodicKernel()) + LinearKernel()`` in a
   plain ``ExactGP`` with ``ExactMarginalLogLikelihood``, default gpytorch settings (CG /
   Lanczos above N = 800), and as a secondary line with ``max_cholesky_size(10**5)``.
@@ -51,13 +51,12 @@ def ours_step_factory(z: torch.Tensor, scale: torch.Tensor, y: torch.Tensor) -> 
     next(k for k in kernel.kernels if isinstance(k, RBFPeriodicKernel)).set_input_scale(scale)
     likelihood = gpytorch.likelihoods.GaussianLikelihood().to(DT)
     params = list(kernel.parameters()) + list(likelihood.parameters())
-    eye = torch.eye(z.shape[0], dtype=DT)
 
     def step() -> float:
         for p in params:
             p.grad = None
-        K = kernel(z).to_dense() + likelihood.noise.reshape(()) * eye
-        loss = -exact_mll(K, y)
+        # exact_mll adds the noise to the diagonal itself (same value as K + noise * I).
+        loss = -exact_mll(kernel(z).to_dense(), y, likelihood.noise)
         loss.backward()
         return float(loss.detach())
 
@@ -95,19 +94,24 @@ def stock_step_factory(z: torch.Tensor, y: torch.Tensor) -> Callable[[], float]:
     return step
 
 
-def time_steps(step: Callable[[], float], repeats: int) -> tuple[list[float], float]:
-    times, loss = [], float("nan")
+def time_steps(step: Callable[[], float], repeats: int) -> tuple[list[float], list[float], float]:
+    """Wall-clock and process-CPU seconds of ``repeats`` calls, and the last loss.
+
+    CPU time is reported too: on a shared machine wall time also measures the other users,
+    while with ``--threads 1`` the process CPU time is close to the step's own cost.
+    """
+    wall, cpu, loss = [], [], float("nan")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         loss = step()
-        times.append(time.perf_counter() - t0)
-    return times, loss
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu, loss
 
 
-def _fmt(times: list[float]) -> str:
-    return (
-        f"median {statistics.median(times):7.3f} s  (runs: {', '.join(f'{t:.3f}' for t in times)})"
-    )
+def _fmt(wall: list[float], cpu: list[float]) -> str:
+    runs = ", ".join(f"{t:.3f}" for t in wall)
+    return f"median {statistics.median(wall):.3f} s wall (runs {runs}), {statistics.median(cpu):.3f} s CPU"
 
 
 def main() -> None:
@@ -118,7 +122,12 @@ def main() -> None:
         "--stock-repeats", type=int, default=2, help="timed steps per stock variant (default 2)"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
+    )
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
 
     print(
         f"bench_gp: N={args.n} D=8 float64 | torch {torch.__version__} gpytorch "
@@ -133,28 +142,28 @@ def main() -> None:
     ours_step_factory(zw, sw, yw)()
     stock_step_factory(zw, yw)()
 
-    ours_times, ours_loss = time_steps(ours_step_factory(z, scale, y), args.repeats)
+    ours_w, ours_c, ours_loss = time_steps(ours_step_factory(z, scale, y), args.repeats)
     print(
-        f"ours  (dense Cholesky, custom backward)      : {_fmt(ours_times)}  loss {ours_loss:.6f}"
+        f"ours  (dense Cholesky, custom backward)       : {_fmt(ours_w, ours_c)}, loss {ours_loss:.6f}"
     )
 
-    stock_times, stock_loss = time_steps(stock_step_factory(z, y), args.stock_repeats)
+    stock_w, stock_c, stock_loss = time_steps(stock_step_factory(z, y), args.stock_repeats)
     print(
-        f"stock (gpytorch defaults, CG/Lanczos)        : {_fmt(stock_times)}  loss {stock_loss:.6f}"
+        f"stock (gpytorch defaults, CG/Lanczos)         : {_fmt(stock_w, stock_c)}, loss {stock_loss:.6f}"
     )
 
     with gpytorch.settings.max_cholesky_size(10**5):
-        chol_times, chol_loss = time_steps(stock_step_factory(z, y), args.stock_repeats)
+        chol_w, chol_c, chol_loss = time_steps(stock_step_factory(z, y), args.stock_repeats)
     print(
-        f"stock (max_cholesky_size=1e5, dense Cholesky): {_fmt(chol_times)}  loss {chol_loss:.6f}"
+        f"stock (max_cholesky_size=1e5, dense Cholesky) : {_fmt(chol_w, chol_c)}, loss {chol_loss:.6f}"
     )
-    # ours and stock-Cholesky evaluate the same exact objective at the same initial values
-    # (kernels differ in parametrisation, so the losses are close but not identical).
+    # The two kernels are parametrised differently, so the losses are close, not equal.
     print(f"load avg at end: {os.getloadavg()[0]:.2f}")
 
-    ours, stock, chol = (statistics.median(t) for t in (ours_times, stock_times, chol_times))
-    print(f"ratio ours/stock-cholesky: {ours / chol:.4f}")
-    print(f"ratio ours/stock: {ours / stock:.4f}")
+    med = statistics.median
+    print(f"CPU-time ratio ours/stock: {med(ours_c) / med(stock_c):.4f}")
+    print(f"ratio ours/stock-cholesky: {med(ours_w) / med(chol_w):.4f}")
+    print(f"ratio ours/stock: {med(ours_w) / med(stock_w):.4f}")
 
 
 if __name__ == "__main__":

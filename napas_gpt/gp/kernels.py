@@ -97,10 +97,16 @@ class RBFPeriodicKernel(Kernel):
     (so hyperparameter counts are right) and the kernel is the ARD RBF
     :math:`\sigma_1^2 \exp(-\sum_v (x_v - x'_v)^2 / 2\lambda_v^2)`.
 
-    **Cost.** No ``D x N x M`` intermediate is formed: the RBF part is one matmul-based squared
-    distance of the lengthscale-scaled inputs, and the periodic part uses
+    **Cost.** No ``D x N x M`` intermediate is formed. With :math:`\mathbf a = \mathbf x/\lambda`
+    (centred), the RBF part is the matmul-based squared distance
+    :math:`|\mathbf a|^2 + |\mathbf b|^2 - 2\mathbf a\cdot\mathbf b`, and the periodic part uses
     :math:`\sum_v \sin^2(\theta_v - \theta'_v) = \tfrac12\big(D - F(\mathbf x) F(\mathbf x')^\top\big)`
     with :math:`F = [\cos 2\theta, \sin 2\theta]` (``N x 2D``), :math:`\theta_v = \pi x_v s_v / p`.
+    Both, and :math:`\log\sigma_1^2`, are folded into one matmul of ``N x (3D + 2)`` feature
+    matrices, so a full evaluation is one matmul plus one ``exp`` over ``N x M`` (and the
+    backward one product plus two skinny matmuls). Rounding may make a squared distance
+    :math:`O(\epsilon |\mathbf a|^2)` negative; there is no square root, so this only scales
+    :math:`k` by :math:`1 + O(10^{-14})` and is not clamped.
 
     :param ard_num_dims: number of input dimensions ``D`` for separate RBF lengthscales;
         ``None`` shares one lengthscale (and one input scale) over all dimensions.

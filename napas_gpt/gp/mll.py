@@ -17,10 +17,13 @@ With :math:`K = L L^\top` and :math:`\boldsymbol\alpha = K^{-1}\mathbf y` the gr
         - K^{-1}\big), \qquad
     \frac{\partial \mathcal L}{\partial \mathbf y} = -\frac1N \boldsymbol\alpha .
 
-:func:`exact_mll` implements these in a custom :class:`torch.autograd.Function`:
+(and :math:`\partial \mathcal L/\partial \sigma_e^2 = \mathrm{tr}\,\partial \mathcal L/\partial K`
+when the noise is passed separately). :func:`exact_mll` implements these in a custom
+:class:`torch.autograd.Function`:
 differentiating *through* ``torch.linalg.cholesky`` costs several triangular solves and
 Phi-products of ``N x N`` matrices, whereas :math:`K^{-1}` from ``torch.cholesky_inverse``
-is a single LAPACK ``potri`` (about 4x faster at N = 3600 on a 2-core CPU).
+is a single LAPACK ``potri``: at N = 3600 the backward takes 1.0 s of CPU instead of 6.4 s
+(one thread, 2026-12-13).
 """
 
 from __future__ import annotations
@@ -93,22 +96,28 @@ class _ExactMLL(torch.autograd.Function):
     """Custom autograd for :func:`exact_mll` (see the module docstring for the math)."""
 
     @staticmethod
-    def forward(ctx, K: Tensor, y: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, K: Tensor, y: Tensor, noise: Tensor | None) -> Tensor:  # type: ignore[override]
         n = y.shape[-1]
+        if noise is not None:
+            # One copy + N adds, instead of the ~5 N x N passes of `K + noise * eye(N)` and
+            # its backward (eye, product, sum, and grad * eye, sum).
+            K = K.clone()
+            K.diagonal().add_(noise.reshape(()))
         L, _ = cholesky_with_jitter(K)
         alpha = torch.cholesky_solve(y.unsqueeze(-1), L).squeeze(-1)
         quad = y.dot(alpha)
         logdet = 2.0 * L.diagonal().log().sum()
         value = (-0.5 * quad - 0.5 * logdet - 0.5 * n * math.log(2.0 * math.pi)) / n
         ctx.save_for_backward(L, alpha)
+        ctx.noise_shape = None if noise is None else noise.shape
         return value
 
     @staticmethod
-    def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None]:  # type: ignore[override]
+    def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         L, alpha = ctx.saved_tensors
         n = alpha.shape[-1]
-        grad_K = grad_y = None
-        if ctx.needs_input_grad[0]:
+        grad_K = grad_y = grad_noise = None
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[2]:
             # potri returns an exactly symmetric K^{-1}; alpha alpha^T is symmetric too, so the
             # gradient is symmetric (the convention of torch's own cholesky backward).
             # In place on the fresh K^{-1}: each N x N temporary costs ~100 MB at N = 3600.
@@ -116,12 +125,17 @@ class _ExactMLL(torch.autograd.Function):
             # would break the exact symmetry.
             grad_K = torch.cholesky_inverse(L).addr_(alpha, alpha, beta=-1.0, alpha=1.0)
             grad_K.mul_(grad_out * (0.5 / n))
+            if ctx.needs_input_grad[2]:
+                # d/d(noise) of f(K + noise I) = trace(df/dK)
+                grad_noise = grad_K.diagonal().sum().reshape(ctx.noise_shape)
+            if not ctx.needs_input_grad[0]:
+                grad_K = None
         if ctx.needs_input_grad[1]:
             grad_y = alpha * (-grad_out / n)
-        return grad_K, grad_y
+        return grad_K, grad_y, grad_noise
 
 
-def exact_mll(K: Tensor, y: Tensor) -> Tensor:
+def exact_mll(K: Tensor, y: Tensor, noise: Tensor | float | None = None) -> Tensor:
     r"""Exact Gaussian log marginal likelihood divided by ``N``, with fast gradients.
 
     .. math::
@@ -129,12 +143,16 @@ def exact_mll(K: Tensor, y: Tensor) -> Tensor:
         \mathcal L(K, \mathbf y) = \frac1N\Big(-\tfrac12 \mathbf y^\top K^{-1}\mathbf y
             - \tfrac12 \log\det K - \tfrac N2 \log 2\pi\Big)
 
-    :param K: ``N x N`` covariance of ``y`` **including** the noise on its diagonal; only its
-        lower triangle is read (it must be symmetric). Jitter is added with a
-        :class:`NumericalWarning` if it is not numerically positive definite.
+    :param K: ``N x N`` covariance of ``y``, including the noise on its diagonal unless
+        ``noise`` is given; only its lower triangle is read (it must be symmetric). Jitter is
+        added with a :class:`NumericalWarning` if it is not numerically positive definite.
     :param y: ``N`` targets (minus the prior mean).
+    :param noise: optional noise variance :math:`\sigma_e^2` (one element) to add to the
+        diagonal, i.e. ``exact_mll(K, y, noise) == exact_mll(K + noise * I, y)``, but cheaper
+        (no ``N x N`` identity forward or backward); differentiable.
     :returns: scalar tensor; differentiable w.r.t. ``K`` (symmetric gradient
-        :math:`(\alpha\alpha^\top - K^{-1})/2N`) and ``y`` (:math:`-\alpha/N`).
+        :math:`(\alpha\alpha^\top - K^{-1})/2N`), ``y`` (:math:`-\alpha/N`) and ``noise``
+        (the trace of the ``K`` gradient).
     :raises NapasError: ``K`` is not positive definite even with jitter.
     """
     if K.dim() != 2 or y.dim() != 1 or K.shape != (y.shape[0], y.shape[0]):
@@ -143,4 +161,8 @@ def exact_mll(K: Tensor, y: Tensor) -> Tensor:
         )
     if K.dtype != y.dtype:
         raise ValueError(f"K and y must share a dtype, got {K.dtype} and {y.dtype}")
-    return _ExactMLL.apply(K, y)
+    if noise is not None:
+        noise = torch.as_tensor(noise, dtype=K.dtype, device=K.device)
+        if noise.numel() != 1:
+            raise ValueError(f"noise must have one element, got shape {tuple(noise.shape)}")
+    return _ExactMLL.apply(K, y, noise)

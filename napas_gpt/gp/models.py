@@ -118,10 +118,8 @@ class DisturbanceGP(gpytorch.models.ExactGP):
 
     def marginal_log_likelihood(self) -> Tensor:
         """Exact log marginal likelihood / N (fast custom backward, see :mod:`mll`)."""
-        z = self.train_z
-        K = self.kernel_matrix(z)
-        K = K + self.noise_variance() * torch.eye(K.shape[0], dtype=DTYPE, device=K.device)
-        return exact_mll(K, self.train_y_centered)
+        # The noise goes in through exact_mll's own argument: no N x N copy for K + s^2 I.
+        return exact_mll(self.kernel_matrix(self.train_z), self.train_y_centered, self.noise_variance())
 
     # -- prediction ----------------------------------------------------------------------
     @torch.no_grad()

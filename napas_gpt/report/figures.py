@@ -100,3 +100,20 @@ def plot_prediction(w: np.ndarray, y: np.ndarray, pred: np.ndarray, path: str | 
         ax.set(title=title, xlabel="x [mm]", ylabel="y [mm]", aspect="equal")
     fig.colorbar(im, ax=axes.tolist(), label="N")
     return save_figure(fig, path)
+
+
+def plot_bfr_vs_inducing(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Held-out BFR against the number of inducing points M, one line per selection method."""
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    for method in sorted({r["selection"] for r in rows}):
+        pts = sorted((r["num_inducing"], r["bfr_val"]) for r in rows if r["selection"] == method)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=method)
+    exact = [r["bfr_exact"] for r in rows if r.get("bfr_exact") is not None]
+    if exact:
+        ax.axhline(exact[0], color="k", ls="--", lw=1, label=f"exact GP ({exact[0]:.1f} %)")
+        ax.axhline(exact[0] - 3.0, color="grey", ls=":", lw=1, label="exact - 3 points")
+    ax.set(xscale="log", xlabel="number of SR points M", ylabel="BFR on held-out repetition [%]", title="Subset of Regressors")
+    ax.set_xticks(sorted({r["num_inducing"] for r in rows}))
+    ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

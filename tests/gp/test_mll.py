@@ -108,3 +108,33 @@ def test_shape_checks():
         exact_mll(K[None], y)
     with pytest.raises(ValueError):
         cholesky_with_jitter(torch.ones(3, 4, dtype=DT))
+
+
+def test_noise_argument_equals_explicit_diagonal():
+    K, y = _problem(30, seed=4)
+    noise = torch.tensor(0.3, dtype=DT, requires_grad=True)
+    K1 = K.clone().requires_grad_(True)
+    v1 = exact_mll(K1, y, noise)
+    g1 = torch.autograd.grad(v1, (K1, noise))
+    K2 = K.clone().requires_grad_(True)
+    noise2 = noise.detach().clone().requires_grad_(True)
+    v2 = exact_mll(K2 + noise2 * torch.eye(30, dtype=DT), y)
+    g2 = torch.autograd.grad(v2, (K2, noise2))
+    assert abs(v1.item() - v2.item()) < 1e-14
+    torch.testing.assert_close(g1[0], g2[0], rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(g1[1], g2[1], rtol=1e-12, atol=1e-15)
+    assert exact_mll(K, y, 0.3).item() == pytest.approx(v1.item(), abs=1e-15)
+    with pytest.raises(ValueError):
+        exact_mll(K, y, torch.ones(2, dtype=DT))
+
+
+def test_gradcheck_with_noise():
+    gen = torch.Generator().manual_seed(5)
+    A = torch.randn(5, 5, generator=gen, dtype=DT, requires_grad=True)
+    y = torch.randn(5, generator=gen, dtype=DT, requires_grad=True)
+    noise = torch.tensor([0.7], dtype=DT, requires_grad=True)
+
+    def f(A, y, noise):
+        return exact_mll(A @ A.mT + 0.1 * torch.eye(5, dtype=DT), y, noise)
+
+    assert torch.autograd.gradcheck(f, (A, y, noise))
