@@ -17,14 +17,19 @@ domain" means outside the training box, non-finite, or (with a variance matrix) 
 predictive std above the exported threshold -- the same rule as the torch predictors.
 
 Speed: the exponent of every inducing point is ``b_m + g(w) . G_m - |u|^2 / 2`` with the
-24 features ``g`` computed once (16 trig calls), ``G`` stored feature-major so the inner
-loop runs over inducing points (vectorisable at ``-O2``), then one ``exp`` per inducing
-point fused with the weighted sum. Exponents below ``log(sigma1^2) - 40`` are skipped:
-those terms are below ``4e-18 sigma1^2 |weight|``, far under double rounding of the sum.
+24 features ``g`` computed once, ``G`` stored feature-major so the inner loop runs over
+inducing points, then one ``exp`` per inducing point and a weighted sum with 8 partial
+sums. ``exp``, ``sin`` and ``cos`` are inlined, branch-free polynomial versions (range
+reduction + Taylor polynomial, about 2 ulp; see the generated comments), so every loop
+over inducing points vectorises (at ``-O3``; at ``-O2`` the ``exp`` loop stays scalar).
+Exponents below ``log(sigma1^2) - 40`` give 0: those terms are below
+``4e-18 sigma1^2 |weight|``, far under double rounding of the sum.
 
 :func:`compile_c_predictor` builds a shared library with the system compiler
-(``cc -O2 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
-Loading a shared library runs native code: load only libraries you built yourself.
+(``cc -O3 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
+For the machine it runs on, ``extra_flags=["-march=native", "-ffp-contract=fast"]`` (FMA)
+is about 3-4x faster; the default build is portable. Loading a shared library runs native
+code: load only libraries you built yourself.
 """
 
 from __future__ import annotations
@@ -147,7 +152,7 @@ def _header_comment(spec: PredictorSpec, meta: dict[str, Any], name: str) -> str
         "Hyperparameters: " + json.dumps(meta["hyperparameters"]),
         f"Package version: {meta['package_version']}; dataset sha256: {meta['dataset_sha256']}",
         f"Created: {meta['metadata'].get('created', 'unknown')}",
-        f"Full metadata: {name}_meta_json(). Stack use: about {16 * spec.n_inducing + 256} bytes per call;",
+        f"Full metadata: {name}_meta_json(). Stack use: at most about {24 * spec.n_inducing + 256} bytes per call;",
         "no allocation, no static state written: the functions are reentrant.",
     ]
     return "/*\n" + "\n".join(" * " + _comment_text(ln) if ln else " *" for ln in lines) + "\n */\n"
@@ -212,7 +217,7 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
         _header_comment(spec, meta, name),
         "#include <math.h>\n",
         f'#include "{name}.h"\n\n',
-        f"#define NFF_M {m}\n#define NFF_F {nf}\n#define NFF_D {N_INPUTS}\n\n",
+        f"#define NFF_M {m}\n#define NFF_F {nf}\n#define NFF_D {N_INPUTS}\n#define NFF_EXP_MAX 709.0\n\n",
         "/* u = (w - rbf_shift) * rbf_inv: standardised, centred, divided by the lengthscale */\n",
         f"static const double nff_rbf_shift[NFF_D] = {{\n    {_array(f.rbf_shift)}\n}};\n",
         f"static const double nff_rbf_inv[NFF_D] = {{\n    {_array(f.rbf_inv)}\n}};\n",
@@ -253,10 +258,41 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
     parts.append(f"static const char nff_meta_json[] =\n    {_c_string(meta_json)};\n\n")
 
     periodic_feats = (
-        """    for (v = 0; v < NFF_D; ++v) {
+        """    /* cos and sin of theta without calls or branches (vectorised over v): theta =
+     * k pi/2 + r, k = round(theta 2/pi) by the shifter, r by Cody-Waite (pi/2 = hi + lo, hi
+     * with 33 bits: exact for |k| < 2^20), |r| <= pi/4, Taylor polynomials of degree 17
+     * (sin) and 16 (cos), truncation < 3e-18; the quadrant k mod 4 swaps and negates. */
+    for (v = 0; v < NFF_D; ++v) {
         const double th = (w[v] - nff_input_mean[v]) * nff_omega;
-        g[NFF_D + v] = cos(th);
-        g[2 * NFF_D + v] = sin(th);
+        nff_bits t;
+        double kf, r, r2, sr, cr, sv, cv;
+        unsigned long long q;
+        t.d = th * 0.63661977236758134308 + 6755399441055744.0;
+        kf = t.d - 6755399441055744.0;
+        q = t.u & 3ULL;
+        r = (th - kf * 1.57079632673412561417) - kf * 6.07710050650619224932e-11;
+        r2 = r * r;
+        sr = -1.0 / 355687428096000.0;
+        sr = sr * r2 + 1.0 / 1307674368000.0;
+        sr = sr * r2 - 1.0 / 6227020800.0;
+        sr = sr * r2 + 1.0 / 39916800.0;
+        sr = sr * r2 - 1.0 / 362880.0;
+        sr = sr * r2 + 1.0 / 5040.0;
+        sr = sr * r2 - 1.0 / 120.0;
+        sr = sr * r2 + 1.0 / 6.0;
+        sr = r - (r * r2) * sr;
+        cr = 1.0 / 20922789888000.0;
+        cr = cr * r2 - 1.0 / 87178291200.0;
+        cr = cr * r2 + 1.0 / 479001600.0;
+        cr = cr * r2 - 1.0 / 3628800.0;
+        cr = cr * r2 + 1.0 / 40320.0;
+        cr = cr * r2 - 1.0 / 720.0;
+        cr = cr * r2 + 1.0 / 24.0;
+        cr = (1.0 - 0.5 * r2) + (r2 * r2) * cr;
+        sv = (q & 1ULL) ? cr : sr;
+        cv = (q & 1ULL) ? sr : cr;
+        g[NFF_D + v] = ((q + 1ULL) & 2ULL) ? -cv : cv;
+        g[2 * NFF_D + v] = (q & 2ULL) ? -sv : sv;
     }
 """
         if f.periodic
@@ -275,6 +311,10 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
     exponent_loops = (
         "    /* a_m = b_m - |u|^2/2 + g . G_m, 8 features per pass over a local array */\n"
         + "".join(passes)
+    )
+    tail_sum = "".join(  # the last M % 8 terms, unrolled
+        f"    acc[{j}] += nff_weights[{m - m % 8 + j}] * k[{m - m % 8 + j}];\n"
+        for j in range(m % 8)
     )
     linear_mean = (
         "    y += (w[0] - nff_lin_shift[0]) * nff_lin_coef[0] + (w[1] - nff_lin_shift[1]) * nff_lin_coef[1];\n"
@@ -318,24 +358,70 @@ static double nff_clamp_output(double y)
     return y;
 }}
 
+/* Bit pattern of a double (C99 union type punning; no <stdint.h>, no <string.h>). */
+typedef union {{
+    double d;
+    unsigned long long u;
+}} nff_bits;
+
+/* exp(a) for a in [nff_exp_cutoff, NFF_EXP_MAX], branch-free so the m-loop vectorises:
+ * a = n ln2 + r (n = round(a / ln2) by the 1.5 * 2^52 shifter, Cody-Waite ln2 = hi + lo),
+ * |r| <= ln2 / 2, exp(r) by its degree-13 Taylor polynomial (truncation < 5e-18
+ * relative), times 2^n built in the exponent bits. About 2 ulp; no errno, no tables. */
+static double nff_exp(double a)
+{{
+    const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
+    nff_bits t;
+    double n, r, p;
+    t.d = a * 1.4426950408889634 + shifter; /* low mantissa bits = n (two's complement) */
+    n = t.d - shifter;
+    r = (a - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
+    p = 1.0 / 6227020800.0;
+    p = p * r + 1.0 / 479001600.0;
+    p = p * r + 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    t.u = (t.u + 1023ULL) << 52; /* 2^n: biased exponent n + 1023 in bits 52..62 */
+    return p * t.d;
+}}
+
 /* Raw posterior mean for a finite input; k[m] receives exp(a_m) (0 below the cutoff). */
 static double nff_mean(const double w[NFF_D], double k[NFF_M])
 {{
     double g[NFF_F];
     double a[NFF_M];
+    double acc[8] = {{0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}};
     double c0 = 0.0;
-    double y = 0.0;
-    int v, m;
+    double y;
+    int v, m, j;
     for (v = 0; v < NFF_D; ++v) {{
         const double u = (w[v] - nff_rbf_shift[v]) * nff_rbf_inv[v];
         g[v] = u;
         c0 -= 0.5 * u * u;
     }}
-{periodic_feats}{exponent_loops}    for (m = 0; m < NFF_M; ++m) {{
-        const double e = a[m] > nff_exp_cutoff ? exp(a[m]) : 0.0;
-        k[m] = e;
-        y += nff_weights[m] * e;
+{periodic_feats}{exponent_loops}    /* exp without branches or calls (vectorised); below the cutoff the term is 0 */
+    for (m = 0; m < NFF_M; ++m) {{
+        const double am = a[m];
+        const double ac = am > nff_exp_cutoff ? (am < NFF_EXP_MAX ? am : NFF_EXP_MAX) : nff_exp_cutoff;
+        const double e = nff_exp(ac);
+        k[m] = am > nff_exp_cutoff ? e : 0.0;
     }}
+    /* sum_m weights_m k_m with 8 partial sums (vectorised; the order is fixed) */
+    for (m = 0; m + 8 <= NFF_M; m += 8) {{
+        for (j = 0; j < 8; ++j) {{
+            acc[j] += nff_weights[m + j] * k[m + j];
+        }}
+    }}
+{tail_sum}    y = ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
     y += nff_output_mean;
 {linear_mean}    return y;
 }}
@@ -496,10 +582,12 @@ def compile_c_predictor(
     compiler: str | None = None,
     extra_flags: Sequence[str] = (),
 ) -> Path:
-    """Build a shared library: ``cc -O2 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``.
+    """Build a shared library: ``cc -O3 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``.
 
-    The library is written atomically. ``extra_flags`` (e.g. ``["-march=native"]``) are
-    passed through. Compiler failures raise NapasError with the first compiler message.
+    The library is written atomically. ``extra_flags`` (e.g. ``["-march=native",
+    "-ffp-contract=fast"]`` for the build machine's vector units and FMA) are passed
+    through after the defaults. Compiler failures raise NapasError with the first
+    compiler message.
     """
     c_path = Path(c_path)
     if not c_path.is_file():
@@ -509,7 +597,7 @@ def compile_c_predictor(
         raise NapasError("no C compiler found (set $CC or install cc/gcc/clang)")
     out_lib = Path(out_lib)
     with atomic_path(out_lib) as tmp:
-        cmd = [cc, "-O2", "-std=c99", "-shared", "-fPIC", *extra_flags]
+        cmd = [cc, "-O3", "-std=c99", "-shared", "-fPIC", *extra_flags]
         cmd += ["-o", str(tmp), str(c_path), "-lm"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)

@@ -155,6 +155,8 @@ def _plain_metadata(value: Any) -> Any:
     """Copy metadata, turning numpy scalars / tuples into plain Python values."""
     if isinstance(value, np.generic):
         return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     if isinstance(value, (list, tuple)):
         return [_plain_metadata(v) for v in value]
     if isinstance(value, dict):

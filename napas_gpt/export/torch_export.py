@@ -3,7 +3,8 @@
 Real-time API
 -------------
 Every exported predictor maps a batch ``w`` of shape ``(B, 8)`` (inputs in the canonical
-order :data:`~napas_gpt.export.spec.INPUT_NAMES`, SI units, any float dtype; computed in
+order :data:`~napas_gpt.export.spec.INPUT_NAMES`, SI units; computed in float64 -- the
+eager and TorchScript modules cast other float dtypes, the ``.pt2`` program requires
 float64) to the F_z feedforward in N:
 
 * ``y = module(w)`` -- shape ``(B,)``, clamped to ``[-clamp, clamp]``; a row with a
@@ -14,6 +15,11 @@ float64) to the F_z feedforward in N:
   predictive std exceeds ``std_threshold``. A real-time loop should apply ``y`` and treat
   ``ood`` as "do not trust the model here" (e.g. fade the feedforward out, log, alarm).
 * ``module.predictive_std(w)`` -- the latent predictive std (only with a variance matrix).
+
+A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
+[...]")`` (TorchScript re-raises it as ``torch.jit.Error`` with the same text; the
+``.pt2`` program fails its shape guard ``w.size()[1] == 8``). TorchScript optimises on
+its first calls: call the module a few times before entering a real-time loop.
 
 File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
 
@@ -26,12 +32,17 @@ Both carry ``meta.json`` (kernel, hyperparameters, input order and units,
 standardisation, domain box, clamp, package version, dataset hash, format version);
 ``meta["outputs"]`` lists what the callable returns. Use :func:`load_torchscript`,
 :func:`load_torch_export` or :func:`load_predictor` to read them with validation: a
-truncated or corrupted file, an incompatible ``format_version`` or a foreign input layout
-raises :class:`~napas_gpt.errors.NapasError`, and nothing in the file is unpickled.
+truncated or corrupted file (zip CRCs are verified first), an incompatible
+``format_version`` or a foreign input layout raises :class:`~napas_gpt.errors.NapasError`.
+Python's pickle never runs on file contents: ``.pt`` files are read by TorchScript's own
+restricted deserialiser, and ``.pt2`` archives whose payloads would be unpickled by
+``torch.export.load`` (pickled weights/constants, non-tensor sample inputs, AOTInductor
+binaries, unknown members) are refused before torch sees them.
 """
 
 import io
 import json
+import math
 import os
 import re
 import warnings
@@ -66,17 +77,29 @@ class GPMeanPredictor(nn.Module):
     """Fast float64 GP posterior-mean predictor built from a :class:`PredictorSpec`.
 
     Buffers only (no parameters); scriptable with ``torch.jit.script`` and exportable with
-    ``torch.export``. The stationary part is ``exp([g(w), c0(w)] @ GT + b) @ weights`` with
-    one matmul (see :class:`~napas_gpt.export.spec.FoldedPredictor`); the linear part is a
-    dot product with precomputed coefficients. See the module docstring for the API.
+    ``torch.export``. See the module docstring for the API.
+
+    The forward pass is written for the smallest number of tensor ops (one B=1 call costs
+    mostly per-op dispatch, not arithmetic), with every constant folded at construction
+    (:class:`~napas_gpt.export.spec.FoldedPredictor`, ``x = w - rbf_shift``)::
+
+        s = sin(x @ R + c)                     # [sin theta, cos theta, 1] (periodic)
+        a = [x, x*x, s] @ GT                   # (B, M) exponents, one matmul; b_m rides
+                                               # on the constant sin(pi/2) = 1 column
+        y = (x @ lin + c_y) + exp(a) @ weights # linear term and output mean folded
+        y = nan_to_num(clamp(y, -clamp, clamp), nan=0)
+
+    i.e. 11 ops for the periodic kernel (the others: ``a = [x, x*x] @ GT + b``). ``x`` is
+    formed by one subtraction first (exact for inputs near the centre), so the expanded
+    square keeps the cancellation error of :func:`~napas_gpt.export.spec.fold_constants`.
+    For batches the ``(B, M)`` block is exponentiated in place: no bias broadcast copy and
+    no second ``(B, M)`` allocation (5x less CPU time at B = 10k than ``exp(addmm(...))``).
     """
 
     periodic: Final[bool]
     linear: Final[bool]
     has_variance: Final[bool]
     n_inputs: Final[int]
-    omega: float
-    output_mean: float
     clamp: float
     var_threshold: float
 
@@ -87,8 +110,6 @@ class GPMeanPredictor(nn.Module):
         self.linear = f.linear
         self.has_variance = f.variance_matrix is not None
         self.n_inputs = N_INPUTS
-        self.omega = float(f.omega)
-        self.output_mean = float(f.output_mean)
         self.clamp = float(f.clamp)
         self.var_threshold = float(f.var_threshold) if self.has_variance else 0.0
 
@@ -97,16 +118,34 @@ class GPMeanPredictor(nn.Module):
                 name, torch.tensor(np.ascontiguousarray(value), dtype=torch.float64)
             )
 
-        buf("rbf_shift", f.rbf_shift)
-        buf("rbf_inv", f.rbf_inv)
-        buf("input_mean", f.input_mean)
-        # Augmented (F + 1, M): the last row multiplies c0(w) = -|u|^2 / 2.
-        gt = np.concatenate([f.G.T, np.ones((1, f.n_inducing))], axis=0)
-        buf("GT", gt)
+        d, m = N_INPUTS, f.n_inducing
+        inv = f.rbf_inv
+        # exponent a_m = b_m + u . U_m - |u|^2 / 2 + periodic, with u = x * inv
+        rows = [inv[:, None] * f.G[:, :d].T, np.repeat((-0.5 * inv * inv)[:, None], m, axis=1)]
+        if f.periodic:
+            # theta = (w - input_mean) * omega = x * omega + (rbf_shift - input_mean) * omega;
+            # sin(theta + pi/2) = cos(theta), so one sin gives both feature blocks.
+            phase = (f.rbf_shift - f.input_mean) * f.omega
+            # A last column with R = 0, c = pi/2 gives sin(pi/2) = 1 (exactly): GT's last
+            # row is then b, and the exponent needs no separate bias add.
+            r = np.concatenate([np.eye(d), np.eye(d), np.zeros((d, 1))], axis=1) * f.omega
+            buf("R", r)
+            buf("c_theta", np.concatenate([phase, phase + math.pi / 2, [math.pi / 2]]))
+            rows += [f.G[:, 2 * d : 3 * d].T, f.G[:, d : 2 * d].T, f.b[None, :]]
+        else:
+            buf("R", np.zeros((d, 0)))
+            buf("c_theta", np.zeros(0))
+        buf("GT", np.concatenate(rows, axis=0))  # (F, M), F = 16 or 33
         buf("b", f.b)
         buf("weights", f.weights)
+        # linear term + output mean: (w[:2] - lin_shift) . lin_coef + output_mean
+        lin = np.zeros(d)
+        lin[:2] = f.lin_coef
+        c_y = f.output_mean + float((f.rbf_shift[:2] - f.lin_shift) @ f.lin_coef)
+        buf("lin", lin)
+        buf("c_y", np.array([c_y if f.linear else f.output_mean]))
+        buf("rbf_shift", f.rbf_shift)
         buf("lin_shift", f.lin_shift)
-        buf("lin_coef", f.lin_coef)
         buf("lin_basis", f.lin_basis)
         buf("domain_low", f.domain_low)
         buf("domain_high", f.domain_high)
@@ -118,26 +157,24 @@ class GPMeanPredictor(nn.Module):
             raise RuntimeError(
                 "predictor expects inputs of shape (B, 8), got " + str(list(w.shape))
             )
-        return w.to(torch.float64)
+        if w.dtype != torch.float64:
+            w = w.to(torch.float64)
+        return w
 
-    def _exponents(self, w: Tensor) -> Tensor:
-        u = (w - self.rbf_shift) * self.rbf_inv
-        c0 = -0.5 * (u * u).sum(dim=1, keepdim=True)
+    def _kernel(self, x: Tensor) -> Tensor:
+        """``exp(a)`` (B, M) for centred inputs ``x = w - rbf_shift``."""
         if self.periodic:
-            theta = (w - self.input_mean) * self.omega
-            g = torch.cat([u, torch.cos(theta), torch.sin(theta), c0], dim=1)
-        else:
-            g = torch.cat([u, c0], dim=1)
-        return torch.addmm(self.b, g, self.GT)
+            s = torch.sin(torch.addmm(self.c_theta, x, self.R))
+            return torch.mm(torch.cat([x, x * x, s], dim=1), self.GT).exp_()
+        return torch.mm(torch.cat([x, x * x], dim=1), self.GT).add_(self.b).exp_()
 
-    def _raw_mean(self, w: Tensor, k: Tensor) -> Tensor:
-        y = torch.mv(k, self.weights) + self.output_mean
+    def _mean(self, x: Tensor, k: Tensor) -> Tensor:
+        """Clamped mean (B,); NaN (from a non-finite input) -> 0."""
         if self.linear:
-            y = y + torch.mv(w[:, :2] - self.lin_shift, self.lin_coef)
-        return y
-
-    def _finish(self, y: Tensor) -> Tensor:
-        return torch.nan_to_num(torch.clamp(y, -self.clamp, self.clamp), nan=0.0)
+            y = torch.addmv(torch.addmv(self.c_y, x, self.lin), k, self.weights)
+        else:
+            y = torch.addmv(self.c_y, k, self.weights)
+        return torch.nan_to_num_(torch.clamp_(y, -self.clamp, self.clamp), nan=0.0)
 
     def _variance(self, w: Tensor, k: Tensor) -> Tensor:
         if self.linear:
@@ -146,16 +183,16 @@ class GPMeanPredictor(nn.Module):
 
     def forward(self, w: Tensor) -> Tensor:
         """Clamped posterior mean (B,) for inputs ``w`` (B, 8); non-finite rows give 0."""
-        w = self._check(w)
-        k = torch.exp(self._exponents(w))
-        return self._finish(self._raw_mean(w, k))
+        x = self._check(w) - self.rbf_shift
+        return self._mean(x, self._kernel(x))
 
     @torch.jit.export
     def forward_checked(self, w: Tensor) -> tuple[Tensor, Tensor]:
         """``(y, out_of_domain)``: clamped mean (B,) and bool flag (B,) (see module doc)."""
         w = self._check(w)
-        k = torch.exp(self._exponents(w))
-        y = self._finish(self._raw_mean(w, k))
+        x = w - self.rbf_shift
+        k = self._kernel(x)
+        y = self._mean(x, k)
         ood = ((w < self.domain_low) | (w > self.domain_high)).any(dim=1)
         ood = ood | ~torch.isfinite(w).all(dim=1)
         if self.has_variance:
@@ -168,7 +205,7 @@ class GPMeanPredictor(nn.Module):
         if not self.has_variance:
             raise RuntimeError("this predictor was exported without a variance matrix")
         w = self._check(w)
-        k = torch.exp(self._exponents(w))
+        k = self._kernel(w - self.rbf_shift)
         return torch.sqrt(torch.clamp(self._variance(w, k), min=0.0))
 
 

@@ -1,0 +1,582 @@
+"""Export pipeline: a predictor spec (or a training run) -> every deployable artifact, verified.
+
+:func:`export_all` writes into one folder::
+
+    predictor_spec.pt      the PredictorSpec itself (source of truth, ``load_spec``)
+    predictor.pt           TorchScript          (format "torchscript")
+    predictor.pt2          torch.export program (format "torch_export")
+    napas_ff.h, napas_ff.c C99 sources          (format "c")
+    libnapas_ff.so         the C sources compiled here (when a C compiler exists)
+    export_manifest.json   paths, sha256, sizes and the parity numbers below
+
+Every artifact is read back from disk with its own loader and must match the literal
+numpy oracle :func:`~napas_gpt.export.spec.reference_predict` (clamped) on ``n_check``
+(10k) random inputs drawn uniformly from the spec's training-domain box:
+``max |y - y_ref| <= rtol * max |y_ref|`` with ``rtol = 1e-10`` (the normwise criterion of
+``tests/export``), for the batch call, the out-of-domain call and a few single-row calls.
+A failure raises :class:`~napas_gpt.errors.NapasError` naming the file and the error, and
+no manifest is written. The C sources can only be checked through a compiled library; if
+none was built (``compile_c=False`` or no compiler) the manifest marks them unverified.
+
+Sources (:func:`resolve_source`): a spec file, a :class:`PredictorSpec`, or a training run
+dir (``scripts/train.py``): its ``predictor_spec.pt`` (``model=sr`` / ``model=sgpr``), else
+its exact ``model.pt``, turned into a spec by :func:`spec_from_exact` (inducing points =
+all N training points, weights ``alpha = (K + s^2 I)^-1 (y - mean)``). Untrained models
+(hyperparameters still at the gpytorch defaults, a run without ``metrics.json``, a
+checkpoint without training metadata) and non-finite hyperparameters are refused.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from napas_gpt.errors import NapasError
+from napas_gpt.export.c_export import compile_c_predictor, find_c_compiler, write_c_predictor
+from napas_gpt.export.spec import (
+    LINEAR_DIMS,
+    PredictorSpec,
+    load_spec,
+    reference_out_of_domain,
+    reference_predict,
+    save_spec,
+)
+from napas_gpt.io import atomic_write_json
+
+__all__ = [
+    "FORMATS",
+    "MANIFEST_NAME",
+    "PARITY_RTOL",
+    "ExportResult",
+    "check_spec_trained",
+    "export_all",
+    "parity_inputs",
+    "resolve_source",
+    "spec_from_exact",
+    "spec_from_run",
+    "verify_artifact",
+]
+
+FORMATS: tuple[str, ...] = ("torchscript", "torch_export", "c")
+"""Export formats :func:`export_all` knows, in the order it writes them."""
+
+PARITY_RTOL = 1e-10
+"""Normwise relative parity bound against :func:`reference_predict`."""
+
+N_CHECK = 10_000
+MANIFEST_NAME = "export_manifest.json"
+MANIFEST_FORMAT = "napas_gpt.export_manifest"
+MANIFEST_VERSION = 1
+SPEC_NAME = "predictor_spec.pt"
+FILE_NAMES: dict[str, str] = {
+    "spec": SPEC_NAME,
+    "torchscript": "predictor.pt",
+    "torch_export": "predictor.pt2",
+    "c_header": "napas_ff.h",
+    "c_source": "napas_ff.c",
+    "c_library": "libnapas_ff.so",
+    "manifest": MANIFEST_NAME,
+}
+"""Artifact key -> file name inside the export folder."""
+
+_GPYTORCH_DEFAULT = math.log(2.0)  # softplus(0): every positive hyperparameter's initial value
+
+
+class ExportResult(dict[str, Path]):
+    """What :func:`export_all` wrote: artifact key -> absolute path (a plain ``dict``).
+
+    Keys: ``spec``, ``torchscript``, ``torch_export``, ``c_header``, ``c_source``,
+    ``c_library`` (those written) and ``manifest``. Extra attributes:
+
+    * ``parity``: key -> normwise relative error against the oracle (verified artifacts);
+    * ``unverified``: key -> reason, for written files that could not be checked;
+    * ``manifest``: the manifest contents (also in ``export_manifest.json``).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.parity: dict[str, float] = {}
+        self.unverified: dict[str, str] = {}
+        self.manifest: dict[str, Any] = {}
+
+
+# ---------------------------------------------------------------------- trained-ness checks
+def check_spec_trained(spec: PredictorSpec, source: str = "predictor spec") -> None:
+    """Refuse a spec whose kernel hyperparameters are all still at gpytorch's initial value.
+
+    ``softplus(0) = ln 2`` for the outputscale, every RBF lengthscale (and the period):
+    no fitted model lands exactly there, an exported untrained model does.
+    """
+    values = [spec.outputscale, *spec.rbf_lengthscale.tolist()]
+    if spec.has_periodic:
+        assert spec.period is not None
+        values.append(spec.period)
+    if np.allclose(values, _GPYTORCH_DEFAULT, rtol=1e-12, atol=0.0):
+        raise NapasError(
+            f"{source}: the kernel hyperparameters are still at the gpytorch defaults"
+            " (outputscale = lengthscales = ln 2): the model was never trained"
+        )
+
+
+def _check_exact_model(model: Any, source: str) -> None:
+    import torch
+
+    for name, p in model.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise NapasError(f"{source}: hyperparameter {name} is not finite (NaN/Inf)")
+    params = [p for p in model.parameters() if p.requires_grad]
+    if params and all(bool((p == 0).all()) for p in params):
+        raise NapasError(
+            f"{source}: every hyperparameter is at its gpytorch default (raw value 0):"
+            " the model was never trained"
+        )
+
+
+# ---------------------------------------------------------------------- spec from exact GP
+def spec_from_exact(
+    model: Any,
+    clamp: float | None = None,
+    *,
+    clamp_factor: float = 5.0,
+    domain_low: np.ndarray | None = None,
+    domain_high: np.ndarray | None = None,
+    metadata: dict[str, Any] | None = None,
+    source: str = "exact model",
+) -> PredictorSpec:
+    """The :class:`PredictorSpec` of an exact :class:`~napas_gpt.gp.models.DisturbanceGP`.
+
+    Inducing points are all N standardised training inputs and the weights are
+    ``alpha = (K + s^2 I)^-1 (y - output_mean)`` (:meth:`DisturbanceGP.posterior_weights`),
+    so the exported mean is the exact posterior mean (an O(N) predictor: prefer an SR spec
+    for real-time use). ``clamp`` defaults to ``clamp_factor * max |y_train|``; the
+    domain box to the training inputs' min / max (physical units).
+
+    Raises:
+        NapasError: non-finite or untrained (gpytorch-default) hyperparameters, or a
+            kernel the spec cannot express.
+    """
+    import torch
+
+    from napas_gpt import __version__
+    from napas_gpt.gp.models import DisturbanceGP
+
+    if not isinstance(model, DisturbanceGP):
+        raise NapasError(f"{source}: expected a DisturbanceGP, got {type(model).__name__}")
+    _check_exact_model(model, source)
+    rbf, lin = model.rbf, model.linear
+    if rbf.periodic and not torch.allclose(
+        rbf.input_scale.reshape(-1), model.input_scale.reshape(-1), rtol=1e-12, atol=0.0
+    ):
+        raise NapasError(f"{source}: kernel input_scale differs from the model's standardisation")
+    with torch.no_grad():
+        train_w = (model.train_z * model.input_scale + model.input_mean).cpu().numpy()
+        train_y = (model.train_y_centered + model.output_mean).cpu().numpy()
+        weights = model.posterior_weights()
+    if clamp is None:
+        if not clamp_factor > 0:
+            raise NapasError(f"clamp_factor must be > 0, got {clamp_factor}")
+        clamp = float(clamp_factor) * float(np.abs(train_y).max())
+        if not clamp > 0:
+            clamp = 1.0  # all-zero targets: any positive bound
+    fields: dict[str, Any] = {}
+    if rbf.periodic:
+        fields["period"] = float(rbf.period_length.detach())
+        fields["periodic_lengthscale"] = float(rbf.periodic_lengthscale.detach())
+    if lin is not None:
+        dims = tuple(int(d) for d in lin.active_dims.tolist())
+        if dims != tuple(LINEAR_DIMS):
+            raise NapasError(f"{source}: linear kernel acts on dims {dims}, expected {LINEAR_DIMS}")
+        fields["linear_variance"] = lin.variance.detach().reshape(-1).expand(len(dims))
+        fields["linear_offset"] = lin.offset.detach().reshape(-1).expand(len(dims))
+    md: dict[str, Any] = {
+        "model": "exact",
+        "kernel": model.kernel_name,
+        "num_inducing": int(train_w.shape[0]),
+        "hyperparameters": model.hyperparameters(),
+        "package_version": __version__,
+        "created": _now(),
+    }
+    md.update(_json_safe(metadata or {}))
+    spec = PredictorSpec(
+        kernel=model.kernel_name,
+        input_mean=model.input_mean,
+        input_scale=model.input_scale,
+        output_mean=float(model.output_mean.detach()),
+        inducing=model.train_z.detach(),
+        weights=weights,
+        outputscale=float(rbf.outputscale.detach()),
+        rbf_lengthscale=rbf.lengthscale.detach().reshape(-1),
+        domain_low=train_w.min(0) if domain_low is None else domain_low,
+        domain_high=train_w.max(0) if domain_high is None else domain_high,
+        clamp=float(clamp),
+        metadata=md,
+        **fields,
+    )
+    check_spec_trained(spec, source)
+    return spec
+
+
+# ---------------------------------------------------------------------- sources
+def spec_from_run(run_dir: str | os.PathLike[str], *, clamp_factor: float = 5.0) -> PredictorSpec:
+    """The spec of a finished ``scripts/train.py`` run dir.
+
+    Needs ``metrics.json`` (written last: without it the training did not finish). Uses
+    ``predictor_spec.pt`` if present (sparse runs), else the exact ``model.pt`` via
+    :func:`spec_from_exact` (its checkpoint must carry the training metadata).
+    """
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise NapasError(f"training run dir {run} does not exist (or is not a folder)")
+    metrics_path = run / "metrics.json"
+    if not metrics_path.is_file():
+        raise NapasError(
+            f"training run dir {run} has no metrics.json: the training did not finish"
+            " (or this is not a scripts/train.py run dir)"
+        )
+    try:
+        metrics = json.loads(metrics_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise NapasError(f"{metrics_path} is not readable JSON ({err})") from None
+    if not isinstance(metrics, dict):
+        raise NapasError(f"{metrics_path} is not a JSON object")
+    spec_path = run / SPEC_NAME
+    if spec_path.is_file():
+        spec = load_spec(spec_path)
+        check_spec_trained(spec, str(spec_path))
+        return spec
+    model_path = run / "model.pt"
+    if not model_path.is_file():
+        raise NapasError(
+            f"training run dir {run} has neither {SPEC_NAME} (sparse runs) nor model.pt (exact runs)"
+        )
+    from napas_gpt.gp.train import load_checkpoint
+
+    try:
+        model, extra = load_checkpoint(model_path)
+    except NapasError:
+        raise
+    except Exception as err:  # state dict of another kernel / shape: torch's long message
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise NapasError(
+            f"{model_path}: not a loadable exact model ({type(err).__name__}: {first[:200]})"
+        ) from None
+    if not isinstance(extra, dict) or "dataset_sha256" not in extra or "config" not in extra:
+        raise NapasError(
+            f"{model_path}: checkpoint has no training metadata (config, dataset_sha256):"
+            " not written by a training run"
+        )
+    metadata = {
+        "dataset_sha256": str(extra["dataset_sha256"]),
+        "source_run": str(run),
+        **{k: metrics[k] for k in ("bfr_val", "nll", "iterations", "converged") if k in metrics},
+    }
+    return spec_from_exact(
+        model, clamp_factor=clamp_factor, metadata=metadata, source=str(model_path)
+    )
+
+
+def resolve_source(
+    spec: str | os.PathLike[str] | PredictorSpec | None = None,
+    run: str | os.PathLike[str] | None = None,
+    *,
+    clamp_factor: float = 5.0,
+) -> PredictorSpec:
+    """Exactly one of ``spec`` (a :class:`PredictorSpec` or a ``predictor_spec.pt`` path)
+    or ``run`` (a training run dir, see :func:`spec_from_run`) -> a checked spec."""
+    if (spec is None) == (run is None):
+        raise NapasError(
+            "give exactly one of spec=<predictor_spec.pt> or run=<training run dir>"
+            + (" (got both)" if spec is not None else "")
+        )
+    if run is not None:
+        return spec_from_run(run, clamp_factor=clamp_factor)
+    if isinstance(spec, PredictorSpec):
+        spec.validate()
+        check_spec_trained(spec)
+        return spec
+    path = Path(str(spec))
+    if path.is_dir():
+        raise NapasError(f"spec={path} is a folder; pass run={path} for a training run dir")
+    loaded = load_spec(path)
+    check_spec_trained(loaded, str(path))
+    return loaded
+
+
+# ---------------------------------------------------------------------- parity
+def parity_inputs(spec: PredictorSpec, n: int = N_CHECK, *, seed: int = 0) -> np.ndarray:
+    """``n`` inputs (n, 8) drawn uniformly from the spec's domain box (seeded)."""
+    if n < 1:
+        raise NapasError(f"parity check needs n >= 1 inputs, got {n}")
+    rng = np.random.default_rng(seed)
+    u = rng.random((int(n), spec.domain_low.shape[0]))
+    return spec.domain_low + u * (spec.domain_high - spec.domain_low)
+
+
+def _rel_error(y: np.ndarray, y_ref: np.ndarray, scale: float) -> float:
+    y = np.asarray(y, dtype=np.float64)
+    if y.shape != y_ref.shape:
+        return math.inf
+    err = float(np.max(np.abs(y - y_ref))) / scale
+    return err if math.isfinite(err) else math.inf
+
+
+def verify_artifact(
+    spec: PredictorSpec,
+    path: str | os.PathLike[str],
+    *,
+    w: np.ndarray | None = None,
+    n_check: int = N_CHECK,
+    rtol: float = PARITY_RTOL,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Load ``path`` (``.pt`` / ``.pt2`` / ``.so`` / spec) and check it against ``spec``.
+
+    Compares the batch prediction, the checked call's ``y`` and 4 single-row calls with
+    the clamped oracle on ``w`` (default: :func:`parity_inputs`). Returns
+    ``{"parity_rel_error", "ood_mismatches", "n_check"}``; raises NapasError naming the
+    file if the error exceeds ``rtol`` (or, for a spec without a variance matrix, if any
+    out-of-domain flag differs from the oracle's).
+    """
+    from napas_gpt.export.torch_export import load_predictor
+
+    path = Path(path)
+    if w is None:
+        w = parity_inputs(spec, n_check, seed=seed)
+    y_ref = reference_predict(spec, w, apply_clamp=True)
+    scale = float(np.max(np.abs(y_ref)))
+    scale = scale if scale > 0 else 1.0
+    if path.suffix.lower() in (".so", ".dylib", ".dll") and path.is_file():
+        # The dynamic loader reuses a library already loaded under the same path, even if
+        # the file was replaced since: load a private copy so the bytes on disk are checked.
+        tmp = Path(tempfile.mkdtemp(prefix="napas_verify_"))
+        copy = tmp / f"{path.stem}_{os.getpid()}_{id(w)}{path.suffix}"
+        shutil.copyfile(path, copy)
+        try:
+            loaded = load_predictor(copy)
+        except NapasError as err:
+            raise NapasError(str(err).replace(str(copy), str(path))) from None
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)  # a loaded library stays mapped
+    else:
+        loaded = load_predictor(path)
+    try:
+        y = loaded.predict(w)
+        y_chk, ood = loaded.predict_checked(w)
+        singles = np.concatenate([loaded.predict(w[i : i + 1]) for i in range(min(4, len(w)))])
+    except NapasError:
+        raise
+    except Exception as err:  # a predictor that loads but fails to run
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise NapasError(
+            f"parity check of {path} failed: the predictor raised {type(err).__name__}: {first[:200]}"
+        ) from None
+    err = max(
+        _rel_error(y, y_ref, scale),
+        _rel_error(y_chk, y_ref, scale),
+        _rel_error(singles, y_ref[: len(singles)], scale),
+    )
+    if not err <= rtol:
+        raise NapasError(
+            f"parity check of {path} failed: normwise relative error {err:.3e} > {rtol:g}"
+            f" on {len(w)} in-domain inputs (max |y_ref| = {scale:.6g} N)"
+        )
+    ood_ref = reference_out_of_domain(spec, w)
+    mismatches = int(np.sum(np.asarray(ood, dtype=bool) != ood_ref))
+    if mismatches and not spec.has_variance:
+        raise NapasError(
+            f"parity check of {path} failed: {mismatches} of {len(w)} out-of-domain flags"
+            " differ from the oracle"
+        )
+    return {"parity_rel_error": err, "ood_mismatches": mismatches, "n_check": int(len(w))}
+
+
+# ---------------------------------------------------------------------- export
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _json_safe(value: Any) -> Any:
+    """Plain JSON values only (non-finite floats -> None)."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (str, bool, int, float)):
+        return value
+    return str(value)
+
+
+def _check_formats(formats: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(formats, str):
+        formats = [formats]
+    fmts = tuple(str(f) for f in formats)
+    if not fmts:
+        raise NapasError(f"formats is empty; choose from {list(FORMATS)}")
+    bad = [f for f in fmts if f not in FORMATS]
+    if bad:
+        raise NapasError(f"unknown export format(s) {bad}; valid: {list(FORMATS)}")
+    if len(set(fmts)) != len(fmts):
+        raise NapasError(f"formats lists a format twice: {list(fmts)}")
+    return tuple(f for f in FORMATS if f in fmts)
+
+
+def export_all(
+    spec_or_path: PredictorSpec | str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    formats: Sequence[str] = FORMATS,
+    compile_c: bool = True,
+    c_flags: Sequence[str] = (),
+    n_check: int = N_CHECK,
+    rtol: float = PARITY_RTOL,
+    seed: int = 0,
+    source_kind: str = "auto",
+    clamp_factor: float = 5.0,
+) -> ExportResult:
+    """Write every requested artifact into ``out_dir`` and verify each against the oracle.
+
+    Args:
+        spec_or_path: a :class:`PredictorSpec`, a ``predictor_spec.pt`` file or a
+            training run dir (see :func:`resolve_source`).
+        out_dir: output folder (created). A stale ``export_manifest.json`` is removed
+            first, so a manifest only ever describes a fully verified export.
+        formats: subset of :data:`FORMATS`.
+        compile_c: build ``libnapas_ff.so`` (when a C compiler exists) and verify it.
+        c_flags: extra compiler flags (e.g. ``["-march=native", "-ffp-contract=fast"]``).
+        n_check, rtol, seed: the parity check (see the module docstring).
+        source_kind: ``"spec"`` or ``"run"`` to say what a path is; ``"auto"`` (default):
+            a folder is a training run dir, anything else a spec file.
+        clamp_factor: output bound of a spec built from an exact model (run dirs only).
+
+    Returns:
+        :class:`ExportResult` (key -> path, with ``parity`` and ``unverified``).
+
+    Raises:
+        NapasError: bad source, bad format list, untrained model, a compiler error, or
+            an artifact that fails its parity check.
+    """
+    from napas_gpt.export.torch_export import save_torch_export, save_torchscript
+
+    fmts = _check_formats(formats)
+    if source_kind not in ("auto", "spec", "run"):
+        raise NapasError(f"source_kind must be 'auto', 'spec' or 'run', got {source_kind!r}")
+    source: dict[str, Any]
+    if isinstance(spec_or_path, PredictorSpec):
+        spec, source = resolve_source(spec=spec_or_path), {"kind": "object"}
+    else:
+        src = Path(spec_or_path)
+        kind = source_kind if source_kind != "auto" else ("run" if src.is_dir() else "spec")
+        if kind == "run":
+            spec = resolve_source(run=src, clamp_factor=clamp_factor)
+            source = {"kind": "run", "path": str(src)}
+        else:
+            spec = resolve_source(spec=src)
+            source = {"kind": "spec", "path": str(src), "sha256": _sha256(src)}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / MANIFEST_NAME
+    if manifest_path.exists():
+        manifest_path.unlink()
+
+    result = ExportResult()
+    result["spec"] = save_spec(spec, out / SPEC_NAME)
+    if "torchscript" in fmts:
+        result["torchscript"] = save_torchscript(spec, out / FILE_NAMES["torchscript"])
+    if "torch_export" in fmts:
+        result["torch_export"] = save_torch_export(spec, out / FILE_NAMES["torch_export"])
+    if "c" in fmts:
+        h_path, c_path = write_c_predictor(spec, out)
+        result["c_header"], result["c_source"] = h_path, c_path
+        if not compile_c:
+            result.unverified["c_source"] = "not compiled (compile_c=False)"
+        elif find_c_compiler() is None:
+            result.unverified["c_source"] = "no C compiler found (set $CC or install cc/gcc)"
+            warnings.warn(
+                f"no C compiler: {c_path} was written but not compiled or checked",
+                UserWarning,
+                stacklevel=2,
+            )
+        else:
+            lib = compile_c_predictor(c_path, out / FILE_NAMES["c_library"], extra_flags=c_flags)
+            result["c_library"] = lib
+
+    w = parity_inputs(spec, n_check, seed=seed)
+    checks: dict[str, dict[str, Any]] = {}
+    for key in ("spec", "torchscript", "torch_export", "c_library"):
+        if key in result:
+            checks[key] = verify_artifact(spec, result[key], w=w, rtol=rtol)
+            result.parity[key] = checks[key]["parity_rel_error"]
+    if "c_library" in result:  # the library is the compiled source: same numbers
+        result.parity["c_source"] = result.parity["c_library"]
+        checks["c_source"] = {**checks["c_library"], "verified_via": FILE_NAMES["c_library"]}
+
+    artifacts: dict[str, Any] = {}
+    for key, path in result.items():
+        entry: dict[str, Any] = {
+            "path": path.name,
+            "bytes": path.stat().st_size,
+            "sha256": _sha256(path),
+            "verified": key in checks,
+        }
+        if key in checks:
+            entry.update(checks[key])
+        if key in result.unverified:
+            entry["reason"] = result.unverified[key]
+        artifacts[key] = entry
+    import torch
+
+    from napas_gpt import __version__
+
+    manifest: dict[str, Any] = {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "created": _now(),
+        "package_version": __version__,
+        "torch_version": torch.__version__,
+        "source": source,
+        "spec": {
+            "kernel": spec.kernel,
+            "n_inducing": spec.n_inducing,
+            "model": spec.metadata.get("model", "unknown"),
+            "dataset_sha256": spec.metadata.get("dataset_sha256", "unknown"),
+            "clamp": spec.clamp,
+            "has_variance": spec.has_variance,
+        },
+        "formats": list(fmts),
+        "c_flags": list(c_flags),
+        "parity": {
+            "criterion": "max|y - y_ref| <= rtol * max|y_ref|, y_ref = reference_predict (clamped)",
+            "inputs": "uniform in [domain_low, domain_high]",
+            "n_check": int(len(w)),
+            "seed": int(seed),
+            "rtol": float(rtol),
+        },
+        "artifacts": artifacts,
+    }
+    manifest = _json_safe(manifest)
+    result["manifest"] = atomic_write_json(manifest_path, manifest)
+    result.manifest = manifest
+    return result
