@@ -1,0 +1,550 @@
+r"""The closed-loop validation of the GP feedforward (paper Section 4, Tables 2-3, Fig. 5).
+
+Three runs of the same experiment on the twin (same noise and air-mount motion, so the
+differences are the feedforward's alone): feedforward ``none`` (rigid body only), ``gp``
+(rigid body + ``-F_dist_hat`` from an exported predictor file) and ``oracle`` (rigid body
++ the twin's true ``-F_dist`` at the reference and true pose: the upper bound of any static
+feedforward). Metrics as in the paper: ``l2/sqrt(N)`` and ``l_inf`` of the z error over
+the whole trajectory and over the constant-velocity intervals.
+
+Trajectory bounds (``conf/trajectory/paper.yaml``)
+--------------------------------------------------
+The paper gives the path (``paper_validation_waypoints``: +y, diagonal +x/-y, +y, back to
+the start in x, y in [0.015, 0.055] m) but no bounds. The scan speed is set by the paper's
+uncompensated error, 6.4 um l2/sqrt(N) (Table 3): with the twin's disturbance (std ~2.8 N,
+27 mm pitch) and the 9.5 Hz loop (integrator at 1.9 Hz) the error grows roughly linearly
+with the speed, since the temporal frequency of the ripple ``v / pitch`` lies below the
+integrator corner, where ``|PS| ~ omega / k_i``. Twin defaults, seed 3, dwell 1 s,
+lead-in 0.5 s, lead-out 1 s, a = 0.1 m/s^2, j = 2 m/s^3, d = 100 m/s^4 (error vs speed):
+
+==========  ========  ==============  ============  =============
+v [mm/s]    T [s]     l2/sqrt(N)      l2 (cv)       l_inf
+==========  ========  ==============  ============  =============
+2           101.4     7.7 um          7.9 um        22.5 um
+3            69.3     11.4 um         11.8 um       33.6 um
+4            53.2     15.0 um         15.7 um       44.6 um
+5            43.6     18.4 um         19.5 um       55.4 um
+6            37.2     21.7 um         23.2 um       66.0 um
+8            29.2     28.0 um         30.4 um       86.8 um
+10           24.5     33.7 um         37.2 um       106.7 um
+15           18.3     45.7 um         52.8 um       152.7 um
+20           15.2     55.1 um         67.1 um       193.9 um
+50           10.6     75.8 um         124.3 um      348.5 um
+==========  ========  ==============  ============  =============
+
+(a rough estimate, 3 N met at 50 mm/s / 27 mm = 1.85 Hz by a 9.4 kg, 9.5 Hz loop with the
+integrator at a fifth of it, gives ~100 um: the order of the 50 mm/s row). **2 mm/s**
+meets all three of the paper's uncompensated numbers within 25 %: l2 7.7 vs 6.4 um
+(+20 %), constant-velocity l2 7.9 vs 10.2 um (-22 %), l_inf 22.5 vs 21.9 um (+3 %); the
+final bounds below give the same (7.72 / 7.92 / 22.5 um, seed 0).
+
+Measured with the default config (seed 0, twin defaults, fresh air-mount offset, so the GP
+inputs are outside the training box: out-of-domain fraction 1.0), GP predictors trained
+on the paper grid (``linear_rbf_periodic``), reductions of the whole-trajectory l2:
+SR 200 greedy points (BFR 82.6 %) 75.2 %; SR 400 greedy (BFR 86.8 %) 92.2 %; SGPR 200
+(BFR 86.6 %) 92.6 %; exact GP 91.5 %; oracle 99.9 % (only the 5 nm noise remains). The acceleration bounds (0.02 m/s^2, 0.5 m/s^3,
+20 m/s^4 in the config) only shape the short transitions (~0.1 s per move end at 2 mm/s);
+gentle values keep the in-plane forces (``m a`` < 0.2 N) small, as in a scanning test.
+:func:`speed_sweep` recomputes this table (``sim.speed_sweep=[...]`` in the config).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from napas_gpt.data.log import save_log
+from napas_gpt.errors import NapasError
+from napas_gpt.io import atomic_write_json
+from napas_gpt.sim.control import NAPAS_MASSES, StageController, design_controller
+from napas_gpt.sim.loop import DEFAULT_BLOCK_LENGTH, SimResult, load_feedforward_predictor, simulate
+from napas_gpt.sim.plant import DEFAULT_ROTATION_NOISE, RigidBodyPlant
+from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
+from napas_gpt.twin.plant import Twin, build_twin
+
+__all__ = [
+    "ControlConfig",
+    "SimConfig",
+    "TrajectoryConfig",
+    "build_controller",
+    "build_trajectory",
+    "effect_z_error_change",
+    "plot_validation",
+    "quick_predictor",
+    "run_validation",
+    "speed_sweep",
+    "validation_table",
+    "z_error_metrics",
+]
+
+VARIANTS = ("none", "gp", "oracle")
+
+
+@dataclass
+class TrajectoryConfig:
+    """The validation trajectory (``conf/trajectory/paper.yaml``), SI units.
+
+    ``waypoints`` None means :func:`paper_validation_waypoints`.
+    """
+
+    vmax: float = 0.002
+    amax: float = 0.02
+    jmax: float = 0.5
+    dmax: float = 20.0
+    dwell: float = 1.0
+    lead_in: float = 0.5
+    lead_out: float = 1.0
+    z_reference: float = 0.0
+    waypoints: list[list[float]] | None = None
+
+
+@dataclass
+class ControlConfig:
+    """Feedback design (``conf/control/default.yaml``): the paper's low-bandwidth loop."""
+
+    bandwidth_hz: float = 9.5
+    fs: float = 2000.0
+    integrator_ratio: float = 5.0
+    lead_ratio: float = 3.0
+    lowpass_ratio: float = 8.0
+    lowpass_damping: float = 0.7
+    masses: list[float] = field(default_factory=lambda: list(NAPAS_MASSES))
+
+
+@dataclass
+class SimConfig:
+    """Simulation settings (``conf/sim/default.yaml``, key ``sim``)."""
+
+    method: str = "fixed_point"
+    tol: float = 1e-12
+    max_iter: int = 50
+    block_length: int = DEFAULT_BLOCK_LENGTH
+    noise: bool = True
+    rotation_noise: float = DEFAULT_ROTATION_NOISE
+    initial_state: str = "equilibrium"
+    speed_sweep: list[float] = field(default_factory=list)
+    #: torch intra-op threads during the run (0: leave torch's setting). The loop's ops are
+    #: small; on a shared 2-core machine extra threads mostly add contention.
+    threads: int = 1
+
+
+@contextlib.contextmanager
+def _torch_threads(count: int) -> Iterator[None]:
+    """Run with ``count`` torch intra-op threads (0: unchanged), restoring the setting."""
+    previous = torch.get_num_threads()
+    if count > 0:
+        torch.set_num_threads(int(count))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _section(cfg: Mapping[str, Any] | None, key: str, kind: type) -> Any:
+    """Dataclass ``kind`` from ``cfg[key]`` (missing keys: defaults; unknown: NapasError)."""
+    raw = cfg.get(key) if cfg is not None else None
+    if raw is None:
+        return kind()
+    data = OmegaConf.to_container(raw, resolve=True) if isinstance(raw, DictConfig) else dict(raw)
+    known = set(kind.__dataclass_fields__)
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise NapasError(f"{key}: unknown key(s) {unknown}; valid: {sorted(known)}")
+    return kind(**data)
+
+
+def build_trajectory(config: TrajectoryConfig, fs: float) -> Trajectory:
+    """The x-y reference of ``config`` sampled at ``fs`` (bounds checked by ``xy_path``)."""
+    waypoints = paper_validation_waypoints() if config.waypoints is None else config.waypoints
+    for name in ("vmax", "amax", "jmax", "dmax"):
+        value = getattr(config, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise NapasError(f"trajectory.{name} must be a positive number, got {value!r}")
+    return xy_path(
+        waypoints,
+        config.vmax,
+        config.amax,
+        config.jmax,
+        config.dmax,
+        1.0 / float(fs),
+        config.dwell,
+        lead_in=config.lead_in,
+        lead_out=config.lead_out,
+    )
+
+
+def build_controller(config: ControlConfig) -> StageController:
+    """:func:`design_controller` of ``config``; an unstable design raises (margins shown)."""
+    return design_controller(
+        bandwidth_hz=config.bandwidth_hz,
+        fs=config.fs,
+        masses=config.masses,
+        integrator_ratio=config.integrator_ratio,
+        lead_ratio=config.lead_ratio,
+        lowpass_ratio=config.lowpass_ratio,
+        lowpass_damping=config.lowpass_damping,
+    )
+
+
+def z_error_metrics(result: SimResult, index: int = 0) -> dict[str, float]:
+    r"""Paper Tables 2-3 for one run: ``l2/sqrt(N)`` and ``l_inf`` of the measured z error.
+
+    ``l2 = sqrt(sum e_k^2 / N)``, ``linf = max |e_k|`` over the whole trajectory, and the
+    same over the constant-velocity samples (``l2cv``, ``linfcv``; None without any) [m].
+    """
+    error = result.error[index, :, 2].detach().cpu().numpy()
+    cv = result.constant_velocity
+    out = {
+        "l2": float(np.sqrt(np.mean(error**2))),
+        "linf": float(np.max(np.abs(error))),
+    }
+    if cv.any():
+        out["l2cv"] = float(np.sqrt(np.mean(error[cv] ** 2)))
+        out["linfcv"] = float(np.max(np.abs(error[cv])))
+    else:
+        out["l2cv"] = out["linfcv"] = None  # type: ignore[assignment]
+    return out
+
+
+def _reduction(before: float | None, after: float | None) -> float | None:
+    if after is None or before is None or not before > 0:
+        return None
+    return 100.0 * (1.0 - after / before)
+
+
+def _plant(twin: Twin, sim: SimConfig) -> RigidBodyPlant:
+    return RigidBodyPlant.from_twin(twin, noise=sim.noise, rotation_noise=sim.rotation_noise)
+
+
+def run_validation(
+    cfg: Mapping[str, Any],
+    out_dir: str | Path,
+    predictor_path: str | Path | None,
+    *,
+    verbose: bool = True,
+) -> dict[str, Any]:
+    """Run none / gp / oracle on the twin, write metrics, logs and the Fig. 5 analogue.
+
+    Args:
+        cfg: config with ``twin`` (required), optional ``trajectory``, ``control``,
+            ``sim`` and ``seed`` (see ``conf/simulate.yaml``).
+        out_dir: output folder: ``metrics.json``, ``log_none.npz``, ``log_gp.npz``,
+            ``log_oracle.npz``, ``fig_validation.png`` (+ ``speed_sweep.json`` if
+            ``sim.speed_sweep`` lists speeds).
+        predictor_path: exported predictor (``.pt`` / ``.pt2`` / spec); None runs only
+            none and oracle (and says so).
+
+    Returns:
+        The metrics (also in ``metrics.json``): ``l2_*``, ``linf_*``, ``l2cv_*``,
+        ``linfcv_*`` for ``* in none, gp, oracle`` [m] (gp ones None without a
+        predictor), ``reduction_l2_pct``, ``oracle_reduction_l2_pct``,
+        ``gp_share_of_oracle_pct``, the other reductions, trajectory and run info.
+    """
+    out = Path(out_dir)
+    if cfg is None or cfg.get("twin") is None:
+        raise NapasError("run_validation: the config has no 'twin' section")
+    traj_cfg = _section(cfg, "trajectory", TrajectoryConfig)
+    ctrl_cfg = _section(cfg, "control", ControlConfig)
+    sim_cfg = _section(cfg, "sim", SimConfig)
+    seed = int(cfg.get("seed", 0) or 0)
+    twin = build_twin(cfg["twin"])
+    controller = build_controller(ctrl_cfg)
+    trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
+    predictor = None
+    if predictor_path is not None:
+        predictor = load_feedforward_predictor(predictor_path)
+    elif verbose:
+        print(
+            "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
+        )
+    with _torch_threads(sim_cfg.threads):
+        return _validate(
+            out,
+            twin,
+            controller,
+            trajectory,
+            traj_cfg,
+            ctrl_cfg,
+            sim_cfg,
+            seed,
+            predictor,
+            predictor_path,
+            verbose,
+        )
+
+
+def _validate(
+    out: Path,
+    twin: Twin,
+    controller: StageController,
+    trajectory: Trajectory,
+    traj_cfg: TrajectoryConfig,
+    ctrl_cfg: ControlConfig,
+    sim_cfg: SimConfig,
+    seed: int,
+    predictor: Any,
+    predictor_path: str | Path | None,
+    verbose: bool,
+) -> dict[str, Any]:
+    plant = _plant(twin, sim_cfg)
+    variants = ["none"] + (["gp"] if predictor is not None else []) + ["oracle"]
+    spec = {"none": None, "gp": predictor, "oracle": "oracle"}
+    result = simulate(
+        trajectory,
+        controller,
+        plant,
+        feedforward=[spec[v] for v in variants],
+        seed=seed,
+        shared_noise=True,
+        initial_state=sim_cfg.initial_state,  # type: ignore[arg-type]
+        z_reference=traj_cfg.z_reference,
+        method=sim_cfg.method,  # type: ignore[arg-type]
+        tol=sim_cfg.tol,
+        max_iter=sim_cfg.max_iter,
+        block_length=sim_cfg.block_length,
+    )
+    per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
+    metrics: dict[str, Any] = {}
+    for name in ("l2", "linf", "l2cv", "linfcv"):
+        for v in VARIANTS:
+            metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
+    for name in ("l2", "linf", "l2cv", "linfcv"):
+        metrics[f"reduction_{name}_pct"] = _reduction(
+            metrics[f"{name}_none"], metrics[f"{name}_gp"]
+        )
+        metrics[f"oracle_reduction_{name}_pct"] = _reduction(
+            metrics[f"{name}_none"], metrics[f"{name}_oracle"]
+        )
+    gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
+    metrics["gp_share_of_oracle_pct"] = (
+        100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
+    )
+    metrics.update(
+        {
+            "units": "m (errors), % (reductions)",
+            "variants": variants,
+            "gp_ran": predictor is not None,
+            "predictor": None if predictor_path is None else str(predictor_path),
+            "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
+            "n_samples": len(trajectory),
+            "n_constant_velocity": int(trajectory.constant_velocity.sum()),
+            "duration_s": trajectory.duration,
+            "trajectory": asdict(traj_cfg),
+            "control": asdict(ctrl_cfg),
+            "simulation": {
+                k: v for k, v in result.info.items() if isinstance(v, (int, float, str))
+            },
+            "seed": seed,
+            "enabled_loop_effects": [e.name for e in plant.dynamic_effects + plant.sensor_effects],
+        }
+    )
+    if predictor is None:
+        metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
+    out.mkdir(parents=True, exist_ok=True)
+    for i, v in enumerate(variants):
+        log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
+        save_log(log, out / f"log_{v}.npz")
+    plot_validation(result, trajectory, out / "fig_validation.png")
+    if sim_cfg.speed_sweep:
+        rows = speed_sweep(twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg)
+        atomic_write_json(out / "speed_sweep.json", rows)
+        metrics["speed_sweep"] = rows
+    atomic_write_json(out / "metrics.json", metrics)
+    if verbose:
+        print(validation_table(metrics))
+    return metrics
+
+
+def validation_table(metrics: Mapping[str, Any]) -> str:
+    """Markdown table in the layout of paper Tables 2-3 (um and %)."""
+
+    def um(value: Any) -> str:
+        return "-" if value is None else f"{1e6 * value:.3g}"
+
+    def pct(value: Any) -> str:
+        return "-" if value is None else f"{value:.1f} %"
+
+    rows = [
+        "| z error | no compensation | GP feedforward | oracle | reduction (GP) | reduction (oracle) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, key, red in (
+        ("l2/sqrt(N), whole [um]", "l2", "reduction_l2_pct"),
+        ("l_inf, whole [um]", "linf", "reduction_linf_pct"),
+        ("l2/sqrt(N), const. velocity [um]", "l2cv", "reduction_l2cv_pct"),
+        ("l_inf, const. velocity [um]", "linfcv", "reduction_linfcv_pct"),
+    ):
+        rows.append(
+            f"| {label} | {um(metrics.get(f'{key}_none'))} | {um(metrics.get(f'{key}_gp'))} | "
+            f"{um(metrics.get(f'{key}_oracle'))} | {pct(metrics.get(red))} | "
+            f"{pct(metrics.get(f'oracle_reduction_{key}_pct'))} |"
+        )
+    share = metrics.get("gp_share_of_oracle_pct")
+    if share is not None:
+        rows.append(f"\nGP reduction of l2/sqrt(N) = {share:.1f} % of the oracle's reduction.")
+    return "\n".join(rows)
+
+
+def plot_validation(result: SimResult, trajectory: Trajectory, path: str | Path) -> Path:
+    """Paper Fig. 5 analogue: x and y reference (position, velocity, 10 x acceleration) and
+    the z error per feedforward, constant-velocity intervals shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    t = result.t
+    fig, axes = plt.subplots(3, 1, figsize=(9.0, 7.5), sharex=True)
+    cv = trajectory.constant_velocity
+    edges = np.diff(np.r_[0, cv.astype(int), 0])
+    spans = list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]))
+    for i, name in enumerate(("x", "y")):
+        ax = axes[i]
+        ax.plot(t, trajectory.pos[:, i], color="#C44E52", lw=1.2, label="position [m]")
+        ax.plot(t, trajectory.vel[:, i], color="#333333", lw=1.0, label="velocity [m/s]")
+        ax.plot(t, 10 * trajectory.acc[:, i], color="#55A868", lw=0.8, label="10 x acc. [m/s^2]")
+        ax.set_ylabel(f"{name}_T^M reference")
+        ax.legend(loc="upper right", fontsize=7, ncol=3)
+    colors = {"none": "#C44E52", "gp": "#55A868", "oracle": "#4C72B0"}
+    labels = {"none": "no compensation", "gp": "GP feedforward", "oracle": "oracle (true F_dist)"}
+    for i, name in enumerate(result.labels):
+        error = result.error[i, :, 2].detach().cpu().numpy()
+        axes[2].plot(
+            t, 1e6 * error, color=colors.get(name, None), lw=0.7, label=labels.get(name, name)
+        )
+    axes[2].set_ylabel("z error [um]")
+    axes[2].set_xlabel("time [s]")
+    axes[2].legend(loc="upper right", fontsize=7, ncol=3)
+    for ax in axes:
+        for start, stop in spans:
+            ax.axvspan(t[start], t[min(stop, len(t) - 1)], color="#F2D06B", alpha=0.35, lw=0)
+        ax.grid(True, lw=0.3)
+    fig.suptitle("Closed-loop validation (paper Fig. 5 analogue); shaded: constant velocity")
+    return save_figure(fig, path)
+
+
+def speed_sweep(
+    twin: Twin,
+    controller: StageController,
+    trajectory: TrajectoryConfig,
+    speeds: Sequence[float],
+    *,
+    seed: int = 0,
+    sim: SimConfig | None = None,
+) -> list[dict[str, float]]:
+    """Uncompensated z-error metrics vs scan speed ``vmax`` [m/s] (other bounds as given)."""
+    sim = sim or SimConfig()
+    plant = _plant(twin, sim)
+    rows = []
+    for speed in speeds:
+        config = TrajectoryConfig(**{**asdict(trajectory), "vmax": float(speed)})
+        traj = build_trajectory(config, controller.fs)
+        result = simulate(
+            traj,
+            controller,
+            plant,
+            seed=seed,
+            z_reference=config.z_reference,
+            method=sim.method,  # type: ignore[arg-type]
+            tol=sim.tol,
+            block_length=sim.block_length,
+        )
+        rows.append({"vmax": float(speed), "duration_s": traj.duration, **z_error_metrics(result)})
+    return rows
+
+
+def effect_z_error_change(
+    twin: Twin,
+    controller: StageController,
+    trajectory: Trajectory,
+    effects: Mapping[str, Any],
+    *,
+    seed: int = 0,
+    z_reference: float = 0.0,
+) -> dict[str, dict[str, float]]:
+    """l2/sqrt(N) and l_inf of the z-error *change* when each effect is added, and the
+    noise-only z error for comparison (same seed: same noise realisation) [m]."""
+    plant = RigidBodyPlant.from_twin(twin)
+    base = simulate(trajectory, controller, plant, seed=seed, z_reference=z_reference)
+    quiet = simulate(
+        trajectory,
+        controller,
+        RigidBodyPlant.from_twin(twin, noise=False),
+        seed=seed,
+        z_reference=z_reference,
+    )
+    noise = (base.error - quiet.error)[0, :, 2].numpy()
+    out = {"noise": {"l2": float(np.sqrt(np.mean(noise**2))), "linf": float(np.abs(noise).max())}}
+    for name, effect in effects.items():
+        with_effect = RigidBodyPlant.from_twin(twin, effects=[effect])
+        result = simulate(trajectory, controller, with_effect, seed=seed, z_reference=z_reference)
+        change = (result.error - base.error)[0, :, 2].detach().numpy()
+        out[name] = {"l2": float(np.sqrt(np.mean(change**2))), "linf": float(np.abs(change).max())}
+    return out
+
+
+def quick_predictor(
+    twin: Twin,
+    path: str | Path,
+    *,
+    step: float = 0.004,
+    repetitions: int = 3,
+    num_points: int = 800,
+    num_inducing: int = 200,
+    kernel: str = "linear_rbf_periodic",
+    adam_steps: int = 40,
+    seed: int = 0,
+) -> Path:
+    """A small exported predictor (TorchScript ``.pt`` or ``.pt2``) for tests and benchmarks.
+
+    A coarse twin grid (``step``, ``repetitions``), an exact GP on ``num_points`` of it
+    (physics initialisation, ``adam_steps`` Adam steps on the marginal likelihood), then the
+    Subset-of-Regressors mean on ``num_inducing`` random training points, exported through
+    :mod:`napas_gpt.export`. Not the paper's model (use the main job for that).
+    """
+    from napas_gpt.export import save_torch_export, save_torchscript
+    from napas_gpt.gp.models import DisturbanceGP
+    from napas_gpt.gp.sparse import SubsetOfRegressors
+    from napas_gpt.twin.grid import GridSpec, grid_experiment
+
+    ds = grid_experiment(twin, GridSpec(step=step, repetitions=repetitions), seed=seed)
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(ds.y), size=min(num_points, len(ds.y)), replace=False))
+    model = DisturbanceGP(ds.w[idx], ds.y[idx], kernel)
+    pitch = 0.027
+    effect = twin.effects.get("magnet_pitch_ripple")
+    if effect is not None and hasattr(effect, "pitch"):
+        pitch = float(effect.pitch)
+    model.initialize_from_physics(pitch=pitch)
+    if adam_steps > 0:
+        torch.manual_seed(seed)
+        optimizer = torch.optim.Adam(model.parameters(), lr=0.05)
+        model.train()
+        for _ in range(adam_steps):
+            optimizer.zero_grad()
+            loss = -model.marginal_log_likelihood()
+            loss.backward()
+            optimizer.step()
+    model.eval()
+    inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
+    sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])
+    spec = sr.to_predictor_spec(
+        domain_low=ds.w.min(0),
+        domain_high=ds.w.max(0),
+        clamp=5.0 * float(np.abs(ds.y).max()),
+        metadata={"model": "sr", "note": "napas_gpt.sim.experiment.quick_predictor"},
+    )
+    path = Path(path)
+    if path.suffix == ".pt2":
+        return save_torch_export(spec, path)
+    return save_torchscript(spec, path)
