@@ -5,6 +5,9 @@ defaults:
   - data: grid
   - model: exact
   - train: adam
+  - trajectory: paper
+  - control: default
+  - sim: default
   - _self_
 
 kernel:

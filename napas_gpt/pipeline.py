@@ -38,6 +38,13 @@ ABLATION_COLUMNS = (
 )
 
 
+def _with_overrides(cfg: DictConfig, overrides: dict[str, Any]) -> DictConfig:
+    """A copy of Hydra's (struct-locked) config with ``overrides`` merged in, new keys allowed."""
+    base = cfg.copy()
+    OmegaConf.set_struct(base, False)
+    return OmegaConf.merge(base, overrides)
+
+
 def _twin_truth(ds: GridDataset) -> dict[str, Any]:
     return ds.meta.get("twin_ground_truth", {}) if isinstance(ds.meta, dict) else {}
 
@@ -175,7 +182,9 @@ SPARSE_COLUMNS = (
 )
 
 
-def sparse_section(report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path) -> dict[str, Any]:
+def sparse_section(
+    report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path
+) -> dict[str, Any]:
     """Paper Section 4's real-time approximation: SR on M points, four ways to choose them."""
     from napas_gpt.gp.experiment import run_training
     from napas_gpt.report.figures import plot_bfr_vs_inducing
@@ -184,7 +193,7 @@ def sparse_section(report: Report, cfg: DictConfig, data_path: Path, out: Path, 
     rows = []
     for method in cfg.sparse.methods:
         for m in cfg.sparse.sizes:
-            run_cfg = OmegaConf.merge(
+            run_cfg = _with_overrides(
                 cfg,
                 {
                     "kernel": {"name": cfg.kernel.name},
@@ -200,7 +209,12 @@ def sparse_section(report: Report, cfg: DictConfig, data_path: Path, out: Path, 
             rows.append(run_training(run_cfg, out / "sparse" / f"{method}_M{m}"))
     write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
     plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
-    chosen = [r for r in rows if r["selection"] == cfg.sparse.deploy.selection and r["num_inducing"] == cfg.sparse.deploy.num_inducing]
+    chosen = [
+        r
+        for r in rows
+        if r["selection"] == cfg.sparse.deploy.selection
+        and r["num_inducing"] == cfg.sparse.deploy.num_inducing
+    ]
     deploy = chosen[0] if chosen else max(rows, key=lambda r: r["bfr_val"])
     exact_bfr = deploy["bfr_exact"]
     text = markdown_table(rows, SPARSE_COLUMNS)
@@ -213,8 +227,15 @@ def sparse_section(report: Report, cfg: DictConfig, data_path: Path, out: Path, 
         "predictor, median of repeated calls."
     )
     report.section("4. Real-time predictor: Subset of Regressors (paper Section 4)", text)
-    report.figure(out / "fig_sparse_bfr.png", "Held-out BFR against the number of SR points, per selection method")
-    return {"rows": rows, "deploy": deploy, "deploy_dir": str(out / "sparse" / f"{deploy['selection']}_M{deploy['num_inducing']}")}
+    report.figure(
+        out / "fig_sparse_bfr.png",
+        "Held-out BFR against the number of SR points, per selection method",
+    )
+    return {
+        "rows": rows,
+        "deploy": deploy,
+        "deploy_dir": str(out / "sparse" / f"{deploy['selection']}_M{deploy['num_inducing']}"),
+    }
 
 
 def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]:
@@ -227,15 +248,22 @@ def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]
         "Posterior-mean predictor exported as plain artifacts that load without napas_gpt or gpytorch:\n"
         + "\n".join(lines)
         + "\n\nParity with the in-process reference on 10k random in-domain inputs (max error / max |y|): "
-        + ", ".join(f"{k} {v:.1e}" if isinstance(v, float) else f"{k} {v}" for k, v in parity.items())
+        + ", ".join(
+            f"{k} {v:.1e}" if isinstance(v, float) else f"{k} {v}" for k, v in parity.items()
+        )
         + " (requirement 1e-10). Each artifact carries kernel, hyperparameters, input order/units, standardisation, "
         "training-domain box, package version and dataset hash; it flags out-of-domain inputs and clamps its output."
     )
     report.section("5. Exported predictors", text)
-    return {"paths": {k: str(v) for k, v in result.items() if isinstance(v, (str, Path))}, "parity": parity}
+    return {
+        "paths": {k: str(v) for k, v in result.items() if isinstance(v, (str, Path))},
+        "parity": parity,
+    }
 
 
-def simulation_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> dict[str, Any]:
+def simulation_section(
+    report: Report, cfg: DictConfig, predictor: Path, out: Path
+) -> dict[str, Any]:
     from napas_gpt.sim.experiment import run_validation, validation_table
 
     metrics = run_validation(cfg, out / "sim", predictor, verbose=False)
@@ -247,7 +275,10 @@ def simulation_section(report: Report, cfg: DictConfig, predictor: Path, out: Pa
         f"{100 * metrics['reduction_l2_pct'] / metrics['oracle_reduction_l2_pct']:.0f} % of the achievable reduction (target >= 80 %)."
     )
     report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
-    report.figure(out / "sim" / "fig_validation.png", "Fig. 5 analogue: reference and z error with and without the GP feedforward")
+    report.figure(
+        out / "sim" / "fig_validation.png",
+        "Fig. 5 analogue: reference and z error with and without the GP feedforward",
+    )
     return metrics
 
 
@@ -264,7 +295,9 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     summary["sparse"] = sparse["rows"]
     exported = export_section(report, Path(sparse["deploy_dir"]) / "predictor_spec.pt", out)
     summary["export"] = exported
-    summary["simulation"] = simulation_section(report, cfg, Path(exported["paths"]["torchscript"]), out)
+    summary["simulation"] = simulation_section(
+        report, cfg, Path(exported["paths"]["torchscript"]), out
+    )
     summary["total_seconds"] = time.perf_counter() - t0
     report.section(
         "Run",

@@ -112,7 +112,12 @@ def plot_bfr_vs_inducing(rows: Sequence[dict[str, Any]], path: str | Path) -> Pa
     if exact:
         ax.axhline(exact[0], color="k", ls="--", lw=1, label=f"exact GP ({exact[0]:.1f} %)")
         ax.axhline(exact[0] - 3.0, color="grey", ls=":", lw=1, label="exact - 3 points")
-    ax.set(xscale="log", xlabel="number of SR points M", ylabel="BFR on held-out repetition [%]", title="Subset of Regressors")
+    ax.set(
+        xscale="log",
+        xlabel="number of SR points M",
+        ylabel="BFR on held-out repetition [%]",
+        title="Subset of Regressors",
+    )
     ax.set_xticks(sorted({r["num_inducing"] for r in rows}))
     ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.legend(fontsize=8)
