@@ -23,8 +23,10 @@ hydra:
 sparse:
   methods: [random_best_of, greedy, kmeans, sgpr]
   sizes: [50, 100, 200, 400]
+  method_sizes:      # per-method override of `sizes`: SGPR trains its points (~2 min per run)
+    sgpr: [200]
   model:             # keys of conf/model/sr.yaml; the exact model comes from the ablation
     name: sr
-  deploy:
-    selection: greedy
+  deploy:            # the predictor exported and flown in the closed loop
+    selection: sgpr
     num_inducing: 200

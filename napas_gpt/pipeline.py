@@ -191,8 +191,9 @@ def sparse_section(
     from napas_gpt.report.tables import markdown_table
 
     rows = []
+    method_sizes = cfg.sparse.get("method_sizes") or {}
     for method in cfg.sparse.methods:
-        for m in cfg.sparse.sizes:
+        for m in method_sizes.get(method, cfg.sparse.sizes):
             run_cfg = _with_overrides(
                 cfg,
                 {

@@ -1,8 +1,13 @@
-# Subset of Regressors (paper Section 4) on M inducing points chosen from the training set.
+# Subset of Regressors (paper Section 4) on M inducing points (a training subset or, with
+# selection: sgpr, SGPR-optimised locations), with the exact model's hyperparameters.
 # python scripts/train.py model=sr model.selection=random_best_of model.num_inducing=200
 name: sr
 num_inducing: 200
-selection: greedy          # random_best_of (paper) | greedy | kmeans | sgpr
+# Inducing points: sgpr (SGPR-optimised locations; best, ~2 min at N=3600) | random_best_of
+# (the paper's best of n_candidates random subsets, scored on the selection split) |
+# greedy (pivoted Cholesky) | kmeans. Full twin data, M=200, exact BFR 87.0 %:
+# sgpr 86.6, random_best_of 84.2, kmeans 83.1, greedy 82.7.
+selection: sgpr
 n_candidates: 1000         # random_best_of: random subsets tried
 top_k: 5                   # random_best_of: best screened subsets re-fitted stably
 train_hypers: false        # false: the exact model's hyperparameters (paper); true: SR evidence

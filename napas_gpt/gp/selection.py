@@ -36,7 +36,9 @@ points:
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -177,6 +179,8 @@ def select_inducing(
                 "init": sgpr_init,
                 "init_score": init.score,
                 "bound_history": history,
+                "loss_first": history[0] if history else None,
+                "loss_last": history[-1] if history else None,
                 "sgpr_iter": sgpr_iter,
             },
         )
@@ -208,34 +212,35 @@ def _selection_split(
 _SCREEN_JITTER: tuple[float, ...] = (0.0, 1e-12, 1e-10, 1e-8)
 
 
-def _random_best_of(
-    model: DisturbanceGP,
+@contextlib.contextmanager
+def _single_thread() -> Iterator[None]:
+    """Run batched small-matrix work on one thread: a batch of 200 x 200 Cholesky
+    factorisations is ~10x slower with 2 threads on a shared 2-core machine (the threads
+    wait on each other), and these matrices are too small to gain from a second one."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _screen(
+    flat: Tensor,
+    n: int,
+    Ky: Tensor,
+    K_xs: Tensor,
+    ys: Tensor,
+    denom: float,
+    cand: Tensor,
+    scores: Tensor,
+    scale: float,
     M: int,
-    seed: int,
-    sel_w: np.ndarray,
-    sel_y: np.ndarray,
-    n_candidates: int,
-    progress: bool,
-    top_k: int,
     batch_size: int,
-) -> SelectionResult:
-    if n_candidates < 1:
-        raise NapasError(f"n_candidates must be >= 1, got {n_candidates}")
-    x, y = model.train_z, model.train_y_centered
-    n = x.shape[0]
-    s2 = model.noise_variance()
-    K = model.kernel_matrix(x)
-    P = K @ K  # K_XX^2 once (O(N^3)) so each candidate is an O(M^3) gather + solve
-    Ky = K @ y
-    # Rows = training points, so a candidate gathers an M x B block by one index.
-    K_xs = model.kernel_matrix(x, model.standardize(sel_w))
-    ys = torch.as_tensor(sel_y, dtype=DTYPE) - model.output_mean
-    denom = float((ys - ys.mean()).norm())
-    # Candidates are drawn up front, one randperm each, so they do not depend on batch_size.
-    g = torch.Generator().manual_seed(int(seed))
-    cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
-    scores = torch.full((n_candidates,), -torch.inf, dtype=DTYPE)
-    scale = float(P.diagonal().mean())
+    progress: bool,
+) -> None:
+    """Screen every candidate subset by its SR BFR on the selection split (into scores)."""
+    n_candidates = cand.shape[0]
     bar = tqdm(
         range(0, n_candidates, batch_size),
         desc=f"random_best_of M={M}",
@@ -245,8 +250,8 @@ def _random_best_of(
     )
     for start in bar:
         idx = cand[start : start + batch_size]
-        rows, cols = idx[:, :, None], idx[:, None, :]
-        G = P[rows, cols] + s2 * K[rows, cols]
+        # take() on linear indices is ~2x faster than 2-D advanced indexing.
+        G = flat.take(idx[:, :, None] * n + idx[:, None, :])
         b = Ky[idx].unsqueeze(-1)
         w = torch.empty_like(b)
         todo = torch.ones(idx.shape[0], dtype=torch.bool)
@@ -269,6 +274,42 @@ def _random_best_of(
         sc[~torch.isfinite(sc)] = -torch.inf
         scores[start : start + idx.shape[0]] = sc
     bar.close()
+
+
+def _random_best_of(
+    model: DisturbanceGP,
+    M: int,
+    seed: int,
+    sel_w: np.ndarray,
+    sel_y: np.ndarray,
+    n_candidates: int,
+    progress: bool,
+    top_k: int,
+    batch_size: int,
+) -> SelectionResult:
+    if n_candidates < 1:
+        raise NapasError(f"n_candidates must be >= 1, got {n_candidates}")
+    x, y = model.train_z, model.train_y_centered
+    n = x.shape[0]
+    s2 = model.noise_variance()
+    K = model.kernel_matrix(x)
+    Ky = K @ y
+    # The whole normal matrix K_XX^2 + s^2 K_XX once (O(N^3)), so each candidate is one
+    # M x M gather + Cholesky (O(M^3)).
+    normal = (K @ K).add_(K, alpha=float(s2))
+    del K
+    flat = normal.view(-1)
+    # Rows = training points, so a candidate gathers an M x B block by one index.
+    K_xs = model.kernel_matrix(x, model.standardize(sel_w))
+    ys = torch.as_tensor(sel_y, dtype=DTYPE) - model.output_mean
+    denom = float((ys - ys.mean()).norm())
+    # Candidates are drawn up front, one randperm each, so they do not depend on batch_size.
+    g = torch.Generator().manual_seed(int(seed))
+    cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
+    scores = torch.full((n_candidates,), -torch.inf, dtype=DTYPE)
+    scale = float(normal.diagonal().mean())
+    with _single_thread():
+        _screen(flat, n, Ky, K_xs, ys, denom, cand, scores, scale, M, batch_size, progress)
     if not bool(torch.isfinite(scores).any()):
         raise NapasError(
             "random_best_of: no candidate subset gave a solvable SR system; check the "
@@ -302,6 +343,10 @@ def _random_best_of(
 
 
 # ---------------------------------------------------------------------- greedy
+#: Up to this N the greedy selection forms K_XX once (8 N^2 bytes: 100 MB at N = 3600).
+_DENSE_GREEDY_MAX_N = 8000
+
+
 def _pivoted_cholesky(model: DisturbanceGP, M: int) -> np.ndarray:
     r"""Greedy max-residual-variance pivots of :math:`K_{XX}` (partial pivoted Cholesky).
 
@@ -310,6 +355,10 @@ def _pivoted_cholesky(model: DisturbanceGP, M: int) -> np.ndarray:
     """
     x = model.train_z
     n = x.shape[0]
+    # One N x N kernel call beats M small ones (K is symmetric: row i is column i): each
+    # small call is a few tiny parallel elementwise ops whose thread synchronisation
+    # dominates on a busy machine.
+    K = model.kernel_matrix(x) if n <= _DENSE_GREEDY_MAX_N else None
     d = model.covar_module(x, diag=True).to_dense().clone()
     d0 = float(d.max())
     L = torch.zeros(M, n, dtype=DTYPE)
@@ -320,9 +369,9 @@ def _pivoted_cholesky(model: DisturbanceGP, M: int) -> np.ndarray:
         piv.append(i)
         chosen[i] = True
         # Once the residual is at rounding level the remaining picks carry no information;
-        # still take distinct points, but stop updating the factor (sqrt of noise).
+        # still take distinct points, but stop updating the factor (sqrt of rounding noise).
         if float(d[i]) > 1e-13 * d0:
-            col = model.kernel_matrix(x, x[i : i + 1]).squeeze(-1)
+            col = K[i] if K is not None else model.kernel_matrix(x, x[i : i + 1]).squeeze(-1)
             row = (col - L[:m].mT @ L[:m, i]) / float(d[i]) ** 0.5
             L[m] = row
             d = d - row * row

@@ -137,11 +137,24 @@ def _hyperparameters(
 
 
 class SparseMeanPredictor(torch.nn.Module):
-    r"""Frozen posterior-mean predictor ``output_mean + k(z(w), Z) @ weights`` (eager torch).
+    r"""Frozen posterior-mean predictor ``output_mean + k(z(w), Z) @ weights`` in plain torch.
 
-    What gets deployed / timed: no solve at call time, only one ``B x M`` kernel block and a
-    matrix-vector product. Works for any weights, e.g. the exact GP with ``Z = X`` and
-    ``weights = alpha``.
+    What gets deployed and timed: no solve and no gpytorch dispatch at call time (a gpytorch
+    kernel call costs ~1 ms of Python overhead per sample), only the closed form of eq. 9
+    with everything that depends on ``Z`` precomputed. With :math:`u = z/\lambda`,
+    :math:`U = (Z - c)/\lambda` (``c`` the centroid of ``Z``, which keeps
+    :math:`|u|^2 + |U|^2 - 2 u\cdot U` free of cancellation) and
+    :math:`\omega_v = 2\pi s_v / p`,
+
+    .. math::
+
+        m(w) = \bar y + \sum_m w_m \sigma_1^2 \exp\Big(-\tfrac12 |u - U_m|^2
+               - \frac{D - \cos(\omega z)\cdot\cos(\omega Z_m)
+                      - \sin(\omega z)\cdot\sin(\omega Z_m)}{4\lambda_{\sin}^2}\Big)
+               + \sum_{v \in \{0,1\}} (z_v - c^{\mathrm{lin}}_v)\,\beta_v,
+
+    :math:`\beta_v = \sigma_v^2 \sum_m w_m (Z_{mv} - c^{\mathrm{lin}}_v)` (the linear term
+    folded into two numbers). Works for any weights, e.g. the exact GP with ``Z = X``.
     """
 
     def __init__(
@@ -155,20 +168,63 @@ class SparseMeanPredictor(torch.nn.Module):
         output_mean: Tensor,
     ) -> None:
         super().__init__()
-        self.kernel = copy.deepcopy(kernel)
-        for p in self.kernel.parameters():
-            p.requires_grad_(False)
-        self.register_buffer("inducing_z", inducing_z.detach().clone())
-        self.register_buffer("weights", weights.detach().clone())
-        self.register_buffer("input_mean", input_mean.detach().clone())
-        self.register_buffer("input_scale", input_scale.detach().clone())
-        self.register_buffer("output_mean", output_mean.detach().clone().reshape(()))
+        rbf, lin = _kernel_parts(kernel)
+        with torch.no_grad():
+            Z = inducing_z.detach().to(DTYPE)
+            w = weights.detach().to(DTYPE)
+            lam = rbf.lengthscale.detach().reshape(1, -1)
+            centre = Z.mean(0, keepdim=True)
+            U = (Z - centre) / lam
+            # log(sigma1^2 w_m) cannot be folded in (w_m may be negative): keep w separate.
+            const = rbf.outputscale.detach().log() - 0.5 * U.pow(2).sum(-1)
+            self.periodic = bool(rbf.periodic)
+            if self.periodic:
+                omega = 2.0 * math.pi * rbf.input_scale.detach().reshape(1, -1)
+                omega = omega / rbf.period_length.detach().reshape(())
+                kappa = 1.0 / (4.0 * rbf.periodic_lengthscale.detach().reshape(()) ** 2)
+                const = const - Z.shape[1] * kappa
+                feats = torch.cat(
+                    [U, kappa * torch.cos(omega * Z), kappa * torch.sin(omega * Z)], 1
+                )
+            else:
+                omega = torch.zeros(1, Z.shape[1], dtype=DTYPE)
+                feats = U
+            self.linear = lin is not None
+            if lin is not None:
+                dims = lin.active_dims.tolist()
+                c_lin = lin.offset.detach().reshape(-1).expand(len(dims))
+                var = lin.variance.detach().reshape(-1).expand(len(dims))
+                beta = var * ((Z[:, dims] - c_lin) * w[:, None]).sum(0)
+            else:
+                dims, c_lin, beta = [0], torch.zeros(1, dtype=DTYPE), torch.zeros(1, dtype=DTYPE)
+        self.lin_dims = [int(d) for d in dims]
+        self.register_buffer("input_mean", input_mean.detach().clone().to(DTYPE))
+        self.register_buffer("input_scale", input_scale.detach().clone().to(DTYPE))
+        self.register_buffer("output_mean", output_mean.detach().clone().to(DTYPE).reshape(()))
+        self.register_buffer("centre", centre)
+        self.register_buffer("inv_lam", 1.0 / lam)
+        self.register_buffer("omega", omega)
+        self.register_buffer("features_t", feats.mT.contiguous())
+        self.register_buffer("const", const)
+        self.register_buffer("weights", w.clone())
+        self.register_buffer("lin_offset", c_lin.clone())
+        self.register_buffer("lin_beta", beta.clone())
 
     @torch.no_grad()
     def forward(self, w: Tensor) -> Tensor:
         """Posterior mean (B,) in N at physical inputs ``w`` (B x 8)."""
         z = (w - self.input_mean) / self.input_scale
-        return self.kernel(z, self.inducing_z).to_dense() @ self.weights + self.output_mean
+        u = (z - self.centre) * self.inv_lam
+        if self.periodic:
+            t = z * self.omega
+            g = torch.cat([u, torch.cos(t), torch.sin(t)], -1)
+        else:
+            g = u
+        expo = g @ self.features_t + self.const - 0.5 * u.pow(2).sum(-1, keepdim=True)
+        out = expo.exp() @ self.weights + self.output_mean
+        if self.linear:
+            out = out + (z[:, self.lin_dims] - self.lin_offset) @ self.lin_beta
+        return out
 
 
 class SubsetOfRegressors(torch.nn.Module):

@@ -22,20 +22,20 @@ from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[2]
-M = 25
+M = 20
 FAST = {"n_candidates": 64, "sgpr_iter": 8, "sgpr_lr": 0.02, "progress": False}
 
 
 @pytest.fixture(scope="module")
 def setup():
     twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
-    ds = grid_experiment(twin, GridSpec(step=0.006, repetitions=3), seed=0)
-    split = paper_split(ds, n_train=300, seed=0)
+    ds = grid_experiment(twin, GridSpec(step=0.008, repetitions=3), seed=0)
+    split = paper_split(ds, n_train=200, seed=0)
     model = DisturbanceGP(ds.w[split.train], ds.y[split.train], "linear_rbf_periodic")
     model.initialize_from_physics(pitch=estimate_pitch(ds))
     train_exact(model, TrainConfig(max_iter=15, min_iter=15, warm_start_points=0, progress=False))
     model.eval()
-    sel = selection_split(ds, split, 150, seed=1)
+    sel = selection_split(ds, split, 80, seed=1)
     return ds, split, model, sel
 
 
@@ -46,7 +46,7 @@ def _sel(setup):
 
 def test_selection_split_is_disjoint_from_train_and_validation(setup):
     ds, split, _, sel = setup
-    assert len(sel) == 150 and len(np.unique(sel)) == 150
+    assert len(sel) == 80 and len(np.unique(sel)) == 80
     assert not np.isin(sel, split.train).any()
     assert not np.isin(sel, split.val).any()
     assert np.isin(ds.experiment[sel], split.train_experiments).all()

@@ -31,8 +31,8 @@ from napas_gpt.twin.plant import build_twin
 
 DT = torch.float64
 ROOT = Path(__file__).resolve().parents[2]
-GRID = GridSpec(step=0.006, repetitions=3)  # 16 x 16 points, 768 in all
-N_TRAIN = 300
+GRID = GridSpec(step=0.008, repetitions=3)  # 12 x 12 points, 432 in all
+N_TRAIN = 200
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +94,8 @@ def test_sr_marginal_likelihood_matches_dense_gaussian(exact):
     Q = kzx.mT @ torch.linalg.solve(kz, kzx)
     cov = Q + sr.noise_variance() * torch.eye(n, dtype=DT)
     dense = torch.distributions.MultivariateNormal(torch.zeros(n, dtype=DT), cov)
-    expected = float(dense.log_prob(sr.train_y_centered)) / n
-    assert math.isclose(float(sr.marginal_log_likelihood()), expected, rel_tol=1e-8)
+    expected = float(dense.log_prob(sr.train_y_centered).detach()) / n
+    assert math.isclose(float(sr.marginal_log_likelihood().detach()), expected, rel_tol=1e-8)
 
 
 def test_sr_hyperparameter_training_improves_evidence_and_leaves_exact_alone(exact):
@@ -103,7 +103,7 @@ def test_sr_hyperparameter_training_improves_evidence_and_leaves_exact_alone(exa
     sr = SubsetOfRegressors.from_exact(exact, exact.train_z[::10])
     history = fit_sr_hyperparameters(sr, steps=15, lr=0.02)
     assert history[-1] < history[0]
-    assert float(-sr.marginal_log_likelihood()) < history[0]
+    assert float(-sr.marginal_log_likelihood().detach()) < history[0]
     for k, v in exact.state_dict().items():
         assert torch.equal(v, before[k]), k
 
@@ -146,10 +146,28 @@ def test_spec_parity_with_reference_predict(exact, data):
     assert np.allclose(reference_std(spec, w_val), std, rtol=1e-8, atol=1e-10)
     assert spec.metadata["model"] == "sr" and spec.n_inducing == sr.num_inducing
     assert spec.metadata["hyperparameters"]["period_m"] == pytest.approx(
-        float(exact.rbf.period_length)
+        float(exact.rbf.period_length.detach())
     )
     with pytest.raises(NapasError, match="std_threshold"):
         sr.to_predictor_spec(w_tr.min(0), w_tr.max(0), clamp=1.0, include_variance=True)
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "linear_rbf", "linear_rbf_periodic"])
+def test_mean_predictor_matches_sr_predict(exact, data, kernel):
+    ds, split = data
+    if kernel == exact.kernel_name:
+        model = exact
+    else:
+        model = DisturbanceGP(ds.w[split.train], ds.y[split.train], kernel)
+        model.initialize_from_physics(pitch=0.027)
+    sr = SubsetOfRegressors.from_exact(model, model.train_z[::7])
+    w_val, _ = _val(data)
+    fast = sr.mean_predictor()(torch.as_tensor(w_val))
+    assert fast.dtype == DT
+    assert _rel(fast.numpy(), sr.predict(w_val)) < 1e-10
+    spec = sr.to_predictor_spec(ds.w.min(0), ds.w.max(0), clamp=100.0)
+    assert spec.kernel == kernel
+    assert _rel(reference_predict(spec, w_val), fast.numpy()) < 1e-10
 
 
 def test_sgpr_eval_mean_equals_exported_sr_mean(exact, data):
