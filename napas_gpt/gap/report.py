@@ -1,0 +1,349 @@
+"""Gap report: ``gap_report.json``, ``gap_report.md`` and figures, written atomically."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from napas_gpt.data.log import AXES
+from napas_gpt.gap.attribution import segment_psd
+from napas_gpt.gap.core import GapReport
+from napas_gpt.io import atomic_write_json, atomic_write_text
+
+__all__ = ["plot_gap_time", "plot_ranking", "plot_spectrum", "plot_xy_map", "write_report"]
+
+_PHASE_COLORS = {1: "#f4c7a1", 2: "#b8d8ba", 3: "#c9d4f0"}
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe copy: non-finite floats -> None, numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _shade_phases(ax: Any, t: np.ndarray, phase: np.ndarray) -> None:
+    edges = np.flatnonzero(np.diff(phase)) + 1
+    starts = np.r_[0, edges]
+    stops = np.r_[edges, len(phase)]
+    for a, b in zip(starts, stops):
+        color = _PHASE_COLORS.get(int(phase[a]))
+        if color:
+            ax.axvspan(t[a], t[min(b, len(t) - 1)], color=color, alpha=0.5, lw=0)
+
+
+def _phase_legend(ax: Any) -> None:
+    from matplotlib.patches import Patch
+
+    handles = [
+        Patch(color=_PHASE_COLORS[1], label="accelerating"),
+        Patch(color=_PHASE_COLORS[2], label="constant velocity"),
+        Patch(color=_PHASE_COLORS[3], label="settling"),
+    ]
+    ax.legend(handles=handles, loc="upper right", fontsize=7, ncol=3)
+
+
+def plot_gap_time(report: GapReport, path: str | Path) -> Path:
+    """Equivalent-force gap (x, y, z) and z error gap against time, phases shaded."""
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    arr = report.arrays
+    t, phase = arr["t_real"], arr["phase_real"]
+    fig, axes = plt.subplots(4, 1, figsize=(9.0, 8.0), sharex=True)
+    for ax, i in zip(axes[:3], (0, 1, 2)):
+        _shade_phases(ax, t, phase)
+        ax.plot(t, arr["force_display_real"][:, i], lw=0.7, color="k")
+        ax.set_ylabel(f"f_eq {AXES[i]} [N]")
+    _shade_phases(axes[3], t, phase)
+    axes[3].plot(t, arr["error_real"][:, 2] * 1e6, lw=0.7, color="C3")
+    axes[3].set(ylabel="e_real - e_sim, z [um]", xlabel="t [s]")
+    axes[0].set_title(
+        f"sim-to-real gap (equivalent force, < {report.details.get('display_lowpass_hz', 100):g} Hz)"
+        f" - top effect: {report.top_effect}"
+    )
+    _phase_legend(axes[0])
+    return save_figure(fig, path)
+
+
+def plot_heldout(report: GapReport, path: str | Path) -> Path:
+    """Held-out gap before and after adding the selected effects."""
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    arr = report.arrays
+    t, phase = arr["t_held"], arr["phase_held"]
+    fig, axes = plt.subplots(3, 1, figsize=(9.0, 6.5), sharex=True)
+    for ax, i in zip(axes, (0, 1, 2)):
+        _shade_phases(ax, t, phase)
+        ax.plot(t, arr["force_held_before"][:, i], lw=0.7, color="k", label="before")
+        if arr["has_after"]:
+            ax.plot(t, arr["force_held_after"][:, i], lw=0.7, color="C2", label="after")
+        ax.set_ylabel(f"f_eq {AXES[i]} [N]")
+    axes[0].legend(loc="upper left", fontsize=7)
+    axes[0].set_title(
+        f"held-out gap before / after adding {', '.join(report.selected) or 'nothing'} "
+        f"(shrink {report.shrink_pct:.0f} %)"
+    )
+    axes[-1].set_xlabel("t [s]")
+    return save_figure(fig, path)
+
+
+def plot_spectrum(report: GapReport, path: str | Path) -> Path:
+    """PSD of the equivalent force per axis with the noise model, and its cumulative excess."""
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    arr = report.arrays
+    noise = arr["noise"]
+    fs = arr["fs"]
+    x = np.nan_to_num(arr["force_real"])
+    nper = int(
+        min(2 ** int(math.log2(max(fs * 4, 64))), max(b - a for a, b in arr["segments_real"]))
+    )
+    nper = 2 ** int(math.log2(nper))
+    f, p = segment_psd(x, arr["segments_real"], fs, nper)
+    model = noise.psd(f)
+    fig, axes = plt.subplots(2, 1, figsize=(8.0, 7.0), sharex=True)
+    for i in (0, 1, 2):
+        axes[0].loglog(f[1:], p[1:, i], lw=0.8, label=f"{AXES[i]}", color=f"C{i}")
+        axes[0].loglog(f[1:], model[1:, i], lw=0.8, ls="--", color=f"C{i}")
+        excess = np.maximum(p[:, i] - model[:, i], 0.0)
+        cum = np.cumsum(excess) * (f[1] - f[0])
+        if cum[-1] > 0 and AXES[i] in report.details.get("gap_present_axes", []):
+            axes[1].semilogx(f[1:], cum[1:] / cum[-1], color=f"C{i}", label=AXES[i])
+    axes[0].set(ylabel="PSD of f_eq [N^2/Hz]", title="gap spectrum (dashed: noise floor model)")
+    axes[0].legend(fontsize=8)
+    axes[1].set(
+        xlabel="f [Hz]",
+        ylabel="cumulative excess over noise",
+        ylim=(0, 1.05),
+        title="axes with a gap above the noise floor",
+    )
+    for edge in (1, 5, 20, 100):
+        for ax in axes:
+            ax.axvline(edge, color="0.7", lw=0.6)
+    return save_figure(fig, path)
+
+
+def plot_xy_map(report: GapReport, path: str | Path) -> Path:
+    """Binned x-y map of the z equivalent-force gap."""
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    space = report.localization["by_space"]
+    fig, ax = plt.subplots(figsize=(5.6, 4.8))
+    if space["x"]:
+        values = np.array(
+            [[np.nan if v is None else v for v in row] for row in space["mean"]], dtype=float
+        )
+        lim = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
+        im = ax.pcolormesh(
+            np.asarray(space["x"]) * 1e3,
+            np.asarray(space["y"]) * 1e3,
+            values,
+            shading="nearest",
+            cmap="RdBu_r",
+            vmin=-lim,
+            vmax=lim,
+        )
+        fig.colorbar(im, ax=ax, label=f"mean f_eq {space['axis']} [N]")
+    ax.set(
+        xlabel="x [mm]",
+        ylabel="y [mm]",
+        aspect="equal",
+        title=f"gap map, {space['bin_size'] * 1e3:g} mm bins",
+    )
+    return save_figure(fig, path)
+
+
+def plot_ranking(report: GapReport, path: str | Path) -> Path:
+    """Bar chart: share of the held-out gap each candidate explains alone."""
+    import matplotlib.pyplot as plt
+
+    from napas_gpt.report.figures import save_figure
+
+    rows = report.ranking
+    fig, ax = plt.subplots(figsize=(7.0, 0.45 * len(rows) + 1.5))
+    names = [r["effect"] for r in rows][::-1]
+    vals = [max(r["explained_heldout_pct"], -20.0) for r in rows][::-1]
+    colors = [
+        "C2" if n in report.selected else ("C0" if r["significant"] else "0.6")
+        for n, r in zip(names, rows[::-1])
+    ]
+    ax.barh(names, vals, color=colors)
+    for y, v in enumerate(vals):
+        ax.text(max(v, 0) + 1, y, f"{v:.1f} %", va="center", fontsize=8)
+    ax.axvline(0, color="k", lw=0.6)
+    ax.set(
+        xlabel="held-out gap explained above the noise floor [%]",
+        title=f"candidate ranking - top: {report.top_effect}",
+        xlim=(min(-5.0, min(vals) - 5), 115),
+    )
+    return save_figure(fig, path)
+
+
+def _fmt(x: Any, unit: str = "", scale: float = 1.0) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x * scale:.3g}{unit}"
+
+
+def markdown(report: GapReport) -> str:
+    """The readable report."""
+    d = report.to_dict()
+    lines = ["# Sim-to-real gap diagnosis", ""]
+    lines += [
+        f"**Top effect: `{report.top_effect}`** - {d['decision']}.",
+        "",
+        f"- selected: {', '.join(f'`{s}`' for s in report.selected) or 'none'}",
+        f"- held-out gap shrink once added: **{report.shrink_pct:.1f} %** "
+        "(gap above the noise floor, held-out data; shrinks above "
+        f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)",
+        f"- axes with a gap above the noise floor: {', '.join(d['gap_present_axes']) or 'none'}",
+    ]
+    if d["partial"]:
+        lines.append(
+            "- partially explaining (not asserted): "
+            + ", ".join(f"`{p['effect']}`" for p in d["partial"])
+        )
+    lines += ["", "## Ranking (each candidate alone, fitted on training data)", ""]
+    lines += [
+        "| effect | kind | held-out explained % | total % | train % | z | significant |",
+        "|---|---|---:|---:|---:|---:|:-:|",
+    ]
+    for r in report.ranking:
+        lines.append(
+            f"| `{r['effect']}` | {r['kind']} | {r['explained_heldout_pct']:.1f} | "
+            f"{r['explained_heldout_total_pct']:.1f} | {r['explained_train_pct']:.1f} | "
+            f"{_fmt(r['z_score'])} | {'yes' if r['significant'] else 'no'} |"
+        )
+    if d["selected_params"]:
+        lines += ["", "## Fitted parameters of the selected effects", ""]
+        for name, params in d["selected_params"].items():
+            shown = ", ".join(f"{k} = {_fmt(v)}" for k, v in params.items())
+            lines.append(f"- `{name}`: {shown}")
+    lines += ["", "## Gap before / after (held-out)", ""]
+    lines += [
+        "| axis | error rms before | after | force rms before [N] | after [N] | shrink of the excess % |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for a, row in d["shrink"]["per_axis"].items():
+        unit = " um" if a in ("x", "y", "z") else " urad"
+        lines.append(
+            f"| {a} | {_fmt(row['error_rms_before'], unit, 1e6)} | {_fmt(row['error_rms_after'], unit, 1e6)} | "
+            f"{_fmt(row['force_rms_before'])} | {_fmt(row['force_rms_after'])} | {row['excess_shrink_pct']:.1f} |"
+        )
+    loc = report.localization
+    lines += ["", "## Where the gap lies (real log)", "", "### By axis", ""]
+    lines += [
+        "| axis | error rms | force rms [N] | excess over noise | gap |",
+        "|---|---:|---:|---:|:-:|",
+    ]
+    for a, row in loc["by_axis"].items():
+        unit = " um" if a in ("x", "y", "z") else " urad"
+        lines.append(
+            f"| {a} | {_fmt(row['error_rms'], unit, 1e6)} | {_fmt(row['force_rms'])} | "
+            f"{_fmt(row['excess_over_noise'])} | {'yes' if row['gap_present'] else 'no'} |"
+        )
+    lines += ["", "### By phase (display-band force rms [N])", ""]
+    lines += ["| phase | share | x | y | z |", "|---|---:|---:|---:|---:|"]
+    for name, row in loc["by_phase"].items():
+        fr = row["force_rms"]
+        lines.append(
+            f"| {name} | {100 * row['fraction']:.0f} % | {_fmt(fr['x'])} | {_fmt(fr['y'])} | {_fmt(fr['z'])} |"
+        )
+    lines += ["", "### By band (share of the excess over the noise floor)", ""]
+    bands = list(next(iter(loc["by_band"].values())).keys())
+    lines += ["| axis | " + " | ".join(bands) + " |", "|---|" + "---:|" * len(bands)]
+    for a in ("x", "y", "z"):
+        row = loc["by_band"][a]
+        lines.append(
+            f"| {a} | "
+            + " | ".join(f"{100 * row[b]['excess_fraction']:.0f} %" for b in bands)
+            + " |"
+        )
+    coh = loc["coherence"]
+    lines += ["", "### Strongest regressors (correlation with the display-band gap)", ""]
+    lines.append(
+        f"- pitch estimated from the z gap: {_fmt(coh['pitch_estimate_m'], ' mm', 1e3)} "
+        f"(R^2 {_fmt(coh['pitch_r2_z'])})"
+    )
+    for a, row in coh["axes"].items():
+        lines.append(
+            f"- {a}: "
+            + ", ".join(f"{k} (r = {row['correlation'][k]:+.2f})" for k in row["strongest"])
+        )
+    data = d["data"]
+    lines += ["", "## Data", ""]
+    for key in ("real", "heldout"):
+        info = data.get(key)
+        if not info:
+            continue
+        lines.append(
+            f"- {key}: `{info['source']}`, {info['samples']} samples at {info['sample_rate']:g} Hz, "
+            f"{len(info['nan_segments'])} NaN segment(s) ({info['nan_samples']} samples) excluded, "
+            f"{100 * info['excluded_fraction']:.2f} % of samples excluded"
+        )
+    lines.append(f"- held-out: {data['split']}")
+    sim = d["sim"]
+    lines.append(
+        f"- sim: backend {sim['backend']}, static model {sim['static_model']}, "
+        f"controller {sim['controller']['bandwidth_hz']} Hz at {sim['controller']['fs']:g} Hz"
+    )
+    for note in sim["notes"]:
+        lines.append(f"- note: {note}")
+    sig = d["significance"]
+    lines += [
+        "",
+        "## Significance rule",
+        "",
+        f"{sig['rule']} (z_critical {sig['z_critical']}, min_step_fraction "
+        f"{sig['min_step_fraction']}, min_explained {sig['min_explained']}). The noise floor "
+        "is estimated from the data: the PSD model white cos^2 + sensor (2 sin)^4 fitted in "
+        f"{sig['noise_band_hz'][0]:.0f}-{sig['noise_band_hz'][1]:.0f} Hz to the training residual of "
+        "the whole library.",
+        "",
+        "## Figures",
+        "",
+        "![gap against time](gap_time.png)",
+        "![held-out before/after](gap_heldout.png)",
+        "![spectrum](gap_spectrum.png)",
+        "![x-y map](gap_xy_map.png)",
+        "![ranking](gap_ranking.png)",
+        "",
+        f"Timing: {', '.join(f'{k} {v:.1f} s' for k, v in d['timing_s'].items())}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: GapReport, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``gap_report.json``, ``gap_report.md`` and the figures into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "json": atomic_write_json(out / "gap_report.json", _clean(report.to_dict())),
+        "md": atomic_write_text(out / "gap_report.md", markdown(report)),
+    }
+    if report.arrays:
+        paths["gap_time"] = plot_gap_time(report, out / "gap_time.png")
+        paths["gap_heldout"] = plot_heldout(report, out / "gap_heldout.png")
+        paths["spectrum"] = plot_spectrum(report, out / "gap_spectrum.png")
+        paths["xy_map"] = plot_xy_map(report, out / "gap_xy_map.png")
+        paths["ranking"] = plot_ranking(report, out / "gap_ranking.png")
+    return paths

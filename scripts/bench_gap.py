@@ -1,0 +1,397 @@
+"""Withheld-effect benchmark of the sim-to-real gap diagnosis (napas_gpt.gap).
+
+For every case the twin ("real" machine) makes two closed-loop logs -- a training
+trajectory and a *different* held-out trajectory -- with the case's effect switched on at
+its default (realistic) magnitude, while the sim's learned static model lacks it:
+
+* a static effect (magnet_pitch_ripple, frame_coupling, tilt_trend) is left out of the
+  learned static model (the sim's "GP" is the twin's static disturbance without it: an
+  ideal GP trained on data without that effect);
+* a dynamic / sensor effect (eddy_damping, force_crosstalk, actuator_delay, gain_error,
+  sensor_periodic_error) is added to the twin as a closed-loop plug-in
+  (``napas_gpt.sim.plant``), the sim has none;
+* ``none``: nothing withheld; ``two_effects``: magnet_pitch_ripple + eddy_damping;
+  ``out_of_library``: a floor vibration (z force 0.25 N at 1.7 Hz + 0.15 N at 4.3 Hz), not
+  in the candidate library; ``jerk_force``: F_xy = +m 2 ms x jerk (a force *leading* the
+  command, which no causal delay produces), also outside the library.
+
+The machine runs the rigid-body feedforward plus the learned static model as GP
+feedforward. The twin's air mounts sway (Ornstein-Uhlenbeck, 1 um / 2 s) so that the
+coil/metrology pose varies within a log; with the twin's default 900 s drift the pose is
+constant within a 10 s log and frame coupling is a constant force that no single log can
+tell from a gain error (``--drift-time 900`` shows it).
+
+The diagnosis sees only the logs and the learned model (never ``meta.twin_ground_truth``).
+Without the closed-loop simulator (``napas_gpt.sim.loop``) the logs come from a fallback:
+the gap package's own per-axis loop with the effects as true-parameter plug-ins.
+
+    python scripts/bench_gap.py                     # all cases, ~10 s logs
+    python scripts/bench_gap.py --cases none,eddy_damping --quick
+    python scripts/bench_gap.py --markdown bench_gap.md
+
+The last line is ``attribution accuracy: <x>`` (correct cases / cases).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.gap import diagnose
+from napas_gpt.sim.control import design_controller
+from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
+from napas_gpt.twin.plant import AirMountDrift, Twin, build_twin
+
+ROOT = Path(__file__).resolve().parents[1]
+STATIC = ("magnet_pitch_ripple", "frame_coupling", "tilt_trend")
+DYNAMIC = (
+    "eddy_damping",
+    "force_crosstalk",
+    "actuator_delay",
+    "gain_error",
+    "sensor_periodic_error",
+)
+LIBRARY = STATIC + DYNAMIC
+#: case -> withheld effects.
+CASES: dict[str, tuple[str, ...]] = {
+    "none": (),
+    **{name: (name,) for name in LIBRARY},
+    "two_effects": ("magnet_pitch_ripple", "eddy_damping"),
+    "out_of_library": ("floor_vibration",),
+    "jerk_force": ("jerk_force",),
+}
+OUT_OF_LIBRARY = ("floor_vibration", "jerk_force")
+TS = 1.0 / 2000.0
+
+
+def expected(case: str) -> str:
+    """The right answer's label: an effect name, ``none``, ``unexplained`` or ``a+b``."""
+    effects = CASES[case]
+    if not effects:
+        return "none"
+    if any(e in OUT_OF_LIBRARY for e in effects):
+        return "unexplained"
+    return "+".join(effects)
+
+
+def trajectories(quick: bool) -> tuple[Trajectory, Trajectory]:
+    """Training and held-out trajectories (different paths and speeds), ~10 s each."""
+    if quick:
+        # Short, but each path still has x, y and diagonal moves: a static map needs 2-D
+        # coverage to generalise to another path.
+        train = xy_path(
+            np.array([[0.015, 0.015], [0.055, 0.015], [0.055, 0.055], [0.015, 0.02]]),
+            0.06,
+            0.6,
+            12.0,
+            600.0,
+            TS,
+            dwell=0.3,
+            lead_in=0.3,
+            lead_out=0.3,
+        )
+        held = xy_path(
+            np.array([[0.03, 0.08], [0.09, 0.08], [0.09, 0.04], [0.05, 0.06]]),
+            0.05,
+            0.6,
+            12.0,
+            600.0,
+            TS,
+            dwell=0.3,
+            lead_in=0.3,
+            lead_out=0.3,
+        )
+        return train, held
+    train = xy_path(
+        paper_validation_waypoints(),
+        0.05,
+        0.5,
+        10.0,
+        500.0,
+        TS,
+        dwell=1.0,
+        lead_in=1.0,
+        lead_out=1.0,
+    )
+    held = xy_path(
+        np.array([[0.03, 0.08], [0.09, 0.08], [0.09, 0.03], [0.03, 0.03], [0.06, 0.06]]),
+        0.04,
+        0.5,
+        10.0,
+        500.0,
+        TS,
+        dwell=0.4,
+        lead_in=0.5,
+        lead_out=0.5,
+    )
+    return train, held
+
+
+def make_twin(drift_time: float = 2.0) -> Twin:
+    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin.drift = AirMountDrift(correlation_time=float(drift_time))
+    return twin
+
+
+@dataclass
+class Case:
+    """Two logs of one case and the sim's learned static model."""
+
+    name: str
+    train: ClosedLoopLog
+    heldout: ClosedLoopLog
+    learned: Any  # numpy w (T x 8) -> F_z (T,)
+    simulator: str
+
+
+def _exogenous_force(effects: tuple[str, ...], traj: Trajectory) -> np.ndarray | None:
+    force = np.zeros((len(traj), 6))
+    t = np.arange(len(traj)) * TS
+    if "floor_vibration" in effects:
+        force[:, 2] += 0.25 * np.sin(2 * np.pi * 1.7 * t + 0.3) + 0.15 * np.sin(
+            2 * np.pi * 4.3 * t + 1.1
+        )
+    if "jerk_force" in effects:
+        force[:, :2] += 9.4 * 2e-3 * traj.jerk
+    return force if np.any(force) else None
+
+
+def make_case(name: str, *, quick: bool = False, seed: int = 0, drift_time: float = 2.0) -> Case:
+    """Simulate the two logs of case ``name`` (module docstring)."""
+    import torch
+
+    effects = CASES[name]
+    twin = make_twin(drift_time)
+    learned_names = [n for n in twin.static_effects if n not in effects]
+
+    def learned(w: np.ndarray) -> np.ndarray:
+        return twin.static_disturbance(np.asarray(w), only=learned_names).numpy()
+
+    def learned_torch(w: torch.Tensor) -> torch.Tensor:
+        return twin.static_disturbance(w, only=learned_names)
+
+    train_traj, held_traj = trajectories(quick)
+    controller = design_controller()
+    logs = []
+    have_sim = importlib.util.find_spec("napas_gpt.sim.loop") is not None
+    for i, traj in enumerate((train_traj, held_traj)):
+        force = _exogenous_force(effects, traj)
+        if have_sim:
+            from napas_gpt.sim import plant as sim_plant
+            from napas_gpt.sim.loop import simulate
+
+            plug_ins = {
+                "eddy_damping": sim_plant.EddyDamping,
+                "force_crosstalk": sim_plant.ForceCrosstalk,
+                "actuator_delay": sim_plant.ActuatorDelay,
+                "gain_error": sim_plant.GainError,
+                "sensor_periodic_error": sim_plant.SensorPeriodicError,
+            }
+            plant = sim_plant.RigidBodyPlant.from_twin(
+                twin, effects=[plug_ins[e]() for e in effects if e in plug_ins]
+            )
+            result = simulate(
+                traj,
+                controller,
+                plant,
+                feedforward=learned_torch,
+                seed=seed * 100 + 10 + i,
+                force_disturbance=None if force is None else torch.as_tensor(force)[None],
+            )
+            log = result.to_log()
+        else:
+            log = _fallback_log(
+                twin, effects, traj, controller, learned, force, seed * 100 + 10 + i
+            )
+        log.source = f"<{name} {'train' if i == 0 else 'heldout'}>"
+        logs.append(log)
+    return Case(name, logs[0], logs[1], learned, "napas_gpt.sim.loop" if have_sim else "fallback")
+
+
+def _fallback_log(
+    twin: Twin,
+    effects: tuple[str, ...],
+    traj: Trajectory,
+    controller: Any,
+    learned: Any,
+    force: np.ndarray | None,
+    seed: int,
+) -> ClosedLoopLog:
+    """A twin log from the gap package's per-axis loop (no closed-loop simulator)."""
+    from napas_gpt.gap import candidates as cand
+    from napas_gpt.gap.replay import SimModel, replay
+    from napas_gpt.sim.control import NAPAS_MASSES, rigid_body_feedforward
+
+    rng = np.random.default_rng(seed)
+    n = len(traj)
+    ref = np.zeros((n, 6))
+    ref[:, :2] = traj.pos
+    acc = np.zeros((n, 6))
+    acc[:, :2] = traj.acc
+    pose = twin.drift.sample(np.arange(n) * TS, rng)
+    pose_meas = pose + np.asarray(twin.sensors.pose_noise) * rng.standard_normal((n, 6))
+    w_ref = np.concatenate([ref[:, :2], pose_meas], axis=1)
+    f_ff = rigid_body_feedforward(acc) - np.pad(learned(w_ref)[:, None], ((0, 0), (2, 3)))
+    template = ClosedLoopLog(
+        t=np.arange(n) * TS,
+        ref=ref,
+        q=ref,
+        q_cm=pose_meas,
+        f_fb=np.zeros((n, 6)),
+        f_ff=f_ff,
+        meta={"sample_rate": 1.0 / TS},
+        source="<fallback>",
+    )
+    signals = cand.signals_from_log(template, NAPAS_MASSES)
+    true_static = np.zeros((n, 6))
+    true_static[:, 2] = twin.static_disturbance(np.concatenate([ref[:, :2], pose], axis=1)).numpy()
+    terms: list[cand.LoopTerm] = [cand.ExogenousTerm("static", "force", true_static)]
+    noise = np.zeros((n, 6))
+    noise[:, :3] = twin.sensors.position_noise * rng.standard_normal((n, 3))
+    noise[:, 3:] = 5e-8 * rng.standard_normal((n, 3))
+    terms.append(cand.ExogenousTerm("noise", "measurement", noise))
+    if force is not None:
+        terms.append(cand.ExogenousTerm("exogenous", "force", force))
+    true_params = {
+        "eddy_damping": (cand.EddyDamping(), [20.0, 20.0, 10.0], {}),
+        "force_crosstalk": (cand.ForceCrosstalk(), [0.02, -0.015], {}),
+        "actuator_delay": (cand.ActuatorDelay(), [], {"delay": 250e-6}),
+        "gain_error": (cand.GainError(), [0.01], {}),
+    }
+    for e in effects:
+        if e in true_params:
+            c, th, nl = true_params[e]
+            terms.append(
+                cand.FittedCandidate(c, np.asarray(th, dtype=float), nl).loop_term(signals)
+            )
+    model = SimModel(controller=controller, masses=np.asarray(NAPAS_MASSES), static_model=None)
+    trace = replay(template, model, terms, signals)
+    return ClosedLoopLog(
+        t=template.t,
+        ref=ref,
+        q=trace.q,
+        q_cm=pose_meas,
+        f_fb=trace.f_fb,
+        f_ff=f_ff,
+        meta={"sample_rate": 1.0 / TS, "source": "fallback per-axis twin"},
+        source="<fallback>",
+    )
+
+
+def judge(case: str, report: Any) -> bool:
+    want = expected(case)
+    if "+" in want:
+        return set(want.split("+")) <= set(report.selected)
+    return report.top_effect == want
+
+
+def confusion_matrix(rows: list[dict[str, Any]]) -> str:
+    """Markdown confusion matrix: true label (rows) x predicted top effect (columns)."""
+    labels = ["none", *LIBRARY, "unexplained"]
+    counts: dict[tuple[str, str], int] = {}
+    for r in rows:
+        if "+" in r["expected"]:
+            continue
+        counts[(r["expected"], r["top"])] = counts.get((r["expected"], r["top"]), 0) + 1
+    true_labels = [lab for lab in labels if any(r["expected"] == lab for r in rows)]
+    short = {lab: lab.replace("_", " ") for lab in labels}
+    lines = ["| true \\ predicted | " + " | ".join(short[c] for c in labels) + " |"]
+    lines.append("|---|" + "---:|" * len(labels))
+    for t in true_labels:
+        cells = [str(counts.get((t, p), 0) or ".") for p in labels]
+        lines.append(f"| {short[t]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", default=",".join(CASES), help="comma-separated case names")
+    parser.add_argument("--quick", action="store_true", help="~3 s logs instead of ~10 s")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--drift-time", type=float, default=2.0, help="air-mount sway time [s]")
+    parser.add_argument("--backend", default="auto", help="gap.sim.backend")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the tables here")
+    args = parser.parse_args()
+    names = [c.strip() for c in args.cases.split(",") if c.strip()]
+    unknown = sorted(set(names) - set(CASES))
+    if unknown:
+        raise SystemExit(f"unknown case(s) {unknown}; expected {list(CASES)}")
+    import torch
+
+    print(
+        f"bench_gap: {len(names)} cases | {'quick' if args.quick else 'full'} logs | "
+        f"torch {torch.__version__} | {os.cpu_count()} cpus | {platform.machine()} | "
+        f"load avg {os.getloadavg()[0]:.2f}"
+    )
+    rows = []
+    for name in names:
+        t0 = time.perf_counter()
+        case = make_case(name, quick=args.quick, seed=args.seed, drift_time=args.drift_time)
+        t_sim = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        report = diagnose(
+            case.train, case.heldout, {"sim": {"backend": args.backend}}, static_model=case.learned
+        )
+        t_diag = time.perf_counter() - t0
+        ok = judge(name, report)
+        top_row = report.ranking[0]
+        rows.append(
+            {
+                "case": name,
+                "expected": expected(name),
+                "top": report.top_effect,
+                "selected": report.selected,
+                "ok": ok,
+                "shrink": report.shrink_pct,
+                "explained": report.details["explained_heldout_pct"],
+                "best": f"{top_row['effect']} {top_row['explained_heldout_pct']:.0f} %",
+                "diag_s": t_diag,
+                "sim_s": t_sim,
+                "samples": (len(case.train), len(case.heldout)),
+                "simulator": case.simulator,
+                "params": report.details["selected_params"],
+            }
+        )
+        print(
+            f"{name:22s} expected {expected(name):36s} top {report.top_effect:22s} "
+            f"selected {','.join(report.selected) or '-':40s} shrink {report.shrink_pct:6.1f} % "
+            f"{'OK ' if ok else 'BAD'} diagnosis {t_diag:5.1f} s (logs {len(case.train)} + "
+            f"{len(case.heldout)} samples, sim {t_sim:4.1f} s, {case.simulator})",
+            flush=True,
+        )
+    table = [
+        "| case | expected | top effect | selected | held-out explained % | shrink % | ok | diagnosis s |",
+        "|---|---|---|---|---:|---:|:-:|---:|",
+    ]
+    for r in rows:
+        table.append(
+            f"| {r['case']} | {r['expected']} | {r['top']} | {', '.join(r['selected']) or '-'} | "
+            f"{r['explained']:.0f} | {r['shrink']:.1f} | {'yes' if r['ok'] else 'NO'} | "
+            f"{r['diag_s']:.1f} |"
+        )
+    text = "\n".join(table) + "\n\n" + confusion_matrix(rows) + "\n"
+    print()
+    print(text)
+    if args.markdown is not None:
+        from napas_gpt.io import atomic_write_text
+
+        atomic_write_text(args.markdown, text)
+    worst = max((r["diag_s"] for r in rows), default=math.nan)
+    print(f"slowest diagnosis: {worst:.1f} s; load avg at end {os.getloadavg()[0]:.2f}")
+    accuracy = sum(r["ok"] for r in rows) / max(len(rows), 1)
+    print(f"attribution accuracy: {accuracy:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""End to end on twin logs (a reduced withheld-effect benchmark) and bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from gap_helpers import ROOT, synthetic_log
+from omegaconf import OmegaConf
+
+from napas_gpt.data.log import ClosedLoopLog, load_log, save_log
+from napas_gpt.errors import NapasError
+from napas_gpt.gap import diagnose, write_report
+from napas_gpt.gap.core import DEFAULTS, merged_config
+
+REQUIRED = ("top_effect", "selected", "ranking", "gap_rms_before", "gap_rms_after", "shrink_pct")
+
+
+def _run(case):
+    # The per-axis numpy backend (same model as the simulator's, see test_gap_replay):
+    # faster for short logs; the ripple test runs the default backend.
+    return diagnose(
+        case.train, case.heldout, {"sim": {"backend": "linear"}}, static_model=case.learned
+    )
+
+
+def _with_dropout(log: ClosedLoopLog, start: int, stop: int) -> ClosedLoopLog:
+    q = log.q.copy()
+    q[start:stop] = np.nan
+    f_fb = log.f_fb.copy()
+    f_fb[start + 50 : stop - 50, 2] = np.nan
+    return ClosedLoopLog(log.t, log.ref, q, log.q_cm, f_fb, log.f_ff, dict(log.meta), log.source)
+
+
+@pytest.fixture(scope="module")
+def ripple_report(quick_case):
+    case = quick_case("magnet_pitch_ripple")
+    train = _with_dropout(case.train, 3000, 3400)
+    return diagnose(train, case.heldout, static_model=case.learned)
+
+
+def test_withheld_static_effect_is_found_and_shrinks(ripple_report):
+    r = ripple_report
+    assert r.top_effect == "magnet_pitch_ripple" and r.selected[0] == "magnet_pitch_ripple"
+    assert r.shrink_pct >= 80.0
+    assert r.ranking[0]["effect"] == "magnet_pitch_ripple"
+    pitch = r.details["selected_params"]["magnet_pitch_ripple"]["pitch"]
+    assert abs(pitch - 0.027) < 5e-4  # estimated from the data
+    loc = r.localization
+    assert set(loc) >= {"by_axis", "by_phase", "by_band", "by_space", "coherence"}
+    assert loc["by_axis"]["z"]["gap_present"] and not loc["by_axis"]["x"]["gap_present"]
+    assert r.gap_rms_after["z"] < 0.2 * r.gap_rms_before["z"]
+
+
+def test_nan_segments_are_reported_and_excluded(ripple_report):
+    data = ripple_report.details["data"]["real"]
+    assert data["nan_segments"] == [[3000, 3400]]
+    assert data["excluded_samples"] >= 402
+    assert (
+        "not interpolated" not in data["handling"] or "nothing is interpolated" in data["handling"]
+    )
+
+
+def test_withheld_dynamic_effect_is_found(quick_case):
+    r = _run(quick_case("gain_error"))
+    assert r.top_effect == "gain_error" and r.shrink_pct >= 80.0
+    params = r.details["selected_params"]["gain_error"]
+    assert params["gain_error_z"] == pytest.approx(0.01, rel=0.02)  # the twin's 1 %
+
+
+def test_no_gap_gives_none(quick_case):
+    r = _run(quick_case("none"))
+    assert r.top_effect == "none" and r.selected == [] and r.shrink_pct == 0.0
+
+
+def test_effect_outside_the_library_is_unexplained(quick_case):
+    r = _run(quick_case("out_of_library"))
+    assert r.top_effect == "unexplained" and r.selected == []
+    assert "z" in r.details["gap_present_axes"]
+
+
+def test_report_files(ripple_report, tmp_path):
+    write_report(ripple_report, tmp_path)
+    for name in (
+        "gap_report.json",
+        "gap_report.md",
+        "gap_time.png",
+        "gap_heldout.png",
+        "gap_spectrum.png",
+        "gap_xy_map.png",
+        "gap_ranking.png",
+    ):
+        assert (tmp_path / name).stat().st_size > 0
+    text = (tmp_path / "gap_report.json").read_text()
+    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    for key in REQUIRED:
+        assert key in data
+    assert set(data["localization"]) >= {"by_axis", "by_phase", "by_band"}
+    row = data["ranking"][0]
+    assert set(row) >= {"effect", "explained_heldout_pct", "params"}
+    md = (tmp_path / "gap_report.md").read_text()
+    assert "Top effect: `magnet_pitch_ripple`" in md
+
+
+# ------------------------------------------------------------------------- bad input
+def test_log_with_missing_channel(tmp_path, controller):
+    log = synthetic_log(controller)
+    arrays = {k: getattr(log, k) for k in ("t", "ref", "q", "f_fb", "f_ff")}
+    arrays["meta"] = json.dumps(log.meta)
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(NapasError, match="missing channel.*q_cm"):
+        load_log(tmp_path / "bad.npz")
+
+
+def test_log_with_mismatched_lengths(controller):
+    log = synthetic_log(controller)
+    with pytest.raises(NapasError, match="mismatched lengths"):
+        ClosedLoopLog(log.t, log.ref, log.q[:-5], log.q_cm, log.f_fb, log.f_ff, log.meta)
+
+
+def test_single_log_is_held_out_against_itself(controller):
+    log = synthetic_log(controller, seconds=3.0, noise=5e-9)
+    r = diagnose(log, config={"sim": {"backend": "linear"}})
+    assert r.top_effect == "none"
+    assert r.details["data"]["split"]["mode"] == "blocks"
+    assert r.details["data"]["train_samples"] > r.details["data"]["heldout_samples"] > 0
+
+
+def test_mostly_nan_log_is_refused(controller):
+    log = synthetic_log(controller)
+    log.q[: int(0.6 * len(log))] = np.nan
+    with pytest.raises(NapasError, match="> 50 %"):
+        diagnose(log)
+
+
+def test_log_at_another_rate_and_with_another_controller(controller):
+    log = synthetic_log(controller)
+    with pytest.raises(NapasError, match="gap.sim.fs"):
+        diagnose(log, config={"sim": {"fs": 1000.0}})
+    other = dict(log.meta)
+    other["controller"] = {"bandwidth_hz": 15.0, "fs": 2000.0}
+    log2 = ClosedLoopLog(log.t, log.ref, log.q, log.q_cm, log.f_fb, log.f_ff, other, "<other>")
+    with pytest.raises(NapasError, match="another controller"):
+        diagnose(log2)
+
+
+def test_bad_config_key():
+    with pytest.raises(NapasError, match="unknown key"):
+        merged_config({"simm": {}})
+
+
+def test_conf_file_mirrors_the_library_defaults():
+    conf = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "gap" / "default.yaml"))
+    defaults = json.loads(json.dumps(DEFAULTS).replace('"inf"', "Infinity"))
+    assert json.dumps(conf, sort_keys=True) == json.dumps(defaults, sort_keys=True)
+
+
+def test_gap_package_never_touches_twin_internals():
+    for path in (ROOT / "napas_gpt" / "gap").glob("*.py"):
+        text = path.read_text()
+        assert not re.search(r"napas_gpt\.twin|from napas_gpt import twin", text), path
+        assert "twin_ground_truth" not in text, path
+    # and importing the package pulls in no twin module
+    code = (
+        "import sys; import napas_gpt.gap as g; "
+        "print([m for m in sys.modules if m.startswith('napas_gpt.twin')])"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "[]", done.stdout + done.stderr
+
+
+# ------------------------------------------------------------------------- the script
+def test_diagnose_script(tmp_path, controller):
+    save_log(synthetic_log(controller, seconds=2.5, noise=5e-9, seed=1), tmp_path / "real.npz")
+    save_log(synthetic_log(controller, seconds=2.5, noise=5e-9, seed=2), tmp_path / "held.npz")
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts" / "diagnose.py"),
+        f"real={tmp_path / 'real.npz'}",
+        f"heldout={tmp_path / 'held.npz'}",
+        f"hydra.run.dir={out}",
+        "gap.sim.backend=linear",
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "top effect: none" in done.stdout  # rigid body + noise: no gap
+    data = json.loads((out / "gap_report.json").read_text())
+    assert data["top_effect"] == "none" and data["data"]["split"]["mode"] == "second log"
+    for name in ("gap_report.md", "gap_time.png", "gap_spectrum.png", "gap_xy_map.png"):
+        assert (out / name).exists()
+
+
+def test_diagnose_script_without_real_is_a_one_line_error(tmp_path):
+    cmd = [sys.executable, str(ROOT / "scripts" / "diagnose.py"), f"hydra.run.dir={tmp_path}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode != 0
+    assert "real" in done.stderr and "Traceback" not in done.stderr
