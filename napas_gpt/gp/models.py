@@ -119,7 +119,9 @@ class DisturbanceGP(gpytorch.models.ExactGP):
     def marginal_log_likelihood(self) -> Tensor:
         """Exact log marginal likelihood / N (fast custom backward, see :mod:`mll`)."""
         # The noise goes in through exact_mll's own argument: no N x N copy for K + s^2 I.
-        return exact_mll(self.kernel_matrix(self.train_z), self.train_y_centered, self.noise_variance())
+        return exact_mll(
+            self.kernel_matrix(self.train_z), self.train_y_centered, self.noise_variance()
+        )
 
     # -- prediction ----------------------------------------------------------------------
     @torch.no_grad()
