@@ -1,6 +1,6 @@
 """Aggregate a finished sweep again (the multirun callback does it automatically):
 
-    python scripts/summarize.py multirun/train/2026-12-13/10-00-00
+python scripts/summarize.py multirun/train/2026-12-13/10-00-00
 """
 
 import sys
