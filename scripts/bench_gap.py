@@ -346,6 +346,8 @@ def main() -> None:
         t_diag = time.perf_counter() - t0
         ok = judge(name, report)
         top_row = report.ranking[0]
+        per_axis = report.details["shrink"]["per_axis"]
+        main_axis = max(("x", "y", "z"), key=lambda a: per_axis[a]["force_rms_before"])
         rows.append(
             {
                 "case": name,
@@ -361,6 +363,11 @@ def main() -> None:
                 "samples": (len(case.train), len(case.heldout)),
                 "simulator": case.simulator,
                 "params": report.details["selected_params"],
+                "axis": main_axis,
+                "force_before": per_axis[main_axis]["force_rms_before"],
+                "force_after": per_axis[main_axis]["force_rms_after"],
+                "error_before": per_axis[main_axis]["error_rms_before"],
+                "error_after": per_axis[main_axis]["error_rms_after"],
             }
         )
         print(
@@ -371,14 +378,16 @@ def main() -> None:
             flush=True,
         )
     table = [
-        "| case | expected | top effect | selected | held-out explained % | shrink % | ok | diagnosis s |",
-        "|---|---|---|---|---:|---:|:-:|---:|",
+        "| case | expected | top effect | selected | held-out explained % | shrink % | "
+        "axis: f_eq rms before -> after [N] | error rms before -> after [um] | ok | diagnosis s |",
+        "|---|---|---|---|---:|---:|---|---|:-:|---:|",
     ]
     for r in rows:
         table.append(
             f"| {r['case']} | {r['expected']} | {r['top']} | {', '.join(r['selected']) or '-'} | "
-            f"{r['explained']:.0f} | {r['shrink']:.1f} | {'yes' if r['ok'] else 'NO'} | "
-            f"{r['diag_s']:.1f} |"
+            f"{r['explained']:.0f} | {r['shrink']:.1f} | {r['axis']}: {r['force_before']:.3g} -> "
+            f"{r['force_after']:.3g} | {1e6 * r['error_before']:.3g} -> {1e6 * r['error_after']:.3g} | "
+            f"{'yes' if r['ok'] else 'NO'} | {r['diag_s']:.1f} |"
         )
     text = "\n".join(table) + "\n\n" + confusion_matrix(rows) + "\n"
     print()

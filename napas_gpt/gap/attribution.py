@@ -240,17 +240,26 @@ class NoiseModel:
 def segment_psd(
     x: FloatArray, segments: Sequence[tuple[int, int]], fs: float, nperseg: int
 ) -> tuple[FloatArray, FloatArray]:
-    """Welch PSD (one-sided, Hann) of ``x`` (T x 6) averaged over valid segments."""
+    """Welch PSD (one-sided, Hann) of ``x`` (T x 6) averaged over valid segments.
+
+    ``nperseg`` is lowered (powers of two, down to 64) until the segments give at least
+    16 half-overlapping windows: short segments (a held-out block, a stretch between
+    dropouts) must still average enough windows for a usable estimate.
+    """
+
+    def windows(m: int) -> int:
+        return sum((b - a - m) // (m // 2) + 1 for a, b in segments if b - a >= m)
+
+    longest = max((b - a for a, b in segments), default=0)
+    if longest < 64:
+        raise NapasError(
+            f"noise floor: no valid segment of >= 64 samples (longest {longest}); "
+            "too many NaN samples to estimate the noise"
+        )
+    nperseg = int(2 ** math.floor(math.log2(max(min(nperseg, longest), 64))))
+    while nperseg > 64 and windows(nperseg) < 16:
+        nperseg //= 2
     usable = [(a, b) for a, b in segments if b - a >= nperseg]
-    if not usable:
-        longest = max((b - a for a, b in segments), default=0)
-        if longest < 64:
-            raise NapasError(
-                f"noise floor: no valid segment of >= 64 samples (longest {longest}); "
-                "too many NaN samples to estimate the noise"
-            )
-        nperseg = int(2 ** math.floor(math.log2(longest)))
-        usable = [(a, b) for a, b in segments if b - a >= nperseg]
     total = None
     weight = 0.0
     f = None
@@ -804,6 +813,22 @@ class Attribution:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+def _lower_per_axis(
+    raw: FloatArray, residual: FloatArray, segments: Sequence[tuple[int, int]]
+) -> FloatArray:
+    """Per axis, the gap or its library residual, whichever has less energy.
+
+    Both contain the noise; the library fit can also *add* to an axis (the delay term acts
+    on all axes with one delay, fitted where the gap is), and the floor is then estimated
+    from the raw gap of that axis.
+    """
+    mask = np.zeros(len(raw), dtype=bool)
+    for a, b in segments:
+        mask[a:b] = True
+    keep = np.sum(residual[mask] ** 2, axis=0) <= np.sum(raw[mask] ** 2, axis=0)
+    return np.where(keep[None, :], residual, raw)
+
+
 def _pct(num: float, den: float) -> float:
     return float(100.0 * num / den) if den > 0 else 0.0
 
@@ -856,7 +881,9 @@ def attribute(
             train.signals.masses,
             train.signals.ts,
         )
-    residual_raw = target_train - np.where(np.isfinite(fitted), fitted, 0.0)
+    residual_raw = _lower_per_axis(
+        target_train, target_train - np.where(np.isfinite(fitted), fitted, 0.0), train.segments
+    )
     # With the library's gaps removed, the band can reach down to where the white force
     # noise dominates (its share at 250 Hz is a few % of the sensor part: badly determined).
     noise = estimate_noise(
@@ -893,7 +920,9 @@ def attribute(
         )
     target_h = np.where(np.isfinite(heldout.target), heldout.target, 0.0)
     heldout.floor = estimate_noise(
-        target_h - np.where(np.isfinite(fitted_h), fitted_h, 0.0),
+        _lower_per_axis(
+            target_h, target_h - np.where(np.isfinite(fitted_h), fitted_h, 0.0), heldout.segments
+        ),
         heldout.segments,
         fs,
         res_band,

@@ -130,6 +130,27 @@ def test_single_log_is_held_out_against_itself(controller):
     assert r.details["data"]["train_samples"] > r.details["data"]["heldout_samples"] > 0
 
 
+def test_sim_predictor_file_is_the_learned_static_model(tmp_path, controller):
+    from napas_gpt.sim.experiment import quick_predictor
+    from napas_gpt.twin.plant import build_twin
+
+    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    path = quick_predictor(
+        twin,
+        tmp_path / "p.pt",
+        step=0.01,
+        repetitions=1,
+        num_points=200,
+        num_inducing=50,
+        adam_steps=0,
+    )
+    log = synthetic_log(controller, seconds=2.5, noise=5e-9)  # a stage without disturbance
+    r = diagnose(log, config={"sim": {"backend": "linear", "predictor": str(path)}})
+    assert r.details["sim"]["static_model"] == str(path)
+    # the sim carries a static z force the real stage lacks: a z gap, nothing in x, y
+    assert r.details["gap_present_axes"] == ["z"] and r.top_effect != "none"
+
+
 def test_mostly_nan_log_is_refused(controller):
     log = synthetic_log(controller)
     log.q[: int(0.6 * len(log))] = np.nan
