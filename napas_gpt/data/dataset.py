@@ -31,6 +31,18 @@ from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_path
 
 REQUIRED_KEYS = ("w", "fz", "fz_ff", "experiment")
+#: The GP input order w (paper eq. 8) and its SI units: the one definition every module uses.
+INPUT_NAMES: tuple[str, ...] = (
+    "x_T_M",
+    "y_T_M",
+    "x_M_C",
+    "y_M_C",
+    "z_M_C",
+    "chi_M_C",
+    "psi_M_C",
+    "zeta_M_C",
+)
+INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
 NUM_INPUTS = 8
 #: |x|, |y| above this (m) means the file is almost surely in mm: no planar stage is 1 m.
 MAX_PLAUSIBLE_POSITION_M = 1.0

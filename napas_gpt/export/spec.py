@@ -41,20 +41,7 @@ from napas_gpt.errors import NapasError
 KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
 """Supported kernel names."""
 
-INPUT_NAMES: tuple[str, ...] = (
-    "x_T_M",
-    "y_T_M",
-    "x_M_C",
-    "y_M_C",
-    "z_M_C",
-    "chi_M_C",
-    "psi_M_C",
-    "zeta_M_C",
-)
-"""The canonical input order ``w`` of every predictor (paper eq. 8)."""
-
-INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
-"""SI units of :data:`INPUT_NAMES`."""
+from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
 
 N_INPUTS = 8
 LINEAR_DIMS: tuple[int, ...] = (0, 1)

@@ -42,7 +42,8 @@ Held-out data decide; with ``SS`` the held-out whitened gap energy, ``N`` its no
   remaining gap is present and the improvement ``D = SSR_old - SSR_new`` passes both
   (1) ``D / (2 sqrt(var(p . n))) > z_critical``: ``p`` is the change of the held-out
   prediction, ``var(p . n) = int S_w |P(f)|^2 df`` what noise alone can give, and
-  (2) ``D >= min_step_fraction (SSR_old - N)``: it explains a real share of what is left,
+  (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)``: it explains a real share of
+  what is left (which is not known better than ``z sigma_E``),
   and (3) the candidate fitted alone also lowers the held-out energy significantly (by
   (1)): a term that only mops up the misfit of another effect is not a second effect;
 * outcome: nothing selected and no gap present -> ``none``; nothing selected but a gap,
@@ -1021,7 +1022,9 @@ def attribute(
         gain = current_ssr - ssr
         var = _noise_product_var(pred - current_pred, heldout)
         z = gain / (2.0 * math.sqrt(var)) if var > 0 else (math.inf if gain > 0 else 0.0)
-        left = max(current_ssr - n_h, 0.0)
+        # What is left above the floor cannot be known better than z sigma_E: a step must
+        # explain a share of at least that (a remainder "at the floor" is not free).
+        left = max(current_ssr - n_h, z_crit * sigma_h)
         step = {
             "candidate": c.name,
             "heldout_gain": gain,

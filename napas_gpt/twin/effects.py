@@ -38,20 +38,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
 from napas_gpt.errors import NapasError
-
-#: Input order of the GP (paper eq. 8).
-INPUT_NAMES: tuple[str, ...] = (
-    "x_T_M",
-    "y_T_M",
-    "x_M_C",
-    "y_M_C",
-    "z_M_C",
-    "chi_M_C",
-    "psi_M_C",
-    "zeta_M_C",
-)
-INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
 
 
 def translator_in_coil_frame(w: Tensor) -> tuple[Tensor, Tensor]:
