@@ -8,6 +8,7 @@ sim:
     bandwidth_hz: 9.5      # + integrator_ratio, lead_ratio, lowpass_ratio, lowpass_damping
   controller_mismatch: error   # log made with another controller: error | use_log (rebuild from meta.controller)
   predictor: null          # exported GP predictor file: the learned static model as a plant term
+  pose_lowpass_hz: 10.0    # Hz, zero-phase low-pass of the logged coil/metrology pose (its estimate is noisy)
 split:                     # without a held-out log, part of the real log is held out:
   mode: blocks             # blocks: 2 of every 5 consecutive blocks | tail: the last part
   block_s: 0.5             # s, block length (blocks)

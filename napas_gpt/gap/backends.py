@@ -129,9 +129,9 @@ def _replay_torch(
     plant = RigidBodyPlant.nominal(model.masses, model.gravity)
     filled = ClosedLoopLog(
         t=log.t,
-        ref=signals.ref,
+        ref=np.ascontiguousarray(signals.ref),
         q=log.q,
-        q_cm=signals.q_cm,
+        q_cm=np.ascontiguousarray(signals.q_cm),
         f_fb=log.f_fb,
         f_ff=_hold_nan(log.f_ff),
         meta=dict(log.meta),

@@ -83,6 +83,7 @@ __all__ = [
     "SensorPeriodicError",
     "Signals",
     "TiltTrend",
+    "POSE_LOWPASS_HZ",
     "build_candidates",
     "coil_frame_position",
     "default_candidates",
@@ -106,10 +107,13 @@ class Signals:
         t: time (T,) [s]; fs: sample rate [Hz].
         ref, ref_vel, ref_acc, ref_jerk: reference pose and its first three derivatives
             (T x 6) [m, m/s, m/s^2, m/s^3 / rad ...], central differences of ``ref``.
-        q: measured pose (T x 6); q_cm: coil/metrology pose x, y, z, chi, psi, zeta (T x 6).
-        vel: velocity of the measured pose (T x 6), zero-phase low-passed at 100 Hz before
-            the central difference (the sensor noise would dominate it otherwise); it
-            includes the tracking-error motion the reference lacks.
+        q: measured pose (T x 6); q_cm: coil/metrology pose x, y, z, chi, psi, zeta (T x 6),
+            low-passed (:func:`signals_from_log`), for the candidates' regressors;
+            q_cm_raw: as logged, for the sim's static model (:attr:`w`).
+        vel: velocity of the measured pose (T x 6), zero-phase low-passed at
+            :data:`VELOCITY_LOWPASS_HZ` before the central difference (the sensor noise
+            would dominate it otherwise); it includes the tracking-error motion the
+            reference lacks.
         f_cmd: commanded wrench f_fb + f_ff (T x 6) [N, N m].
         masses: per-axis mass / inertia (6,) [kg, kg m^2].
         source: where the signals came from (for messages).
@@ -127,6 +131,7 @@ class Signals:
     masses: FloatArray
     source: str = "<memory>"
     vel: FloatArray | None = None
+    q_cm_raw: FloatArray | None = None
 
     @property
     def ts(self) -> float:
@@ -142,8 +147,14 @@ class Signals:
 
     @property
     def w(self) -> FloatArray:
-        """GP input (T x 8): measured x, y and the coil/metrology pose (paper eq. 8)."""
-        return np.concatenate([self.xy, self.q_cm], axis=1)
+        """GP input (T x 8): measured x, y and the logged coil/metrology pose (eq. 8).
+
+        The pose as logged (not low-passed): it is what the sim's learned model sees; its
+        estimation noise then enters the gap as white force, which the noise floor models
+        (a low-passed pose would make it coloured, below the floor's band).
+        """
+        pose = self.q_cm if self.q_cm_raw is None else self.q_cm_raw
+        return np.concatenate([self.xy, pose], axis=1)
 
 
 def _hold_nan(a: FloatArray) -> FloatArray:
@@ -170,8 +181,27 @@ def _hold_nan(a: FloatArray) -> FloatArray:
     return out
 
 
-def signals_from_log(log: ClosedLoopLog, masses: Sequence[float]) -> Signals:
-    """:class:`Signals` of a log; derivatives of the reference by central differences."""
+#: Default low-pass of the logged coil/metrology pose [Hz] (see :func:`signals_from_log`).
+POSE_LOWPASS_HZ = 10.0
+#: Low-pass of the measured pose before its velocity is taken [Hz]: the tracking-error
+#: motion lies below the ~10 Hz loop bandwidth, while the differentiated sensor noise
+#: grows with frequency -- and that noise is in the gap itself (a z damping fitted on it
+#: would find spurious "damping").
+VELOCITY_LOWPASS_HZ = 30.0
+
+
+def signals_from_log(
+    log: ClosedLoopLog, masses: Sequence[float], pose_lowpass_hz: float | None = POSE_LOWPASS_HZ
+) -> Signals:
+    """:class:`Signals` of a log; derivatives of the reference by central differences.
+
+    The coil/metrology pose of the candidates' regressors is low-passed (zero phase, 2nd
+    order, ``pose_lowpass_hz``; None or 0: raw): the frame moves on its air mounts at a few
+    Hz at most, while its estimate carries white noise, which in a regressor would bias
+    pose couplings low (errors in variables) and let a pose coupling "explain" the white
+    force the noise injects through the sim's static model (1e5 N/m on the airgap: ~0.01 N),
+    which belongs to the noise floor.
+    """
     import scipy.signal
 
     ts = 1.0 / log.sample_rate
@@ -181,9 +211,19 @@ def signals_from_log(log: ClosedLoopLog, masses: Sequence[float]) -> Signals:
     jerk = np.gradient(acc, ts, axis=0)
     q = _hold_nan(log.q)
     sos = scipy.signal.butter(
-        4, min(100.0, 0.45 * log.sample_rate), fs=log.sample_rate, output="sos"
+        4, min(VELOCITY_LOWPASS_HZ, 0.45 * log.sample_rate), fs=log.sample_rate, output="sos"
     )
-    q_smooth = scipy.signal.sosfiltfilt(sos, q, axis=0, padtype="even") if len(q) > 27 else q
+    q_smooth = (
+        np.ascontiguousarray(scipy.signal.sosfiltfilt(sos, q, axis=0, padtype="even"))
+        if len(q) > 27
+        else q
+    )
+    q_cm_raw = _hold_nan(log.q_cm)
+    q_cm = q_cm_raw
+    if pose_lowpass_hz and len(q_cm) > 15:
+        cutoff = min(float(pose_lowpass_hz), 0.45 * log.sample_rate)
+        sos_cm = scipy.signal.butter(2, cutoff, fs=log.sample_rate, output="sos")
+        q_cm = np.ascontiguousarray(scipy.signal.sosfiltfilt(sos_cm, q_cm, axis=0, padtype="even"))
     return Signals(
         t=log.t,
         fs=log.sample_rate,
@@ -193,7 +233,8 @@ def signals_from_log(log: ClosedLoopLog, masses: Sequence[float]) -> Signals:
         ref_jerk=jerk,
         vel=np.gradient(q_smooth, ts, axis=0),
         q=q,
-        q_cm=_hold_nan(log.q_cm),
+        q_cm=q_cm,
+        q_cm_raw=q_cm_raw,
         f_cmd=_hold_nan(log.f_fb + log.f_ff),
         masses=np.asarray(masses, dtype=np.float64),
         source=log.source,

@@ -68,6 +68,7 @@ DEFAULTS: dict[str, Any] = {
         "controller": {"bandwidth_hz": 9.5},
         "controller_mismatch": "error",
         "predictor": None,
+        "pose_lowpass_hz": 10.0,
     },
     "split": {"mode": "blocks", "block_s": 0.5, "heldout_fraction": 0.4},
     "min_segment_s": 0.05,
@@ -287,7 +288,8 @@ def diagnose(
 
     # 1-2. Replays and gaps.
     t0 = time.perf_counter()
-    sig_real = signals_from_log(real_log, model.masses)
+    pose_lp = sim_cfg.get("pose_lowpass_hz")
+    sig_real = signals_from_log(real_log, model.masses, pose_lp)
     trace_real = replay_with(backend, real_log, model, (), sig_real)
     gap_real = compute_gap(real_log, trace_real, model.masses)
     phase_real = derive_phases(sig_real, float(loc_cfg["settling_time"]))
@@ -304,7 +306,7 @@ def diagnose(
         )
         held_log, sig_held, gap_held, phase_held = real_log, sig_real, gap_real, phase_real
     else:
-        sig_held = signals_from_log(heldout_log, model.masses)
+        sig_held = signals_from_log(heldout_log, model.masses, pose_lp)
         trace_held = replay_with(backend, heldout_log, model, (), sig_held)
         gap_held = compute_gap(heldout_log, trace_held, model.masses)
         phase_held = derive_phases(sig_held, float(loc_cfg["settling_time"]))
