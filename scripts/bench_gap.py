@@ -167,7 +167,14 @@ def _exogenous_force(effects: tuple[str, ...], traj: Trajectory) -> np.ndarray |
     return force if np.any(force) else None
 
 
-def make_case(name: str, *, quick: bool = False, seed: int = 0, drift_time: float = 2.0) -> Case:
+def make_case(
+    name: str,
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    drift_time: float = 2.0,
+    fallback: bool = False,
+) -> Case:
     """Simulate the two logs of case ``name`` (module docstring)."""
     import torch
 
@@ -184,7 +191,7 @@ def make_case(name: str, *, quick: bool = False, seed: int = 0, drift_time: floa
     train_traj, held_traj = trajectories(quick)
     controller = design_controller()
     logs = []
-    have_sim = importlib.util.find_spec("napas_gpt.sim.loop") is not None
+    have_sim = not fallback and importlib.util.find_spec("napas_gpt.sim.loop") is not None
     for i, traj in enumerate((train_traj, held_traj)):
         force = _exogenous_force(effects, traj)
         if have_sim:
@@ -264,9 +271,9 @@ def _fallback_log(
     if force is not None:
         terms.append(cand.ExogenousTerm("exogenous", "force", force))
     true_params = {
-        "eddy_damping": (cand.EddyDamping(), [20.0, 20.0, 10.0], {}),
+        "eddy_damping": (cand.EddyDamping(), [20.0, 20.0, 40.0, 10.0], {}),
         "force_crosstalk": (cand.ForceCrosstalk(), [0.02, -0.015], {}),
-        "actuator_delay": (cand.ActuatorDelay(), [], {"delay": 250e-6}),
+        "actuator_delay": (cand.ActuatorDelay(), [], {"delay": 1e-3}),
         "gain_error": (cand.GainError(), [0.01], {}),
     }
     for e in effects:
@@ -321,6 +328,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--drift-time", type=float, default=2.0, help="air-mount sway time [s]")
     parser.add_argument("--backend", default="auto", help="gap.sim.backend")
+    parser.add_argument(
+        "--fallback", action="store_true", help="twin logs from the gap package's own loop"
+    )
     parser.add_argument("--markdown", type=Path, default=None, help="write the tables here")
     args = parser.parse_args()
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
@@ -337,7 +347,13 @@ def main() -> None:
     rows = []
     for name in names:
         t0 = time.perf_counter()
-        case = make_case(name, quick=args.quick, seed=args.seed, drift_time=args.drift_time)
+        case = make_case(
+            name,
+            quick=args.quick,
+            seed=args.seed,
+            drift_time=args.drift_time,
+            fallback=args.fallback,
+        )
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
         report = diagnose(
@@ -364,6 +380,7 @@ def main() -> None:
                 "simulator": case.simulator,
                 "params": report.details["selected_params"],
                 "axis": main_axis,
+                "alternatives": [a["effect"] for a in report.details["alternatives"]],
                 "force_before": per_axis[main_axis]["force_rms_before"],
                 "force_after": per_axis[main_axis]["force_rms_after"],
                 "error_before": per_axis[main_axis]["error_rms_before"],
@@ -378,14 +395,15 @@ def main() -> None:
             flush=True,
         )
     table = [
-        "| case | expected | top effect | selected | held-out explained % | shrink % | "
-        "axis: f_eq rms before -> after [N] | error rms before -> after [um] | ok | diagnosis s |",
-        "|---|---|---|---|---:|---:|---|---|:-:|---:|",
+        "| case | expected | top effect | selected | also consistent | held-out explained % | "
+        "shrink % | axis: f_eq rms before -> after [N] | error rms before -> after [um] | ok | "
+        "diagnosis s |",
+        "|---|---|---|---|---|---:|---:|---|---|:-:|---:|",
     ]
     for r in rows:
         table.append(
             f"| {r['case']} | {r['expected']} | {r['top']} | {', '.join(r['selected']) or '-'} | "
-            f"{r['explained']:.0f} | {r['shrink']:.1f} | {r['axis']}: {r['force_before']:.3g} -> "
+            f"{', '.join(r['alternatives']) or '-'} | {r['explained']:.0f} | {r['shrink']:.1f} | {r['axis']}: {r['force_before']:.3g} -> "
             f"{r['force_after']:.3g} | {1e6 * r['error_before']:.3g} -> {1e6 * r['error_after']:.3g} | "
             f"{'yes' if r['ok'] else 'NO'} | {r['diag_s']:.1f} |"
         )

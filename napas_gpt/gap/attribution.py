@@ -26,33 +26,41 @@ The fit is generalised least squares: the gap and every candidate's signature ar
 whitened per axis by :math:`|W(f)| = \sqrt{2 / (f_s S_\mathrm{eff}(f))}`, with
 :math:`S_\mathrm{eff}(f) = S(f) + S(f_c)`: the corner level at ``weight_corner_hz``
 :math:`f_c` keeps DC from unbounded weight. ``S_eff`` is a Laurent polynomial of degree 2
-in :math:`z`, so ``W`` is a causal AR(2) filter (its minimum-phase spectral factor),
-run per valid segment from steady state. In whitened units pure noise has
-variance ``v_a <= 1`` per sample and axis, and the axes are pooled by their noise level.
+in :math:`z`, so ``W`` is a causal AR(2) filter (its minimum-phase spectral factor), run
+per valid segment from the steady state of its initial level, the first samples (the
+filter's memory) dropped. In whitened units pure noise has variance ``v_a <= 1`` per
+sample and axis, and the axes are pooled by their noise level. Each part (training,
+held-out) gets its own noise floor (its library residual), so held-out energies are
+compared with the floor of the same noise realisation.
 
 Significance rule
 -----------------
-Held-out data decide; with ``SS`` the held-out whitened gap energy, ``N`` its noise part
-(from the noise model), ``sigma_E`` the standard deviation of the noise energy:
+Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its noise part
+(noise floor), ``sigma_E`` the standard deviation of the noise energy and ``z`` =
+``z_critical`` (default 5):
 
 * a *gap is present* on an axis if its held-out (or training) excess energy
-  ``SS_a - N_a > z sigma_E,a + gap_excess_min N_a``;
-* greedy forward selection adds the candidate that most lowers the held-out residual
-  energy ``SSR`` (refitting all selected ones jointly on the training part) while the
-  remaining gap is present and the improvement ``D = SSR_old - SSR_new`` passes both
-  (1) ``D / (2 sqrt(var(p . n))) > z_critical``: ``p`` is the change of the held-out
-  prediction, ``var(p . n) = int S_w |P(f)|^2 df`` what noise alone can give, and
-  (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)``: it explains a real share of
-  what is left (which is not known better than ``z sigma_E``),
-  and (3) the candidate fitted alone also lowers the held-out energy significantly (by
-  (1)): a term that only mops up the misfit of another effect is not a second effect;
+  ``SS_a - N_a > z sigma_E,a + gap_excess_min N_a`` (default 5 %);
+* greedy forward selection: each step refits every remaining candidate jointly with the
+  selected ones on the training part and takes the one that most lowers the held-out
+  residual energy ``SSR``; it is accepted if the improvement ``D = SSR_old - SSR_new``
+  passes (1) ``D / (2 sqrt(var(p . n))) > z``: ``p`` is the change of the held-out
+  prediction, ``var(p . n) = int S_w |P(f)|^2 df`` (4x zero-padded, so a DC regressor
+  sees the noise its segments' edges let in) is what the noise alone can give;
+  (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)`` (default 20 %): it explains
+  a real share of what is left, which is not known better than ``z sigma_E``; and
+  (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
+  only mops up the misfit of another effect is not a second effect. Selection stops at
+  the first rejected step (or ``max_effects``);
 * outcome: nothing selected and no gap present -> ``none``; nothing selected but a gap,
-  or the selected effects explain less than ``min_explained`` of the held-out excess
-  ``SS - N`` -> ``unexplained`` (the partial candidates are listed, never asserted);
+  or the selected effects explain less than ``min_explained`` (50 %) of a clearly present
+  held-out gap -> ``unexplained`` (the partial candidates are listed, never asserted);
   else the first selected effect is ``top_effect``.
 
-``explained_heldout_pct`` = 100 (SS - SSR) / max(SS - N, z sigma_E): the share of the held-out
-gap above the noise floor that a candidate (fitted on the training part) removes.
+``explained_heldout_pct`` = 100 D / E: the share of the held-out gap above the noise floor,
+``E = max(SS - N, best significant single D, z sigma_E)``, that a candidate fitted on the
+training part removes (E is at least what the best candidate removes: near the detection
+limit the excess estimate is noisier than a good candidate's gain).
 """
 
 from __future__ import annotations

@@ -447,8 +447,23 @@ def diagnose(
     timing["resimulation_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
 
+    # Candidates nearly as good as the first selected one, alone: the data do not tell
+    # them apart well (e.g. a gain error and a frame coupling with a constant pose, both a
+    # constant z force). Reported, not asserted.
+    alternatives = []
+    if result.selected:
+        first = next(r for r in result.ranking if r.effect == result.selected[0].name)
+        chosen = {f.name for f in result.selected}
+        alternatives = [
+            {"effect": r.effect, "explained_heldout_pct": r.explained_heldout_pct}
+            for r in result.ranking
+            if r.effect not in chosen
+            and r.significant
+            and r.explained_heldout_pct >= 0.75 * first.explained_heldout_pct
+        ]
     details = {
         "decision": result.decision,
+        "alternatives": alternatives,
         "display_lowpass_hz": cutoff,
         "explained_heldout_pct": result.explained_pct,
         "partial": [{"effect": f.name, "params": f.parameters()} for f in result.partial],

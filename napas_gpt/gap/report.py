@@ -217,6 +217,14 @@ def markdown(report: GapReport) -> str:
         f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)",
         f"- axes with a gap above the noise floor: {', '.join(d['gap_present_axes']) or 'none'}",
     ]
+    if d.get("alternatives"):
+        lines.append(
+            "- also nearly as consistent with the held-out data (alone): "
+            + ", ".join(
+                f"`{a['effect']}` ({a['explained_heldout_pct']:.0f} %)" for a in d["alternatives"]
+            )
+            + " -- these data separate them weakly"
+        )
     if d["partial"]:
         lines.append(
             "- partially explaining (not asserted): "
