@@ -8,6 +8,7 @@ defaults:
   - trajectory: paper
   - control: default
   - sim: default
+  - gap: default
   - _self_
 
 kernel:
@@ -30,3 +31,24 @@ sparse:
   deploy:            # the predictor exported and flown in the closed loop
     selection: sgpr
     num_inducing: 200
+gap_demo:            # section 7: one sim-to-real gap diagnosis (napas_gpt.gap) on twin logs
+  withheld: [eddy_damping]   # twin.effects switched on in the "real" plant only (loop effects)
+  seed: 100                  # noise and air-mount realisation of the two logs
+  trajectories:              # conf/trajectory keys; two different paths, ~10-15 s each
+    train:                   # the paper's path (waypoints null), faster than the validation run
+      vmax: 0.05
+      amax: 0.5
+      jmax: 10.0
+      dmax: 500.0
+      dwell: 1.0
+      lead_in: 1.0
+      lead_out: 1.0
+    heldout:
+      vmax: 0.04
+      amax: 0.5
+      jmax: 10.0
+      dmax: 500.0
+      dwell: 0.4
+      lead_in: 0.5
+      lead_out: 0.5
+      waypoints: [[0.03, 0.08], [0.09, 0.08], [0.09, 0.03], [0.03, 0.03], [0.06, 0.06]]

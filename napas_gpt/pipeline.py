@@ -283,6 +283,97 @@ def simulation_section(
     return metrics
 
 
+def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> dict[str, Any]:
+    """One sim-to-real gap diagnosis: the twin gets an effect the grid data could not show.
+
+    The "real" machine is the twin with ``gap_demo.withheld`` (loop effects, e.g. eddy
+    damping: velocity-dependent, so the quasi-static grid experiments never saw it) on,
+    flying the exported GP feedforward on a training and a different held-out trajectory.
+    The sim is the nominal loop with the same exported predictor as its learned static
+    model, so the static part of the gap is only the GP's own residual.
+    """
+    from napas_gpt.data.log import save_log
+    from napas_gpt.gap import diagnose, write_report
+    from napas_gpt.sim.experiment import TrajectoryConfig, simulate_logs
+
+    demo = cfg.gap_demo
+    withheld = [str(n) for n in demo.withheld]
+    trajectories = {
+        name: TrajectoryConfig(**OmegaConf.to_container(demo.trajectories[name], resolve=True))
+        for name in ("train", "heldout")
+    }
+    gap_out = out / "gap"
+    logs = simulate_logs(cfg, trajectories, predictor, loop_effects=withheld, seed=int(demo.seed))
+    for name, log in logs.items():
+        save_log(log, gap_out / f"log_{name}.npz")
+    gap_cfg = OmegaConf.merge(cfg.gap, {"sim": {"predictor": str(predictor)}})
+    result = diagnose(logs["train"], logs["heldout"], gap_cfg)
+    write_report(result, gap_out)
+    expected = "+".join(withheld) if withheld else "none"
+    found = "+".join(result.selected) if result.selected else result.top_effect
+    top_correct = result.top_effect == (withheld[0] if len(withheld) == 1 else expected) or (
+        len(withheld) > 1 and set(withheld) <= set(result.selected)
+    )
+    extra = [e for e in result.selected if e not in withheld]
+    ranking = "\n".join(
+        f"| {r['effect']} | {r['explained_heldout_pct']:.1f} | {'yes' if r.get('significant') else 'no'} |"
+        for r in result.ranking
+    )
+    fit = result.details.get("selected_params", {})
+    before, after = result.gap_rms_before, result.gap_rms_after
+    axes = [a for a in before if before[a] > 0 and a in after]
+    worst = max(axes, key=lambda a: before[a]) if axes else None
+    lines = [
+        f'- "real" logs: the twin with `{", ".join(withheld) or "nothing"}` switched on '
+        f"(the grid experiments, being quasi-static, could not show it), flying the exported GP "
+        f"feedforward; training trajectory {logs['train'].t[-1]:.1f} s at "
+        f"{1e3 * trajectories['train'].vmax:.0f} mm/s, held-out trajectory (another path) "
+        f"{logs['heldout'].t[-1]:.1f} s at {1e3 * trajectories['heldout'].vmax:.0f} mm/s",
+        "- sim: nominal rigid body and controller, the exported predictor as its learned static model; "
+        "the diagnosis reads only the logs and the predictor file",
+        f"- withheld: `{expected}`; diagnosis: top effect `{result.top_effect}` "
+        f"({'correct' if top_correct else 'NOT the withheld effect'}), selected `{found}`"
+        + (
+            f"; the extra `{', '.join(extra)}` is a gap of the sim's own learned model (the "
+            "GP's residual), which the diagnosis rightly reports: it is there in these logs"
+            if top_correct and extra
+            else ""
+        ),
+        f"- held-out gap shrink after adding the selected effect(s): {result.shrink_pct:.1f} %",
+    ]
+    if worst is not None:
+        lines.append(
+            f"- largest gap on `{worst}`: {before[worst]:.3g} -> {after[worst]:.3g} (held-out rms)"
+        )
+    if fit:
+        lines.append(f"- fitted parameters: `{fit}`")
+    text = (
+        "\n".join(lines)
+        + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"
+        + ranking
+        + "\n\nFull diagnosis: [gap/gap_report.md](gap/gap_report.md); logs `gap/log_train.npz`, "
+        "`gap/log_heldout.npz` (the closed-loop log format). `python scripts/diagnose.py "
+        f"real={(gap_out / 'log_train.npz').resolve()} heldout={(gap_out / 'log_heldout.npz').resolve()} "
+        f"sim.predictor={Path(predictor).resolve()}` repeats it."
+    )
+    report.section("7. Sim-to-real gap diagnosis", text)
+    for name, caption in (
+        ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
+        ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
+    ):
+        if (gap_out / name).is_file():
+            report.figure(gap_out / name, caption)
+    return {
+        "expected": expected,
+        "top_effect": result.top_effect,
+        "selected": list(result.selected),
+        "top_effect_correct": top_correct,
+        "extra_selected": extra,
+        "shrink_pct": result.shrink_pct,
+        "timing_s": result.details.get("timing_s", {}).get("total_s"),
+    }
+
+
 def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     out = Path(out_dir)
     t0 = time.perf_counter()
@@ -299,6 +390,7 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     summary["simulation"] = simulation_section(
         report, cfg, Path(exported["paths"]["torchscript"]), out
     )
+    summary["gap"] = gap_section(report, cfg, Path(exported["paths"]["torchscript"]), out)
     summary["total_seconds"] = time.perf_counter() - t0
     report.section(
         "Run",

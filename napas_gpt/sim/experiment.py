@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from napas_gpt.data.log import save_log
+from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_write_json
 from napas_gpt.sim.control import NAPAS_MASSES, StageController, design_controller
@@ -80,6 +80,7 @@ __all__ = [
     "plot_validation",
     "quick_predictor",
     "run_validation",
+    "simulate_logs",
     "speed_sweep",
     "validation_table",
     "z_error_metrics",
@@ -361,6 +362,65 @@ def _validate(
     if verbose:
         print(validation_table(metrics))
     return metrics
+
+
+def simulate_logs(
+    cfg: Mapping[str, Any],
+    trajectories: Mapping[str, TrajectoryConfig],
+    predictor_path: str | Path | None,
+    *,
+    loop_effects: Sequence[str] = (),
+    seed: int = 0,
+) -> dict[str, ClosedLoopLog]:
+    """Closed-loop logs of the twin on several trajectories, as a machine would record them.
+
+    The "real" plant is ``cfg.twin`` with the loop effects named in ``loop_effects``
+    (``twin.effects`` entries, e.g. ``eddy_damping``) switched on; the machine runs the
+    rigid-body feedforward plus the exported predictor (None: rigid body only). Each
+    trajectory gets its own noise and air-mount realisation (``seed`` + its index).
+
+    Raises:
+        NapasError: an unknown effect name, bad trajectory bounds, an unstable design.
+    """
+    if cfg is None or cfg.get("twin") is None:
+        raise NapasError("simulate_logs: the config has no 'twin' section")
+    twin_cfg = OmegaConf.create(
+        OmegaConf.to_container(cfg["twin"], resolve=True)
+        if isinstance(cfg["twin"], DictConfig)
+        else dict(cfg["twin"])
+    )
+    for name in loop_effects:
+        if name not in twin_cfg.get("effects", {}):
+            known = sorted(twin_cfg.get("effects", {}))
+            raise NapasError(f"simulate_logs: twin.effects has no '{name}'; known: {known}")
+        twin_cfg.effects[name].enabled = True
+    ctrl_cfg = _section(cfg, "control", ControlConfig)
+    sim_cfg = _section(cfg, "sim", SimConfig)
+    twin = build_twin(twin_cfg)
+    controller = build_controller(ctrl_cfg)
+    plant = _plant(twin, sim_cfg)
+    predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
+    logs: dict[str, ClosedLoopLog] = {}
+    with _torch_threads(sim_cfg.threads):
+        for i, (name, traj_cfg) in enumerate(trajectories.items()):
+            trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
+            result = simulate(
+                trajectory,
+                controller,
+                plant,
+                feedforward=predictor,
+                seed=seed + i,
+                initial_state=sim_cfg.initial_state,  # type: ignore[arg-type]
+                z_reference=traj_cfg.z_reference,
+                method=sim_cfg.method,  # type: ignore[arg-type]
+                tol=sim_cfg.tol,
+                max_iter=sim_cfg.max_iter,
+                block_length=sim_cfg.block_length,
+            )
+            meta = {"trajectory": asdict(traj_cfg), "variant": name}
+            logs[name] = result.to_log(meta)
+            logs[name].source = f"<twin log '{name}'>"
+    return logs
 
 
 def validation_table(metrics: Mapping[str, Any]) -> str:

@@ -20,6 +20,7 @@ from napas_gpt.sim.experiment import (
     build_trajectory,
     quick_predictor,
     run_validation,
+    simulate_logs,
     validation_table,
 )
 from napas_gpt.twin.plant import build_twin
@@ -191,3 +192,26 @@ def test_script_bad_input_exits_2(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         "error: trajectory.vmax must be a positive number, got -0.01"
     )
+
+
+def test_simulate_logs_switches_only_the_named_loop_effect(cfg):
+    """The "real" plant of a gap diagnosis: the same seed with and without eddy damping."""
+    loop = OmegaConf.load(ROOT / "conf" / "sim" / "default.yaml").twin
+    with_loop = OmegaConf.merge(cfg, {"twin": loop})
+    trajectories = {
+        "a": TrajectoryConfig(**SHORT),
+        "b": TrajectoryConfig(**{**SHORT, "waypoints": [[0.05, 0.05], [0.03, 0.05]]}),
+    }
+    plain = simulate_logs(with_loop, trajectories, None, seed=3)
+    eddy = simulate_logs(with_loop, trajectories, None, loop_effects=["eddy_damping"], seed=3)
+    assert list(plain) == ["a", "b"] and plain["a"].ref.shape[1] == 6
+    assert with_loop.twin.effects.eddy_damping.enabled is False  # the caller's config untouched
+    for name in trajectories:
+        # Drag F_xy = -c v_xy (20 N s/m): the x-y feedback takes it over while moving.
+        moving = np.abs(np.gradient(eddy[name].ref[:, 1], eddy[name].t)) > 5e-3
+        drag = (eddy[name].f_fb - plain[name].f_fb)[moving, 1]
+        assert 0.1 < np.median(np.abs(drag)) < 0.3  # 20 N s/m x 10 mm/s = 0.2 N
+        np.testing.assert_array_equal(eddy[name].q_cm, plain[name].q_cm)  # same realisation
+    assert not np.array_equal(plain["a"].q_cm[0], plain["b"].q_cm[0])  # own realisations
+    with pytest.raises(NapasError, match="twin.effects has no 'no_such_effect'"):
+        simulate_logs(with_loop, trajectories, None, loop_effects=["no_such_effect"])
