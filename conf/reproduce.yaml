@@ -15,6 +15,7 @@ kernel:
   name: linear_rbf_periodic   # the kernel used downstream (SR, export, simulation)
 ablation:
   kernels: [rbf, linear_rbf, linear_rbf_periodic]
+  data_sizes: [300, 1000]    # the kernels again on fewer training points (data efficiency)
 
 hydra:
   run:

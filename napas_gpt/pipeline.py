@@ -116,7 +116,22 @@ def ablation_section(
             },
         )
         rows.append(run_training(run_cfg, out / "ablation" / f"kernel={kernel}"))
-    write_tables(rows, ABLATION_COLUMNS, out / "ablation_summary")
+    # The same kernels on fewer training points (same split, validation repetition).
+    small_rows = []
+    for n_train in cfg.ablation.get("data_sizes") or []:
+        for kernel in cfg.ablation.kernels:
+            run_cfg = OmegaConf.merge(
+                cfg,
+                {
+                    "kernel": {"name": kernel},
+                    "data": {"path": str(data_path), "n_train": int(n_train)},
+                    "model": {"name": "exact"},
+                },
+            )
+            small_rows.append(
+                run_training(run_cfg, out / "ablation" / f"kernel={kernel},n_train={n_train}")
+            )
+    write_tables(rows + small_rows, ABLATION_COLUMNS, out / "ablation_summary")
     truth = _twin_truth(ds)
     true_ceiling = None
     if truth.get("force_noise"):
@@ -130,6 +145,7 @@ def ablation_section(
     from napas_gpt.report.tables import markdown_table
 
     best = max(rows, key=lambda r: r["bfr_val"])
+    by_kernel = {r["kernel"]: r for r in rows}
     paper = {"linear_rbf_periodic": 85.77, "linear_rbf": 77.60, "rbf": 77.62}
     table_rows = [{**r, "paper_bfr": paper.get(r["kernel"])} for r in rows]
     text = markdown_table(
@@ -155,18 +171,62 @@ def ablation_section(
     if true_ceiling:
         text += f", {true_ceiling:.2f} % with the twin's true measurement noise {truth['force_noise']} N"
     text += (
-        f".\n\nBest kernel: **{best['kernel']}** at {best['bfr_val']:.2f} %. "
-        "Held-out repetition = its own air-mount offsets, so a model must carry what it learned across pose offsets.\n\n"
-        "What makes the difference on the twin: the twin's disturbance is dominated by the magnet-pitch ripple, "
-        "whose amplitude is modulated by the smooth magnet-inconsistency field. The product RBF x Periodic "
-        "describes exactly that (a periodic shape with slowly varying amplitude) and shares the ripple's shape "
-        "across all pitches of the stroke; a plain RBF must resolve every period locally with a short "
-        "lengthscale (about a quarter pitch), so it spends its data on interpolation and generalises worse "
-        "between grid points and under the pose shift. The linear term adds little because the tilt trend is "
-        "small and the RBF captures linear trends too (as the paper observes)."
+        f".\n\nBest kernel: **{best['kernel']}** at {best['bfr_val']:.2f} % "
+        f"(N={best['n_train']}). The held-out repetition has its own air-mount offsets, so a "
+        "model must carry what it learned across pose offsets."
+    )
+    if "rbf" in by_kernel and best["kernel"] != "rbf":
+        margin = best["bfr_val"] - by_kernel["rbf"]["bfr_val"]
+        text += (
+            f" Margin over the plain RBF: {margin:.2f} points at N={best['n_train']} "
+            "(paper: 8.2 points on the machine)."
+        )
+    if small_rows:
+        from napas_gpt.report.figures import plot_bfr_vs_training_size
+
+        plot_bfr_vs_training_size(rows + small_rows, out / "fig_ablation_size.png")
+        sizes = sorted({r["n_train"] for r in small_rows} | {r["n_train"] for r in rows})
+        table = {
+            k: {r["n_train"]: r["bfr_val"] for r in rows + small_rows if r["kernel"] == k}
+            for k in by_kernel
+        }
+        text += "\n\n| kernel | " + " | ".join(f"BFR % at N={n}" for n in sizes) + " |\n"
+        text += "|---|" + "---:|" * len(sizes) + "\n"
+        for k, vals in table.items():
+            text += (
+                f"| {k} | "
+                + " | ".join(f"{vals[n]:.2f}" if n in vals else "-" for n in sizes)
+                + " |\n"
+            )
+    rbf_scale = by_kernel.get("rbf", {}).get("hyperparameters", {}).get("rbf_lengthscale_physical")
+    pitch = rows[0].get("pitch_fft_m")
+    text += (
+        "\nWhat makes the difference on the twin: its disturbance is dominated by the magnet-pitch "
+        "ripple, whose amplitude the smooth magnet-inconsistency field modulates. RBF x Periodic "
+        "describes exactly that (a periodic shape with a slowly varying amplitude) and shares the "
+        "ripple's shape across all pitches of the stroke. A plain RBF has to resolve every period "
+        "locally with a short lengthscale"
+    )
+    if rbf_scale and pitch:
+        text += (
+            f" (here {1e3 * rbf_scale[0]:.1f} / {1e3 * rbf_scale[1]:.1f} mm in x / y against a "
+            f"{1e3 * pitch:.1f} mm pitch)"
+        )
+    text += (
+        ". On the paper's dense grid (2 mm step, ~13 points per pitch, five repetitions) it can, so at "
+        "full size the kernels end up close; the periodic structure pays where the data are sparse "
+        "(the table above: fewer training points). The twin is calibrated to the physics (pitch, "
+        "amplitudes, noise, drift), not to the paper's ranking; on the machine other structure "
+        "(e.g. a less regular field, measurement artefacts) evidently made the RBF's task harder. "
+        "The linear term adds little because the tilt trend is small and an RBF also fits a linear "
+        "trend over the stroke (as the paper observes)."
     )
     report.section("3. Kernel ablation (paper Table 1)", text)
     report.figure(out / "fig_ablation.png", "Held-out BFR per kernel (dashed: noise ceiling)")
+    if small_rows:
+        report.figure(
+            out / "fig_ablation_size.png", "Held-out BFR per kernel against training-set size"
+        )
     return rows
 
 
@@ -294,6 +354,7 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     """
     from napas_gpt.data.log import save_log
     from napas_gpt.gap import diagnose, write_report
+    from napas_gpt.gap.report import format_parameters
     from napas_gpt.sim.experiment import TrajectoryConfig, simulate_logs
 
     demo = cfg.gap_demo
@@ -345,8 +406,11 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         lines.append(
             f"- largest gap on `{worst}`: {before[worst]:.3g} -> {after[worst]:.3g} (held-out rms)"
         )
-    if fit:
-        lines.append(f"- fitted parameters: `{fit}`")
+    stds = result.details.get("selected_params_std", {})
+    for name, params in fit.items():
+        lines.append(
+            f"- fitted `{name}` (SI units): {format_parameters(params, stds.get(name, {}))}"
+        )
     text = (
         "\n".join(lines)
         + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"

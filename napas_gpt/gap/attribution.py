@@ -597,6 +597,37 @@ class LinearFit:
         ssr = base - 2.0 * float(theta @ r) + float(theta @ g @ theta)
         return theta, max(ssr, 0.0)
 
+    def standard_errors(self, blocks: Sequence[Block], theta: FloatArray) -> FloatArray:
+        """Standard errors of ``theta`` (the fit of ``blocks`` on this part).
+
+        ``sqrt(diag((F'F)^+) s_a^2)``: in whitened units noise is near unit variance; each
+        parameter takes the largest per-axis residual variance ``s_a^2`` over the axes its
+        column enters, so an axis with unmodelled structure widens (not hides) the error.
+        A residual with structure left in it still makes these optimistic.
+        """
+        g, _, _ = self.normal_equations(blocks)
+        if g.shape[0] == 0:
+            return np.zeros(0)
+        d = np.sqrt(np.maximum(np.diag(g), 0.0))
+        d[d == 0] = 1.0
+        cov = np.linalg.pinv(g / np.outer(d, d), rcond=1e-12, hermitian=True) / np.outer(d, d)
+        residual = self.y - predict_blocks(blocks, theta, self.part.n)
+        n_valid = max(self.part.n, 1)
+        axis_var = np.sum(residual**2, axis=0) / n_valid
+        scale = np.zeros(g.shape[0])
+        i = 0
+        for b in blocks:
+            for a, m in b.free.items():
+                used = np.any(m != 0, axis=0)
+                scale[i : i + b.p] = np.where(
+                    used, np.maximum(scale[i : i + b.p], axis_var[a]), scale[i : i + b.p]
+                )
+            i += b.p
+        # An unidentified direction (zero column) keeps an infinite error, not zero.
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0) * scale)
+        std[np.diag(g) == 0] = math.inf
+        return std
+
     def evaluate(self, blocks: Sequence[Block], theta: FloatArray) -> float:
         """Residual energy on this part of ``blocks`` with given ``theta`` (fitted elsewhere)."""
         g, r, base = self.normal_equations(blocks)
@@ -1065,8 +1096,9 @@ def attribute(
         model = _Model(selected, sel_nl)
         bt = model.blocks(train, cache)
         th, _ = fit_t.solve(bt)
-        for c, nl, t in zip(selected, sel_nl, _split(th, bt)):
-            fitted_list.append(FittedCandidate(c, np.asarray(t), dict(nl)))
+        th_std = fit_t.standard_errors(bt, th)
+        for c, nl, t, t_std in zip(selected, sel_nl, _split(th, bt), _split(th_std, bt)):
+            fitted_list.append(FittedCandidate(c, np.asarray(t), dict(nl), np.asarray(t_std)))
         final_res = heldout.y - predict_blocks(model.blocks(heldout, cache), th, heldout.n)
         current_ssr = float(np.sum(final_res**2))
 

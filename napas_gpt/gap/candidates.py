@@ -1094,6 +1094,8 @@ class FittedCandidate:
     candidate: Candidate
     theta: FloatArray
     nonlinear: dict[str, float] = field(default_factory=dict)
+    #: Standard errors of ``theta`` (same order), None if not computed.
+    theta_std: FloatArray | None = None
 
     @property
     def name(self) -> str:
@@ -1101,6 +1103,13 @@ class FittedCandidate:
 
     def parameters(self) -> dict[str, float]:
         return self.candidate.parameters(self.theta, self.nonlinear)
+
+    def parameter_std(self) -> dict[str, float]:
+        """Standard error of each linear parameter, by its basis name ({} if unknown)."""
+        if self.theta_std is None:
+            return {}
+        names = self.candidate.basis_names(self.nonlinear)
+        return {n: float(v) for n, v in zip(names, self.theta_std)}
 
     def loop_term(self, signals: Signals) -> LoopTerm:
         term = self.candidate.loop_term(self.theta, self.nonlinear, signals)

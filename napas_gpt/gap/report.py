@@ -204,6 +204,22 @@ def _fmt(x: Any, unit: str = "", scale: float = 1.0) -> str:
     return f"{x * scale:.3g}{unit}"
 
 
+def format_parameters(params: dict[str, float], std: dict[str, float]) -> str:
+    """``name = value ± std`` per parameter, flagging ones within 2 std of zero."""
+    out = []
+    for k, v in params.items():
+        e = std.get(k)
+        if e is None:
+            out.append(f"{k} = {_fmt(v)}")
+        elif not math.isfinite(e):
+            out.append(f"{k} = {_fmt(v)} ± inf (*not identified*)")
+        elif abs(v) < 2.0 * e:
+            out.append(f"{k} = {_fmt(v)} ± {_fmt(e)} (*not identified*)")
+        else:
+            out.append(f"{k} = {_fmt(v)} ± {_fmt(e)}")
+    return ", ".join(out)
+
+
 def markdown(report: GapReport) -> str:
     """The readable report."""
     d = report.to_dict()
@@ -243,9 +259,13 @@ def markdown(report: GapReport) -> str:
         )
     if d["selected_params"]:
         lines += ["", "## Fitted parameters of the selected effects", ""]
+        stds = d.get("selected_params_std", {})
         for name, params in d["selected_params"].items():
-            shown = ", ".join(f"{k} = {_fmt(v)}" for k, v in params.items())
-            lines.append(f"- `{name}`: {shown}")
+            lines.append(f"- `{name}`: {format_parameters(params, stds.get(name, {}))}")
+        lines.append(
+            "\n(± one standard error from the training fit; *not identified* where the value "
+            "is within two standard errors of zero: these logs barely excite that term.)"
+        )
     lines += ["", "## Gap before / after (held-out)", ""]
     lines += [
         "| axis | error rms before | after | force rms before [N] | after [N] | shrink of the excess % |",

@@ -37,10 +37,14 @@ class TrainConfig:
     device: str = "cpu"
     progress: bool = True
     checkpoint_every: int = 10
-    #: First optimise on a random subset of this many points (0 = off). The likelihood
-    #: surface of a 1000-point subset has its optimum close to the full one at a tenth of
-    #: the cost per step, so the expensive full-size steps only polish.
-    warm_start_points: int = 1000
+    #: First optimise on a random subset of this many points (0 = off), or on nested
+    #: subsets of increasing size (a list). The likelihood surface of a 1000-point subset
+    #: has its optimum close to the full one at a tenth of the cost per step, so the
+    #: expensive full-size steps only polish.
+    warm_start_points: int | list[int] = 1000
+    #: Adam iterations per warm-start stage (each stops earlier once converged). Each
+    #: stage starts a fresh Adam: carried moments were measured to slow the next stage
+    #: (the second moments of the early, large gradients keep the steps small).
     warm_start_max_iter: int = 300
 
 
@@ -72,28 +76,44 @@ def train_exact(
 ) -> TrainResult:
     """Maximise the exact marginal likelihood of ``model`` with Adam (in place).
 
-    With ``cfg.warm_start_points`` > 0 and a larger training set, Adam first runs on a
-    seeded random subset, then continues on all points from there.
+    With ``cfg.warm_start_points`` > 0 (or a list of sizes) and a larger training set,
+    Adam first runs on seeded random nested subsets, then continues on all points from
+    there.
     """
     n = model.train_z.shape[0]
     t0 = time.perf_counter()
     warm_iters = 0
-    if 0 < cfg.warm_start_points < n:
+    stages = warm_start_stages(cfg.warm_start_points, n)
+    if stages:
+        # Nested subsets: one seeded permutation, each stage a prefix of it.
         g = torch.Generator().manual_seed(cfg.seed)
-        idx = torch.randperm(n, generator=g)[: cfg.warm_start_points].sort().values
+        order = torch.randperm(n, generator=g)
         z_all, y_all = model.train_z, model.train_y_centered
-        model.set_train_data(z_all[idx], y_all[idx], strict=False)
         try:
-            warm = _adam(
-                model, replace(cfg, max_iter=cfg.warm_start_max_iter), None, extra, "warm start"
-            )
+            for size in stages:
+                idx = order[:size].sort().values
+                model.set_train_data(z_all[idx], y_all[idx], strict=False)
+                warm = _adam(
+                    model, replace(cfg, max_iter=cfg.warm_start_max_iter), None, extra, "warm start"
+                )
+                warm_iters += warm.iterations
         finally:
             model.set_train_data(z_all, y_all, strict=False)
-        warm_iters = warm.iterations
     result = _adam(model, cfg, checkpoint_path, extra, "train")
     result.fit_seconds = time.perf_counter() - t0
     result.warm_start_iterations = warm_iters
     return result
+
+
+def warm_start_stages(points: int | list[int] | tuple[int, ...], n: int) -> list[int]:
+    """The warm-start subset sizes below ``n``, increasing (``0`` or ``[]``: none)."""
+    sizes = [points] if isinstance(points, int) else list(points)
+    for size in sizes:
+        if isinstance(size, bool) or not isinstance(size, int) or size < 0:
+            raise NapasError(
+                f"train.warm_start_points must be a non-negative integer or a list of them, got {points!r}"
+            )
+    return sorted({s for s in sizes if 0 < s < n})
 
 
 def _adam(

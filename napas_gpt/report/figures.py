@@ -86,6 +86,23 @@ def plot_ablation(
     return save_figure(fig, path)
 
 
+def plot_bfr_vs_training_size(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Held-out BFR against the number of training points, one line per kernel."""
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    for kernel in dict.fromkeys(r["kernel"] for r in rows):
+        pts = sorted((r["n_train"], r["bfr_val"]) for r in rows if r["kernel"] == kernel)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=kernel)
+    ax.set(
+        xscale="log",
+        xlabel="training points N",
+        ylabel="BFR on held-out repetition [%]",
+        title="Kernel ablation against training-set size",
+    )
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
 def plot_prediction(w: np.ndarray, y: np.ndarray, pred: np.ndarray, path: str | Path) -> Path:
     """Held-out repetition: measured map, predicted map, residual map (same colour scale)."""
     from napas_gpt.data.spatial import grid_values

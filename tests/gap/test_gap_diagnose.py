@@ -70,6 +70,9 @@ def test_withheld_dynamic_effect_is_found(quick_case):
     assert r.top_effect == "gain_error" and r.shrink_pct >= 80.0
     params = r.details["selected_params"]["gain_error"]
     assert params["gain_error_z"] == pytest.approx(0.01, rel=0.02)  # the twin's 1 %
+    # Its standard error is small and consistent with the truth (noise is the only misfit).
+    std = r.details["selected_params_std"]["gain_error"]["gain_error_z"]
+    assert 0.0 < std < 1e-4 and abs(params["gain_error_z"] - 0.01) < 5.0 * std
 
 
 def test_no_gap_gives_none(quick_case):

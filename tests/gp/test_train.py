@@ -12,7 +12,13 @@ from napas_gpt.gp.kernels import count_hyperparameters
 from napas_gpt.gp.metrics import best_fit_ratio, bfr_ceiling
 from napas_gpt.gp.mll import NumericalWarning
 from napas_gpt.gp.models import DisturbanceGP
-from napas_gpt.gp.train import TrainConfig, load_checkpoint, save_checkpoint, train_exact
+from napas_gpt.gp.train import (
+    TrainConfig,
+    load_checkpoint,
+    save_checkpoint,
+    train_exact,
+    warm_start_stages,
+)
 
 
 def test_bfr_is_paper_eq10():
@@ -145,3 +151,26 @@ def test_bad_inputs_to_model():
         if torch.cuda.is_available():
             pytest.skip("CUDA present")
         resolve_device("cuda")
+
+
+def test_warm_start_stages():
+    assert warm_start_stages(1000, 3600) == [1000]
+    assert warm_start_stages([2000, 1000, 5000], 3600) == [1000, 2000]  # sorted, >= N dropped
+    assert warm_start_stages(0, 3600) == [] and warm_start_stages([], 10) == []
+    with pytest.raises(NapasError, match="train.warm_start_points"):
+        warm_start_stages(-5, 10)
+    with pytest.raises(NapasError, match="train.warm_start_points"):
+        warm_start_stages([100, 2.5], 1000)
+
+
+def test_staged_warm_start_counts_every_stage(small_dataset):
+    sp = paper_split(small_dataset, n_train=300, seed=0)
+    m = DisturbanceGP(small_dataset.w[sp.train], small_dataset.y[sp.train], "rbf")
+    m.initialize_from_physics(pitch=0.027)
+    cfg = TrainConfig(
+        max_iter=1, warm_start_points=[100, 200], warm_start_max_iter=4, progress=False
+    )
+    res = train_exact(m, cfg)
+    # min_iter (15) > 4: no stage can stop early; both stages ran, then the full set.
+    assert res.warm_start_iterations == 8 and res.iterations == 1
+    assert m.train_z.shape[0] == 300  # the full training set is restored

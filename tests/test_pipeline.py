@@ -1,0 +1,97 @@
+"""The main job (napas_gpt.pipeline.reproduce, scripts/reproduce.py) end to end, shrunk.
+
+A coarse grid, a few Adam steps and short trajectories: this checks that every section
+runs on the previous one's files and lands in report.md and summary.json, not the paper's
+numbers (those are the full-size run's, docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from napas_gpt.pipeline import reproduce
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SHORT_MOVE = "{vmax:0.02,amax:0.3,jmax:8.0,dmax:300.0,dwell:0.3,lead_in:0.3,lead_out:0.3"
+OVERRIDES = [
+    "grid.step=0.01",
+    "grid.repetitions=3",
+    "data.n_train=150",
+    "train.max_iter=3",
+    "train.warm_start_points=0",
+    "train.progress=false",
+    "ablation.kernels=[rbf,linear_rbf_periodic]",
+    "ablation.data_sizes=[80]",
+    "sparse.methods=[random_best_of]",
+    "sparse.sizes=[20]",
+    "sparse.method_sizes={}",
+    "+sparse.model.n_candidates=10",
+    "+sparse.model.selection_points=30",
+    "sparse.deploy.selection=random_best_of",
+    "sparse.deploy.num_inducing=20",
+    "trajectory.vmax=0.01",
+    "trajectory.waypoints=[[0.02,0.02],[0.02,0.04]]",
+    "trajectory.dwell=0.2",
+    "trajectory.lead_in=0.2",
+    "trajectory.lead_out=0.3",
+    f"gap_demo.trajectories.train={SHORT_MOVE},waypoints:[[0.02,0.02],[0.06,0.02],[0.06,0.06]]}}",
+    f"gap_demo.trajectories.heldout={SHORT_MOVE},waypoints:[[0.08,0.08],[0.04,0.08],[0.08,0.04]]}}",
+]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="reproduce", overrides=OVERRIDES)
+        out = tmp_path_factory.mktemp("reproduce")
+        summary = reproduce(cfg, out)
+    finally:
+        torch.set_num_threads(threads)
+    return out, summary
+
+
+def test_report_has_every_section_and_its_figures(run):
+    out, summary = run
+    report = (out / "report.md").read_text()
+    for title in (
+        "1. Grid experiment",
+        "2. Spatial analysis",
+        "3. Kernel ablation",
+        "4. Real-time predictor",
+        "5. Exported predictors",
+        "6. Closed-loop validation",
+        "7. Sim-to-real gap diagnosis",
+    ):
+        assert f"## {title}" in report
+    for line in report.splitlines():
+        if line.startswith("!["):
+            figure = line.split("](", 1)[1].rstrip(")")
+            assert (out / figure).is_file(), figure
+    assert json.loads((out / "summary.json").read_text())["total_seconds"] > 0
+    assert [r["kernel"] for r in summary["ablation"]] == ["rbf", "linear_rbf_periodic"]
+    assert "BFR % at N=80" in report and (out / "fig_ablation_size.png").is_file()
+
+
+def test_sections_use_the_previous_sections_files(run):
+    out, summary = run
+    (row,) = summary["sparse"]
+    assert row["selection"] == "random_best_of" and row["num_inducing"] == 20
+    predictor = Path(summary["export"]["paths"]["torchscript"])
+    assert predictor.is_file() and predictor.parent == out / "predictor"
+    assert summary["simulation"]["predictor"] == str(predictor)
+    assert summary["simulation"]["gp_ran"] is True
+    gap = summary["gap"]
+    assert gap["expected"] == "eddy_damping"
+    assert (out / "gap" / "gap_report.json").is_file()
+    assert (out / "gap" / "log_train.npz").is_file() and (out / "gap" / "log_heldout.npz").is_file()
+    diag = json.loads((out / "gap" / "gap_report.json").read_text())
+    assert diag["top_effect"] == gap["top_effect"] and diag["selected"] == gap["selected"]
