@@ -44,6 +44,7 @@ gap_demo:            # section 7: one sim-to-real gap diagnosis (napas_gpt.gap) 
       dwell: 1.0
       lead_in: 1.0
       lead_out: 1.0
+      waypoints: null
     heldout:
       vmax: 0.04
       amax: 0.5
