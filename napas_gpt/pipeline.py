@@ -335,6 +335,12 @@ def simulation_section(
         f"reaches {metrics['oracle_reduction_l2_pct']:.1f} %, so the GP achieves "
         f"{100 * metrics['reduction_l2_pct'] / metrics['oracle_reduction_l2_pct']:.0f} % of the achievable reduction (target >= 80 %)."
     )
+    ood = metrics.get("gp_out_of_domain_fraction")
+    if ood is not None:
+        text += (
+            f" The predictor flagged {100 * ood:.1f} % of the samples out of its training domain "
+            "(this run has its own air-mount offset)."
+        )
     report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
     report.figure(
         out / "sim" / "fig_validation.png",

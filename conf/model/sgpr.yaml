@@ -12,3 +12,4 @@ exact_checkpoint: null
 selection_points: 1000
 seed: null
 clamp_factor: 5.0
+domain_margin: 0.25        # out-of-domain box: training min/max widened by this many RBF lengthscales

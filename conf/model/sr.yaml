@@ -20,3 +20,4 @@ exact_checkpoint: null     # model.pt of an exact run on the same data/split; nu
 selection_points: 1000     # selection split: leftover training-repetition points
 seed: null                 # null: data.seed
 clamp_factor: 5.0          # exported |output| bound = clamp_factor * max |y_train|
+domain_margin: 0.25        # out-of-domain box: training min/max widened by this many RBF lengthscales per input

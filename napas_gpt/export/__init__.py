@@ -36,6 +36,7 @@ from napas_gpt.export.spec import (
     reference_predict,
     reference_std,
     save_spec,
+    training_domain,
 )
 from napas_gpt.export.torch_export import (
     GPMeanPredictor,
@@ -70,6 +71,7 @@ __all__ = [
     "reference_out_of_domain",
     "reference_predict",
     "reference_std",
+    "training_domain",
     "save_spec",
     "save_torch_export",
     "save_torchscript",

@@ -51,6 +51,7 @@ from napas_gpt.export.spec import (
     reference_out_of_domain,
     reference_predict,
     save_spec,
+    training_domain,
 )
 from napas_gpt.io import atomic_write_json
 
@@ -160,7 +161,8 @@ def spec_from_exact(
     ``alpha = (K + s^2 I)^-1 (y - output_mean)`` (:meth:`DisturbanceGP.posterior_weights`),
     so the exported mean is the exact posterior mean (an O(N) predictor: prefer an SR spec
     for real-time use). ``clamp`` defaults to ``clamp_factor * max |y_train|``; the
-    domain box to the training inputs' min / max (physical units).
+    domain box to the training inputs' min / max widened by a quarter lengthscale
+    (:func:`~napas_gpt.export.spec.training_domain`, physical units).
 
     Raises:
         NapasError: non-finite or untrained (gpytorch-default) hyperparameters, or a
@@ -189,6 +191,9 @@ def spec_from_exact(
         clamp = float(clamp_factor) * float(np.abs(train_y).max())
         if not clamp > 0:
             clamp = 1.0  # all-zero targets: any positive bound
+    box = training_domain(
+        train_w, (rbf.lengthscale.detach().reshape(-1) * model.input_scale.reshape(-1)).numpy()
+    )
     fields: dict[str, Any] = {}
     if rbf.periodic:
         fields["period"] = float(rbf.period_length.detach())
@@ -217,8 +222,8 @@ def spec_from_exact(
         weights=weights,
         outputscale=float(rbf.outputscale.detach()),
         rbf_lengthscale=rbf.lengthscale.detach().reshape(-1),
-        domain_low=train_w.min(0) if domain_low is None else domain_low,
-        domain_high=train_w.max(0) if domain_high is None else domain_high,
+        domain_low=box[0] if domain_low is None else domain_low,
+        domain_high=box[1] if domain_high is None else domain_high,
         clamp=float(clamp),
         metadata=md,
         **fields,

@@ -400,6 +400,39 @@ class PredictorSpec:
 
 
 # ---------------------------------------------------------------------- file I/O
+#: Default widening of the training box on each side, in RBF lengthscales per input.
+DOMAIN_MARGIN_LENGTHSCALES = 0.25
+
+
+def training_domain(
+    train_w: np.ndarray,
+    lengthscale: np.ndarray | None = None,
+    margin: float = DOMAIN_MARGIN_LENGTHSCALES,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The out-of-domain box: training inputs' min / max, widened by ``margin`` lengthscales.
+
+    The bare min / max box of the coil/metrology pose is a few um wide, and every new
+    air-mount offset falls outside it in some input, although the GP's correlation
+    (lengthscales of tens of um) still carries there. Widening each input by a fraction
+    of its physical RBF lengthscale flags what the model has not seen, not every new day.
+
+    Args:
+        train_w: (N, 8) training inputs, physical units.
+        lengthscale: (8,) physical RBF lengthscales (m, rad); None: no widening.
+        margin: lengthscales added on each side (>= 0).
+    """
+    w = np.asarray(train_w, dtype=np.float64)
+    low, high = w.min(0), w.max(0)
+    if lengthscale is None or margin == 0:
+        return low, high
+    if not (math.isfinite(margin) and margin >= 0):
+        raise NapasError(f"domain margin must be a finite number >= 0, got {margin!r}")
+    pad = float(margin) * np.asarray(lengthscale, dtype=np.float64).reshape(-1)
+    if pad.shape != low.shape or not np.all(np.isfinite(pad)):
+        raise NapasError(f"domain margin: lengthscale must be {low.shape[0]} finite values")
+    return low - pad, high + pad
+
+
 def save_spec(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
     """Write ``spec.to_dict()`` with ``torch.save`` (atomically); return the path."""
     import torch

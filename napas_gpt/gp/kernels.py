@@ -508,6 +508,19 @@ class OffsetLinearKernel(Kernel):
         return u1.matmul(u2.transpose(-2, -1))
 
 
+def log_positive() -> Positive:
+    """A positive constraint on the log scale: ``value = exp(raw)``.
+
+    gpytorch's default (softplus) is the identity for large values, so Adam moves a long
+    lengthscale by about ``lr`` per step. The pose inputs' lengthscales drift far along a
+    flat ridge of the likelihood (the frame-coupling and tilt terms are nearly linear in
+    the pose): on the log scale Adam covers that in relative steps. Measured on the twin
+    (N=1000, linear_rbf_periodic, lr 0.05): converged in 222 Adam steps at NLL/N 0.789
+    against 694 steps to a worse 0.834 with softplus.
+    """
+    return Positive(transform=torch.exp, inv_transform=torch.log)
+
+
 def build_kernel(
     name: str,
     num_dims: int = 8,
@@ -517,6 +530,8 @@ def build_kernel(
     """Build one of the paper's kernel structures.
 
     * ``rbf``: :class:`RBFPeriodicKernel` (ARD over ``num_dims``, ``periodic=False``).
+      Its lengthscales and outputscale are parameterised on the log scale
+      (:func:`log_positive`).
     * ``linear_rbf``: :class:`OffsetLinearKernel` on ``linear_dims`` + ``rbf``.
     * ``linear_rbf_periodic``: :class:`OffsetLinearKernel` + :class:`RBFPeriodicKernel`
       (``periodic=True``) -- eq. 9.
@@ -533,12 +548,16 @@ def build_kernel(
     if name not in KERNEL_NAMES:
         raise NapasError(f"unknown kernel {name!r}; valid kernels: {', '.join(KERNEL_NAMES)}")
     linear_dims = tuple(int(d) for d in linear_dims)
+    rbf = RBFPeriodicKernel(
+        ard_num_dims=num_dims,
+        periodic=name == "linear_rbf_periodic",
+        lengthscale_constraint=log_positive(),
+        outputscale_constraint=log_positive(),
+    )
     if name == "rbf":
-        kernel: Kernel = RBFPeriodicKernel(ard_num_dims=num_dims, periodic=False)
+        kernel: Kernel = rbf
     else:
-        linear = OffsetLinearKernel(len(linear_dims), active_dims=linear_dims)
-        rbf = RBFPeriodicKernel(ard_num_dims=num_dims, periodic=name == "linear_rbf_periodic")
-        kernel = linear + rbf
+        kernel = OffsetLinearKernel(len(linear_dims), active_dims=linear_dims) + rbf
     return kernel.to(dtype=dtype)
 
 

@@ -45,7 +45,7 @@ from napas_gpt.data.dataset import GridDataset, Split, paper_split
 from napas_gpt.data.source import dataset_from_config
 from napas_gpt.data.spatial import estimate_pitch
 from napas_gpt.errors import NapasError
-from napas_gpt.export.spec import save_spec
+from napas_gpt.export.spec import DOMAIN_MARGIN_LENGTHSCALES, save_spec, training_domain
 from napas_gpt.gp.experiment import noise_std_from_repetitions, train_config
 from napas_gpt.gp.kernels import count_hyperparameters
 from napas_gpt.gp.metrics import best_fit_ratio, bfr_ceiling
@@ -82,6 +82,7 @@ MODEL_DEFAULTS: dict[str, Any] = {
     "selection_points": 1000,
     "seed": None,
     "clamp_factor": 5.0,
+    "domain_margin": DOMAIN_MARGIN_LENGTHSCALES,
 }
 
 
@@ -310,9 +311,12 @@ def run_sparse(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
         "hyperparameters": hypers,
         "hyperparameters_exact": exact.hyperparameters(),
     }
+    domain_low, domain_high = training_domain(
+        train_w, np.asarray(hypers["rbf_lengthscale_physical"]), float(mc["domain_margin"])
+    )
     spec = sr.to_predictor_spec(
-        domain_low=train_w.min(0),
-        domain_high=train_w.max(0),
+        domain_low=domain_low,
+        domain_high=domain_high,
         clamp=float(mc["clamp_factor"]) * float(np.abs(train_y).max()),
         metadata={
             "dataset_sha256": ds.sha256(),

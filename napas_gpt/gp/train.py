@@ -23,7 +23,8 @@ from napas_gpt.errors import NapasError
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.io import atomic_path
 
-CHECKPOINT_FORMAT = 1
+# 2: RBF lengthscales / outputscale on the log scale (raw values of format 1 differ).
+CHECKPOINT_FORMAT = 2
 
 
 @dataclass

@@ -573,6 +573,7 @@ def quick_predictor(
     :mod:`napas_gpt.export`. Not the paper's model (use the main job for that).
     """
     from napas_gpt.export import save_torch_export, save_torchscript
+    from napas_gpt.export.spec import training_domain
     from napas_gpt.gp.models import DisturbanceGP
     from napas_gpt.gp.sparse import SubsetOfRegressors
     from napas_gpt.twin.grid import GridSpec, grid_experiment
@@ -598,9 +599,10 @@ def quick_predictor(
     model.eval()
     inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
     sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])
+    box = training_domain(ds.w, np.asarray(model.hyperparameters()["rbf_lengthscale_physical"]))
     spec = sr.to_predictor_spec(
-        domain_low=ds.w.min(0),
-        domain_high=ds.w.max(0),
+        domain_low=box[0],
+        domain_high=box[1],
         clamp=5.0 * float(np.abs(ds.y).max()),
         metadata={"model": "sr", "note": "napas_gpt.sim.experiment.quick_predictor"},
     )

@@ -44,6 +44,7 @@ from napas_gpt.export import (
     save_spec,
     save_torch_export,
     save_torchscript,
+    training_domain,
     write_c_predictor,
 )
 
@@ -635,3 +636,18 @@ def test_load_without_napas_gpt(artifacts: dict[str, Path]) -> None:
 def test_spec_file_loads_with_plain_torch(artifacts: dict[str, Path]) -> None:
     raw = torch.load(io.BytesIO(artifacts["spec"].read_bytes()), weights_only=True)
     assert PredictorSpec.from_dict(raw).n_inducing == 20
+
+
+def test_training_domain_widens_the_box_by_lengthscales():
+    rng = np.random.default_rng(0)
+    w = MEAN + SCALE * rng.standard_normal((200, 8))
+    lengthscale = 2.0 * SCALE
+    low, high = training_domain(w, lengthscale, 0.25)
+    np.testing.assert_allclose(low, w.min(0) - 0.5 * SCALE, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(high, w.max(0) + 0.5 * SCALE, rtol=0, atol=1e-15)
+    bare = training_domain(w, None)
+    np.testing.assert_array_equal(bare[0], w.min(0))
+    with pytest.raises(NapasError, match="domain margin"):
+        training_domain(w, lengthscale, -1.0)
+    with pytest.raises(NapasError, match="8 finite values"):
+        training_domain(w, lengthscale[:3], 0.25)

@@ -251,7 +251,10 @@ def test_spec_from_exact_is_the_exact_posterior_mean(exact_model: DisturbanceGP)
     spec = spec_from_exact(exact_model)
     assert spec.n_inducing == exact_model.train_z.shape[0] and spec.metadata["model"] == "exact"
     train_w = (exact_model.train_z * exact_model.input_scale + exact_model.input_mean).numpy()
-    np.testing.assert_array_equal(spec.domain_low, train_w.min(0))
+    # The box: training min / max widened by a quarter of each physical lengthscale.
+    lengthscale = np.asarray(exact_model.hyperparameters()["rbf_lengthscale_physical"])
+    np.testing.assert_allclose(spec.domain_low, train_w.min(0) - 0.25 * lengthscale, rtol=1e-12)
+    np.testing.assert_allclose(spec.domain_high, train_w.max(0) + 0.25 * lengthscale, rtol=1e-12)
     assert spec.clamp == pytest.approx(
         5.0 * np.abs(exact_model.train_targets.numpy() + float(exact_model.output_mean)).max()
     )

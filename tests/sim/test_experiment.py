@@ -208,9 +208,11 @@ def test_simulate_logs_switches_only_the_named_loop_effect(cfg):
     assert with_loop.twin.effects.eddy_damping.enabled is False  # the caller's config untouched
     for name in trajectories:
         # Drag F_xy = -c v_xy (20 N s/m): the x-y feedback takes it over while moving.
-        moving = np.abs(np.gradient(eddy[name].ref[:, 1], eddy[name].t)) > 5e-3
-        drag = (eddy[name].f_fb - plain[name].f_fb)[moving, 1]
-        assert 0.1 < np.median(np.abs(drag)) < 0.3  # 20 N s/m x 10 mm/s = 0.2 N
+        speed = np.hypot(*np.gradient(eddy[name].ref[:, :2], eddy[name].t, axis=0).T)
+        moving = speed > 5e-3
+        assert moving.sum() > 100
+        drag = np.hypot(*(eddy[name].f_fb - plain[name].f_fb)[moving, :2].T)
+        assert 0.1 < np.median(drag) < 0.3  # 20 N s/m x 10 mm/s = 0.2 N
         np.testing.assert_array_equal(eddy[name].q_cm, plain[name].q_cm)  # same realisation
     assert not np.array_equal(plain["a"].q_cm[0], plain["b"].q_cm[0])  # own realisations
     with pytest.raises(NapasError, match="twin.effects has no 'no_such_effect'"):
