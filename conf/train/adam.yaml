@@ -1,5 +1,5 @@
 lr: 0.05
-max_iter: 60           # Adam iterations on the full training set (each ~1.3 s at N=3600 on 2 cores)
+max_iter: 150          # Adam iterations on the full training set (~1.2 s each at N=3600 on 2 cores); converges in ~60
 min_iter: 15
 window: 10             # converged when the NLL/N improved by < tol over `window` iterations
 tol: 2.0e-4
