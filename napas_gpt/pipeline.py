@@ -417,6 +417,17 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         lines.append(
             f"- fitted `{name}` (SI units): {format_parameters(params, stds.get(name, {}))}"
         )
+    for name in withheld:
+        # The twin's own parameters, for the reader to compare (the diagnosis never saw them).
+        truth = OmegaConf.to_container(cfg.twin.effects[name], resolve=True)
+        shown = {k: v for k, v in truth.items() if k not in ("_target_", "enabled")}
+        lines.append(f"- twin truth of `{name}` (its own parameterisation): `{shown}`")
+    if fit:
+        lines.append(
+            "- the errors assume a white residual; a term confounded with the learned "
+            "model's own residual along the path (z, where the GP's static error lives) can "
+            "be off by more than its error says"
+        )
     text = (
         "\n".join(lines)
         + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"
