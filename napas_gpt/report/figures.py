@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from napas_gpt.data.spatial import ForceMap, Spectrum  # noqa: E402
@@ -92,13 +93,17 @@ def plot_bfr_vs_training_size(rows: Sequence[dict[str, Any]], path: str | Path) 
     for kernel in dict.fromkeys(r["kernel"] for r in rows):
         pts = sorted((r["n_train"], r["bfr_val"]) for r in rows if r["kernel"] == kernel)
         ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=kernel)
+    sizes = sorted({int(r["n_train"]) for r in rows})
     ax.set(
         xscale="log",
         xlabel="training points N",
         ylabel="BFR on held-out repetition [%]",
         title="Kernel ablation against training-set size",
     )
-    ax.grid(True, which="both", alpha=0.3)
+    # Ticks at the measured sizes only: log-scale minor labels overlap.
+    ax.set_xticks(sizes, [str(n) for n in sizes])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
 
