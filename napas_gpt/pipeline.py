@@ -387,9 +387,8 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         for r in result.ranking
     )
     fit = result.details.get("selected_params", {})
-    before, after = result.gap_rms_before, result.gap_rms_after
-    axes = [a for a in before if before[a] > 0 and a in after]
-    worst = max(axes, key=lambda a: before[a]) if axes else None
+    per_axis = result.details.get("shrink", {}).get("per_axis", {})
+    present = result.details.get("gap_present_axes", [])
     lines = [
         f'- "real" logs: the twin with `{", ".join(withheld) or "nothing"}` switched on '
         f"(the grid experiments, being quasi-static, could not show it), flying the exported GP "
@@ -408,9 +407,26 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         ),
         f"- held-out gap shrink after adding the selected effect(s): {result.shrink_pct:.1f} %",
     ]
-    if worst is not None:
+    for axis in present:
+        row = per_axis.get(axis)
+        if row is None:
+            continue
+        unit, scale = ("um", 1e6) if axis in ("x", "y", "z") else ("urad", 1e6)
         lines.append(
-            f"- largest gap on `{worst}`: {before[worst]:.3g} -> {after[worst]:.3g} (held-out rms)"
+            f"- held-out gap on `{axis}`: equivalent force {row['force_rms_before']:.3g} -> "
+            f"{row['force_rms_after']:.3g} {'N' if unit == 'um' else 'N m'} rms, error "
+            f"{scale * row['error_rms_before']:.3g} -> {scale * row['error_rms_after']:.3g} {unit} rms"
+        )
+    left = [
+        a for a in present if a in per_axis and per_axis[a].get("excess_shrink_pct", 0.0) < 50.0
+    ]
+    if left:
+        lines.append(
+            f"- left on `{', '.join(left)}` (less than half of that axis' gap explained): no library "
+            "candidate explains it on held-out data, so the diagnosis names none for it. On the "
+            "twin this is mostly the learned static model's own residual along the path (the twin has "
+            "nothing else there but the small z part of the withheld effect), which only a better GP "
+            "removes."
         )
     stds = result.details.get("selected_params_std", {})
     for name, params in fit.items():
