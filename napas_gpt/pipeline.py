@@ -440,9 +440,9 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         lines.append(f"- twin truth of `{name}` (its own parameterisation): `{shown}`")
     if fit:
         lines.append(
-            "- the errors assume a white residual; a term confounded with the learned "
-            "model's own residual along the path (z, where the GP's static error lives) can "
-            "be off by more than its error says"
+            "- errors: the larger of the classical and a block-robust (0.5 s blocks) "
+            "estimate, so a term confounded with a structured residual (on z, the learned "
+            "model's own error along the path) gets a wide error, not a false precision"
         )
     text = (
         "\n".join(lines)

@@ -597,24 +597,34 @@ class LinearFit:
         ssr = base - 2.0 * float(theta @ r) + float(theta @ g @ theta)
         return theta, max(ssr, 0.0)
 
-    def standard_errors(self, blocks: Sequence[Block], theta: FloatArray) -> FloatArray:
+    def standard_errors(
+        self, blocks: Sequence[Block], theta: FloatArray, cluster_samples: int = 1000
+    ) -> FloatArray:
         """Standard errors of ``theta`` (the fit of ``blocks`` on this part).
 
-        ``sqrt(diag((F'F)^+) s_a^2)``: in whitened units noise is near unit variance; each
-        parameter takes the largest per-axis residual variance ``s_a^2`` over the axes its
-        column enters, so an axis with unmodelled structure widens (not hides) the error.
-        A residual with structure left in it still makes these optimistic.
+        The larger of two estimates, per parameter:
+
+        * classical, ``sqrt(diag((F'F)^+) s_a^2)``: in whitened units noise is near unit
+          variance; each parameter takes the largest per-axis residual variance ``s_a^2``
+          over the axes its column enters;
+        * block-robust (sandwich), ``(F'F)^+ (sum_c g_c g_c') (F'F)^+`` with
+          ``g_c = F_c' r_c`` over consecutive blocks of ``cluster_samples`` rows: a residual
+          with structure left in it (a slow misfit of the learned model, say) is correlated
+          over many samples, which the classical estimate ignores and this one does not.
         """
         g, _, _ = self.normal_equations(blocks)
-        if g.shape[0] == 0:
+        p = g.shape[0]
+        if p == 0:
             return np.zeros(0)
         d = np.sqrt(np.maximum(np.diag(g), 0.0))
         d[d == 0] = 1.0
-        cov = np.linalg.pinv(g / np.outer(d, d), rcond=1e-12, hermitian=True) / np.outer(d, d)
-        residual = self.y - predict_blocks(blocks, theta, self.part.n)
-        n_valid = max(self.part.n, 1)
-        axis_var = np.sum(residual**2, axis=0) / n_valid
-        scale = np.zeros(g.shape[0])
+        g_inv = np.linalg.pinv(g / np.outer(d, d), rcond=1e-12, hermitian=True)
+        cov = g_inv / np.outer(d, d)
+        n = self.part.n
+        residual = self.y - predict_blocks(blocks, theta, n)
+        axis_var = np.sum(residual**2, axis=0) / max(n, 1)
+        scale = np.zeros(p)
+        scores = np.zeros((n, p))  # per-row score F_row' r_row, summed over axes
         i = 0
         for b in blocks:
             for a, m in b.free.items():
@@ -622,9 +632,15 @@ class LinearFit:
                 scale[i : i + b.p] = np.where(
                     used, np.maximum(scale[i : i + b.p], axis_var[a]), scale[i : i + b.p]
                 )
+                scores[:, i : i + b.p] += m * residual[:, a : a + 1]
             i += b.p
+        classical = np.diag(cov) * scale
+        length = max(int(cluster_samples), 1)
+        cluster = np.add.reduceat(scores, np.arange(0, n, length), axis=0) / d
+        robust_scaled = g_inv @ (cluster.T @ cluster) @ g_inv
+        robust = np.diag(robust_scaled) / (d * d)
+        std = np.sqrt(np.maximum(np.maximum(classical, robust), 0.0))
         # An unidentified direction (zero column) keeps an infinite error, not zero.
-        std = np.sqrt(np.maximum(np.diag(cov), 0.0) * scale)
         std[np.diag(g) == 0] = math.inf
         return std
 
@@ -1096,7 +1112,7 @@ def attribute(
         model = _Model(selected, sel_nl)
         bt = model.blocks(train, cache)
         th, _ = fit_t.solve(bt)
-        th_std = fit_t.standard_errors(bt, th)
+        th_std = fit_t.standard_errors(bt, th, int(round(0.5 * fs)))
         for c, nl, t, t_std in zip(selected, sel_nl, _split(th, bt), _split(th_std, bt)):
             fitted_list.append(FittedCandidate(c, np.asarray(t), dict(nl), np.asarray(t_std)))
         final_res = heldout.y - predict_blocks(model.blocks(heldout, cache), th, heldout.n)

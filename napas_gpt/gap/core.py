@@ -468,8 +468,9 @@ def diagnose(
         "explained_heldout_pct": result.explained_pct,
         "partial": [{"effect": f.name, "params": f.parameters()} for f in result.partial],
         "selected_params": {f.name: f.parameters() for f in result.selected},
-        # Standard errors of the linear parameters (training fit); a value within ~2 of
-        # them is not identified by these logs.
+        # Standard errors of the linear parameters (training fit; the larger of the
+        # classical and a 0.5 s block-robust estimate); a value within ~2 of them is not
+        # identified by these logs.
         "selected_params_std": {f.name: f.parameter_std() for f in result.selected},
         "selection_steps": result.steps,
         "gap_present_axes": result.gap_present_axes,

@@ -263,8 +263,10 @@ def markdown(report: GapReport) -> str:
         for name, params in d["selected_params"].items():
             lines.append(f"- `{name}`: {format_parameters(params, stds.get(name, {}))}")
         lines.append(
-            "\n(± one standard error from the training fit; *not identified* where the value "
-            "is within two standard errors of zero: these logs barely excite that term.)"
+            "\n(± one standard error from the training fit, the larger of the classical and a "
+            "block-robust estimate over 0.5 s blocks; *not identified* where the value is within "
+            "two standard errors of zero: these logs barely excite that term, or it is confounded "
+            "with a structured residual.)"
         )
     lines += ["", "## Gap before / after (held-out)", ""]
     lines += [

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
 from napas_gpt.gap.attribution import (
     Block,
@@ -114,3 +115,36 @@ def test_gram_fit_equals_stacked_least_squares():
     pred = predict_blocks([b1, b2], theta, n)
     assert ssr == pytest.approx(float(np.sum((y - pred) ** 2)), rel=1e-9)
     assert LinearFit(part).evaluate([b1, b2], theta) == pytest.approx(ssr, rel=1e-9)
+
+
+def _stub_part(y):
+    class _P:
+        pass
+
+    part = _P()
+    part.y, part._gram, part.n = y, {}, y.shape[0]
+    return part
+
+
+def test_standard_errors_cover_white_and_correlated_residuals():
+    """Reported errors match the Monte-Carlo spread, also for a slow, correlated residual."""
+    rng = np.random.default_rng(3)
+    n, trials = 8000, 150
+    # A slow regressor on z (on while "moving", off at standstill), like the eddy lift.
+    column = (np.arange(n) // 1000 % 2).astype(float)[:, None]
+    block = Block({2: column}, {}, 1)
+    for kind in ("white", "correlated"):
+        estimates, reported = [], []
+        for _ in range(trials):
+            e = rng.standard_normal(n)
+            if kind == "correlated":  # AR(1), ~1 s memory at 2 kHz: a structured misfit
+                e = lfilter([1.0], [1.0, -0.999], e) * np.sqrt(1 - 0.999**2)
+            y = np.zeros((n, 6))
+            y[:, 2] = 0.5 * column[:, 0] + e
+            fit = LinearFit(_stub_part(y))
+            theta, _ = fit.solve([block])
+            estimates.append(theta[0])
+            reported.append(fit.standard_errors([block], theta, cluster_samples=1000)[0])
+        spread = float(np.std(estimates))
+        typical = float(np.median(reported))
+        assert 0.6 * spread < typical < 2.0 * spread, (kind, spread, typical)
