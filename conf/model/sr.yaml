@@ -5,8 +5,8 @@ name: sr
 num_inducing: 200
 # Inducing points: sgpr (SGPR-optimised locations; best, ~2 min at N=3600) | random_best_of
 # (the paper's best of n_candidates random subsets, scored on the selection split) |
-# greedy (pivoted Cholesky) | kmeans. Full twin data, M=200, exact BFR 87.0 %:
-# sgpr 86.6, random_best_of 84.2, kmeans 83.1, greedy 82.7.
+# greedy (pivoted Cholesky) | kmeans. Full twin data, M=200, exact BFR 87.39 %:
+# sgpr 87.21, random_best_of 86.17, greedy 85.95, kmeans 85.85 (main job, 2026-12-14).
 selection: sgpr
 n_candidates: 1000         # random_best_of: random subsets tried
 top_k: 5                   # random_best_of: best screened subsets re-fitted stably

@@ -38,11 +38,13 @@ meets all three of the paper's uncompensated numbers within 25 %: l2 7.7 vs 6.4 
 (+20 %), constant-velocity l2 7.9 vs 10.2 um (-22 %), l_inf 22.5 vs 21.9 um (+3 %); the
 final bounds below give the same (7.72 / 7.92 / 22.5 um, seed 0).
 
-Measured with the default config (seed 0, twin defaults, fresh air-mount offset, so the GP
-inputs are outside the training box: out-of-domain fraction 1.0), GP predictors trained
-on the paper grid (``linear_rbf_periodic``), reductions of the whole-trajectory l2:
-SR 200 greedy points (BFR 82.6 %) 75.2 %; SR 400 greedy (BFR 86.8 %) 92.2 %; SGPR 200
-(BFR 86.6 %) 92.6 %; exact GP 91.5 %; oracle 99.9 % (only the 5 nm noise remains). The acceleration bounds (0.02 m/s^2, 0.5 m/s^3,
+Measured with the default config (seed 0, twin defaults, fresh air-mount offset), GP
+predictors trained on the paper grid (``linear_rbf_periodic``), reductions of the
+whole-trajectory l2: the main job's SR on 200 SGPR points (BFR 87.2 %, log-scale
+lengthscales) 93.7 %, out-of-domain fraction 0.0 (the box is widened by a quarter
+lengthscale); earlier, with softplus lengthscales: SR 200 greedy points (BFR 82.6 %)
+75.2 %, SR 400 greedy (BFR 86.8 %) 92.2 %, SGPR 200 (BFR 86.6 %) 92.6 %, exact GP 91.5 %;
+oracle 99.9 % (only the 5 nm noise remains). The acceleration bounds (0.02 m/s^2, 0.5 m/s^3,
 20 m/s^4 in the config) only shape the short transitions (~0.1 s per move end at 2 mm/s);
 gentle values keep the in-plane forces (``m a`` < 0.2 N) small, as in a scanning test.
 :func:`speed_sweep` recomputes this table (``sim.speed_sweep=[...]`` in the config).
