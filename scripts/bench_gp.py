@@ -14,6 +14,7 @@ The last output line is ``ratio ours/stock: <value>`` (median ours / median stoc
 
     python scripts/bench_gp.py              # full size, N = 3600
     python scripts/bench_gp.py --n 300 --repeats 2 --stock-repeats 1
+    python scripts/bench_gp.py --full-training   # also one whole training to convergence
 """
 
 from __future__ import annotations
@@ -114,6 +115,30 @@ def _fmt(wall: list[float], cpu: list[float]) -> str:
     return f"median {statistics.median(wall):.3f} s wall (runs {runs}), {statistics.median(cpu):.3f} s CPU"
 
 
+def full_training() -> str:
+    """One ``scripts/train.py`` run with its defaults (twin paper grid, N = 3600), timed."""
+    import tempfile
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from napas_gpt.gp.experiment import run_training
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["train.progress=false"])
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        m = run_training(cfg, out)
+        wall = time.perf_counter() - t0
+    return (
+        f"full training ({m['kernel']}, N={m['n_train']}): fit {m['fit_seconds']:.1f} s "
+        f"(run incl. data {wall:.1f} s), {m['warm_start_iterations']} warm-start + "
+        f"{m['iterations']} full-size Adam steps, converged={m['converged']}, "
+        f"held-out BFR {m['bfr_val']:.2f} % (target: fit <= 120 s)"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=3600, help="training points (default 3600)")
@@ -124,6 +149,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
+    )
+    parser.add_argument(
+        "--full-training",
+        action="store_true",
+        help="also time a whole training to convergence (conf/train.yaml defaults, twin paper grid)",
     )
     args = parser.parse_args()
     if args.threads is not None:
@@ -158,6 +188,8 @@ def main() -> None:
         f"stock (max_cholesky_size=1e5, dense Cholesky) : {_fmt(chol_w, chol_c)}, loss {chol_loss:.6f}"
     )
     # The two kernels are parametrised differently, so the losses are close, not equal.
+    if args.full_training:
+        print(full_training())
     print(f"load avg at end: {os.getloadavg()[0]:.2f}")
 
     med = statistics.median

@@ -42,7 +42,7 @@ class TrainConfig:
     #: subsets of increasing size (a list). The likelihood surface of a 1000-point subset
     #: has its optimum close to the full one at a tenth of the cost per step, so the
     #: expensive full-size steps only polish.
-    warm_start_points: int | list[int] = 1000
+    warm_start_points: int | list[int] | tuple[int, ...] = (1000, 2000)
     #: Adam iterations per warm-start stage (each stops earlier once converged). Each
     #: stage starts a fresh Adam: carried moments were measured to slow the next stage
     #: (the second moments of the early, large gradients keep the steps small).
