@@ -105,32 +105,24 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
 def ablation_section(
     report: Report, cfg: DictConfig, data_path: Path, out: Path, ds: GridDataset
 ) -> list[dict[str, Any]]:
-    rows = []
-    for kernel in cfg.ablation.kernels:
+    def exact_run(kernel: str, n_train: int | None = None) -> dict[str, Any]:
+        data = {"path": str(data_path)}
+        name = f"kernel={kernel}"
+        if n_train is not None:
+            data["n_train"] = int(n_train)
+            name += f",n_train={n_train}"
         run_cfg = OmegaConf.merge(
-            cfg,
-            {
-                "kernel": {"name": kernel},
-                "data": {"path": str(data_path)},
-                "model": {"name": "exact"},
-            },
+            cfg, {"kernel": {"name": kernel}, "data": data, "model": {"name": "exact"}}
         )
-        rows.append(run_training(run_cfg, out / "ablation" / f"kernel={kernel}"))
+        return run_training(run_cfg, out / "ablation" / name)
+
+    rows = [exact_run(kernel) for kernel in cfg.ablation.kernels]
     # The same kernels on fewer training points (same split, validation repetition).
-    small_rows = []
-    for n_train in cfg.ablation.get("data_sizes") or []:
-        for kernel in cfg.ablation.kernels:
-            run_cfg = OmegaConf.merge(
-                cfg,
-                {
-                    "kernel": {"name": kernel},
-                    "data": {"path": str(data_path), "n_train": int(n_train)},
-                    "model": {"name": "exact"},
-                },
-            )
-            small_rows.append(
-                run_training(run_cfg, out / "ablation" / f"kernel={kernel},n_train={n_train}")
-            )
+    small_rows = [
+        exact_run(kernel, n_train)
+        for n_train in cfg.ablation.get("data_sizes") or []
+        for kernel in cfg.ablation.kernels
+    ]
     write_tables(rows + small_rows, ABLATION_COLUMNS, out / "ablation_summary")
     truth = _twin_truth(ds)
     true_ceiling = None

@@ -759,6 +759,21 @@ def search_nonlinear(
 # --------------------------------------------------------------------------------------
 
 
+def _library_residual(model: _Model, part: PartData, cache: dict) -> FloatArray:
+    """The part's gap minus the whole library fitted to it (force domain, lowered per axis)."""
+    blocks = model.blocks(part, cache)
+    theta, _ = LinearFit(part).solve(blocks)
+    fitted = np.zeros_like(part.target)
+    for c, nl, th in zip(model.candidates, model.nonlinear, _split(theta, blocks)):
+        fitted += force_to_gap_domain(
+            c.basis(part.signals, nl).evaluate(th), c.enters, part.signals.masses, part.signals.ts
+        )
+    target = np.where(np.isfinite(part.target), part.target, 0.0)
+    return _lower_per_axis(
+        target, target - np.where(np.isfinite(fitted), fitted, 0.0), part.segments
+    )
+
+
 def _noise_product_var(p: FloatArray, part: PartData) -> float:
     """var(sum_k p_k . n_k) for the whitened noise n of ``part`` (p: (n, 6) rows)."""
     assert part.whitener is not None
@@ -928,18 +943,7 @@ def attribute(
 
     # 2. Noise model from the residual of the whole library fitted to the training part.
     full = _Model(candidates, [single_nl[c.name] for c in candidates])
-    theta, _ = LinearFit(train).solve(full.blocks(train, cache))
-    fitted = np.zeros_like(train.target)
-    for c, nl, th in zip(candidates, full.nonlinear, _split(theta, full.blocks(train, cache))):
-        fitted += force_to_gap_domain(
-            c.basis(train.signals, nl).evaluate(th),
-            c.enters,
-            train.signals.masses,
-            train.signals.ts,
-        )
-    residual_raw = _lower_per_axis(
-        target_train, target_train - np.where(np.isfinite(fitted), fitted, 0.0), train.segments
-    )
+    residual_raw = _library_residual(full, train, cache)
     # With the library's gaps removed, the band can reach down to where the white force
     # noise dominates (its share at 250 Hz is a few % of the sensor part: badly determined).
     noise = estimate_noise(
@@ -965,20 +969,8 @@ def attribute(
     # the floor of the same noise realisation, which removes most of its +-sqrt(2/n)
     # energy fluctuation from the excess (it matters for noise-like gaps).
     full = _Model(candidates, [single_nl[c.name] for c in candidates])
-    theta_h, _ = fit_h.solve(full.blocks(heldout, cache))
-    fitted_h = np.zeros_like(heldout.target)
-    for c, nl, th in zip(candidates, full.nonlinear, _split(theta_h, full.blocks(heldout, cache))):
-        fitted_h += force_to_gap_domain(
-            c.basis(heldout.signals, nl).evaluate(th),
-            c.enters,
-            heldout.signals.masses,
-            heldout.signals.ts,
-        )
-    target_h = np.where(np.isfinite(heldout.target), heldout.target, 0.0)
     heldout.floor = estimate_noise(
-        _lower_per_axis(
-            target_h, target_h - np.where(np.isfinite(fitted_h), fitted_h, 0.0), heldout.segments
-        ),
+        _library_residual(full, heldout, cache),
         heldout.segments,
         fs,
         res_band,

@@ -138,6 +138,16 @@ class SimConfig:
     #: small; on a shared 2-core machine extra threads mostly add contention.
     threads: int = 1
 
+    def loop_options(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`~napas_gpt.sim.loop.simulate` these settings set."""
+        return {
+            "initial_state": self.initial_state,
+            "method": self.method,
+            "tol": self.tol,
+            "max_iter": self.max_iter,
+            "block_length": self.block_length,
+        }
+
 
 @contextlib.contextmanager
 def _torch_threads(count: int) -> Iterator[None]:
@@ -307,12 +317,8 @@ def _validate(
         feedforward=[spec[v] for v in variants],
         seed=seed,
         shared_noise=True,
-        initial_state=sim_cfg.initial_state,  # type: ignore[arg-type]
         z_reference=traj_cfg.z_reference,
-        method=sim_cfg.method,  # type: ignore[arg-type]
-        tol=sim_cfg.tol,
-        max_iter=sim_cfg.max_iter,
-        block_length=sim_cfg.block_length,
+        **sim_cfg.loop_options(),
     )
     per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
     metrics: dict[str, Any] = {}
@@ -412,12 +418,8 @@ def simulate_logs(
                 plant,
                 feedforward=predictor,
                 seed=seed + i,
-                initial_state=sim_cfg.initial_state,  # type: ignore[arg-type]
                 z_reference=traj_cfg.z_reference,
-                method=sim_cfg.method,  # type: ignore[arg-type]
-                tol=sim_cfg.tol,
-                max_iter=sim_cfg.max_iter,
-                block_length=sim_cfg.block_length,
+                **sim_cfg.loop_options(),
             )
             meta = {"trajectory": asdict(traj_cfg), "variant": name}
             logs[name] = result.to_log(meta)
