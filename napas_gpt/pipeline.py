@@ -353,12 +353,14 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     from napas_gpt.data.log import save_log
     from napas_gpt.gap import diagnose, write_report
     from napas_gpt.gap.report import format_parameters
-    from napas_gpt.sim.experiment import TrajectoryConfig, simulate_logs
+    from napas_gpt.sim.experiment import TrajectoryConfig, config_section, simulate_logs
 
     demo = cfg.gap_demo
     withheld = [str(n) for n in demo.withheld]
     trajectories = {
-        name: TrajectoryConfig(**OmegaConf.to_container(demo.trajectories[name], resolve=True))
+        name: config_section(
+            demo.trajectories, name, TrajectoryConfig, f"gap_demo.trajectories.{name}"
+        )
         for name in ("train", "heldout")
     }
     gap_out = out / "gap"

@@ -78,6 +78,7 @@ __all__ = [
     "TrajectoryConfig",
     "build_controller",
     "build_trajectory",
+    "config_section",
     "effect_z_error_change",
     "plot_validation",
     "quick_predictor",
@@ -161,8 +162,14 @@ def _torch_threads(count: int) -> Iterator[None]:
         torch.set_num_threads(previous)
 
 
-def _section(cfg: Mapping[str, Any] | None, key: str, kind: type) -> Any:
-    """Dataclass ``kind`` from ``cfg[key]`` (missing keys: defaults; unknown: NapasError)."""
+def config_section(
+    cfg: Mapping[str, Any] | None, key: str, kind: type, where: str | None = None
+) -> Any:
+    """Dataclass ``kind`` from ``cfg[key]`` (missing keys: defaults; unknown: NapasError).
+
+    ``where`` names the section in errors (default ``key``).
+    """
+    where = key if where is None else where
     raw = cfg.get(key) if cfg is not None else None
     if raw is None:
         return kind()
@@ -170,7 +177,7 @@ def _section(cfg: Mapping[str, Any] | None, key: str, kind: type) -> Any:
     known = set(kind.__dataclass_fields__)
     unknown = sorted(set(data) - known)
     if unknown:
-        raise NapasError(f"{key}: unknown key(s) {unknown}; valid: {sorted(known)}")
+        raise NapasError(f"{where}: unknown key(s) {unknown}; valid: {sorted(known)}")
     return kind(**data)
 
 
@@ -264,9 +271,9 @@ def run_validation(
     out = Path(out_dir)
     if cfg is None or cfg.get("twin") is None:
         raise NapasError("run_validation: the config has no 'twin' section")
-    traj_cfg = _section(cfg, "trajectory", TrajectoryConfig)
-    ctrl_cfg = _section(cfg, "control", ControlConfig)
-    sim_cfg = _section(cfg, "sim", SimConfig)
+    traj_cfg = config_section(cfg, "trajectory", TrajectoryConfig)
+    ctrl_cfg = config_section(cfg, "control", ControlConfig)
+    sim_cfg = config_section(cfg, "sim", SimConfig)
     seed = int(cfg.get("seed", 0) or 0)
     twin = build_twin(cfg["twin"])
     controller = build_controller(ctrl_cfg)
@@ -402,8 +409,8 @@ def simulate_logs(
             known = sorted(twin_cfg.get("effects", {}))
             raise NapasError(f"simulate_logs: twin.effects has no '{name}'; known: {known}")
         twin_cfg.effects[name].enabled = True
-    ctrl_cfg = _section(cfg, "control", ControlConfig)
-    sim_cfg = _section(cfg, "sim", SimConfig)
+    ctrl_cfg = config_section(cfg, "control", ControlConfig)
+    sim_cfg = config_section(cfg, "sim", SimConfig)
     twin = build_twin(twin_cfg)
     controller = build_controller(ctrl_cfg)
     plant = _plant(twin, sim_cfg)

@@ -18,6 +18,7 @@ from napas_gpt.sim.experiment import (
     TrajectoryConfig,
     build_controller,
     build_trajectory,
+    config_section,
     quick_predictor,
     run_validation,
     simulate_logs,
@@ -217,3 +218,12 @@ def test_simulate_logs_switches_only_the_named_loop_effect(cfg):
     assert not np.array_equal(plain["a"].q_cm[0], plain["b"].q_cm[0])  # own realisations
     with pytest.raises(NapasError, match="twin.effects has no 'no_such_effect'"):
         simulate_logs(with_loop, trajectories, None, loop_effects=["no_such_effect"])
+
+
+def test_config_section_names_where_a_bad_key_sits():
+    cfg = OmegaConf.create({"train": {"vmax": 0.05, "speed": 1.0}})
+    with pytest.raises(
+        NapasError, match=r"^gap_demo.trajectories.train: unknown key\(s\) \['speed'\]"
+    ):
+        config_section(cfg, "train", TrajectoryConfig, "gap_demo.trajectories.train")
+    assert config_section(cfg, "missing", TrajectoryConfig) == TrajectoryConfig()
