@@ -26,7 +26,14 @@ Modes, each computing the clamped posterior mean in float64:
   two Python threads (ctypes releases the GIL), one half each;
 * ``c_driver``: a small C program (written to a temp dir, linked with ``napas_ff.c``)
   timing the call loop in C: single = median over chunks of 16 back-to-back calls,
-  batch = ``napas_ff_predict_batch`` over 10k rows.
+  batch = ``napas_ff_predict_batch`` over 10k rows;
+* ``native+openmp``: the native build with ``-fopenmp`` (batch only: the generated batch
+  functions share the rows over the OpenMP threads; single calls are the native code);
+* ``torchscript (libtorch C++)``: the same ``predictor.pt`` loaded and called from a small
+  C++ program linked against this torch's libtorch (how a real-time C++ controller runs
+  TorchScript: no Python call overhead, ``c10::InferenceMode``), single calls timed alone
+  on 1 intra-op thread; batch with 1 and all threads. Needs a C++ compiler and torch's
+  headers (the wheel ships them); ``--no-libtorch`` skips it (the build takes ~20 s).
 
 Single sample: ``torch.set_num_threads(1)`` (as a real-time thread would), every call
 timed on its own, modes interleaved in rounds, medians reported (a call of a few us is
@@ -85,6 +92,8 @@ from napas_gpt.export.pipeline import parity_inputs
 ROOT = Path(__file__).resolve().parents[1]
 DT = torch.float64
 NATIVE_FLAGS = ["-march=native", "-ffp-contract=fast"]
+OPENMP = "native+openmp"
+LIBTORCH = "torchscript (libtorch C++)"
 TARGETS = {"torchscript_single_us": 10.0, "c_single_us": 1.0, "batch_pred_per_s": 10e6}
 
 _DRIVER = r"""
@@ -160,6 +169,88 @@ int main(int argc, char **argv)
     qsort(tc, (size_t)reps, sizeof(double), cmp);
     printf("single_ns %.1f batch_ns %.2f batch_min_ns %.2f batch_cpu_ns %.2f checksum %.17g\n",
            ts[chunks / 2], tb[reps / 2], tb[0], tc[reps / 2], acc);
+    return 0;
+}
+"""
+
+_LIBTORCH_DRIVER = r"""
+#include <torch/script.h>
+#include <ATen/Parallel.h>
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <ctime>
+#include <fstream>
+#include <vector>
+
+static double now_ns()
+{
+    return std::chrono::duration<double, std::nano>(
+               std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+static double cpu_ns()
+{
+    timespec t;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+    return double(t.tv_sec) * 1e9 + double(t.tv_nsec);
+}
+
+static double median(std::vector<double> v)
+{
+    std::sort(v.begin(), v.end());
+    return v[v.size() / 2];
+}
+
+/* usage: driver predictor.pt inputs.bin n_rows single_calls batch_repeats threads */
+int main(int argc, char **argv)
+{
+    if (argc != 7) {
+        return 2;
+    }
+    const long n = std::atol(argv[3]);
+    const int calls = std::atoi(argv[4]), reps = std::atoi(argv[5]);
+    const int threads = std::atoi(argv[6]);
+    std::vector<double> w(8 * n);
+    std::ifstream fh(argv[2], std::ios::binary);
+    if (!fh.read(reinterpret_cast<char *>(w.data()), std::streamsize(sizeof(double) * w.size()))) {
+        return 3;
+    }
+    c10::InferenceMode guard; /* a real-time caller needs no autograd bookkeeping */
+    torch::jit::Module m = torch::jit::load(argv[1]);
+    m.eval();
+    const auto all = torch::from_blob(w.data(), {n, 8}, torch::kFloat64);
+    at::set_num_threads(1);
+    std::vector<torch::jit::IValue> one{all.slice(0, 0, 1).clone()};
+    double acc = 0.0;
+    for (int i = 0; i < 2000; ++i) { /* TorchScript optimises on its first calls */
+        acc += m.forward(one).toTensor().item<double>();
+    }
+    std::vector<double> ts(calls);
+    for (int i = 0; i < calls; ++i) {
+        const double t0 = now_ns();
+        const auto y = m.forward(one);
+        ts[i] = now_ns() - t0;
+    }
+    std::printf("single_ns %.1f", median(ts));
+    std::vector<torch::jit::IValue> big{all};
+    for (int t : {1, threads}) {
+        at::set_num_threads(t);
+        for (int i = 0; i < 3; ++i) {
+            acc += m.forward(big).toTensor()[0].item<double>();
+        }
+        std::vector<double> tb(reps), tc(reps);
+        for (int r = 0; r < reps; ++r) {
+            const double t0 = now_ns(), c0 = cpu_ns();
+            const auto y = m.forward(big);
+            tb[r] = now_ns() - t0;
+            tc[r] = cpu_ns() - c0;
+        }
+        std::printf(" batch%d_ns %.1f batch%d_min_ns %.1f batch%d_cpu_ns %.1f", t, median(tb), t,
+                    *std::min_element(tb.begin(), tb.end()), t, median(tc));
+    }
+    std::printf(" checksum %.17g\n", acc);
     return 0;
 }
 """
@@ -315,7 +406,7 @@ def c_driver(
     src.write_text(_DRIVER)
     inputs = d / "inputs.bin"
     np.ascontiguousarray(w, dtype=np.float64).tofile(inputs)
-    exe = d / ("driver_" + ("native" if flags else "portable"))
+    exe = d / ("driver_" + ("_".join(f.strip("-").replace("=", "") for f in flags) or "portable"))
     cmd = [cc, "-O3", "-std=c99", *flags, "-I", str(c_path.parent), "-o", str(exe)]
     cmd += [str(src), str(c_path), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -329,6 +420,41 @@ def c_driver(
     )
     if run.returncode != 0:
         raise NapasError(f"C timing driver failed (exit {run.returncode}): {run.stderr[:300]}")
+    vals = run.stdout.split()
+    return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
+
+
+def libtorch_driver(
+    d: Path, module_path: Path, w: np.ndarray, calls: int, reps: int, threads: int
+) -> dict[str, float] | None:
+    """Time ``module_path`` from C++ through libtorch (see the module doc); None if no build."""
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    root = Path(torch.__file__).resolve().parent
+    inc, lib = root / "include", root / "lib"
+    if cxx is None or not (inc / "torch" / "script.h").is_file():
+        print("libtorch driver skipped: no C++ compiler or no torch headers")
+        return None
+    src, exe, inputs = d / "libtorch_driver.cpp", d / "libtorch_driver", d / "inputs_lt.bin"
+    src.write_text(_LIBTORCH_DRIVER)
+    np.ascontiguousarray(w, dtype=np.float64).tofile(inputs)
+    abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
+    cmd = [cxx, "-O2", "-std=c++17", f"-D_GLIBCXX_USE_CXX11_ABI={abi}", str(src), "-o", str(exe)]
+    cmd += ["-I", str(inc), "-I", str(inc / "torch" / "csrc" / "api" / "include")]
+    cmd += ["-L", str(lib), f"-Wl,-rpath,{lib}", "-ltorch", "-ltorch_cpu", "-lc10"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        print(f"libtorch driver skipped: build failed: {proc.stderr.strip()[:300]}")
+        return None
+    run = subprocess.run(
+        [str(exe), str(module_path), str(inputs), str(len(w)), str(calls), str(reps), str(threads)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if run.returncode != 0:
+        raise NapasError(
+            f"libtorch timing driver failed (exit {run.returncode}): {run.stderr[:300]}"
+        )
     vals = run.stdout.split()
     return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
 
@@ -399,6 +525,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=10_000, help="batch size")
     parser.add_argument("--batch-repeats", type=int, default=9, help="timed batch calls")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--no-libtorch", action="store_true", help="skip the C++ (libtorch) TorchScript driver"
+    )
     args = parser.parse_args()
 
     batch_threads = torch.get_num_threads()
@@ -436,6 +565,10 @@ def main() -> None:
         _, c_path = write_c_predictor(spec, tmp)
         libs["portable -O3"] = c_library(c_path, tmp / "libportable.so", [])
         libs["native"] = c_library(c_path, tmp / "libnative.so", NATIVE_FLAGS)
+        try:
+            libs[OPENMP] = c_library(c_path, tmp / "libopenmp.so", NATIVE_FLAGS + ["-fopenmp"])
+        except NapasError as err:
+            print(f"OpenMP build skipped: {err}")
 
     w_all = parity_inputs(spec, args.batch, seed=args.seed + 1)
     w_t = torch.from_numpy(w_all)
@@ -474,7 +607,8 @@ def main() -> None:
         "torch_export": lambda: ex_fn(w1),
     }
     for name, lib in libs.items():
-        single_fns[f"c_ctypes ({name})"] = lambda f=lib.napas_ff_predict: f(w1_p)
+        if name != OPENMP:  # the same single-call code as "native"
+            single_fns[f"c_ctypes ({name})"] = lambda f=lib.napas_ff_predict: f(w1_p)
     with torch.no_grad():
         single = time_single(single_fns, args.single_repeats)
 
@@ -500,24 +634,50 @@ def main() -> None:
                     batch[key] = {**val, "threads": threads}
     torch.set_num_threads(batch_threads)
     c_fns: dict[str, Callable[[], Any]] = {}
+    omp_threads = int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1))
     for name, lib in libs.items():
         c_fns[f"c_ctypes ({name})"] = functools.partial(c_batch_fn(lib), w_c)
-        c_fns[f"c_ctypes 2 threads ({name})"] = functools.partial(c_batch_fn(lib, 2), w_c)
+        if name != OPENMP:
+            c_fns[f"c_ctypes 2 threads ({name})"] = functools.partial(c_batch_fn(lib, 2), w_c)
     for key, val in time_batch(c_fns, args.batch_repeats).items():
-        batch[key] = {**val, "threads": 2 if "2 threads" in key else 1}
+        threads = 2 if "2 threads" in key else omp_threads if OPENMP in key else 1
+        batch[key] = {**val, "threads": threads}
 
     # ------------------------------------------------------------ C driver
     if cc and c_path is not None:
-        for name, flags in (("portable -O3", []), ("native", NATIVE_FLAGS)):
+        builds = [("portable -O3", []), ("native", NATIVE_FLAGS)]
+        if OPENMP in libs:
+            builds.append((OPENMP, NATIVE_FLAGS + ["-fopenmp"]))
+        for name, flags in builds:
             res = c_driver(cc, tmp, c_path, flags, w_all, chunks=20_000, reps=args.batch_repeats)
             key = f"c_driver ({name})"
-            single[key] = res["single_ns"] / 1e3
+            if name != OPENMP:
+                single[key] = res["single_ns"] / 1e3
             per = res["batch_ns"] * args.batch / 1e6  # ms per batch call
             batch[key] = {
                 "median": per,
                 "min": res["batch_min_ns"] * args.batch / 1e6,
                 "cpu": res["batch_cpu_ns"] * args.batch / 1e6,
-                "threads": 1,
+                "threads": omp_threads if name == OPENMP else 1,
+            }
+    if not args.no_libtorch:
+        lt = libtorch_driver(
+            tmp,
+            tmp / "predictor.pt",
+            w_all,
+            args.single_repeats * 5,
+            args.batch_repeats,
+            batch_threads,
+        )
+        if lt is not None:
+            key = LIBTORCH
+            single[key] = lt["single_ns"] / 1e3
+            t_best = min({1, batch_threads}, key=lambda t: lt[f"batch{t}_ns"])
+            batch[key] = {
+                "median": lt[f"batch{t_best}_ns"] / 1e6,
+                "min": lt[f"batch{t_best}_min_ns"] / 1e6,
+                "cpu": lt[f"batch{t_best}_cpu_ns"] / 1e6,
+                "threads": t_best,
             }
     load1 = os.getloadavg()
 
@@ -566,7 +726,16 @@ def main() -> None:
     c_best = min(c_keys, key=lambda k: single[k]) if c_keys else None
     ts1 = single["torchscript"]
     print("targets on this machine:")
-    print(f"  torchscript single <= 10 us : {ts1:.2f} us -> {'met' if ts1 <= 10 else 'NOT met'}")
+    print(
+        f"  torchscript single <= 10 us : {ts1:.2f} us from Python"
+        f" -> {'met' if ts1 <= 10 else 'NOT met'}"
+    )
+    if LIBTORCH in single:
+        lt1 = single[LIBTORCH]
+        print(
+            f"  (torchscript from C++)      : {lt1:.2f} us via libtorch"
+            f" -> {'met' if lt1 <= 10 else 'NOT met'}"
+        )
     if c_best is not None:
         c1 = single[c_best]
         print(

@@ -28,7 +28,9 @@ Exponents below ``log(sigma1^2) - 40`` give 0: those terms are below
 :func:`compile_c_predictor` builds a shared library with the system compiler
 (``cc -O3 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
 For the machine it runs on, ``extra_flags=["-march=native", "-ffp-contract=fast"]`` (FMA)
-is about 3-4x faster; the default build is portable. Loading a shared library runs native
+is about 3-4x faster; the default build is portable. Built with ``-fopenmp`` as well, the
+two batch functions spread their rows over the OpenMP threads (``OMP_NUM_THREADS``; from
+512 rows on), each row bitwise equal to the single-sample call. Loading a shared library runs native
 code: load only libraries you built yourself.
 """
 
@@ -358,6 +360,15 @@ static double nff_clamp_output(double y)
     return y;
 }}
 
+/* The m-loops vectorise only if nff_exp is inlined into them: a compiler that declines
+ * (other callers, a larger translation unit, LTO) would leave one scalar call per
+ * inducing point, about 4x slower. C99 inline is a hint; GCC and clang are told. */
+#if defined(__GNUC__) || defined(__clang__)
+#define NFF_INLINE inline __attribute__((always_inline))
+#else
+#define NFF_INLINE inline
+#endif
+
 /* Bit pattern of a double (C99 union type punning; no <stdint.h>, no <string.h>). */
 typedef union {{
     double d;
@@ -368,7 +379,7 @@ typedef union {{
  * a = n ln2 + r (n = round(a / ln2) by the 1.5 * 2^52 shifter, Cody-Waite ln2 = hi + lo),
  * |r| <= ln2 / 2, exp(r) by its degree-13 Taylor polynomial (truncation < 5e-18
  * relative), times 2^n built in the exponent bits. About 2 ulp; no errno, no tables. */
-static double nff_exp(double a)
+static NFF_INLINE double nff_exp(double a)
 {{
     const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
     nff_bits t;
@@ -512,9 +523,17 @@ double {name}_predict_checked(const double w[NFF_D], int *out_of_domain)
     return nff_clamp_output(y);
 }}
 
+/* Built with OpenMP (-fopenmp), the batch functions share the rows out over its threads
+ * (OMP_NUM_THREADS) from NFF_OMP_MIN_ROWS rows on; without it they run serially. Each
+ * row's arithmetic is that of the single-sample call either way (bitwise equal). */
+#define NFF_OMP_MIN_ROWS 512
+
 void {name}_predict_batch(const double *w, long n, double *out)
 {{
     long i;
+#ifdef _OPENMP
+#pragma omp parallel for schedule(static) if (n >= NFF_OMP_MIN_ROWS)
+#endif
     for (i = 0; i < n; ++i) {{
         out[i] = {name}_predict(w + NFF_D * i);
     }}
@@ -523,6 +542,9 @@ void {name}_predict_batch(const double *w, long n, double *out)
 void {name}_predict_checked_batch(const double *w, long n, double *out, int *ood)
 {{
     long i;
+#ifdef _OPENMP
+#pragma omp parallel for schedule(static) if (n >= NFF_OMP_MIN_ROWS)
+#endif
     for (i = 0; i < n; ++i) {{
         int flag;
         const double y = {name}_predict_checked(w + NFF_D * i, &flag);

@@ -271,6 +271,58 @@ def test_parity_c(case: dict[str, Any]) -> None:
     assert proc.returncode == 0, proc.stderr
 
 
+def _openmp_build(c_path: Path, out: Path) -> Path | None:
+    """Build with -fopenmp, or None where the compiler has no OpenMP (e.g. plain clang)."""
+    try:
+        return compile_c_predictor(c_path, out, extra_flags=["-fopenmp"])
+    except NapasError:
+        return None
+
+
+@needs_cc
+def test_c_openmp_batch_matches_single_calls(tmp_path: Path) -> None:
+    """With -fopenmp the batch rows run on several threads, each bitwise a single call."""
+    spec = make_spec("linear_rbf_periodic", seed=3)
+    _, c_path = write_c_predictor(spec, tmp_path)
+    lib = _openmp_build(c_path, tmp_path / "napas_ff_omp.so")
+    if lib is None:
+        pytest.skip(f"{CC} cannot build with -fopenmp")
+    w = in_domain_inputs(3000, seed=4)  # above NFF_OMP_MIN_ROWS: the parallel branch
+    w[7, 2] = np.nan  # a bad row inside one thread's share stays local to that row
+    env = {**os.environ, "OMP_NUM_THREADS": "3"}
+    code = (
+        "import sys, numpy as np\n"
+        "from napas_gpt.export import CPredictor\n"
+        "cp = CPredictor(sys.argv[1]); w = np.load(sys.argv[2])\n"
+        "y, ood = cp.predict_checked_batch(w)\n"
+        "single = np.array([cp.predict(r) for r in w])\n"
+        "np.save(sys.argv[3], np.stack([cp.predict_batch(w), single, y, ood]))\n"
+    )
+    np.save(tmp_path / "w.npy", w)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(lib), str(tmp_path / "w.npy"), str(tmp_path / "y.npy")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    batch, single, checked, ood = np.load(tmp_path / "y.npy")
+    np.testing.assert_array_equal(batch, single)
+    np.testing.assert_array_equal(checked, single)
+    assert batch[7] == 0.0 and ood[7] == 1.0 and ood.sum() == 1.0
+    keep = np.ones(len(w), dtype=bool)
+    keep[7] = False
+    assert_parity(batch[keep], reference_predict(spec, w[keep]))
+    proc = subprocess.run(
+        [CC, "-std=c99", "-O2", "-fopenmp", "-Wall", "-Wextra", "-Werror", "-c", str(c_path)]
+        + ["-o", os.devnull],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
 @needs_cc
 def test_c_constants_round_trip(tmp_path: Path) -> None:
     """Every weight appears verbatim as a %.17g literal (round-trip exact)."""
