@@ -45,6 +45,11 @@ machine's share as much as the code; ``us/sample cpu`` is the compute cost per s
 (CPU-seconds, summed over threads), ``M/cpu-s`` its inverse. Compare the ratios (same
 process, same moment) rather than absolute numbers across runs.
 
+With a C compiler it also measures one core's FP64 multiply-add peak (12 independent
+8-lane chains) and prints the batch bound it implies: predictions/s if every FP issue slot
+of every core did useful work (``M (F + 1)`` multiply-adds plus ~18/8 slots per ``exp`` and
+prediction, see :func:`batch_bound`), and how close the fastest mode comes to it.
+
 The last line is ``ratio torchscript_single/gpytorch_single: <x>``.
 
     python scripts/bench_predict.py                      # twin fit, M=200
@@ -172,6 +177,52 @@ int main(int argc, char **argv)
     return 0;
 }
 """
+
+_PEAK = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+/* 12 independent chains of 8-lane double multiply-adds (GCC/clang vector extension; one
+ * AVX-512 register per chain where the CPU has it): the FP64 FMA throughput of one core. */
+typedef double v8 __attribute__((vector_size(64)));
+
+static double now(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+int main(int argc, char **argv)
+{
+    const long n = argc > 1 ? atol(argv[1]) : 100000000L;
+    const double one = 1.0 + (double)argc * 1e-300; /* not a compile-time constant */
+    v8 a0 = {one, one, one, one, one, one, one, one};
+    v8 a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0, a8 = a0, a9 = a0;
+    v8 a10 = a0, a11 = a0, s;
+    const v8 m = a0 * 0.999999999, c = a0 * 1e-9;
+    double t0, t, sum = 0.0;
+    long i;
+    int l;
+    t0 = now();
+    for (i = 0; i < n; ++i) {
+        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
+        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+        a8 = a8 * m + c; a9 = a9 * m + c; a10 = a10 * m + c; a11 = a11 * m + c;
+    }
+    t = now() - t0;
+    s = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9 + a10 + a11;
+    for (l = 0; l < 8; ++l) {
+        sum += s[l];
+    }
+    printf("gflops %.3f checksum %.17g\n", (double)n * 12 * 8 * 2 / t / 1e9, sum);
+    return 0;
+}
+"""
+EXP_VECTOR_OPS = 18
+"""FP vector instructions per 8 ``exp`` in the generated C (range reduction, degree-13
+polynomial, scaling, cutoff blends; read off the ``-O3 -march=native`` assembly)."""
 
 _LIBTORCH_DRIVER = r"""
 #include <torch/script.h>
@@ -424,6 +475,36 @@ def c_driver(
     return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
 
 
+def fp64_peak(cc: str, d: Path) -> float | None:
+    """One core's FP64 multiply-add peak (GFLOP/s, best of 5 runs), or None if no build.
+
+    Best, not median: a virtual CPU whose hyperthread sibling is busy gets about half of
+    the core's FP ports, and the bound is about the hardware."""
+    src, exe = d / "peak.c", d / "peak"
+    src.write_text(_PEAK)
+    cmd = [cc, "-O3", "-std=c99", *NATIVE_FLAGS, "-o", str(exe), str(src)]
+    if subprocess.run(cmd, capture_output=True, text=True).returncode != 0:
+        return None
+    best = 0.0
+    for _ in range(5):
+        run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+        if run.returncode != 0:
+            return None
+        best = max(best, float(run.stdout.split()[1]))
+    return best
+
+
+def batch_bound(spec: PredictorSpec, peak_gflops: float, cores: int) -> float:
+    """Predictions/s if every FP issue slot of ``cores`` cores did useful work.
+
+    One FMA is 2 flops in ``peak_gflops`` but one issue slot, like every other FP vector
+    instruction: a prediction takes ``M (F + 1)`` multiply-adds (exponents and the
+    weighted sum) plus ``EXP_VECTOR_OPS / 8`` slots per ``exp`` and lane."""
+    f = 24 if spec.has_periodic else 8
+    slots = spec.n_inducing * (f + 1 + EXP_VECTOR_OPS)  # per prediction, in lane-slots
+    return cores * peak_gflops * 1e9 / 2.0 / slots
+
+
 def libtorch_driver(
     d: Path, module_path: Path, w: np.ndarray, calls: int, reps: int, threads: int
 ) -> dict[str, float] | None:
@@ -570,6 +651,9 @@ def main() -> None:
         except NapasError as err:
             print(f"OpenMP build skipped: {err}")
 
+    peak = fp64_peak(cc, tmp) if cc else None
+    if peak is not None:
+        print(f"FP64 multiply-add peak of one core (C microbenchmark): {peak:.1f} GFLOP/s")
     w_all = parity_inputs(spec, args.batch, seed=args.seed + 1)
     w_t = torch.from_numpy(w_all)
     w1 = w_t[:1].clone()
@@ -679,6 +763,8 @@ def main() -> None:
                 "cpu": lt[f"batch{t_best}_cpu_ns"] / 1e6,
                 "threads": t_best,
             }
+    if peak is not None:  # again after the timings: the best of both
+        peak = max(peak, fp64_peak(cc, tmp) or 0.0) if cc else peak
     load1 = os.getloadavg()
 
     # ------------------------------------------------------------ report
@@ -746,6 +832,12 @@ def main() -> None:
         f"  >= 10 M predictions/s batch : {rate / 1e6:.2f} M/s ({fastest})"
         f" -> {'met' if rate >= 10e6 else 'NOT met'}"
     )
+    if peak is not None:
+        bound = batch_bound(spec, peak, ncores)
+        print(
+            f"  (batch bound at FP64 peak)  : {bound / 1e6:.1f} M/s on {ncores} cores if every"
+            f" FP issue slot did useful work; fastest mode at {rate / bound:.0%} of it"
+        )
     print(
         f"load avg before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f},"
         f" after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} (wall-clock timings)"
