@@ -325,12 +325,18 @@ def test_script_bad_spec_path_exits_2(tmp_path: Path) -> None:
 
 def test_script_exports_a_spec(exported: dict[str, Any], tmp_path: Path) -> None:
     out = tmp_path / "deploy"
+    # c_flags written as conf/export.yaml documents it (a flag with '=' must be quoted)
     proc = _script(
-        f"spec={exported['spec_path']}", f"out={out}", "formats=[torchscript,c]", cwd=tmp_path
+        f"spec={exported['spec_path']}",
+        f"out={out}",
+        "formats=[torchscript,c]",
+        'c_flags=["-O2","-ffp-contract=fast"]',
+        cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     manifest = json.loads((out / MANIFEST_NAME).read_text())
     assert manifest["formats"] == ["torchscript", "c"]
+    assert manifest["c_flags"] == ["-O2", "-ffp-contract=fast"]
     assert manifest["source"] == {
         "kind": "spec",
         "path": str(exported["spec_path"]),
