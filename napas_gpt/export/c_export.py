@@ -195,7 +195,9 @@ int {name}_out_of_domain(const double w[{N_INPUTS}]);
 /* Prediction and out-of-domain flag in one pass (out_of_domain may be NULL). */
 double {name}_predict_checked(const double w[{N_INPUTS}], int *out_of_domain);
 
-/* n row-major inputs w[n][8] -> out[n]. */
+/* n row-major inputs w[n][8] -> out[n]. Built with -fopenmp, the two batch functions share
+ * the rows out over OpenMP threads from 512 rows on (each row bitwise a single call); keep
+ * OpenMP out of hard real-time builds. */
 void {name}_predict_batch(const double *w, long n, double *out);
 
 /* n row-major inputs -> out[n] and ood[n] (either output may be NULL). */
