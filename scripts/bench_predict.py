@@ -18,7 +18,8 @@ Modes, each computing the clamped posterior mean in float64:
   the clamp are part of the timed gpytorch calls (and ``skip_posterior_variances``: mean
   only). The ratios ``/gpytorch`` divide by the faster gpytorch variant of each column.
 * ``eager``: :class:`~napas_gpt.export.GPMeanPredictor` (``module.forward``);
-* ``torchscript``: ``predictor.pt`` loaded with ``load_torchscript`` (``module.forward``);
+* ``torchscript``: ``predictor.pt`` loaded with ``load_torchscript`` (``module.forward``),
+  under ``torch.no_grad()``; single calls also under ``torch.inference_mode()``;
 * ``torch_export``: ``predictor.pt2`` (saved with ``checked=False``: y only) loaded with
   ``load_torch_export``;
 * ``c_ctypes``: the compiled C library called through ctypes with a prebuilt pointer
@@ -99,6 +100,7 @@ DT = torch.float64
 NATIVE_FLAGS = ["-march=native", "-ffp-contract=fast"]
 OPENMP = "native+openmp"
 LIBTORCH = "torchscript (libtorch C++)"
+TS_INFERENCE = "torchscript (inference_mode)"
 TARGETS = {"torchscript_single_us": 10.0, "c_single_us": 1.0, "batch_pred_per_s": 10e6}
 
 _DRIVER = r"""
@@ -695,6 +697,9 @@ def main() -> None:
             single_fns[f"c_ctypes ({name})"] = lambda f=lib.napas_ff_predict: f(w1_p)
     with torch.no_grad():
         single = time_single(single_fns, args.single_repeats)
+    with torch.inference_mode():  # what a Python real-time loop should use (no autograd)
+        im = time_single({"torchscript": lambda: ts_fwd(w1)}, args.single_repeats)
+    single[TS_INFERENCE] = im["torchscript"]
 
     # ------------------------------------------------------------ batch
     # torch modes at each thread count (on a loaded machine 1 thread often wins: OpenMP
@@ -812,9 +817,10 @@ def main() -> None:
     c_best = min(c_keys, key=lambda k: single[k]) if c_keys else None
     ts1 = single["torchscript"]
     print("targets on this machine:")
+    ts_best = min(ts1, single[TS_INFERENCE])
     print(
-        f"  torchscript single <= 10 us : {ts1:.2f} us from Python"
-        f" -> {'met' if ts1 <= 10 else 'NOT met'}"
+        f"  torchscript single <= 10 us : {ts_best:.2f} us from Python"
+        f" -> {'met' if ts_best <= 10 else 'NOT met'}"
     )
     if LIBTORCH in single:
         lt1 = single[LIBTORCH]

@@ -19,7 +19,11 @@ float64) to the F_z feedforward in N:
 A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
 [...]")`` (TorchScript re-raises it as ``torch.jit.Error`` with the same text; the
 ``.pt2`` program fails its shape guard ``w.size()[1] == 8``). TorchScript optimises on
-its first calls: call the module a few times before entering a real-time loop.
+its first calls: call the module a few times before entering a real-time loop, and call
+it under ``torch.inference_mode()`` (``c10::InferenceMode`` in C++), which skips autograd
+bookkeeping on every op (10-15 % of a single-sample call here). For the lowest latency use
+the C export: one TorchScript call is tens of microseconds here, set by torch's per-op
+dispatch (``docs/benchmarks.md``).
 
 File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
 
