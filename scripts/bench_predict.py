@@ -451,6 +451,22 @@ def c_batch_fn(lib: Any, threads: int = 1) -> Callable[[np.ndarray], np.ndarray]
     return run
 
 
+def _omp_threads() -> int:
+    """OpenMP's outer thread count: the first entry of ``$OMP_NUM_THREADS``, else the cores."""
+    text = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()
+    if not text:
+        return os.cpu_count() or 1
+    if not text.isdigit() or int(text) < 1:
+        raise NapasError(f"OMP_NUM_THREADS={text!r}: expected a positive integer")
+    return int(text)
+
+
+def _key_values(stdout: str) -> dict[str, float]:
+    """``"key value key value ..."`` (a timing driver's output) -> dict."""
+    vals = stdout.split()
+    return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
+
+
 def c_driver(
     cc: str, d: Path, c_path: Path, flags: list[str], w: np.ndarray, chunks: int, reps: int
 ) -> dict[str, float]:
@@ -473,8 +489,7 @@ def c_driver(
     )
     if run.returncode != 0:
         raise NapasError(f"C timing driver failed (exit {run.returncode}): {run.stderr[:300]}")
-    vals = run.stdout.split()
-    return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
+    return _key_values(run.stdout)
 
 
 def fp64_peak(cc: str, d: Path) -> float | None:
@@ -538,8 +553,7 @@ def libtorch_driver(
         raise NapasError(
             f"libtorch timing driver failed (exit {run.returncode}): {run.stderr[:300]}"
         )
-    vals = run.stdout.split()
-    return {vals[i]: float(vals[i + 1]) for i in range(0, len(vals) - 1, 2)}
+    return _key_values(run.stdout)
 
 
 # ---------------------------------------------------------------------- timing
@@ -613,6 +627,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
+    omp_threads = _omp_threads()  # before any work: a bad value fails at once
     batch_threads = torch.get_num_threads()
     load0 = os.getloadavg()
     cc = find_c_compiler()
@@ -723,7 +738,6 @@ def main() -> None:
                     batch[key] = {**val, "threads": threads}
     torch.set_num_threads(batch_threads)
     c_fns: dict[str, Callable[[], Any]] = {}
-    omp_threads = int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1))
     for name, lib in libs.items():
         c_fns[f"c_ctypes ({name})"] = functools.partial(c_batch_fn(lib), w_c)
         if name != OPENMP:
@@ -768,8 +782,8 @@ def main() -> None:
                 "cpu": lt[f"batch{t_best}_cpu_ns"] / 1e6,
                 "threads": t_best,
             }
-    if peak is not None:  # again after the timings: the best of both
-        peak = max(peak, fp64_peak(cc, tmp) or 0.0) if cc else peak
+    if peak is not None and cc:  # again after the timings: the best of both
+        peak = max(peak, fp64_peak(cc, tmp) or 0.0)
     load1 = os.getloadavg()
 
     # ------------------------------------------------------------ report

@@ -526,9 +526,7 @@ def speed_sweep(
             plant,
             seed=seed,
             z_reference=config.z_reference,
-            method=sim.method,  # type: ignore[arg-type]
-            tol=sim.tol,
-            block_length=sim.block_length,
+            **sim.loop_options(),
         )
         rows.append({"vmax": float(speed), "duration_s": traj.duration, **z_error_metrics(result)})
     return rows
