@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from napas_gpt.data.dataset import parse_meta, read_arrays, write_arrays
+from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 
 LOG_CHANNELS = ("t", "ref", "q", "q_cm", "f_fb", "f_ff")
@@ -95,8 +96,7 @@ def nan_segments(log: ClosedLoopLog) -> list[tuple[int, int]]:
     bad = np.zeros(len(log.t), dtype=bool)
     for name in LOG_CHANNELS[1:]:
         bad |= ~np.isfinite(getattr(log, name)).all(axis=1)
-    edges = np.diff(np.r_[0, bad.astype(int), 0])
-    return list(zip(np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()))
+    return mask_to_runs(bad)
 
 
 def load_log(path: str | Path) -> ClosedLoopLog:

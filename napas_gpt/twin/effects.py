@@ -39,18 +39,8 @@ import torch
 from torch import Tensor, nn
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
+from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.errors import NapasError
-
-
-def translator_in_coil_frame(w: Tensor) -> tuple[Tensor, Tensor]:
-    """In-plane translator position relative to the coil array, small-angle kinematics.
-
-    p_T^C = p_M^C + R(zeta) p_T^M  ~  (x + x_c - zeta y,  y + y_c + zeta x).
-    This is why a drift of the coil/metrology pose shifts every coil-fixed effect.
-    """
-    x, y = w[..., 0], w[..., 1]
-    xc, yc, zeta = w[..., 2], w[..., 3], w[..., 7]
-    return x + xc - zeta * y, y + yc + zeta * x
 
 
 class Effect(nn.Module):
@@ -128,7 +118,7 @@ class MagnetPitchRipple(StaticEffect):
         self.phase_y = float(phase_y)
 
     def force(self, w: Tensor) -> Tensor:
-        u, v = translator_in_coil_frame(w)
+        u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
         k = 2.0 * math.pi / self.pitch
         ku, kv = k * u + self.phase_x, k * v + self.phase_y
         f = self.amplitude * (torch.cos(ku) + torch.cos(kv))
@@ -194,7 +184,7 @@ class MagnetInconsistency(StaticEffect):
         return math.sqrt(2.0 / self.num_features) * torch.cos(arg).sum(-1)
 
     def force(self, w: Tensor) -> Tensor:
-        u, v = translator_in_coil_frame(w)
+        u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
         k = 2.0 * math.pi / self.pitch
         ripple = self.ripple_amplitude * (
             torch.cos(k * u + self.phase_x) + torch.cos(k * v + self.phase_y)
@@ -232,7 +222,7 @@ class TiltTrend(StaticEffect):
         self.center = (float(center[0]), float(center[1]))
 
     def force(self, w: Tensor) -> Tensor:
-        u, v = translator_in_coil_frame(w)
+        u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
         chi, psi = w[..., 5], w[..., 6]
         gap = (self.psi0 + psi) * (u - self.center[0]) - (self.chi0 + chi) * (v - self.center[1])
         return self.gap_stiffness * gap
@@ -280,5 +270,4 @@ __all__ = [
     "MagnetPitchRipple",
     "StaticEffect",
     "TiltTrend",
-    "translator_in_coil_frame",
 ]
