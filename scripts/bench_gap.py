@@ -9,7 +9,7 @@ its default (realistic) magnitude, while the sim's learned static model lacks it
   ideal GP trained on data without that effect);
 * a dynamic / sensor effect (eddy_damping, force_crosstalk, actuator_delay, gain_error,
   sensor_periodic_error) is added to the twin as a closed-loop plug-in
-  (``napas_gpt.sim.plant``), the sim has none;
+  (``napas_gpt.twin.loop_effects``), the sim has none;
 * ``none``: nothing withheld; ``two_effects``: magnet_pitch_ripple + eddy_damping;
   ``out_of_library``: a floor vibration (z force 0.25 N at 1.7 Hz + 0.15 N at 4.3 Hz), not
   in the candidate library; ``jerk_force``: F_xy = +m 2 ms x jerk (a force *leading* the
@@ -195,8 +195,9 @@ def make_case(
     for i, traj in enumerate((train_traj, held_traj)):
         force = _exogenous_force(effects, traj)
         if have_sim:
-            from napas_gpt.sim import plant as sim_plant
             from napas_gpt.sim.loop import simulate
+            from napas_gpt.sim.twin_plant import plant_from_twin
+            from napas_gpt.twin import loop_effects as sim_plant
 
             plug_ins = {
                 "eddy_damping": sim_plant.EddyDamping,
@@ -205,9 +206,7 @@ def make_case(
                 "gain_error": sim_plant.GainError,
                 "sensor_periodic_error": sim_plant.SensorPeriodicError,
             }
-            plant = sim_plant.RigidBodyPlant.from_twin(
-                twin, effects=[plug_ins[e]() for e in effects if e in plug_ins]
-            )
+            plant = plant_from_twin(twin, effects=[plug_ins[e]() for e in effects if e in plug_ins])
             result = simulate(
                 traj,
                 controller,
@@ -236,9 +235,10 @@ def _fallback_log(
     seed: int,
 ) -> ClosedLoopLog:
     """A twin log from the gap package's per-axis loop (no closed-loop simulator)."""
+    from napas_gpt.constants import NAPAS_MASSES
     from napas_gpt.gap import candidates as cand
     from napas_gpt.gap.replay import SimModel, replay
-    from napas_gpt.sim.control import NAPAS_MASSES, rigid_body_feedforward
+    from napas_gpt.sim.control import rigid_body_feedforward
 
     rng = np.random.default_rng(seed)
     n = len(traj)

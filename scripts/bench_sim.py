@@ -37,8 +37,8 @@ from omegaconf import OmegaConf
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.experiment import quick_predictor
 from napas_gpt.sim.loop import load_feedforward_predictor, simulate
-from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.trajectory import paper_validation_waypoints, xy_path
+from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,7 +121,7 @@ def main() -> None:
         if args.plant == "lti":
             for effect in twin.static_effects.values():
                 effect.enabled = False
-        plant = RigidBodyPlant.from_twin(twin)
+        plant = plant_from_twin(twin)
 
         def ours():
             return simulate(trajectory, controller, plant, feedforward=predictor, seed=0)

@@ -43,6 +43,43 @@ effects:
     gap_stiffness: 1.0e5     # N/m on z_M^C
     x_stiffness: 1.5e4       # N/m on x_M^C
     y_stiffness: -1.0e4      # N/m on y_M^C
+  # Loop effects (napas_gpt.twin.loop_effects): forces from the motion and commands, sensor
+  # errors. Off by default: the quasi-static grid cannot see them; the closed loop does.
+  eddy_damping:            # F_z = -c_z v_z + c_d |v_xy|^2 / w, F_xy = -c_d v_xy
+    _target_: napas_gpt.twin.loop_effects.EddyDamping
+    enabled: false
+    scale: 1.0
+    damping: 40.0          # N s/m, c_z
+    drag: 20.0             # N s/m, c_d (in-plane)
+    characteristic_speed: 2.0   # m/s, w = 2 / (mu0 sigma d)
+    in_plane_drag: true
+  force_crosstalk:         # F_z = k_x F_x,cmd + k_y F_y,cmd (commutation error)
+    _target_: napas_gpt.twin.loop_effects.ForceCrosstalk
+    enabled: false
+    scale: 1.0
+    x_to_z: 0.02
+    y_to_z: -0.015
+  actuator_delay:          # applied wrench = command delayed by `delay`
+    _target_: napas_gpt.twin.loop_effects.ActuatorDelay
+    enabled: false
+    scale: 1.0
+    delay: 1.0e-3          # s (two samples at 2 kHz)
+    axes: all              # all | a name | a list of x, y, z, rx, ry, rz
+  gain_error:              # applied = (1 + error) * command
+    _target_: napas_gpt.twin.loop_effects.GainError
+    enabled: false
+    scale: 1.0
+    error: 0.01
+    axes: z
+  sensor_periodic_error:   # q_meas[axis] += a sin(2 pi q[source_axis] / period + phase)
+    _target_: napas_gpt.twin.loop_effects.SensorPeriodicError
+    enabled: false
+    scale: 1.0
+    amplitude: 5.0e-9      # m
+    period: 3.164e-7       # m (He-Ne wavelength / 2)
+    phase: 0.0             # rad
+    axis: z
+    source_axis: y
 drift:                        # air-mount motion of the coil/metrology pose (m, rad)
   between_std: [5.0e-6, 5.0e-6, 2.0e-6, 5.0e-6, 5.0e-6, 10.0e-6]
   within_std: [1.0e-6, 1.0e-6, 0.7e-6, 1.0e-6, 1.0e-6, 2.0e-6]

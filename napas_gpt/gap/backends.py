@@ -68,8 +68,9 @@ def _replay_torch(
 ) -> SimTrace:
     import torch
 
+    from napas_gpt.effects import DynamicEffect, SensorEffect
     from napas_gpt.sim.loop import replay as sim_replay
-    from napas_gpt.sim.plant import DynamicEffect, RigidBodyPlant, SensorEffect
+    from napas_gpt.sim.plant import RigidBodyPlant
 
     ts = 1.0 / log.sample_rate
 

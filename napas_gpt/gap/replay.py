@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import (
@@ -56,7 +57,7 @@ from napas_gpt.gap.candidates import (
     _hold_nan,
     signals_from_log,
 )
-from napas_gpt.sim.control import NAPAS_MASSES, StageController, design_controller
+from napas_gpt.sim.control import StageController, design_controller
 
 FloatArray = NDArray[np.float64]
 StaticModel = Callable[[FloatArray], FloatArray]

@@ -49,13 +49,10 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
+from napas_gpt.constants import AXIS_NAMES, CONTROL_RATE_HZ, GRAVITY, NAPAS_MASSES
 from napas_gpt.errors import NapasError
 
 __all__ = [
-    "AXIS_NAMES",
-    "NAPAS_INERTIAS",
-    "NAPAS_MASS",
-    "NAPAS_MASSES",
     "AxisController",
     "LoopMargins",
     "LoopResponse",
@@ -77,15 +74,6 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
-
-#: Physical axes of the rigid-body-decoupled stage, in controller order.
-AXIS_NAMES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
-#: NAPAS translator mass [kg].
-NAPAS_MASS = 9.4
-#: NAPAS translator inertias (Jx, Jy, Jz) [kg m^2].
-NAPAS_INERTIAS: tuple[float, float, float] = (0.07, 0.07, 0.14)
-#: Per-axis masses / inertias in :data:`AXIS_NAMES` order.
-NAPAS_MASSES: tuple[float, ...] = (NAPAS_MASS,) * 3 + NAPAS_INERTIAS
 
 _RULE_NAMES = ("integrator_ratio", "lead_ratio", "lowpass_ratio", "lowpass_damping")
 
@@ -414,7 +402,7 @@ def _block_diagonal(matrices: Sequence[FloatArray]) -> FloatArray:
 
 def design_controller(
     bandwidth_hz: float = 9.5,
-    fs: float = 2000.0,
+    fs: float = CONTROL_RATE_HZ,
     masses: Sequence[float] = NAPAS_MASSES,
     **rules: float,
 ) -> StageController:
@@ -777,7 +765,7 @@ def simulate_axis_loop(
 
 
 def rigid_body_feedforward(
-    acc: Any, masses: Sequence[float] = NAPAS_MASSES, gravity: float = 9.81
+    acc: Any, masses: Sequence[float] = NAPAS_MASSES, gravity: float = GRAVITY
 ) -> Any:
     """Rigid-body feedforward forces/torques ``m_i a_i``, plus ``m_z g`` on z (index 2).
 

@@ -63,13 +63,15 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_write_json
-from napas_gpt.sim.control import NAPAS_MASSES, StageController, design_controller
+from napas_gpt.sim.control import StageController, design_controller
 from napas_gpt.sim.loop import DEFAULT_BLOCK_LENGTH, SimResult, load_feedforward_predictor, simulate
-from napas_gpt.sim.plant import DEFAULT_ROTATION_NOISE, RigidBodyPlant
+from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
+from napas_gpt.sim.twin_plant import DEFAULT_ROTATION_NOISE, plant_from_twin
 from napas_gpt.twin.plant import Twin, build_twin
 
 __all__ = [
@@ -241,7 +243,7 @@ def _reduction(before: float | None, after: float | None) -> float | None:
 
 
 def _plant(twin: Twin, sim: SimConfig) -> RigidBodyPlant:
-    return RigidBodyPlant.from_twin(twin, noise=sim.noise, rotation_noise=sim.rotation_noise)
+    return plant_from_twin(twin, noise=sim.noise, rotation_noise=sim.rotation_noise)
 
 
 def run_validation(
@@ -543,19 +545,19 @@ def effect_z_error_change(
 ) -> dict[str, dict[str, float]]:
     """l2/sqrt(N) and l_inf of the z-error *change* when each effect is added, and the
     noise-only z error for comparison (same seed: same noise realisation) [m]."""
-    plant = RigidBodyPlant.from_twin(twin)
+    plant = plant_from_twin(twin)
     base = simulate(trajectory, controller, plant, seed=seed, z_reference=z_reference)
     quiet = simulate(
         trajectory,
         controller,
-        RigidBodyPlant.from_twin(twin, noise=False),
+        plant_from_twin(twin, noise=False),
         seed=seed,
         z_reference=z_reference,
     )
     noise = (base.error - quiet.error)[0, :, 2].numpy()
     out = {"noise": {"l2": float(np.sqrt(np.mean(noise**2))), "linf": float(np.abs(noise).max())}}
     for name, effect in effects.items():
-        with_effect = RigidBodyPlant.from_twin(twin, effects=[effect])
+        with_effect = plant_from_twin(twin, effects=[effect])
         result = simulate(trajectory, controller, with_effect, seed=seed, z_reference=z_reference)
         change = (result.error - base.error)[0, :, 2].detach().numpy()
         out[name] = {"l2": float(np.sqrt(np.mean(change**2))), "linf": float(np.abs(change).max())}

@@ -72,7 +72,7 @@ twin's), its reference, pose estimate (as the true pose of the model) and logged
 feedforward, and simulates a *nominal* plant (:meth:`RigidBodyPlant.nominal`: rigid body,
 optionally the learned ``F_dist_hat`` as a plant term, candidate effects) without noise.
 Both methods are torch end to end, so ``result.error`` is differentiable w.r.t. effect
-parameters made trainable with :meth:`~napas_gpt.sim.plant.DynamicEffect.trainable`
+parameters made trainable with :meth:`~napas_gpt.effects.LoopEffect.trainable`
 (``"fixed_point"`` differentiates the unrolled passes; ``"dense"`` the per-step loop).
 """
 
@@ -91,18 +91,14 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.effects import DTYPE, DynamicEffect, LoopState, SensorEffect
 from napas_gpt.errors import NapasError
-from napas_gpt.sim.control import AXIS_NAMES, StageController, check_stable
-from napas_gpt.sim.plant import (
-    DTYPE,
-    DynamicEffect,
-    LoopState,
-    RigidBodyPlant,
-    SensorEffect,
-    StaticDisturbance,
-)
+from napas_gpt.sim.control import StageController, check_stable
+from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE, Phase, Trajectory
+from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.plant import AirMountDrift, Twin
 
 __all__ = [
@@ -1242,7 +1238,7 @@ def _controller_meta(controller: StageController) -> dict[str, Any]:
 
 def _plant_of(plant: Twin | RigidBodyPlant, noise: bool, where: str) -> RigidBodyPlant:
     if isinstance(plant, Twin):
-        return RigidBodyPlant.from_twin(plant, noise=noise)
+        return plant_from_twin(plant, noise=noise)
     if isinstance(plant, RigidBodyPlant):
         return plant
     raise NapasError(f"{where}: plant must be a Twin or RigidBodyPlant, got {type(plant).__name__}")

@@ -36,48 +36,12 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
 from napas_gpt.data.geometry import translator_in_coil_frame
+from napas_gpt.effects import StaticEffect
 from napas_gpt.errors import NapasError
-
-
-class Effect(nn.Module):
-    """A named physical term with parameters, switchable and scalable.
-
-    Args:
-        enabled: whether the effect acts at all.
-        scale: multiplier on the effect's default (realistic) magnitude.
-    """
-
-    name: str = "effect"
-    #: ``static`` (force from w), ``dynamic`` (force from motion) or ``sensor``.
-    kind: str = "static"
-
-    def __init__(self, *, enabled: bool = True, scale: float = 1.0) -> None:
-        super().__init__()
-        if not math.isfinite(float(scale)):
-            raise NapasError(f"effect {self.name}: scale must be finite, got {scale}")
-        self.enabled = bool(enabled)
-        self.scale = float(scale)
-
-    def extra_repr(self) -> str:
-        return f"enabled={self.enabled}, scale={self.scale}"
-
-
-class StaticEffect(Effect):
-    """A static z force F(w) in newtons. Subclasses implement :meth:`force`."""
-
-    kind = "static"
-
-    def force(self, w: Tensor) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def forward(self, w: Tensor) -> Tensor:
-        if not self.enabled or self.scale == 0.0:
-            return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
-        return self.scale * self.force(w)
 
 
 class MagnetPitchRipple(StaticEffect):
@@ -264,10 +228,8 @@ class FrameCoupling(StaticEffect):
 __all__ = [
     "INPUT_NAMES",
     "INPUT_UNITS",
-    "Effect",
     "FrameCoupling",
     "MagnetInconsistency",
     "MagnetPitchRipple",
-    "StaticEffect",
     "TiltTrend",
 ]

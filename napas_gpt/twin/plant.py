@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from napas_gpt.effects import Effect, StaticEffect
 from napas_gpt.errors import NapasError
-from napas_gpt.twin.effects import Effect, StaticEffect
 
 POSE_NAMES = ("x_M_C", "y_M_C", "z_M_C", "chi_M_C", "psi_M_C", "zeta_M_C")
 

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap.candidates import ExogenousTerm, signals_from_log
 from napas_gpt.gap.replay import SimModel, replay
-from napas_gpt.sim.control import NAPAS_MASSES, rigid_body_feedforward
+from napas_gpt.sim.control import rigid_body_feedforward
 from napas_gpt.sim.trajectory import xy_path
 
 ROOT = Path(__file__).resolve().parents[2]

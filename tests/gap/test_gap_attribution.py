@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.gap.attribution import (
     Block,
     LinearFit,
@@ -17,7 +18,6 @@ from napas_gpt.gap.attribution import (
 )
 from napas_gpt.gap.candidates import signals_from_log
 from napas_gpt.gap.replay import mass_second_difference, zoh_average
-from napas_gpt.sim.control import NAPAS_MASSES
 
 FS = 2000.0
 MASSES = np.asarray(NAPAS_MASSES)

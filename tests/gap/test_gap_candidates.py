@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from gap_helpers import synthetic_log
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import (
     BUILTIN,
@@ -21,7 +22,6 @@ from napas_gpt.gap.candidates import (
     signals_from_log,
 )
 from napas_gpt.gap.core import DEFAULTS
-from napas_gpt.sim.control import NAPAS_MASSES
 
 LIBRARY = (
     "magnet_pitch_ripple",

@@ -7,6 +7,7 @@ import math
 import numpy as np
 from gap_helpers import synthetic_log
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.gap.attribution import NoiseModel
 from napas_gpt.gap.candidates import signals_from_log
 from napas_gpt.gap.localize import (
@@ -17,7 +18,6 @@ from napas_gpt.gap.localize import (
     display_band,
     estimate_pitch,
 )
-from napas_gpt.sim.control import NAPAS_MASSES
 from napas_gpt.sim.trajectory import Phase, xy_path
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from gap_helpers import synthetic_log
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.backends import available_backends, replay_with
 from napas_gpt.gap.candidates import (
@@ -23,7 +24,6 @@ from napas_gpt.gap.replay import (
     replay,
     zoh_average,
 )
-from napas_gpt.sim.control import NAPAS_MASSES
 
 MASSES = np.asarray(NAPAS_MASSES)
 

@@ -197,8 +197,7 @@ def test_script_bad_input_exits_2(tmp_path, monkeypatch, capsys):
 
 def test_simulate_logs_switches_only_the_named_loop_effect(cfg):
     """The "real" plant of a gap diagnosis: the same seed with and without eddy damping."""
-    loop = OmegaConf.load(ROOT / "conf" / "sim" / "default.yaml").twin
-    with_loop = OmegaConf.merge(cfg, {"twin": loop})
+    with_loop = cfg  # the twin config lists the loop effects, all off
     trajectories = {
         "a": TrajectoryConfig(**SHORT),
         "b": TrajectoryConfig(**{**SHORT, "waypoints": [[0.05, 0.05], [0.03, 0.05]]}),

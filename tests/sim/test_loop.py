@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 import torch
 
+from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import load_log, save_log
 from napas_gpt.errors import NapasError
-from napas_gpt.sim.control import NAPAS_MASSES, design_controller
+from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.loop import (
     LiftedLoop,
     Reference,
@@ -27,16 +28,17 @@ from napas_gpt.sim.loop import (
     replay,
     simulate,
 )
-from napas_gpt.sim.plant import (
+from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.trajectory import fourth_order_profile, xy_path
+from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.twin.grid import GridSpec, grid_experiment
+from napas_gpt.twin.loop_effects import (
     ActuatorDelay,
     EddyDamping,
     ForceCrosstalk,
     GainError,
-    RigidBodyPlant,
     SensorPeriodicError,
 )
-from napas_gpt.sim.trajectory import fourth_order_profile, xy_path
-from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import AirMountDrift, Sensors, Twin
 
 FS = 2000.0
@@ -205,7 +207,7 @@ def test_fixed_point_equals_dense_loop(light_twin, controller):
         GainError(error=0.05, axes=["z", "x"]),
         SensorPeriodicError(source_axis="y"),
     ]
-    plant = RigidBodyPlant.from_twin(light_twin, effects=effects)
+    plant = plant_from_twin(light_twin, effects=effects)
     fast = simulate(move, controller, plant, seed=4)
     dense = simulate(move, controller, plant, seed=4, method="dense")
     assert fast.info["method"] == "fixed_point" and fast.info["passes"] > 2
@@ -217,8 +219,8 @@ def test_fixed_point_equals_dense_loop(light_twin, controller):
 # ----------------------------------------------------------------------------- (d)
 @pytest.fixture(scope="module")
 def baseline(twin, controller, short_move):
-    plant = RigidBodyPlant.from_twin(twin)
-    quiet = RigidBodyPlant.from_twin(twin, noise=False)
+    plant = plant_from_twin(twin)
+    quiet = plant_from_twin(twin, noise=False)
     base = simulate(short_move, controller, plant, seed=0)
     noise = (base.error - simulate(short_move, controller, quiet, seed=0).error)[0, :, 2]
     return base, float(noise.pow(2).mean().sqrt())
@@ -226,7 +228,7 @@ def baseline(twin, controller, short_move):
 
 def _change(twin, controller, short_move, baseline, effect):
     base, noise = baseline
-    result = simulate(short_move, controller, RigidBodyPlant.from_twin(twin, effects=[effect]))
+    result = simulate(short_move, controller, plant_from_twin(twin, effects=[effect]))
     return result, (result.error - base.error)[0].numpy(), noise
 
 
@@ -292,17 +294,15 @@ def test_effects_are_off_when_disabled_or_scaled_to_zero(twin, controller, short
 
 
 def test_effects_from_twin_config(twin_cfg, controller, short_move):
-    """Loop effects as twin.effects entries (conf/sim/default.yaml style) reach the plant."""
+    """Loop effects are twin.effects entries (conf/twin/napas.yaml, off): switched on, they act."""
     from omegaconf import OmegaConf
 
     from napas_gpt.twin.plant import build_twin
 
-    cfg = OmegaConf.merge(
-        twin_cfg,
-        {"effects": {"gain_error": {"_target_": "napas_gpt.sim.plant.GainError", "error": 0.02}}},
-    )
+    assert twin_cfg.effects.gain_error.enabled is False
+    cfg = OmegaConf.merge(twin_cfg, {"effects": {"gain_error": {"enabled": True, "error": 0.02}}})
     twin = build_twin(cfg)
-    plant = RigidBodyPlant.from_twin(twin)
+    plant = plant_from_twin(twin)
     assert [e.name for e in plant.dynamic_effects] == ["gain_error"]
     truth = twin.ground_truth()["gain_error"]
     assert truth["kind"] == "dynamic" and truth["error"] == 0.02
@@ -311,7 +311,7 @@ def test_effects_from_twin_config(twin_cfg, controller, short_move):
 
 # ----------------------------------------------------------------------------- replay
 def test_replay_reproduces_a_log_and_is_differentiable(twin, controller, short_move, tmp_path):
-    quiet = RigidBodyPlant.from_twin(twin, noise=False)
+    quiet = plant_from_twin(twin, noise=False)
     logged = simulate(short_move, controller, quiet, seed=2)
     path = save_log(logged.to_log({"note": "test"}), tmp_path / "log.npz")
     log = load_log(path)
@@ -376,7 +376,7 @@ def test_bad_input(twin, controller, short_move, tmp_path):
     with pytest.raises(NapasError, match="stage range"):
         simulate(out_of_range, controller, twin)
     with pytest.raises(NapasError, match="expected a Twin"):
-        RigidBodyPlant.from_twin(object())  # type: ignore[arg-type]
+        plant_from_twin(object())  # type: ignore[arg-type]
     assert isinstance(twin, Twin)
 
 

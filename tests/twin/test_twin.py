@@ -3,8 +3,9 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from napas_gpt.effects import StaticEffect
 from napas_gpt.errors import NapasError
-from napas_gpt.twin.effects import FrameCoupling, MagnetPitchRipple, StaticEffect, TiltTrend
+from napas_gpt.twin.effects import FrameCoupling, MagnetPitchRipple, TiltTrend
 from napas_gpt.twin.grid import GridSpec, grid_experiment, repeat_deviation
 from napas_gpt.twin.plant import build_twin
 

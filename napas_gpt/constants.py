@@ -1,0 +1,30 @@
+"""NAPAS constants: the one definition of the stage's mass, inertias, gravity and rates.
+
+The twin, the controller design, the simulator and the gap's nominal model all start from
+these; configs that override them (``twin.mass``, ``control.masses``, ``gap.sim.masses``)
+are user choices, not second definitions.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "AXIS_NAMES",
+    "CONTROL_RATE_HZ",
+    "GRAVITY",
+    "NAPAS_INERTIAS",
+    "NAPAS_MASS",
+    "NAPAS_MASSES",
+]
+
+#: Rigid-body axes after commutation and decoupling, in the order of every 6-vector.
+AXIS_NAMES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
+#: Translator mass [kg] (the paper's 0.46 N repeatability is ~0.5 % of m g at 9.4 kg).
+NAPAS_MASS = 9.4
+#: Translator inertias (Jx, Jy, Jz) [kg m^2].
+NAPAS_INERTIAS: tuple[float, float, float] = (0.07, 0.07, 0.14)
+#: Per-axis masses / inertias in :data:`AXIS_NAMES` order [kg, kg m^2].
+NAPAS_MASSES: tuple[float, ...] = (NAPAS_MASS,) * 3 + NAPAS_INERTIAS
+#: Gravitational acceleration [m/s^2], z up.
+GRAVITY = 9.81
+#: Sample rate of the controller, the trajectories and the logs [Hz].
+CONTROL_RATE_HZ = 2000.0

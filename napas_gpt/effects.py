@@ -1,0 +1,222 @@
+r"""The effect plug-in interface: what the twin implements, the simulator calls, the gap fits.
+
+An :class:`Effect` is a named physical term with ``enabled`` and ``scale`` (1 = the
+documented default magnitude). Three kinds:
+
+* :class:`StaticEffect` (``kind = "static"``): a z force ``F(w)`` [N] of the GP input ``w``
+  (..., 8) -- what a settled grid experiment sees;
+* :class:`DynamicEffect` (``kind = "dynamic"``): an additive wrench
+  ``force(state) -> (B, T, 6)`` [N, N m] from the loop signals of a :class:`LoopState`;
+* :class:`SensorEffect` (``kind = "sensor"``): a measurement error
+  ``measurement_error(state) -> (B, T, 6)`` [m, rad] added to the true pose.
+
+Loop effects must be *causal*: sample ``k`` of the output may depend on samples ``<= k``
+only, and the signal before the first sample is taken as constant (the stage rested
+there); ``history_samples`` says how many samples (including the current one) an effect
+needs to see. All are torch functions, so their parameters can be fitted by gradient
+descent (:meth:`LoopEffect.trainable`).
+
+This module sits below the twin (the implementations, :mod:`napas_gpt.twin.effects` and
+:mod:`napas_gpt.twin.loop_effects`), the simulator (:mod:`napas_gpt.sim`) and the gap's
+candidate terms, so none of them depends on another to share it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.errors import NapasError
+
+__all__ = [
+    "DTYPE",
+    "DynamicEffect",
+    "Effect",
+    "LoopEffect",
+    "LoopState",
+    "SensorEffect",
+    "StaticEffect",
+    "finite_number",
+    "parse_axes",
+    "parse_axis",
+]
+
+DTYPE = torch.float64
+
+
+class Effect(nn.Module):
+    """A named physical term with parameters, switchable and scalable.
+
+    Args:
+        enabled: whether the effect acts at all.
+        scale: multiplier on the effect's default (realistic) magnitude.
+    """
+
+    name: str = "effect"
+    #: ``static`` (force from w), ``dynamic`` (force from motion) or ``sensor``.
+    kind: str = "static"
+
+    def __init__(self, *, enabled: bool = True, scale: float = 1.0) -> None:
+        super().__init__()
+        if not math.isfinite(float(scale)):
+            raise NapasError(f"effect {self.name}: scale must be finite, got {scale}")
+        self.enabled = bool(enabled)
+        self.scale = float(scale)
+
+    def extra_repr(self) -> str:
+        return f"enabled={self.enabled}, scale={self.scale}"
+
+
+class StaticEffect(Effect):
+    """A static z force F(w) in newtons. Subclasses implement :meth:`force`."""
+
+    kind = "static"
+
+    def force(self, w: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def forward(self, w: Tensor) -> Tensor:
+        if not self.enabled or self.scale == 0.0:
+            return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
+        return self.scale * self.force(w)
+
+
+def parse_axes(axes: str | Iterable[str] | Iterable[int], where: str) -> tuple[int, ...]:
+    """Axis indices from ``"all"``, one name (``"z"``), names or indices (0..5)."""
+    if isinstance(axes, str):
+        if axes == "all":
+            return tuple(range(len(AXIS_NAMES)))
+        items: list[Any] = [axes]
+    else:
+        try:
+            items = list(axes)
+        except TypeError:
+            raise NapasError(
+                f"{where}: axes must be 'all', a name or a list, got {axes!r}"
+            ) from None
+    out = []
+    for item in items:
+        if isinstance(item, str):
+            if item not in AXIS_NAMES:
+                raise NapasError(f"{where}: unknown axis {item!r}, expected one of {AXIS_NAMES}")
+            out.append(AXIS_NAMES.index(item))
+        elif isinstance(item, (int, np.integer)) and 0 <= int(item) < len(AXIS_NAMES):
+            out.append(int(item))
+        else:
+            raise NapasError(f"{where}: bad axis {item!r}, expected a name of {AXIS_NAMES}")
+    if not out:
+        raise NapasError(f"{where}: no axes selected")
+    return tuple(sorted(set(out)))
+
+
+def parse_axis(axis: str | int, where: str) -> int:
+    """Index of exactly one axis."""
+    if axis == "all":
+        raise NapasError(f"{where}: expected one axis of {AXIS_NAMES}, got 'all'")
+    return parse_axes([axis], where)[0]
+
+
+def finite_number(value: Any, name: str, where: str) -> float:
+    """``float(value)``, or a one-line NapasError naming ``name`` and ``where``."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise NapasError(f"{where}: {name} must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise NapasError(f"{where}: {name} must be finite, got {value!r}")
+    return number
+
+
+@dataclass(frozen=True)
+class LoopState:
+    """Closed-loop signals an effect sees (torch float64, axis order x, y, z, rx, ry, rz).
+
+    Attributes:
+        t: (T,) sample times [s].
+        position: (B, T, 6) true translator pose q [m, rad].
+        velocity: (B, T, 6) true velocity [m/s, rad/s].
+        acceleration: (B, T, 6) mean acceleration over the previous sample interval,
+            ``(v[k] - v[k-1]) / Ts`` (0 at the first sample: the stage rested before);
+            the backward difference keeps an effect free of algebraic loops.
+        command: (B, T, 6) commanded wrench ``u_fb + u_ff`` [N, N m].
+        ts: sampling time [s].
+    """
+
+    t: Tensor
+    position: Tensor
+    velocity: Tensor
+    acceleration: Tensor
+    command: Tensor
+    ts: float
+
+    @property
+    def batch(self) -> int:
+        return int(self.position.shape[0])
+
+
+class LoopEffect(Effect):
+    """Common parts of dynamic and sensor effects: causality window, trainable parameters."""
+
+    def history_samples(self, ts: float) -> int:
+        """Samples (including the current one) the effect needs to see at sampling time ``ts``."""
+        return 1
+
+    def trainable(self, *names: str) -> list[torch.nn.Parameter]:
+        """Turn the named float parameters into ``nn.Parameter`` s (float64) and return them.
+
+        Use it to fit an effect to a log with :func:`napas_gpt.sim.replay.replay`; the
+        twin's effects keep plain floats (so ``twin.ground_truth()`` records them).
+        """
+        params = []
+        for name in names:
+            value = getattr(self, name, None)
+            if isinstance(value, torch.nn.Parameter):
+                params.append(value)
+                continue
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise NapasError(f"effect {self.name}: {name!r} is not a float parameter")
+            param = torch.nn.Parameter(torch.tensor(float(value), dtype=DTYPE))
+            delattr(self, name)
+            self.register_parameter(name, param)
+            params.append(param)
+        return params
+
+    def _zeros(self, state: LoopState) -> Tensor:
+        return torch.zeros_like(state.position)
+
+
+class DynamicEffect(LoopEffect):
+    """An additive wrench from the motion / commands. Subclasses implement :meth:`force`."""
+
+    kind = "dynamic"
+
+    def force(self, state: LoopState) -> Tensor:  # pragma: no cover - abstract
+        """Additive wrench (B, T, 6) [N, N m]; causal in time (module docstring)."""
+        raise NotImplementedError
+
+    def forward(self, state: LoopState) -> Tensor:
+        if not self.enabled or self.scale == 0.0:
+            return self._zeros(state)
+        return self.scale * self.force(state)
+
+
+class SensorEffect(LoopEffect):
+    """A measurement error from the true state. Subclasses implement :meth:`measurement_error`."""
+
+    kind = "sensor"
+
+    def measurement_error(self, state: LoopState) -> Tensor:  # pragma: no cover - abstract
+        """Error added to the measured pose (B, T, 6) [m, rad]; causal in time."""
+        raise NotImplementedError
+
+    def forward(self, state: LoopState) -> Tensor:
+        if not self.enabled or self.scale == 0.0:
+            return self._zeros(state)
+        return self.scale * self.measurement_error(state)
