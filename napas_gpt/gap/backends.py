@@ -1,7 +1,7 @@
 """Replay backends: the project's 6-DOF torch simulator, or the built-in per-axis loop.
 
 ``linear`` is :func:`napas_gpt.gap.replay.replay` (numpy, per-sample). ``torch`` runs
-:func:`napas_gpt.sim.loop.replay` (lifted state-space filtering, fixed point for the
+:func:`napas_gpt.sim.replay.replay` (lifted state-space filtering, fixed point for the
 state-dependent terms) with the fitted candidates wrapped as its dynamic / sensor effect
 plug-ins. ``auto`` takes ``torch`` when the simulator is importable. Both replay the same
 model (exact ZOH rigid body, the same controller state space, equilibrium start).
@@ -69,8 +69,8 @@ def _replay_torch(
     import torch
 
     from napas_gpt.effects import DynamicEffect, SensorEffect
-    from napas_gpt.sim.loop import replay as sim_replay
     from napas_gpt.sim.plant import RigidBodyPlant
+    from napas_gpt.sim.replay import replay as sim_replay
 
     ts = 1.0 / log.sample_rate
 

@@ -58,6 +58,7 @@ __all__ = [
     "LoopResponse",
     "StageController",
     "check_stable",
+    "controller_meta",
     "closed_loop_poles",
     "complementary_sensitivity",
     "design_axis_controller",
@@ -790,3 +791,17 @@ def rigid_body_feedforward(
         m_t = torch.as_tensor(masses_array, dtype=acc.dtype, device=acc.device)
         return acc * m_t + torch.as_tensor(offset, dtype=acc.dtype, device=acc.device)
     return np.asarray(acc, dtype=np.float64) * masses_array + offset
+
+
+def controller_meta(controller: StageController) -> dict[str, Any]:
+    axis = controller.axes[0]
+    return {
+        "type": "PID + lead + 2nd-order low-pass per axis (napas_gpt.sim.control)",
+        "bandwidth_hz": [a.bandwidth_hz for a in controller.axes],
+        "fs": controller.fs,
+        "masses": list(controller.masses),
+        "integrator_ratio": axis.integrator_ratio,
+        "lead_ratio": axis.lead_ratio,
+        "lowpass_ratio": axis.lowpass_ratio,
+        "lowpass_damping": axis.lowpass_damping,
+    }

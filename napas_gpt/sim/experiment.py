@@ -68,8 +68,11 @@ from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_write_json
 from napas_gpt.sim.control import StageController, design_controller
-from napas_gpt.sim.loop import DEFAULT_BLOCK_LENGTH, SimResult, load_feedforward_predictor, simulate
+from napas_gpt.sim.feedforward import load_feedforward_predictor
+from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH
+from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import DEFAULT_ROTATION_NOISE, plant_from_twin
 from napas_gpt.twin.plant import Twin, build_twin

@@ -20,15 +20,12 @@ from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import load_log, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import design_controller
-from napas_gpt.sim.loop import (
-    LiftedLoop,
-    Reference,
-    closed_loop_matrices,
-    load_feedforward_predictor,
-    replay,
-    simulate,
-)
+from napas_gpt.sim.feedforward import load_feedforward_predictor
+from napas_gpt.sim.lifted import LiftedLoop, closed_loop_matrices
+from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.reference import Reference
+from napas_gpt.sim.replay import replay
 from napas_gpt.sim.trajectory import fourth_order_profile, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.grid import GridSpec, grid_experiment

@@ -1,0 +1,189 @@
+"""The learned (or oracle) z feedforward: loading exported predictor files, evaluating them.
+
+Paper Section 4: the predictor is fed ``w_ff = [x_ref, y_ref, q_cm_meas]`` (the reference
+replaces the measured x, y; the pose is the eddy-current estimate). Since the GP target is
+``fz_ff - fz``, its prediction is the disturbance itself (gravity excluded), and the
+feedforward adds minus the prediction. The ``oracle`` uses the twin's true disturbance at
+the reference and the true pose: the best a static feedforward can do.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from napas_gpt.data.dataset import INPUT_NAMES
+from napas_gpt.effects import DTYPE
+from napas_gpt.errors import NapasError
+from napas_gpt.export import LoadedPredictor, load_predictor
+from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
+
+__all__ = [
+    "FeedforwardSpec",
+    "evaluate_static",
+    "feedforward_label",
+    "feedforward_z",
+    "gp_inputs",
+    "load_feedforward_predictor",
+    "predictor_function",
+]
+
+# Rows per call of a static disturbance model. The twin's random Fourier-feature field
+# makes (rows x 256) temporaries; ~1 MB ones stay in the allocator's cache, larger ones are
+# fresh page-faulted memory every call.
+STATIC_CHUNK = 1024
+
+#: What may be passed as feedforward augmentation for one experiment: None (rigid body
+#: only), "oracle", a predictor file path, a loaded predictor or a callable w -> F_hat.
+FeedforwardSpec = Any
+
+
+def load_feedforward_predictor(path: str | os.PathLike[str]) -> Any:
+    """Load an exported predictor file (``.pt``, ``.pt2``, spec ``.pt``, C ``.so``).
+
+    Goes through :func:`napas_gpt.export.load_predictor`, which checks the archive and
+    the ``meta.json`` input layout (a file for another input layout raises NapasError).
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise NapasError(f"predictor file {path} does not exist")
+    loaded = load_predictor(path)
+    names = loaded.meta.get("input_names")
+    if names is not None and list(names) != list(INPUT_NAMES):
+        raise NapasError(
+            f"predictor {path}: input layout {names} is not the GP input w = {list(INPUT_NAMES)}"
+        )
+    return loaded
+
+
+def predictor_function(
+    predictor: Any,
+) -> tuple[StaticDisturbance, Callable[[Tensor], tuple[Tensor, Tensor]] | None]:
+    """``(F_hat(w), checked(w) -> (F_hat, out_of_domain))`` torch functions of ``w`` (N, 8).
+
+    ``predictor``: a file path, a :class:`~napas_gpt.export.LoadedPredictor`, or a
+    callable ``w -> F_hat`` (torch). TorchScript and spec predictors stay torch graphs
+    (differentiable in ``w``); C predictors go through numpy.
+    """
+    if isinstance(predictor, (str, os.PathLike)):
+        predictor = load_feedforward_predictor(predictor)
+    if isinstance(predictor, LoadedPredictor):
+        module = predictor.module
+        if predictor.kind in ("torchscript", "spec"):
+
+            def mean(w: Tensor) -> Tensor:
+                return module(w)
+
+            def checked(w: Tensor) -> tuple[Tensor, Tensor]:
+                return module.forward_checked(w)
+
+            return mean, checked
+        if predictor.kind == "torch_export":
+            checked = "out_of_domain" in predictor.meta.get("outputs", [])
+
+            def mean_export(w: Tensor) -> Tensor:
+                out = module(w)
+                return out[0] if isinstance(out, (tuple, list)) else out
+
+            def checked_export(w: Tensor) -> tuple[Tensor, Tensor]:
+                y, flags = module(w)
+                return y, flags
+
+            return mean_export, (checked_export if checked else None)
+
+        def mean_numpy(w: Tensor) -> Tensor:
+            return torch.from_numpy(predictor.predict(w.detach().cpu().numpy()))
+
+        def checked_numpy(w: Tensor) -> tuple[Tensor, Tensor]:
+            y, flags = predictor.predict_checked(w.detach().cpu().numpy())
+            return torch.from_numpy(y), torch.from_numpy(flags)
+
+        return mean_numpy, checked_numpy
+    if callable(predictor):
+        return predictor, None
+    raise NapasError(
+        f"feedforward predictor must be a file path, a loaded predictor or a callable, "
+        f"got {type(predictor).__name__}"
+    )
+
+
+def evaluate_static(model: StaticDisturbance, w: Tensor) -> Tensor:
+    """``model(w)`` for w (..., 8) in row chunks; keeps autograd only when w needs it."""
+    flat = w.reshape(-1, w.shape[-1])
+    track = torch.is_grad_enabled() and flat.requires_grad
+    with torch.set_grad_enabled(track):
+        parts = [model(flat[i : i + STATIC_CHUNK]) for i in range(0, flat.shape[0], STATIC_CHUNK)]
+    out = torch.cat([torch.as_tensor(p, dtype=DTYPE).reshape(-1) for p in parts])
+    return out.reshape(w.shape[:-1])
+
+
+def gp_inputs(xy: Tensor, pose: Tensor) -> Tensor:
+    """GP input ``w = [x, y, q_cm]`` (..., 8) from x-y (..., 2) and the pose (..., 6)."""
+    return torch.cat([xy, pose], dim=-1)
+
+
+def feedforward_label(spec: FeedforwardSpec) -> str:
+    if spec is None:
+        return "none"
+    if isinstance(spec, str) and spec == "oracle":
+        return "oracle"
+    return "gp"
+
+
+def feedforward_z(
+    spec: FeedforwardSpec,
+    xy_ref: Tensor,
+    q_cm_true: Tensor,
+    q_cm_meas: Tensor,
+    plant: RigidBodyPlant,
+    cache: dict[int, tuple[StaticDisturbance, Any]],
+    where: str,
+) -> tuple[Tensor, dict[str, Any]]:
+    """Learned / oracle z feedforward (T,) and its description.
+
+    ``xy_ref`` (T, 2) reference x, y; ``q_cm_true`` / ``q_cm_meas`` (T, 6) true and
+    estimated coil/metrology pose."""
+    n = xy_ref.shape[0]
+    if spec is None:
+        return torch.zeros(n, dtype=DTYPE), {"type": "rigid_body"}
+    if isinstance(spec, str) and spec == "oracle":
+        if plant.static_disturbance is None:
+            raise NapasError(
+                f"{where}: feedforward='oracle' needs a plant with a static disturbance"
+            )
+        w = gp_inputs(xy_ref, q_cm_true)
+        return -evaluate_static(plant.static_disturbance, w), {
+            "type": "rigid_body+oracle",
+            "inputs": "reference x, y and true coil/metrology pose",
+        }
+    key = id(spec)
+    if key not in cache:
+        cache[key] = predictor_function(spec)
+    mean, checked = cache[key]
+    w = gp_inputs(xy_ref, q_cm_meas)
+    flags = None
+    if checked is None:
+        f_hat = evaluate_static(mean, w)
+    else:
+        with torch.no_grad():
+            parts = [checked(w[i : i + STATIC_CHUNK]) for i in range(0, n, STATIC_CHUNK)]
+        f_hat = torch.cat([torch.as_tensor(p[0], dtype=DTYPE).reshape(-1) for p in parts])
+        flags = torch.cat([torch.as_tensor(p[1]).reshape(-1) for p in parts])
+    info: dict[str, Any] = {
+        "type": "rigid_body+gp",
+        "inputs": "reference x, y and estimated coil/metrology pose",
+    }
+    if isinstance(spec, (str, os.PathLike)):
+        info["predictor"] = str(spec)
+    elif hasattr(spec, "path"):
+        info["predictor"] = str(spec.path)
+    if flags is not None:
+        info["out_of_domain_fraction"] = float(flags.double().mean())
+    if not bool(torch.isfinite(f_hat).all()):
+        raise NapasError(f"{where}: the feedforward predictor returned non-finite values")
+    return -f_hat, info

@@ -1,0 +1,149 @@
+r"""Re-simulating a logged experiment (the machine's or the twin's) on a nominal plant.
+
+This takes a :class:`~napas_gpt.data.log.ClosedLoopLog` (the machine's or the
+twin's), its reference, pose estimate (as the true pose of the model) and logged
+feedforward, and simulates a *nominal* plant (:meth:`RigidBodyPlant.nominal`: rigid body,
+optionally the learned ``F_dist_hat`` as a plant term, candidate effects) without noise.
+Both methods are torch end to end, so ``result.error`` is differentiable w.r.t. effect
+parameters made trainable with :meth:`~napas_gpt.effects.LoopEffect.trainable`
+(``"fixed_point"`` differentiates the unrolled passes; ``"dense"`` the per-step loop).
+
+This module does not import the twin: the gap diagnosis replays real logs through it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.effects import DTYPE, DynamicEffect, SensorEffect
+from napas_gpt.errors import NapasError
+from napas_gpt.sim.control import StageController, controller_meta
+from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
+from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH, lifted_loop
+from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.problem import LoopProblem
+from napas_gpt.sim.result import SimResult
+from napas_gpt.sim.solver import check_initial, solve
+
+__all__ = ["replay"]
+
+N_AXES = len(AXIS_NAMES)
+Z = AXIS_NAMES.index("z")
+
+
+def replay(
+    log: ClosedLoopLog,
+    controller: StageController,
+    plant_model: RigidBodyPlant,
+    *,
+    feedforward: Literal["logged", "rigid_body"] | Any = "logged",
+    extra_effects: Sequence[DynamicEffect | SensorEffect] = (),
+    initial_state: Literal["equilibrium", "rest"] = "equilibrium",
+    method: Literal["fixed_point", "dense"] = "fixed_point",
+    tol: float = 1e-12,
+    max_iter: int = 50,
+    block_length: int = DEFAULT_BLOCK_LENGTH,
+) -> SimResult:
+    """Re-simulate a logged experiment on a nominal model (module docstring).
+
+    The log's reference, its pose estimate ``q_cm`` (used as the model's true pose) and,
+    with ``feedforward="logged"``, its feedforward wrench are the exogenous inputs; the
+    model adds no noise. ``"rigid_body"`` recomputes ``m a_ref + m g`` from the logged
+    reference (second difference); a predictor (file / loaded / callable) adds the
+    learned z feedforward on top of that. ``plant_model`` is typically
+    :meth:`RigidBodyPlant.nominal` (``static_model=`` the learned ``F_dist_hat`` as a plant
+    term); ``extra_effects`` are candidate effects added to it. Compare ``result.error``
+    with ``log.error``; with trainable effect parameters the comparison is differentiable.
+    """
+    if not isinstance(log, ClosedLoopLog):
+        raise NapasError(f"replay: expected a ClosedLoopLog, got {type(log).__name__}")
+    where = f"replay({log.source})"
+    if not isinstance(plant_model, RigidBodyPlant):
+        raise NapasError(
+            f"{where}: plant_model must be a RigidBodyPlant (see RigidBodyPlant.nominal)"
+        )
+    fs = log.sample_rate
+    if abs(fs - controller.fs) > 1e-9 * fs:
+        raise NapasError(
+            f"{where}: log sampled at {fs:g} Hz but the controller runs at {controller.fs:g} Hz"
+        )
+    for name in ("ref", "q_cm", "f_ff"):
+        if not np.all(np.isfinite(getattr(log, name))):
+            raise NapasError(f"{where}: '{name}' has NaN samples; replay needs a gap-free log")
+    model = RigidBodyPlant(
+        masses=plant_model.masses,
+        gravity=plant_model.gravity,
+        static_disturbance=plant_model.static_disturbance,
+        effects=list(plant_model.effects) + list(extra_effects),
+        ground_truth=plant_model.ground_truth,
+    )
+    loop = lifted_loop(controller, model.masses, block_length, where)
+    ts = 1.0 / fs
+    n = len(log)
+    t = np.arange(n) * ts
+    acc = np.zeros_like(log.ref)
+    acc[1:-1] = (log.ref[2:] - 2.0 * log.ref[1:-1] + log.ref[:-2]) / ts**2
+    ref = torch.as_tensor(log.ref, dtype=DTYPE).unsqueeze(0)
+    q_cm = torch.as_tensor(log.q_cm, dtype=DTYPE).unsqueeze(0)
+    gravity = torch.zeros(N_AXES, dtype=DTYPE)
+    gravity[Z] = model.masses[Z] * model.gravity
+    ff_info: dict[str, Any]
+    if isinstance(feedforward, str) and feedforward == "logged":
+        u_ff = torch.as_tensor(log.f_ff, dtype=DTYPE).unsqueeze(0)
+        ff_info = {"type": "logged"}
+    else:
+        masses = torch.as_tensor(controller.masses, dtype=DTYPE)
+        u_ff = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0) * masses
+        u_ff = u_ff + gravity * (controller.masses[Z] / model.masses[Z])
+        ff_info = {"type": "rigid_body"}
+        if not (isinstance(feedforward, str) and feedforward == "rigid_body"):
+            mean, _ = predictor_function(feedforward)
+            f_hat = evaluate_static(mean, gp_inputs(ref[0, :, :2], q_cm[0]))
+            u_ff = u_ff.index_add(-1, torch.tensor([Z]), -f_hat.reshape(1, n, 1))
+            ff_info = {"type": "rigid_body+gp"}
+    problem = LoopProblem(
+        loop=loop,
+        plant=model,
+        setpoint=ref,
+        force=u_ff - gravity,
+        feedforward=u_ff,
+        q_cm_true=q_cm,
+        t=torch.as_tensor(t, dtype=DTYPE),
+        initial_state=check_initial(initial_state, where),
+        reference0=ref[:, 0],
+    )
+    solution = solve(problem, method, tol, max_iter, where)
+    phase = log.meta.get("constant_velocity")
+    mask = np.zeros(n, dtype=bool)
+    if isinstance(phase, list):
+        for start, stop in phase:
+            mask[int(start) : int(stop)] = True
+    return SimResult(
+        t=t,
+        ref=ref,
+        q=solution.q,
+        q_meas=solution.q + solution.measurement_error,
+        q_cm=q_cm,
+        q_cm_true=q_cm,
+        f_fb=solution.f_fb,
+        f_ff=u_ff,
+        f_dist=solution.f_dist,
+        f_effects=solution.f_effects,
+        measurement_error=solution.measurement_error,
+        constant_velocity=mask,
+        labels=["replay"],
+        sample_rate=fs,
+        info=dict(solution.info),
+        meta={
+            "controller": controller_meta(controller),
+            "feedforward": [ff_info],
+            "replay_of": log.source,
+            "twin_ground_truth": model.ground_truth,
+        },
+    )
