@@ -69,7 +69,6 @@ __all__ = [
     "process_sensitivity",
     "rigid_body_feedforward",
     "sensitivity",
-    "simulate_axis_loop",
     "zoh_double_integrator",
 ]
 
@@ -158,8 +157,7 @@ class AxisController:
         """Discrete ``(A, B, C, D)`` whose state is the direct-form-II-transposed state.
 
         ``x[k+1] = A x[k] + B e[k]``, ``u[k] = C x[k] + D e[k]``; the state equals
-        ``scipy.signal.lfilter``'s ``zi`` (and :meth:`filter`'s ``state``), so the two can
-        be mixed. Observer canonical form with ``A[i, 0] = -a[i+1]``, ones on the
+        ``scipy.signal.lfilter``'s ``zi``. Observer canonical form with ``A[i, 0] = -a[i+1]``, ones on the
         superdiagonal, ``B[i] = b[i+1] - a[i+1] b[0]``, ``C = [1, 0, ...]``, ``D = b[0]``.
         """
         b, a = _padded(self.num, self.den)
@@ -173,51 +171,6 @@ class AxisController:
         d_matrix = np.array([[b[0]]])
         return a_matrix, b_matrix, c_matrix, d_matrix
 
-    def filter(
-        self,
-        error: Any,
-        axis: int = 0,
-        state: Any = None,
-        return_state: bool = False,
-    ) -> Any:
-        """Controller output ``u = C(z) e`` by the exact difference equation.
-
-        ``u[k] = b0 e[k] + ... + bn e[k-n] - a1 u[k-1] - ... - an u[k-n]`` in direct form
-        II transposed (``scipy.signal.lfilter`` for numpy input, an explicit loop for
-        torch input, which keeps autograd).
-
-        Args:
-            error: numpy array or torch tensor, time along ``axis`` (default 0, the
-                project's (T x channels) layout); other dimensions are a batch.
-            axis: time axis.
-            state: initial DF2T state, shaped like ``error`` with the time axis replaced by
-                :attr:`order` (lfilter's ``zi``); None starts at rest.
-            return_state: also return the final state (to continue filtering in chunks).
-
-        Returns:
-            ``u`` with the type, shape (and for torch the dtype/device) of ``error``; or
-            ``(u, final_state)`` if ``return_state``.
-        """
-        b, a = _padded(self.num, self.den)
-        if _is_torch(error):
-            import torch
-
-            x = torch.movedim(error, axis, 0)
-            coefficient_shape = (-1,) + (1,) * (x.dim() - 1)
-            b_t = torch.as_tensor(b, dtype=x.dtype, device=x.device).reshape(coefficient_shape)
-            a_t = torch.as_tensor(a, dtype=x.dtype, device=x.device).reshape(coefficient_shape)
-            z = None if state is None else torch.movedim(torch.as_tensor(state), axis, 0)
-            y, z = _df2t_torch(b_t, a_t, x, z)
-            y = torch.movedim(y, 0, axis)
-            return (y, torch.movedim(z, 0, axis)) if return_state else y
-        x = np.asarray(error, dtype=np.float64)
-        if state is None:
-            zi_shape = list(x.shape)
-            zi_shape[axis] = len(a) - 1
-            state = np.zeros(zi_shape)
-        y, z = scipy.signal.lfilter(b, a, x, axis=axis, zi=np.asarray(state, dtype=np.float64))
-        return (y, z) if return_state else y
-
 
 def _padded(num: ArrayLike, den: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Equal-length ``z^-1`` numerator and denominator (zeros appended = no delay change)."""
@@ -225,31 +178,6 @@ def _padded(num: ArrayLike, den: ArrayLike) -> tuple[FloatArray, FloatArray]:
     a = np.asarray(den, dtype=np.float64)
     n = max(len(b), len(a))
     return np.pad(b, (0, n - len(b))), np.pad(a, (0, n - len(a)))
-
-
-def _is_torch(x: Any) -> bool:
-    return type(x).__module__.startswith("torch")
-
-
-def _df2t_torch(b: Any, a: Any, x: Any, z: Any) -> tuple[Any, Any]:
-    """Direct form II transposed over time axis 0 of ``x``; ``b, a`` broadcast per channel.
-
-    ``b, a`` have shape ``(n + 1, ...)`` broadcastable against ``x[k]``; ``z`` is the
-    ``(n, ...)`` state or None for rest. Returns ``(y, final_state)``.
-    """
-    import torch
-
-    n = b.shape[0] - 1
-    if z is None:
-        z = torch.zeros((n,) + tuple(x.shape[1:]), dtype=x.dtype, device=x.device)
-    outputs = []
-    zero_row = torch.zeros_like(z[:1])
-    for k in range(x.shape[0]):
-        xk = x[k]
-        yk = b[0] * xk + z[0]
-        z = torch.cat((z[1:], zero_row), dim=0) + b[1:] * xk - a[1:] * yk
-        outputs.append(yk)
-    return torch.stack(outputs, dim=0), z
 
 
 def design_axis_controller(
@@ -345,34 +273,6 @@ class StageController:
 
     def __len__(self) -> int:
         return len(self.axes)
-
-    def filter(self, error: Any, state: Any = None, return_state: bool = False) -> Any:
-        """Controller forces/torques ``u`` (T x 6) from errors ``e`` (T x 6), numpy or torch.
-
-        ``state`` is ``(order, 6)`` (per-axis DF2T states side by side) or None.
-        """
-        shape = tuple(error.shape)
-        if len(shape) != 2 or shape[1] != len(self.axes):
-            raise NapasError(
-                f"StageController.filter: error must be (T x {len(self.axes)}), got {shape}"
-            )
-        if _is_torch(error):
-            import torch
-
-            padded = [_padded(axis.num, axis.den) for axis in self.axes]
-            b = torch.as_tensor(np.stack([p[0] for p in padded], axis=1), dtype=error.dtype)
-            a = torch.as_tensor(np.stack([p[1] for p in padded], axis=1), dtype=error.dtype)
-            z = None if state is None else torch.as_tensor(state)
-            y, z = _df2t_torch(b.to(error.device), a.to(error.device), error, z)
-            return (y, z) if return_state else y
-        x = np.asarray(error, dtype=np.float64)
-        y = np.empty_like(x)
-        states = []
-        for i, axis in enumerate(self.axes):
-            zi = None if state is None else np.asarray(state)[:, i]
-            y[:, i], zf = axis.filter(x[:, i], state=zi, return_state=True)
-            states.append(zf)
-        return (y, np.stack(states, axis=1)) if return_state else y
 
     def state_space(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Block-diagonal discrete ``(A, B, C, D)`` with 6 inputs (errors) and 6 outputs."""
@@ -714,57 +614,6 @@ def check_stable(
             )
 
 
-def simulate_axis_loop(
-    axis: AxisController,
-    reference: ArrayLike,
-    mass: float | None = None,
-    force_disturbance: ArrayLike | None = None,
-    feedforward: ArrayLike | None = None,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Closed-loop simulation of one axis with the exact ZOH double-integrator plant.
-
-    Per sample ``k``: ``e[k] = r[k] - y[k]``, ``u[k] = C(z) e`` (controller state
-    space), plant force ``F[k] = u[k] + feedforward[k] + force_disturbance[k]`` held
-    over the sample, ``y[k+1] = y[k] + Ts v[k] + Ts^2/(2m) F[k]``,
-    ``v[k+1] = v[k] + Ts/m F[k]``, starting at rest. Returns ``(position y, error e,
-    controller force u)``, each (T,).
-    """
-    where = "simulate_axis_loop"
-    m = axis.mass if mass is None else _positive(mass, "mass", where)
-    r = np.asarray(reference, dtype=np.float64).reshape(-1)
-    n = r.shape[0]
-
-    def optional(signal: ArrayLike | None, name: str) -> FloatArray:
-        if signal is None:
-            return np.zeros(n)
-        values = np.asarray(signal, dtype=np.float64).reshape(-1)
-        if values.shape[0] != n:
-            raise NapasError(f"{where}: {name} has {values.shape[0]} samples, reference has {n}")
-        return values
-
-    disturbance = optional(force_disturbance, "force_disturbance")
-    ff = optional(feedforward, "feedforward")
-    a_c, b_c, c_c, d_c = axis.state_space()
-    b_c, c_c, d_c = b_c[:, 0], c_c[0], float(d_c[0, 0])
-    ts = axis.ts
-    state = np.zeros(a_c.shape[0])
-    position = velocity = 0.0
-    y = np.empty(n)
-    e = np.empty(n)
-    u = np.empty(n)
-    for k in range(n):
-        y[k] = position
-        e[k] = r[k] - position
-        u[k] = c_c @ state + d_c * e[k]
-        state = a_c @ state + b_c * e[k]
-        force = u[k] + ff[k] + disturbance[k]
-        position, velocity = (
-            position + ts * velocity + ts**2 / (2.0 * m) * force,
-            velocity + ts / m * force,
-        )
-    return y, e, u
-
-
 def rigid_body_feedforward(
     acc: Any, masses: Sequence[float] = NAPAS_MASSES, gravity: float = GRAVITY
 ) -> Any:
@@ -785,7 +634,8 @@ def rigid_body_feedforward(
         raise NapasError(f"rigid_body_feedforward: acc must be (T x 6) or (6,), got {shape}")
     offset = np.zeros(len(AXIS_NAMES))
     offset[2] = masses_array[2] * float(gravity)
-    if _is_torch(acc):
+    if type(acc).__module__.startswith("torch"):
+        # torch only for torch input: the design tools stay numpy-only.
         import torch
 
         m_t = torch.as_tensor(masses_array, dtype=acc.dtype, device=acc.device)
