@@ -143,9 +143,16 @@ class MagnetInconsistency(StaticEffect):
         self.phase_y = float(phase_y)
         self.num_features = n
 
-    def _field(self, i: int, u: Tensor, v: Tensor) -> Tensor:
-        arg = u[..., None] * self.freq[i, :, 0] + v[..., None] * self.freq[i, :, 1] + self.phase[i]
-        return math.sqrt(2.0 / self.num_features) * torch.cos(arg).sum(-1)
+    def _fields(self, u: Tensor, v: Tensor) -> Tensor:
+        """Both random-feature fields (..., 2): ``sqrt(2/n) sum_j cos(f_j . (u, v) + phi_j)``.
+
+        One (..., 2, n) argument tensor, updated in place: the arithmetic (and so every
+        bit of the result) is that of the two fields evaluated one by one, with a third
+        of the memory traffic. This field is the costliest part of a closed-loop run.
+        """
+        arg = u[..., None, None] * self.freq[..., 0]
+        arg.add_(v[..., None, None] * self.freq[..., 1]).add_(self.phase)
+        return math.sqrt(2.0 / self.num_features) * arg.cos_().sum(-1)
 
     def force(self, w: Tensor) -> Tensor:
         u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
@@ -153,7 +160,8 @@ class MagnetInconsistency(StaticEffect):
         ripple = self.ripple_amplitude * (
             torch.cos(k * u + self.phase_x) + torch.cos(k * v + self.phase_y)
         )
-        return self.std * self._field(0, u, v) + self.modulation_std * self._field(1, u, v) * ripple
+        fields = self._fields(u, v)
+        return self.std * fields[..., 0] + self.modulation_std * fields[..., 1] * ripple
 
 
 class TiltTrend(StaticEffect):

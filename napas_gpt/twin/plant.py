@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.signal
 import torch
 from torch import Tensor
 
@@ -39,21 +40,42 @@ class AirMountDrift:
     def sample(
         self, t: np.ndarray, rng: np.random.Generator, offset: np.ndarray | None = None
     ) -> np.ndarray:
-        """Pose trajectory (len(t) x 6) at times ``t`` (s) for one repetition."""
+        r"""Pose trajectory (len(t) x 6) at times ``t`` (s) for one repetition.
+
+        Exact Ornstein-Uhlenbeck discretisation, valid for any sample spacing:
+        :math:`x_k = a_k x_{k-1} + \sigma \sqrt{1 - a_k^2}\, \xi_k` with
+        :math:`a_k = e^{-(t_k - t_{k-1})/\tau}`, started from the stationary distribution.
+        On uniform times it is a first-order filter of white noise (one ``lfilter`` call);
+        the random stream is the same either way: offset, start, then one draw per sample.
+        """
+        t = np.asarray(t, dtype=float)
         between = np.asarray(self.between_std, dtype=float)
         within = np.asarray(self.within_std, dtype=float)
         if offset is None:
             offset = np.asarray(self.nominal, dtype=float) + between * rng.standard_normal(6)
-        q = np.empty((len(t), 6))
-        state = within * rng.standard_normal(6)
-        prev = t[0] if len(t) else 0.0
-        for i, ti in enumerate(t):
-            # Exact OU discretisation: valid for any (irregular) sample spacing.
-            a = math.exp(-(ti - prev) / self.correlation_time)
-            state = a * state + within * math.sqrt(max(1.0 - a * a, 0.0)) * rng.standard_normal(6)
-            q[i] = offset + state
-            prev = ti
-        return q
+        start = within * rng.standard_normal(6)
+        xi = rng.standard_normal((len(t), 6))
+        if len(t) == 0:
+            return np.empty((0, 6))
+        dt = np.diff(t, prepend=t[0])
+        # Uniform up to the rounding of t: one spacing, one lfilter. math.exp, since
+        # numpy's exp may round the last bit differently from the per-sample form.
+        uniform = len(t) < 3 or bool(np.allclose(dt[2:], dt[1], rtol=1e-9, atol=0.0))
+        if uniform:
+            spacing = [(t[-1] - t[0]) / max(len(t) - 1, 1)]
+        else:
+            spacing = dt[1:]
+        a = np.array([math.exp(-float(d) / self.correlation_time) for d in spacing])
+        gain = within * np.sqrt(np.maximum(1.0 - a * a, 0.0))[:, None]
+        increments = gain[0] * xi if uniform else np.vstack([start, gain * xi[1:]])
+        increments[0] = start  # the first sample is the stationary start
+        if uniform:
+            state = scipy.signal.lfilter([1.0], [1.0, -a[0]], increments, axis=0)
+        else:
+            state = increments
+            for k in range(1, len(t)):
+                state[k] = a[k - 1] * state[k - 1] + increments[k]
+        return offset + state
 
 
 @dataclass
