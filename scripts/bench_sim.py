@@ -35,11 +35,11 @@ import torch
 from omegaconf import OmegaConf
 
 from napas_gpt.sim.control import design_controller
-from napas_gpt.sim.experiment import quick_predictor
 from napas_gpt.sim.feedforward import load_feedforward_predictor
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.trajectory import paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.testing import quick_predictor
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[1]

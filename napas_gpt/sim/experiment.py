@@ -11,43 +11,13 @@ Trajectory bounds (``conf/trajectory/paper.yaml``)
 --------------------------------------------------
 The paper gives the path (``paper_validation_waypoints``: +y, diagonal +x/-y, +y, back to
 the start in x, y in [0.015, 0.055] m) but no bounds. The scan speed is set by the paper's
-uncompensated error, 6.4 um l2/sqrt(N) (Table 3): with the twin's disturbance (std ~2.8 N,
-27 mm pitch) and the 9.5 Hz loop (integrator at 1.9 Hz) the error grows roughly linearly
-with the speed, since the temporal frequency of the ripple ``v / pitch`` lies below the
-integrator corner, where ``|PS| ~ omega / k_i``. Twin defaults, seed 3, dwell 1 s,
-lead-in 0.5 s, lead-out 1 s, a = 0.1 m/s^2, j = 2 m/s^3, d = 100 m/s^4 (error vs speed):
-
-==========  ========  ==============  ============  =============
-v [mm/s]    T [s]     l2/sqrt(N)      l2 (cv)       l_inf
-==========  ========  ==============  ============  =============
-2           101.4     7.7 um          7.9 um        22.5 um
-3            69.3     11.4 um         11.8 um       33.6 um
-4            53.2     15.0 um         15.7 um       44.6 um
-5            43.6     18.4 um         19.5 um       55.4 um
-6            37.2     21.7 um         23.2 um       66.0 um
-8            29.2     28.0 um         30.4 um       86.8 um
-10           24.5     33.7 um         37.2 um       106.7 um
-15           18.3     45.7 um         52.8 um       152.7 um
-20           15.2     55.1 um         67.1 um       193.9 um
-50           10.6     75.8 um         124.3 um      348.5 um
-==========  ========  ==============  ============  =============
-
-(a rough estimate, 3 N met at 50 mm/s / 27 mm = 1.85 Hz by a 9.4 kg, 9.5 Hz loop with the
-integrator at a fifth of it, gives ~100 um: the order of the 50 mm/s row). **2 mm/s**
-meets all three of the paper's uncompensated numbers within 25 %: l2 7.7 vs 6.4 um
-(+20 %), constant-velocity l2 7.9 vs 10.2 um (-22 %), l_inf 22.5 vs 21.9 um (+3 %); the
-final bounds below give the same (7.72 / 7.92 / 22.5 um, seed 0).
-
-Measured with the default config (seed 0, twin defaults, fresh air-mount offset), GP
-predictors trained on the paper grid (``linear_rbf_periodic``), reductions of the
-whole-trajectory l2: the main job's SR on 200 SGPR points (BFR 87.2 %, log-scale
-lengthscales) 93.7 %, out-of-domain fraction 0.0 (the box is widened by a quarter
-lengthscale); earlier, with softplus lengthscales: SR 200 greedy points (BFR 82.6 %)
-75.2 %, SR 400 greedy (BFR 86.8 %) 92.2 %, SGPR 200 (BFR 86.6 %) 92.6 %, exact GP 91.5 %;
-oracle 99.9 % (only the 5 nm noise remains). The acceleration bounds (0.02 m/s^2, 0.5 m/s^3,
-20 m/s^4 in the config) only shape the short transitions (~0.1 s per move end at 2 mm/s);
-gentle values keep the in-plane forces (``m a`` < 0.2 N) small, as in a scanning test.
-:func:`speed_sweep` recomputes this table (``sim.speed_sweep=[...]`` in the config).
+uncompensated error, 6.4 um l2/sqrt(N) (Table 3): the temporal frequency of the ripple
+``v / pitch`` lies below the integrator corner of the 9.5 Hz loop, where
+``|PS| ~ omega / k_i``, so the error grows roughly linearly with the speed, and the
+default 2 mm/s meets the paper's three uncompensated numbers within 25 %
+(:func:`speed_sweep` recomputes the error against the speed; ``sim.speed_sweep=[...]`` in
+the config; measured table in ``docs/benchmarks.md``). Gentle acceleration bounds keep the
+in-plane forces (``m a`` < 0.2 N) small, as in a scanning test.
 """
 
 from __future__ import annotations
@@ -86,7 +56,6 @@ __all__ = [
     "config_section",
     "effect_z_error_change",
     "plot_validation",
-    "quick_predictor",
     "run_validation",
     "simulate_logs",
     "speed_sweep",
@@ -565,62 +534,3 @@ def effect_z_error_change(
         change = (result.error - base.error)[0, :, 2].detach().numpy()
         out[name] = {"l2": float(np.sqrt(np.mean(change**2))), "linf": float(np.abs(change).max())}
     return out
-
-
-def quick_predictor(
-    twin: Twin,
-    path: str | Path,
-    *,
-    step: float = 0.004,
-    repetitions: int = 3,
-    num_points: int = 800,
-    num_inducing: int = 200,
-    kernel: str = "linear_rbf_periodic",
-    adam_steps: int = 40,
-    seed: int = 0,
-) -> Path:
-    """A small exported predictor (TorchScript ``.pt`` or ``.pt2``) for tests and benchmarks.
-
-    A coarse twin grid (``step``, ``repetitions``), an exact GP on ``num_points`` of it
-    (physics initialisation, ``adam_steps`` Adam steps on the marginal likelihood), then the
-    Subset-of-Regressors mean on ``num_inducing`` random training points, exported through
-    :mod:`napas_gpt.export`. Not the paper's model (use the main job for that).
-    """
-    from napas_gpt.export import save_torch_export, save_torchscript
-    from napas_gpt.export.spec import training_domain
-    from napas_gpt.gp.models import DisturbanceGP
-    from napas_gpt.gp.sparse import SubsetOfRegressors
-    from napas_gpt.twin.grid import GridSpec, grid_experiment
-
-    ds = grid_experiment(twin, GridSpec(step=step, repetitions=repetitions), seed=seed)
-    rng = np.random.default_rng(seed)
-    idx = np.sort(rng.choice(len(ds.y), size=min(num_points, len(ds.y)), replace=False))
-    model = DisturbanceGP(ds.w[idx], ds.y[idx], kernel)
-    pitch = 0.027
-    effect = twin.effects.get("magnet_pitch_ripple")
-    if effect is not None and hasattr(effect, "pitch"):
-        pitch = float(effect.pitch)
-    model.initialize_from_physics(pitch=pitch)
-    if adam_steps > 0:
-        torch.manual_seed(seed)
-        optimizer = torch.optim.Adam(model.parameters(), lr=0.05)
-        model.train()
-        for _ in range(adam_steps):
-            optimizer.zero_grad()
-            loss = -model.marginal_log_likelihood()
-            loss.backward()
-            optimizer.step()
-    model.eval()
-    inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
-    sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])
-    box = training_domain(ds.w, np.asarray(model.hyperparameters()["rbf_lengthscale_physical"]))
-    spec = sr.to_predictor_spec(
-        domain_low=box[0],
-        domain_high=box[1],
-        clamp=5.0 * float(np.abs(ds.y).max()),
-        metadata={"model": "sr", "note": "napas_gpt.sim.experiment.quick_predictor"},
-    )
-    path = Path(path)
-    if path.suffix == ".pt2":
-        return save_torch_export(spec, path)
-    return save_torchscript(spec, path)

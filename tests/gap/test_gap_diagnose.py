@@ -134,7 +134,7 @@ def test_single_log_is_held_out_against_itself(controller):
 
 
 def test_sim_predictor_file_is_the_learned_static_model(tmp_path, controller):
-    from napas_gpt.sim.experiment import quick_predictor
+    from napas_gpt.testing import quick_predictor
     from napas_gpt.twin.plant import build_twin
 
     twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))

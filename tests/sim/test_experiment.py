@@ -19,11 +19,11 @@ from napas_gpt.sim.experiment import (
     build_controller,
     build_trajectory,
     config_section,
-    quick_predictor,
     run_validation,
     simulate_logs,
     validation_table,
 )
+from napas_gpt.testing import quick_predictor
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[2]
