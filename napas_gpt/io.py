@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import json
+import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,11 +47,25 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     )
 
 
-def atomic_save(path: str | os.PathLike[str], writer: Callable[[Path], None]) -> Path:
-    """Run ``writer(tmp_path)`` and move the result onto ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        writer(tmp)
-    return Path(path)
+def json_safe(value: Any) -> Any:
+    """A copy of ``value`` with plain JSON values only: dicts (string keys), lists, str,
+    bool, int, finite float, None; non-finite floats -> None, other objects -> ``str``."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "item") and getattr(value, "shape", None) == ():  # numpy scalar
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (str, bool, int, float)):
+        return value
+    return str(value)
+
+
+def now_utc() -> str:
+    """ISO-8601 UTC time stamp (seconds), for the ``created`` field of artifacts."""
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def _json_default(obj: Any) -> Any:

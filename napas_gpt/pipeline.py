@@ -15,14 +15,14 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.data.dataset import GridDataset, save_dataset
-from napas_gpt.data.source import dataset_from_config
 from napas_gpt.data.spatial import force_map, spatial_spectrum
-from napas_gpt.gp.experiment import run_training
+from napas_gpt.data.statistics import repeat_deviation
+from napas_gpt.export.training_run import train_and_export
 from napas_gpt.io import atomic_write_json
 from napas_gpt.report.figures import plot_ablation, plot_force_maps, plot_spectrum
 from napas_gpt.report.markdown import Report
 from napas_gpt.report.tables import write_tables
-from napas_gpt.twin.grid import repeat_deviation
+from napas_gpt.twin.source import dataset_from_config
 
 ABLATION_COLUMNS = (
     "kernel",
@@ -114,7 +114,7 @@ def ablation_section(
         run_cfg = OmegaConf.merge(
             cfg, {"kernel": {"name": kernel}, "data": data, "model": {"name": "exact"}}
         )
-        return run_training(run_cfg, out / "ablation" / name)
+        return train_and_export(run_cfg, out / "ablation" / name, dataset_from_config(run_cfg))
 
     rows = [exact_run(kernel) for kernel in cfg.ablation.kernels]
     # The same kernels on fewer training points (same split, validation repetition).
@@ -238,7 +238,6 @@ def sparse_section(
     report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path
 ) -> dict[str, Any]:
     """Paper Section 4's real-time approximation: SR on M points, four ways to choose them."""
-    from napas_gpt.gp.experiment import run_training
     from napas_gpt.report.figures import plot_bfr_vs_inducing
     from napas_gpt.report.tables import markdown_table
 
@@ -259,7 +258,8 @@ def sparse_section(
                     },
                 },
             )
-            rows.append(run_training(run_cfg, out / "sparse" / f"{method}_M{m}"))
+            run_dir = out / "sparse" / f"{method}_M{m}"
+            rows.append(train_and_export(run_cfg, run_dir, dataset_from_config(run_cfg)))
     write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
     plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
     chosen = [

@@ -122,14 +122,17 @@ def full_training() -> str:
 
     from hydra import compose, initialize_config_dir
 
-    from napas_gpt.gp.experiment import run_training
+    from napas_gpt.config import register_all
+    from napas_gpt.export.training_run import train_and_export
+    from napas_gpt.twin.source import dataset_from_config
 
     conf = Path(__file__).resolve().parents[1] / "conf"
+    register_all()
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="train", overrides=["train.progress=false"])
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        m = run_training(cfg, out)
+        m = train_and_export(cfg, out, dataset_from_config(cfg))
         wall = time.perf_counter() - t0
     return (
         f"full training ({m['kernel']}, N={m['n_train']}): fit {m['fit_seconds']:.1f} s "

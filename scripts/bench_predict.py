@@ -25,7 +25,7 @@ Modes, each computing the clamped posterior mean in float64:
 * ``c_ctypes``: the compiled C library called through ctypes with a prebuilt pointer
   (portable ``-O3`` and ``-O3 -march=native -ffp-contract=fast`` builds); batch also on
   two Python threads (ctypes releases the GIL), one half each;
-* ``c_driver``: a small C program (written to a temp dir, linked with ``napas_ff.c``)
+* ``c_driver``: a small C program (``scripts/bench_predict/driver.c``, linked with ``napas_ff.c``)
   timing the call loop in C: single = median over chunks of 16 back-to-back calls,
   batch = ``napas_ff_predict_batch`` over 10k rows;
 * ``native+openmp``: the native build with ``-fopenmp`` (batch only: the generated batch
@@ -102,211 +102,14 @@ OPENMP = "native+openmp"
 LIBTORCH = "torchscript (libtorch C++)"
 TS_INFERENCE = "torchscript (inference_mode)"
 TARGETS = {"torchscript_single_us": 10.0, "c_single_us": 1.0, "batch_pred_per_s": 10e6}
+DRIVERS = Path(__file__).resolve().with_suffix("")
+"""``scripts/bench_predict/``: the timing programs (``driver.c``, ``fp64_peak.c``,
+``driver_libtorch.cpp``), compiled into a temp dir at run time."""
 
-_DRIVER = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "napas_ff.h"
 
-static double now_ns(void)
-{
-    struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
-    return (double)t.tv_sec * 1e9 + (double)t.tv_nsec;
-}
-
-static double cpu_ns(void)
-{
-    struct timespec t;
-    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
-    return (double)t.tv_sec * 1e9 + (double)t.tv_nsec;
-}
-
-static int cmp(const void *a, const void *b)
-{
-    const double x = *(const double *)a, y = *(const double *)b;
-    return (x > y) - (x < y);
-}
-
-/* usage: driver inputs.bin n_rows single_chunks batch_repeats */
-int main(int argc, char **argv)
-{
-    const long chunk = 16;
-    long n, i, c, k = 0;
-    int r, chunks, reps;
-    double *w, *out, *ts, *tb, *tc, acc = 0.0;
-    FILE *fh;
-    if (argc != 5) {
-        return 2;
-    }
-    n = atol(argv[2]);
-    chunks = atoi(argv[3]);
-    reps = atoi(argv[4]);
-    w = malloc(sizeof(double) * 8 * (size_t)n);
-    out = malloc(sizeof(double) * (size_t)n);
-    ts = malloc(sizeof(double) * (size_t)chunks);
-    tb = malloc(sizeof(double) * (size_t)reps);
-    tc = malloc(sizeof(double) * (size_t)reps);
-    fh = fopen(argv[1], "rb");
-    if (!fh || fread(w, sizeof(double), 8 * (size_t)n, fh) != 8 * (size_t)n) {
-        return 3;
-    }
-    fclose(fh);
-    for (i = 0; i < n; ++i) { /* warm up */
-        acc += napas_ff_predict(w + 8 * i);
-    }
-    for (c = 0; c < chunks; ++c) {
-        const double t0 = now_ns();
-        for (i = 0; i < chunk; ++i, k = (k + 1) % n) {
-            acc += napas_ff_predict(w + 8 * k);
-        }
-        ts[c] = (now_ns() - t0) / (double)chunk;
-    }
-    for (r = 0; r < reps; ++r) {
-        const double t0 = now_ns(), c0 = cpu_ns();
-        napas_ff_predict_batch(w, n, out);
-        tb[r] = (now_ns() - t0) / (double)n;
-        tc[r] = (cpu_ns() - c0) / (double)n;
-        acc += out[r % n];
-    }
-    qsort(ts, (size_t)chunks, sizeof(double), cmp);
-    qsort(tb, (size_t)reps, sizeof(double), cmp);
-    qsort(tc, (size_t)reps, sizeof(double), cmp);
-    printf("single_ns %.1f batch_ns %.2f batch_min_ns %.2f batch_cpu_ns %.2f checksum %.17g\n",
-           ts[chunks / 2], tb[reps / 2], tb[0], tc[reps / 2], acc);
-    return 0;
-}
-"""
-
-_PEAK = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-/* 12 independent chains of 8-lane double multiply-adds (GCC/clang vector extension; one
- * AVX-512 register per chain where the CPU has it): the FP64 FMA throughput of one core. */
-typedef double v8 __attribute__((vector_size(64)));
-
-static double now(void)
-{
-    struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
-    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
-}
-
-int main(int argc, char **argv)
-{
-    const long n = argc > 1 ? atol(argv[1]) : 100000000L;
-    const double one = 1.0 + (double)argc * 1e-300; /* not a compile-time constant */
-    v8 a0 = {one, one, one, one, one, one, one, one};
-    v8 a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0, a8 = a0, a9 = a0;
-    v8 a10 = a0, a11 = a0, s;
-    const v8 m = a0 * 0.999999999, c = a0 * 1e-9;
-    double t0, t, sum = 0.0;
-    long i;
-    int l;
-    t0 = now();
-    for (i = 0; i < n; ++i) {
-        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
-        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
-        a8 = a8 * m + c; a9 = a9 * m + c; a10 = a10 * m + c; a11 = a11 * m + c;
-    }
-    t = now() - t0;
-    s = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9 + a10 + a11;
-    for (l = 0; l < 8; ++l) {
-        sum += s[l];
-    }
-    printf("gflops %.3f checksum %.17g\n", (double)n * 12 * 8 * 2 / t / 1e9, sum);
-    return 0;
-}
-"""
 EXP_VECTOR_OPS = 18
 """FP vector instructions per 8 ``exp`` in the generated C (range reduction, degree-13
 polynomial, scaling, cutoff blends; read off the ``-O3 -march=native`` assembly)."""
-
-_LIBTORCH_DRIVER = r"""
-#include <torch/script.h>
-#include <ATen/Parallel.h>
-#include <algorithm>
-#include <chrono>
-#include <cstdio>
-#include <cstdlib>
-#include <ctime>
-#include <fstream>
-#include <vector>
-
-static double now_ns()
-{
-    return std::chrono::duration<double, std::nano>(
-               std::chrono::steady_clock::now().time_since_epoch()).count();
-}
-
-static double cpu_ns()
-{
-    timespec t;
-    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
-    return double(t.tv_sec) * 1e9 + double(t.tv_nsec);
-}
-
-static double median(std::vector<double> v)
-{
-    std::sort(v.begin(), v.end());
-    return v[v.size() / 2];
-}
-
-/* usage: driver predictor.pt inputs.bin n_rows single_calls batch_repeats threads */
-int main(int argc, char **argv)
-{
-    if (argc != 7) {
-        return 2;
-    }
-    const long n = std::atol(argv[3]);
-    const int calls = std::atoi(argv[4]), reps = std::atoi(argv[5]);
-    const int threads = std::atoi(argv[6]);
-    std::vector<double> w(8 * n);
-    std::ifstream fh(argv[2], std::ios::binary);
-    if (!fh.read(reinterpret_cast<char *>(w.data()), std::streamsize(sizeof(double) * w.size()))) {
-        return 3;
-    }
-    c10::InferenceMode guard; /* a real-time caller needs no autograd bookkeeping */
-    torch::jit::Module m = torch::jit::load(argv[1]);
-    m.eval();
-    const auto all = torch::from_blob(w.data(), {n, 8}, torch::kFloat64);
-    at::set_num_threads(1);
-    std::vector<torch::jit::IValue> one{all.slice(0, 0, 1).clone()};
-    double acc = 0.0;
-    for (int i = 0; i < 2000; ++i) { /* TorchScript optimises on its first calls */
-        acc += m.forward(one).toTensor().item<double>();
-    }
-    std::vector<double> ts(calls);
-    for (int i = 0; i < calls; ++i) {
-        const double t0 = now_ns();
-        const auto y = m.forward(one);
-        ts[i] = now_ns() - t0;
-    }
-    std::printf("single_ns %.1f", median(ts));
-    std::vector<torch::jit::IValue> big{all};
-    for (int t : {1, threads}) {
-        at::set_num_threads(t);
-        for (int i = 0; i < 3; ++i) {
-            acc += m.forward(big).toTensor()[0].item<double>();
-        }
-        std::vector<double> tb(reps), tc(reps);
-        for (int r = 0; r < reps; ++r) {
-            const double t0 = now_ns(), c0 = cpu_ns();
-            const auto y = m.forward(big);
-            tb[r] = now_ns() - t0;
-            tc[r] = cpu_ns() - c0;
-        }
-        std::printf(" batch%d_ns %.1f batch%d_min_ns %.1f batch%d_cpu_ns %.1f", t, median(tb), t,
-                    *std::min_element(tb.begin(), tb.end()), t, median(tc));
-    }
-    std::printf(" checksum %.17g\n", acc);
-    return 0;
-}
-"""
 
 
 # ---------------------------------------------------------------------- models
@@ -316,6 +119,7 @@ def twin_model(n_train: int, m: int, iters: int, seed: int) -> tuple[PredictorSp
 
     from napas_gpt.data.dataset import paper_split
     from napas_gpt.data.spatial import estimate_pitch
+    from napas_gpt.export.from_gp import spec_from_posterior
     from napas_gpt.gp.models import DisturbanceGP
     from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors
     from napas_gpt.gp.train import TrainConfig, train_exact
@@ -339,7 +143,8 @@ def twin_model(n_train: int, m: int, iters: int, seed: int) -> tuple[PredictorSp
     idx = torch.randperm(n, generator=g)[:m].sort().values
     z = exact.train_z[idx]
     sr = SubsetOfRegressors.from_exact(exact, z)
-    spec = sr.to_predictor_spec(
+    spec = spec_from_posterior(
+        sr.posterior_mean(),
         domain_low=w.min(0),
         domain_high=w.max(0),
         clamp=5.0 * float(np.abs(y).max()),
@@ -369,11 +174,10 @@ class _ExactOnInducing(gpytorch.models.ExactGP):
 
 def exact_on_inducing(spec: PredictorSpec, noise: float | None = None) -> Any:
     """gpytorch ExactGP with the spec's kernel whose posterior mean equals the spec's."""
-    from napas_gpt.gp.kernels import build_kernel
-    from napas_gpt.gp.models import _kernel_parts
+    from napas_gpt.gp.kernels import build_kernel, kernel_parts
 
     kernel = build_kernel(spec.kernel)
-    rbf, lin = _kernel_parts(kernel)
+    rbf, lin = kernel_parts(kernel)
     rbf.lengthscale = torch.tensor(spec.rbf_lengthscale, dtype=DT).reshape(1, 8)
     rbf.outputscale = spec.outputscale
     rbf.set_input_scale(torch.tensor(spec.input_scale, dtype=DT))
@@ -471,8 +275,7 @@ def c_driver(
     cc: str, d: Path, c_path: Path, flags: list[str], w: np.ndarray, chunks: int, reps: int
 ) -> dict[str, float]:
     """Compile the timing driver with ``napas_ff.c`` and run it; ns per call / per sample."""
-    src = d / "driver.c"
-    src.write_text(_DRIVER)
+    src = DRIVERS / "driver.c"
     inputs = d / "inputs.bin"
     np.ascontiguousarray(w, dtype=np.float64).tofile(inputs)
     exe = d / ("driver_" + ("_".join(f.strip("-").replace("=", "") for f in flags) or "portable"))
@@ -497,8 +300,7 @@ def fp64_peak(cc: str, d: Path) -> float | None:
 
     Best, not median: a virtual CPU whose hyperthread sibling is busy gets about half of
     the core's FP ports, and the bound is about the hardware."""
-    src, exe = d / "peak.c", d / "peak"
-    src.write_text(_PEAK)
+    src, exe = DRIVERS / "fp64_peak.c", d / "peak"
     cmd = [cc, "-O3", "-std=c99", *NATIVE_FLAGS, "-o", str(exe), str(src)]
     if subprocess.run(cmd, capture_output=True, text=True).returncode != 0:
         return None
@@ -532,8 +334,8 @@ def libtorch_driver(
     if cxx is None or not (inc / "torch" / "script.h").is_file():
         print("libtorch driver skipped: no C++ compiler or no torch headers")
         return None
-    src, exe, inputs = d / "libtorch_driver.cpp", d / "libtorch_driver", d / "inputs_lt.bin"
-    src.write_text(_LIBTORCH_DRIVER)
+    src = DRIVERS / "driver_libtorch.cpp"
+    exe, inputs = d / "libtorch_driver", d / "inputs_lt.bin"
     np.ascontiguousarray(w, dtype=np.float64).tofile(inputs)
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
     cmd = [cxx, "-O2", "-std=c++17", f"-D_GLIBCXX_USE_CXX11_ABI={abi}", str(src), "-o", str(exe)]

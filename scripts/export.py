@@ -12,8 +12,11 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.config import register_all
 from napas_gpt.errors import NapasError, exit_on_user_error
 from napas_gpt.export.pipeline import export_all
+
+register_all()
 
 
 def _str_list(value: object, key: str) -> list[str]:

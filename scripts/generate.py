@@ -8,8 +8,9 @@ import hydra
 from omegaconf import DictConfig
 
 from napas_gpt.data.dataset import save_dataset
+from napas_gpt.data.statistics import repeat_deviation
 from napas_gpt.errors import exit_on_user_error
-from napas_gpt.twin.grid import GridSpec, grid_experiment, repeat_deviation
+from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
 
 

@@ -14,6 +14,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from napas_gpt.config import register_all
 from napas_gpt.pipeline import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +51,7 @@ def run(tmp_path_factory):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        register_all()
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
             cfg = compose(config_name="reproduce", overrides=OVERRIDES)
         out = tmp_path_factory.mktemp("reproduce")

@@ -1,5 +1,6 @@
-# path: a canonical grid dataset (.npz or .mat, see README). null: generate one on the twin.
-path: null
-n_train: 3600          # paper: 5 repetitions subsampled to 3600 points
-val_experiment: null   # held-out repetition; null = the last one
-seed: 0
+# A canonical grid dataset and the paper's split. Keys and defaults (path: null = generate
+# one on the twin; n_train; val_experiment: null = the last repetition; seed):
+# napas_gpt.data.config.DataConfig (data/base_data). E.g. data.path=my_grid.mat
+defaults:
+  - base_data
+  - _self_

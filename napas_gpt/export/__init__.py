@@ -1,7 +1,9 @@
 """napas_gpt.export: turn a trained GP into deployable posterior-mean predictors.
 
-The GP stage produces a :class:`PredictorSpec` (plain numbers; paper eq. 9 kernel). From
-it this package writes, all loadable without napas_gpt or gpytorch:
+The GP stage produces a posterior mean in plain numbers
+(:class:`~napas_gpt.gp.posterior.PosteriorMean`); :mod:`napas_gpt.export.from_gp` turns it
+into a :class:`PredictorSpec` (paper eq. 9 kernel, domain box, clamp, metadata). From the
+spec this package writes, all loadable without napas_gpt or gpytorch:
 
 * an eager :class:`GPMeanPredictor` (``nn.Module``, float64, buffers only),
 * TorchScript ``predictor.pt`` (:func:`save_torchscript` / :func:`load_torchscript`),
@@ -14,30 +16,24 @@ Every predictor returns the clamped F_z feedforward and reports out-of-domain in
 the literal numpy oracle used for parity tests.
 """
 
+# INPUT_NAMES / INPUT_UNITS live in napas_gpt.data.dataset; kept here only for the sim
+# package's callers (napas_gpt.sim.loop, tests/sim) until they import them from there.
+from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.export.c_export import (
     CPredictor,
     compile_c_predictor,
     find_c_compiler,
     write_c_predictor,
 )
-from napas_gpt.export.spec import (
-    INPUT_NAMES,
-    INPUT_UNITS,
-    KERNELS,
-    META_FORMAT_VERSION,
-    FoldedPredictor,
-    PredictorSpec,
-    check_meta,
-    export_meta,
-    fold_constants,
-    load_spec,
+from napas_gpt.export.folded import FoldedPredictor, fold_constants
+from napas_gpt.export.meta import META_FORMAT_VERSION, check_meta, export_meta
+from napas_gpt.export.oracle import (
     reference_kernel,
     reference_out_of_domain,
     reference_predict,
     reference_std,
-    save_spec,
-    training_domain,
 )
+from napas_gpt.export.spec import KERNELS, PredictorSpec, load_spec, save_spec
 from napas_gpt.export.torch_export import (
     GPMeanPredictor,
     LoadedPredictor,
@@ -71,7 +67,6 @@ __all__ = [
     "reference_out_of_domain",
     "reference_predict",
     "reference_std",
-    "training_domain",
     "save_spec",
     "save_torch_export",
     "save_torchscript",

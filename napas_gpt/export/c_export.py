@@ -48,17 +48,11 @@ from typing import Any
 
 import numpy as np
 
+from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
-from napas_gpt.export.spec import (
-    INPUT_NAMES,
-    INPUT_UNITS,
-    N_INPUTS,
-    FoldedPredictor,
-    PredictorSpec,
-    export_meta,
-    fold_constants,
-    parse_meta,
-)
+from napas_gpt.export.folded import FoldedPredictor, fold_constants
+from napas_gpt.export.meta import export_meta, parse_meta
+from napas_gpt.export.spec import N_INPUTS, PredictorSpec
 from napas_gpt.io import atomic_path, atomic_write_text
 
 EXP_CUTOFF = 40.0

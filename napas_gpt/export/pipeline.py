@@ -10,7 +10,7 @@
     export_manifest.json   paths, sha256, sizes and the parity numbers below
 
 Every artifact is read back from disk with its own loader and must match the literal
-numpy oracle :func:`~napas_gpt.export.spec.reference_predict` (clamped) on ``n_check``
+numpy oracle :func:`~napas_gpt.export.oracle.reference_predict` (clamped) on ``n_check``
 (10k) random inputs drawn uniformly from the spec's training-domain box:
 ``max |y - y_ref| <= rtol * max |y_ref|`` with ``rtol = 1e-10`` (the normwise criterion of
 ``tests/export``), for the batch call, the out-of-domain call and a few single-row calls.
@@ -20,7 +20,8 @@ none was built (``compile_c=False`` or no compiler) the manifest marks them unve
 
 Sources (:func:`resolve_source`): a spec file, a :class:`PredictorSpec`, or a training run
 dir (``scripts/train.py``): its ``predictor_spec.pt`` (``model=sr`` / ``model=sgpr``), else
-its exact ``model.pt``, turned into a spec by :func:`spec_from_exact` (inducing points =
+its exact ``model.pt``, turned into a spec by
+:func:`~napas_gpt.export.from_gp.spec_from_exact` (inducing points =
 all N training points, weights ``alpha = (K + s^2 I)^-1 (y - mean)``). Untrained models
 (hyperparameters still at the gpytorch defaults, a run without ``metrics.json``, a
 checkpoint without training metadata) and non-finite hyperparameters are refused.
@@ -28,7 +29,6 @@ checkpoint without training metadata) and non-finite hyperparameters are refused
 
 from __future__ import annotations
 
-import datetime as _dt
 import hashlib
 import json
 import math
@@ -41,30 +41,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from napas_gpt import __version__
+from napas_gpt.data.statistics import CLAMP_FACTOR
 from napas_gpt.errors import NapasError
 from napas_gpt.export.c_export import compile_c_predictor, find_c_compiler, write_c_predictor
-from napas_gpt.export.spec import (
-    LINEAR_DIMS,
-    PredictorSpec,
-    load_spec,
-    reference_out_of_domain,
-    reference_predict,
-    save_spec,
-    training_domain,
-)
-from napas_gpt.io import atomic_write_json
+from napas_gpt.export.from_gp import check_spec_trained, spec_from_exact
+from napas_gpt.export.oracle import reference_out_of_domain, reference_predict
+from napas_gpt.export.spec import PredictorSpec, load_spec, save_spec
+from napas_gpt.export.torch_export import load_predictor, save_torch_export, save_torchscript
+from napas_gpt.gp.train import load_checkpoint
+from napas_gpt.io import atomic_write_json, json_safe, now_utc
 
 __all__ = [
     "FORMATS",
     "MANIFEST_NAME",
     "PARITY_RTOL",
     "ExportResult",
-    "check_spec_trained",
     "export_all",
     "parity_inputs",
     "resolve_source",
-    "spec_from_exact",
     "spec_from_run",
     "verify_artifact",
 ]
@@ -91,8 +88,6 @@ FILE_NAMES: dict[str, str] = {
 }
 """Artifact key -> file name inside the export folder."""
 
-_GPYTORCH_DEFAULT = math.log(2.0)  # softplus(0): every positive hyperparameter's initial value
-
 
 class ExportResult(dict[str, Path]):
     """What :func:`export_all` wrote: artifact key -> absolute path (a plain ``dict``).
@@ -112,128 +107,10 @@ class ExportResult(dict[str, Path]):
         self.manifest: dict[str, Any] = {}
 
 
-# ---------------------------------------------------------------------- trained-ness checks
-def check_spec_trained(spec: PredictorSpec, source: str = "predictor spec") -> None:
-    """Refuse a spec whose kernel hyperparameters are all still at gpytorch's initial value.
-
-    ``softplus(0) = ln 2`` for the outputscale, every RBF lengthscale (and the period):
-    no fitted model lands exactly there, an exported untrained model does.
-    """
-    values = [spec.outputscale, *spec.rbf_lengthscale.tolist()]
-    if spec.has_periodic:
-        assert spec.period is not None
-        values.append(spec.period)
-    if np.allclose(values, _GPYTORCH_DEFAULT, rtol=1e-12, atol=0.0):
-        raise NapasError(
-            f"{source}: the kernel hyperparameters are still at the gpytorch defaults"
-            " (outputscale = lengthscales = ln 2): the model was never trained"
-        )
-
-
-def _check_exact_model(model: Any, source: str) -> None:
-    import torch
-
-    for name, p in model.named_parameters():
-        if not bool(torch.isfinite(p).all()):
-            raise NapasError(f"{source}: hyperparameter {name} is not finite (NaN/Inf)")
-    params = [p for p in model.parameters() if p.requires_grad]
-    if params and all(bool((p == 0).all()) for p in params):
-        raise NapasError(
-            f"{source}: every hyperparameter is at its gpytorch default (raw value 0):"
-            " the model was never trained"
-        )
-
-
-# ---------------------------------------------------------------------- spec from exact GP
-def spec_from_exact(
-    model: Any,
-    clamp: float | None = None,
-    *,
-    clamp_factor: float = 5.0,
-    domain_low: np.ndarray | None = None,
-    domain_high: np.ndarray | None = None,
-    metadata: dict[str, Any] | None = None,
-    source: str = "exact model",
-) -> PredictorSpec:
-    """The :class:`PredictorSpec` of an exact :class:`~napas_gpt.gp.models.DisturbanceGP`.
-
-    Inducing points are all N standardised training inputs and the weights are
-    ``alpha = (K + s^2 I)^-1 (y - output_mean)`` (:meth:`DisturbanceGP.posterior_weights`),
-    so the exported mean is the exact posterior mean (an O(N) predictor: prefer an SR spec
-    for real-time use). ``clamp`` defaults to ``clamp_factor * max |y_train|``; the
-    domain box to the training inputs' min / max widened by a quarter lengthscale
-    (:func:`~napas_gpt.export.spec.training_domain`, physical units).
-
-    Raises:
-        NapasError: non-finite or untrained (gpytorch-default) hyperparameters, or a
-            kernel the spec cannot express.
-    """
-    import torch
-
-    from napas_gpt import __version__
-    from napas_gpt.gp.models import DisturbanceGP
-
-    if not isinstance(model, DisturbanceGP):
-        raise NapasError(f"{source}: expected a DisturbanceGP, got {type(model).__name__}")
-    _check_exact_model(model, source)
-    rbf, lin = model.rbf, model.linear
-    if rbf.periodic and not torch.allclose(
-        rbf.input_scale.reshape(-1), model.input_scale.reshape(-1), rtol=1e-12, atol=0.0
-    ):
-        raise NapasError(f"{source}: kernel input_scale differs from the model's standardisation")
-    with torch.no_grad():
-        train_w = (model.train_z * model.input_scale + model.input_mean).cpu().numpy()
-        train_y = (model.train_y_centered + model.output_mean).cpu().numpy()
-        weights = model.posterior_weights()
-    if clamp is None:
-        if not clamp_factor > 0:
-            raise NapasError(f"clamp_factor must be > 0, got {clamp_factor}")
-        clamp = float(clamp_factor) * float(np.abs(train_y).max())
-        if not clamp > 0:
-            clamp = 1.0  # all-zero targets: any positive bound
-    box = training_domain(
-        train_w, (rbf.lengthscale.detach().reshape(-1) * model.input_scale.reshape(-1)).numpy()
-    )
-    fields: dict[str, Any] = {}
-    if rbf.periodic:
-        fields["period"] = float(rbf.period_length.detach())
-        fields["periodic_lengthscale"] = float(rbf.periodic_lengthscale.detach())
-    if lin is not None:
-        dims = tuple(int(d) for d in lin.active_dims.tolist())
-        if dims != tuple(LINEAR_DIMS):
-            raise NapasError(f"{source}: linear kernel acts on dims {dims}, expected {LINEAR_DIMS}")
-        fields["linear_variance"] = lin.variance.detach().reshape(-1).expand(len(dims))
-        fields["linear_offset"] = lin.offset.detach().reshape(-1).expand(len(dims))
-    md: dict[str, Any] = {
-        "model": "exact",
-        "kernel": model.kernel_name,
-        "num_inducing": int(train_w.shape[0]),
-        "hyperparameters": model.hyperparameters(),
-        "package_version": __version__,
-        "created": _now(),
-    }
-    md.update(_json_safe(metadata or {}))
-    spec = PredictorSpec(
-        kernel=model.kernel_name,
-        input_mean=model.input_mean,
-        input_scale=model.input_scale,
-        output_mean=float(model.output_mean.detach()),
-        inducing=model.train_z.detach(),
-        weights=weights,
-        outputscale=float(rbf.outputscale.detach()),
-        rbf_lengthscale=rbf.lengthscale.detach().reshape(-1),
-        domain_low=box[0] if domain_low is None else domain_low,
-        domain_high=box[1] if domain_high is None else domain_high,
-        clamp=float(clamp),
-        metadata=md,
-        **fields,
-    )
-    check_spec_trained(spec, source)
-    return spec
-
-
 # ---------------------------------------------------------------------- sources
-def spec_from_run(run_dir: str | os.PathLike[str], *, clamp_factor: float = 5.0) -> PredictorSpec:
+def spec_from_run(
+    run_dir: str | os.PathLike[str], *, clamp_factor: float = CLAMP_FACTOR
+) -> PredictorSpec:
     """The spec of a finished ``scripts/train.py`` run dir.
 
     Needs ``metrics.json`` (written last: without it the training did not finish). Uses
@@ -265,8 +142,6 @@ def spec_from_run(run_dir: str | os.PathLike[str], *, clamp_factor: float = 5.0)
         raise NapasError(
             f"training run dir {run} has neither {SPEC_NAME} (sparse runs) nor model.pt (exact runs)"
         )
-    from napas_gpt.gp.train import load_checkpoint
-
     try:
         model, extra = load_checkpoint(model_path)
     except NapasError:
@@ -295,7 +170,7 @@ def resolve_source(
     spec: str | os.PathLike[str] | PredictorSpec | None = None,
     run: str | os.PathLike[str] | None = None,
     *,
-    clamp_factor: float = 5.0,
+    clamp_factor: float = CLAMP_FACTOR,
 ) -> PredictorSpec:
     """Exactly one of ``spec`` (a :class:`PredictorSpec` or a ``predictor_spec.pt`` path)
     or ``run`` (a training run dir, see :func:`spec_from_run`) -> a checked spec."""
@@ -353,8 +228,6 @@ def verify_artifact(
     file if the error exceeds ``rtol`` (or, for a spec without a variance matrix, if any
     out-of-domain flag differs from the oracle's).
     """
-    from napas_gpt.export.torch_export import load_predictor
-
     path = Path(path)
     if w is None:
         w = parity_inputs(spec, n_check, seed=seed)
@@ -415,25 +288,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-
-def _json_safe(value: Any) -> Any:
-    """Plain JSON values only (non-finite floats -> None)."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if value is None or isinstance(value, (str, bool, int, float)):
-        return value
-    return str(value)
-
-
 def _check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     if isinstance(formats, str):
         formats = [formats]
@@ -459,7 +313,7 @@ def export_all(
     rtol: float = PARITY_RTOL,
     seed: int = 0,
     source_kind: str = "auto",
-    clamp_factor: float = 5.0,
+    clamp_factor: float = CLAMP_FACTOR,
 ) -> ExportResult:
     """Write every requested artifact into ``out_dir`` and verify each against the oracle.
 
@@ -483,8 +337,6 @@ def export_all(
         NapasError: bad source, bad format list, untrained model, a compiler error, or
             an artifact that fails its parity check.
     """
-    from napas_gpt.export.torch_export import save_torch_export, save_torchscript
-
     fmts = _check_formats(formats)
     if source_kind not in ("auto", "spec", "run"):
         raise NapasError(f"source_kind must be 'auto', 'spec' or 'run', got {source_kind!r}")
@@ -551,14 +403,10 @@ def export_all(
         if key in result.unverified:
             entry["reason"] = result.unverified[key]
         artifacts[key] = entry
-    import torch
-
-    from napas_gpt import __version__
-
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT,
         "format_version": MANIFEST_VERSION,
-        "created": _now(),
+        "created": now_utc(),
         "package_version": __version__,
         "torch_version": torch.__version__,
         "source": source,
@@ -581,7 +429,7 @@ def export_all(
         },
         "artifacts": artifacts,
     }
-    manifest = _json_safe(manifest)
+    manifest = json_safe(manifest)
     result["manifest"] = atomic_write_json(manifest_path, manifest)
     result.manifest = manifest
     return result

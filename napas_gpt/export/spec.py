@@ -17,10 +17,11 @@ The periodic term (all 8 inputs, physical period ``p`` in metres) exists only fo
 
     prediction(w) = output_mean + sum_m weights_m k(z(w), Z_m)
 
-:func:`reference_predict` implements this literally in float64 numpy and is the parity
-oracle for every exported format. :func:`fold_constants` precomputes the fast form that
-the exporters share (see :class:`FoldedPredictor`), and :func:`export_meta` /
-:func:`check_meta` build and verify the ``meta.json`` stored in every exported file.
+This module holds the spec, its validation and its file format (:func:`save_spec`,
+:func:`load_spec`). :mod:`napas_gpt.export.oracle` evaluates it literally (the parity
+oracle of every exported format), :mod:`napas_gpt.export.folded` precomputes the fast
+form the exporters share, and :mod:`napas_gpt.export.meta` builds and checks the
+``meta.json`` stored in every exported file.
 """
 
 from __future__ import annotations
@@ -35,13 +36,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
+from napas_gpt.io import atomic_path
 
 KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
 """Supported kernel names."""
-
-from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
 
 N_INPUTS = 8
 LINEAR_DIMS: tuple[int, ...] = (0, 1)
@@ -49,9 +51,6 @@ LINEAR_DIMS: tuple[int, ...] = (0, 1)
 
 SPEC_FORMAT = "napas_gpt.predictor_spec"
 SPEC_VERSION = 1
-META_FORMAT = "napas_gpt.predictor"
-META_FORMAT_VERSION = 1
-"""``meta.json`` ``format_version`` written by this package; loaders accept only this."""
 
 _ARRAY_FIELDS: tuple[str, ...] = (
     "input_mean",
@@ -83,9 +82,9 @@ def _has_periodic(kernel: str) -> bool:
     return kernel == "linear_rbf_periodic"
 
 
-def _to_array(value: Any, name: str) -> np.ndarray:
+def as_array(value: Any, name: str) -> np.ndarray:
     """Convert a tensor / array / list to a float64 numpy array (copy)."""
-    if hasattr(value, "detach"):  # torch.Tensor, without importing torch
+    if isinstance(value, torch.Tensor):
         value = value.detach().cpu().double().numpy()
     try:
         return np.array(value, dtype=np.float64)
@@ -206,7 +205,7 @@ class PredictorSpec:
         for name in _ARRAY_FIELDS:
             value = getattr(self, name)
             if value is not None:
-                setattr(self, name, _to_array(value, name))
+                setattr(self, name, as_array(value, name))
         for name in _FLOAT_FIELDS:
             value = getattr(self, name)
             if value is not None:
@@ -336,8 +335,6 @@ class PredictorSpec:
 
         Loadable with ``torch.load(path, weights_only=True)``.
         """
-        import torch
-
         out: dict[str, Any] = {
             "spec_format": SPEC_FORMAT,
             "spec_version": SPEC_VERSION,
@@ -400,45 +397,8 @@ class PredictorSpec:
 
 
 # ---------------------------------------------------------------------- file I/O
-#: Default widening of the training box on each side, in RBF lengthscales per input.
-DOMAIN_MARGIN_LENGTHSCALES = 0.25
-
-
-def training_domain(
-    train_w: np.ndarray,
-    lengthscale: np.ndarray | None = None,
-    margin: float = DOMAIN_MARGIN_LENGTHSCALES,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The out-of-domain box: training inputs' min / max, widened by ``margin`` lengthscales.
-
-    The bare min / max box of the coil/metrology pose is a few um wide, and every new
-    air-mount offset falls outside it in some input, although the GP's correlation
-    (lengthscales of tens of um) still carries there. Widening each input by a fraction
-    of its physical RBF lengthscale flags what the model has not seen, not every new day.
-
-    Args:
-        train_w: (N, 8) training inputs, physical units.
-        lengthscale: (8,) physical RBF lengthscales (m, rad); None: no widening.
-        margin: lengthscales added on each side (>= 0).
-    """
-    w = np.asarray(train_w, dtype=np.float64)
-    low, high = w.min(0), w.max(0)
-    if lengthscale is None or margin == 0:
-        return low, high
-    if not (math.isfinite(margin) and margin >= 0):
-        raise NapasError(f"domain margin must be a finite number >= 0, got {margin!r}")
-    pad = float(margin) * np.asarray(lengthscale, dtype=np.float64).reshape(-1)
-    if pad.shape != low.shape or not np.all(np.isfinite(pad)):
-        raise NapasError(f"domain margin: lengthscale must be {low.shape[0]} finite values")
-    return low - pad, high + pad
-
-
 def save_spec(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
     """Write ``spec.to_dict()`` with ``torch.save`` (atomically); return the path."""
-    import torch
-
-    from napas_gpt.io import atomic_path
-
     spec.validate()
     buf = io.BytesIO()
     torch.save(spec.to_dict(), buf)
@@ -473,8 +433,6 @@ def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile
 
 def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
     """Read a spec written by :func:`save_spec` (``weights_only=True``: no code is run)."""
-    import torch
-
     path = Path(path)
     open_checked_zip(path, "predictor spec file").close()
     try:
@@ -492,241 +450,3 @@ def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
 def _first_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0] if text else ''}"[:300]
-
-
-# ---------------------------------------------------------------------- oracle
-def _as_inputs(w: Any) -> np.ndarray:
-    arr = _to_array(w, "w")
-    if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
-        raise NapasError(f"predictor expects inputs of shape (B, {N_INPUTS}), got {arr.shape}")
-    return arr
-
-
-def reference_kernel(spec: PredictorSpec, w: Any) -> np.ndarray:
-    """Kernel matrix ``k(z(w_b), Z_m)`` (B, M), literally from the formula (float64)."""
-    wn = _as_inputs(w)
-    s = spec.input_scale
-    z = (wn - spec.input_mean) / s
-    zi = spec.inducing
-    out = np.empty((z.shape[0], zi.shape[0]))
-    for start in range(0, z.shape[0], 256):
-        zb = z[start : start + 256]
-        d = zb[:, None, :] - zi[None, :, :]  # (b, M, 8)
-        expo = -0.5 * np.sum((d / spec.rbf_lengthscale) ** 2, axis=-1)
-        if spec.has_periodic:
-            assert spec.period is not None and spec.periodic_lengthscale is not None
-            sin2 = np.sin(np.pi * d * s / spec.period) ** 2
-            expo = expo - np.sum(sin2, axis=-1) / (2.0 * spec.periodic_lengthscale**2)
-        k = spec.outputscale * np.exp(expo)
-        if spec.has_linear:
-            assert spec.linear_variance is not None and spec.linear_offset is not None
-            for i, v in enumerate(LINEAR_DIMS):
-                c = spec.linear_offset[i]
-                k = k + spec.linear_variance[i] * np.outer(zb[:, v] - c, zi[:, v] - c)
-        out[start : start + 256] = k
-    return out
-
-
-def reference_predict(spec: PredictorSpec, w: Any, *, apply_clamp: bool = False) -> np.ndarray:
-    """Slow, literal float64 posterior mean ``output_mean + k(z(w), Z) @ weights`` (B,).
-
-    With ``apply_clamp`` the result is clipped to ``[-clamp, clamp]`` as the exported
-    predictors do (non-finite inputs are not special-cased here).
-    """
-    y = spec.output_mean + reference_kernel(spec, w) @ spec.weights
-    if apply_clamp:
-        y = np.clip(y, -spec.clamp, spec.clamp)
-    return y
-
-
-def reference_std(spec: PredictorSpec, w: Any) -> np.ndarray:
-    """Latent predictive std ``sqrt(max(k_*^T V k_*, 0))`` (B,); needs ``variance_matrix``."""
-    if spec.variance_matrix is None:
-        raise NapasError("predictor spec has no variance_matrix: predictive std is unavailable")
-    k = reference_kernel(spec, w)
-    var = np.einsum("bm,mn,bn->b", k, spec.variance_matrix, k)
-    return np.sqrt(np.maximum(var, 0.0))
-
-
-def reference_out_of_domain(spec: PredictorSpec, w: Any) -> np.ndarray:
-    """Boolean (B,): outside the domain box, non-finite, or std above ``std_threshold``."""
-    wn = _as_inputs(w)
-    with np.errstate(invalid="ignore"):
-        ood = (wn < spec.domain_low).any(1) | (wn > spec.domain_high).any(1)
-    ood |= ~np.isfinite(wn).all(1)
-    if spec.variance_matrix is not None:
-        assert spec.std_threshold is not None
-        finite = ~ood
-        std = np.zeros(wn.shape[0])
-        if finite.any():
-            std[finite] = reference_std(spec, wn[finite])
-        ood |= std > spec.std_threshold
-    return ood
-
-
-# ---------------------------------------------------------------------- fast form
-@dataclass(frozen=True)
-class FoldedPredictor:
-    """Precomputed constants of the fast predictor, shared by the torch and C exporters.
-
-    With features ``g(w) = [u, cos(theta), sin(theta)]`` (F = 8, or 24 for the periodic
-    kernel), ``u = (w - rbf_shift) * rbf_inv`` and ``theta = (w - input_mean) * omega``::
-
-        a_m(w)  = b_m + g(w) . G_m - |u|^2 / 2                 (one exponent per point)
-        y_raw   = output_mean + sum_m weights_m exp(a_m)
-                  + sum_{v<2} (w_v - lin_shift_v) lin_coef_v      (linear kernels)
-        k_m     = exp(a_m) + sum_{v<2} (w_v - lin_shift_v) lin_basis[v, m]
-
-    This is the kernel written as ``-|u - U_m|^2 / 2`` expanded (the inducing points are
-    centred first, which keeps the cancellation error of the expansion at a few ulp of
-    ``|u|^2``) and ``sin^2(x) = (1 - cos 2x) / 2`` with the cosine difference expanded.
-    """
-
-    n_inducing: int
-    n_features: int
-    periodic: bool
-    linear: bool
-    rbf_shift: np.ndarray  # (8,)
-    rbf_inv: np.ndarray  # (8,)
-    input_mean: np.ndarray  # (8,)
-    omega: float  # 2 pi / p (0 when not periodic)
-    G: np.ndarray  # (M, F)
-    b: np.ndarray  # (M,)
-    weights: np.ndarray  # (M,)
-    output_mean: float
-    lin_shift: np.ndarray  # (2,)
-    lin_coef: np.ndarray  # (2,)
-    lin_basis: np.ndarray  # (2, M)
-    domain_low: np.ndarray
-    domain_high: np.ndarray
-    clamp: float
-    variance_matrix: np.ndarray | None  # (M, M)
-    var_threshold: float  # std_threshold ** 2 (inf when no variance)
-
-
-def fold_constants(spec: PredictorSpec) -> FoldedPredictor:
-    """Precompute the fast form of ``spec`` (see :class:`FoldedPredictor`)."""
-    spec.validate()
-    s, lam = spec.input_scale, spec.rbf_lengthscale
-    zi = spec.inducing
-    centre = zi.mean(axis=0)  # RBF part is translation invariant: centre to cut cancellation
-    rbf_shift = spec.input_mean + s * centre
-    rbf_inv = 1.0 / (s * lam)
-    U = (zi - centre) / lam
-    b = math.log(spec.outputscale) - 0.5 * np.sum(U * U, axis=1)
-    feats = [U]
-    omega = 0.0
-    if spec.has_periodic:
-        assert spec.period is not None and spec.periodic_lengthscale is not None
-        omega = 2.0 * math.pi / spec.period
-        kappa = 1.0 / (4.0 * spec.periodic_lengthscale**2)
-        theta = zi * s * omega  # = (w_m - input_mean) * omega
-        feats += [kappa * np.cos(theta), kappa * np.sin(theta)]
-        b = b - N_INPUTS * kappa
-    G = np.ascontiguousarray(np.concatenate(feats, axis=1))
-    m = spec.n_inducing
-    lin_shift = np.zeros(len(LINEAR_DIMS))
-    lin_coef = np.zeros(len(LINEAR_DIMS))
-    lin_basis = np.zeros((len(LINEAR_DIMS), m))
-    if spec.has_linear:
-        assert spec.linear_variance is not None and spec.linear_offset is not None
-        for i, v in enumerate(LINEAR_DIMS):
-            c = spec.linear_offset[i]
-            lin_shift[i] = spec.input_mean[v] + c * s[v]
-            lin_basis[i] = spec.linear_variance[i] * (zi[:, v] - c) / s[v]
-            lin_coef[i] = float(lin_basis[i] @ spec.weights)
-    return FoldedPredictor(
-        n_inducing=m,
-        n_features=G.shape[1],
-        periodic=spec.has_periodic,
-        linear=spec.has_linear,
-        rbf_shift=rbf_shift,
-        rbf_inv=rbf_inv,
-        input_mean=spec.input_mean.copy(),
-        omega=omega,
-        G=G,
-        b=b,
-        weights=spec.weights.copy(),
-        output_mean=spec.output_mean,
-        lin_shift=lin_shift,
-        lin_coef=lin_coef,
-        lin_basis=lin_basis,
-        domain_low=spec.domain_low.copy(),
-        domain_high=spec.domain_high.copy(),
-        clamp=spec.clamp,
-        variance_matrix=None if spec.variance_matrix is None else spec.variance_matrix.copy(),
-        var_threshold=math.inf if spec.std_threshold is None else spec.std_threshold**2,
-    )
-
-
-# ---------------------------------------------------------------------- meta.json
-def export_meta(spec: PredictorSpec, fmt: str, **extra: Any) -> dict[str, Any]:
-    """The ``meta.json`` stored in every exported predictor (JSON-able dict)."""
-    from napas_gpt import __version__
-
-    md = spec.metadata
-    meta: dict[str, Any] = {
-        "format": META_FORMAT,
-        "format_version": META_FORMAT_VERSION,
-        "artifact": fmt,
-        "kernel": spec.kernel,
-        "hyperparameters": spec.hyperparameters(),
-        "input_names": list(spec.input_names),
-        "input_units": list(spec.input_units),
-        "input_mean": spec.input_mean.tolist(),
-        "input_scale": spec.input_scale.tolist(),
-        "standardisation": "z = (w - input_mean) / input_scale",
-        "output_mean": spec.output_mean,
-        "output": "F_z disturbance feedforward [N], clamped to +-clamp",
-        "domain_low": spec.domain_low.tolist(),
-        "domain_high": spec.domain_high.tolist(),
-        "clamp": spec.clamp,
-        "has_variance": spec.has_variance,
-        "std_threshold": spec.std_threshold,
-        "n_inducing": spec.n_inducing,
-        "package_version": str(md.get("package_version", __version__)),
-        "exporter_version": __version__,
-        "dataset_sha256": str(md.get("dataset_sha256", "unknown")),
-        "model": str(md.get("model", "unknown")),
-        "metadata": json.loads(json.dumps(md)),
-    }
-    meta.update(extra)
-    return meta
-
-
-def check_meta(meta: Any, source: str) -> dict[str, Any]:
-    """Verify a loaded ``meta.json``: format, ``format_version`` and input layout.
-
-    ``source`` names the file in the error message.
-    """
-    if not isinstance(meta, dict):
-        raise NapasError(f"{source}: meta.json is not a JSON object")
-    if meta.get("format") != META_FORMAT:
-        raise NapasError(
-            f"{source}: meta.json format is {meta.get('format')!r}, expected {META_FORMAT!r}"
-        )
-    version = meta.get("format_version")
-    if version != META_FORMAT_VERSION:
-        raise NapasError(
-            f"{source}: incompatible format_version {version!r}"
-            f" (this napas_gpt reads version {META_FORMAT_VERSION}; re-export the predictor)"
-        )
-    if meta.get("input_names") != list(INPUT_NAMES):
-        raise NapasError(
-            f"{source}: input layout {meta.get('input_names')!r} is not the expected"
-            f" {N_INPUTS} inputs {list(INPUT_NAMES)}"
-        )
-    if meta.get("input_units") != list(INPUT_UNITS):
-        raise NapasError(
-            f"{source}: input units {meta.get('input_units')!r} are not {list(INPUT_UNITS)}"
-        )
-    return meta
-
-
-def parse_meta(text: str | bytes, source: str) -> dict[str, Any]:
-    """Parse and :func:`check_meta` a ``meta.json`` payload."""
-    try:
-        meta = json.loads(text)
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise NapasError(f"{source}: meta.json is not valid JSON ({err})") from None
-    return check_meta(meta, source)

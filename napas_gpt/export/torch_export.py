@@ -3,7 +3,7 @@
 Real-time API
 -------------
 Every exported predictor maps a batch ``w`` of shape ``(B, 8)`` (inputs in the canonical
-order :data:`~napas_gpt.export.spec.INPUT_NAMES`, SI units; computed in float64 -- the
+order :data:`~napas_gpt.data.dataset.INPUT_NAMES`, SI units; computed in float64 -- the
 eager and TorchScript modules cast other float dtypes, the ``.pt2`` program requires
 float64) to the F_z feedforward in N:
 
@@ -62,13 +62,10 @@ import torch
 from torch import Tensor, nn
 
 from napas_gpt.errors import NapasError
-from napas_gpt.export.spec import (
-    N_INPUTS,
-    PredictorSpec,
-    fold_constants,
-    open_checked_zip,
-    parse_meta,
-)
+from napas_gpt.export.c_export import CPredictor
+from napas_gpt.export.folded import fold_constants
+from napas_gpt.export.meta import export_meta, parse_meta
+from napas_gpt.export.spec import N_INPUTS, PredictorSpec, load_spec, open_checked_zip
 from napas_gpt.io import atomic_path
 
 DEFAULT_MAX_BATCH = 1 << 20
@@ -407,8 +404,6 @@ def load_torch_export(path: str | os.PathLike[str]) -> tuple[Callable[..., Any],
 
 # ---------------------------------------------------------------------- meta
 def _meta(spec: PredictorSpec, artifact: str, outputs: list[str], **extra: Any) -> dict[str, Any]:
-    from napas_gpt.export.spec import export_meta
-
     return export_meta(spec, artifact, outputs=outputs, torch_version=torch.__version__, **extra)
 
 
@@ -490,14 +485,10 @@ def load_predictor(path: str | os.PathLike[str]) -> LoadedPredictor:
         p, c = _torch_fns(fn, checked)
         return LoadedPredictor("torch_export", path, meta, fn, p, c)
     if suffix in (".so", ".dylib", ".dll"):
-        from napas_gpt.export.c_export import CPredictor
-
         cp = CPredictor(path)
         return LoadedPredictor("c", path, cp.meta, cp, cp.predict_batch, cp.predict_checked_batch)
     open_checked_zip(path, "predictor file").close()
     if _is_spec_archive(path):
-        from napas_gpt.export.spec import export_meta, load_spec
-
         spec = load_spec(path)
         module = GPMeanPredictor(spec).eval()
         p, c = _torch_fns(module, module.forward_checked)

@@ -27,8 +27,9 @@ It is split into two :class:`gpytorch.kernels.Kernel` classes, one concept each:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
+import gpytorch
 import torch
 from gpytorch.constraints import Interval, Positive
 from gpytorch.kernels import Kernel
@@ -43,6 +44,7 @@ __all__ = [
     "RBFPeriodicKernel",
     "build_kernel",
     "count_hyperparameters",
+    "kernel_parts",
 ]
 
 KERNEL_NAMES: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
@@ -568,3 +570,21 @@ def count_hyperparameters(model_or_kernel: torch.nn.Module) -> int:
     ``requires_grad=False`` are not counted.
     """
     return sum(p.numel() for p in model_or_kernel.parameters() if p.requires_grad)
+
+
+def kernel_parts(
+    kernel: gpytorch.kernels.Kernel,
+) -> tuple[RBFPeriodicKernel, OffsetLinearKernel | None]:
+    """The RBF(xPeriodic) part and the optional linear part of a :func:`build_kernel` kernel."""
+    parts: Iterable = (
+        kernel.kernels if isinstance(kernel, gpytorch.kernels.AdditiveKernel) else (kernel,)
+    )
+    rbf = linear = None
+    for k in parts:
+        if isinstance(k, RBFPeriodicKernel):
+            rbf = k
+        elif isinstance(k, OffsetLinearKernel):
+            linear = k
+    if rbf is None:
+        raise NapasError("kernel has no RBFPeriodicKernel part")
+    return rbf, linear

@@ -11,7 +11,6 @@ as in the paper.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 
 import gpytorch
 import numpy as np
@@ -19,27 +18,11 @@ import torch
 from torch import Tensor
 
 from napas_gpt.errors import NapasError
-from napas_gpt.gp.kernels import KERNEL_NAMES, OffsetLinearKernel, RBFPeriodicKernel, build_kernel
+from napas_gpt.gp.kernels import KERNEL_NAMES, build_kernel, kernel_parts
 from napas_gpt.gp.mll import cholesky_with_jitter, exact_mll
+from napas_gpt.gp.posterior import PosteriorMean, kernel_hyperparameters, posterior_mean
 
 DTYPE = torch.float64
-
-
-def _kernel_parts(
-    kernel: gpytorch.kernels.Kernel,
-) -> tuple[RBFPeriodicKernel, OffsetLinearKernel | None]:
-    parts: Iterable = (
-        kernel.kernels if isinstance(kernel, gpytorch.kernels.AdditiveKernel) else (kernel,)
-    )
-    rbf = linear = None
-    for k in parts:
-        if isinstance(k, RBFPeriodicKernel):
-            rbf = k
-        elif isinstance(k, OffsetLinearKernel):
-            linear = k
-    if rbf is None:
-        raise NapasError("kernel has no RBFPeriodicKernel part")
-    return rbf, linear
 
 
 class DisturbanceGP(gpytorch.models.ExactGP):
@@ -87,7 +70,7 @@ class DisturbanceGP(gpytorch.models.ExactGP):
         self.register_buffer("output_mean", y_mean.reshape(()))
         self.mean_module = gpytorch.means.ZeroMean()
         self.covar_module = build_kernel(kernel)
-        self.rbf, self.linear = _kernel_parts(self.covar_module)
+        self.rbf, self.linear = kernel_parts(self.covar_module)
         self.rbf.set_input_scale(scale)
         self.to(DTYPE)
 
@@ -181,26 +164,21 @@ class DisturbanceGP(gpytorch.models.ExactGP):
 
     def hyperparameters(self) -> dict[str, object]:
         """Hyperparameters in readable form; lengthscales also converted to physical units."""
-        s = self.input_scale.cpu()
-        out: dict[str, object] = {
-            "noise_variance_N2": float(self.noise_variance().detach()),
-            "outputscale_N2": float(self.rbf.outputscale.detach()),
-            "rbf_lengthscale_standardized": self.rbf.lengthscale.detach()
-            .reshape(-1)
-            .cpu()
-            .tolist(),
-            "rbf_lengthscale_physical": (
-                self.rbf.lengthscale.detach().reshape(-1).cpu() * s
-            ).tolist(),
-        }
-        if self.rbf.periodic:
-            out["period_m"] = float(self.rbf.period_length.detach())
-            out["periodic_lengthscale"] = float(self.rbf.periodic_lengthscale.detach())
-        if self.linear is not None:
-            out["linear_variance_standardized"] = (
-                self.linear.variance.detach().reshape(-1).cpu().tolist()
-            )
-            out["linear_offset_standardized"] = (
-                self.linear.offset.detach().reshape(-1).cpu().tolist()
-            )
-        return out
+        return kernel_hyperparameters(
+            self.rbf, self.linear, self.noise_variance(), self.input_scale
+        )
+
+    @torch.no_grad()
+    def posterior_mean(self) -> PosteriorMean:
+        """The exact posterior mean in plain arrays: inducing points = all N standardised
+        training inputs, weights ``alpha`` (:meth:`posterior_weights`)."""
+        return posterior_mean(
+            self.covar_module,
+            self.kernel_name,
+            self.train_z,
+            self.posterior_weights(),
+            input_mean=self.input_mean,
+            input_scale=self.input_scale,
+            output_mean=self.output_mean,
+            hyperparameters=self.hyperparameters(),
+        )

@@ -70,13 +70,13 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from napas_gpt.errors import NapasError
-from napas_gpt.gp.kernels import OffsetLinearKernel, RBFPeriodicKernel
+from napas_gpt.gp.kernels import kernel_parts
 from napas_gpt.gp.mll import cholesky_with_jitter
-from napas_gpt.gp.models import DTYPE, DisturbanceGP, _kernel_parts
+from napas_gpt.gp.models import DTYPE, DisturbanceGP
+from napas_gpt.gp.posterior import PosteriorMean, kernel_hyperparameters, posterior_mean
 
 __all__ = [
     "SparseGPR",
-    "SparseMeanPredictor",
     "SubsetOfRegressors",
     "check_num_inducing",
     "fit_sgpr",
@@ -110,121 +110,6 @@ def _check_inducing(z: Tensor, n: int) -> Tensor:
     if not bool(torch.isfinite(z).all()):
         raise NapasError("inducing points contain NaN/Inf")
     return z
-
-
-def _hyperparameters(
-    rbf: RBFPeriodicKernel,
-    linear: OffsetLinearKernel | None,
-    noise: Tensor,
-    input_scale: Tensor,
-) -> dict[str, object]:
-    """Same readable layout as :meth:`DisturbanceGP.hyperparameters`."""
-    s = input_scale.detach().cpu()
-    lam = rbf.lengthscale.detach().reshape(-1).cpu()
-    out: dict[str, object] = {
-        "noise_variance_N2": float(noise.detach()),
-        "outputscale_N2": float(rbf.outputscale.detach()),
-        "rbf_lengthscale_standardized": lam.tolist(),
-        "rbf_lengthscale_physical": (lam * s).tolist(),
-    }
-    if rbf.periodic:
-        out["period_m"] = float(rbf.period_length.detach())
-        out["periodic_lengthscale"] = float(rbf.periodic_lengthscale.detach())
-    if linear is not None:
-        out["linear_variance_standardized"] = linear.variance.detach().reshape(-1).cpu().tolist()
-        out["linear_offset_standardized"] = linear.offset.detach().reshape(-1).cpu().tolist()
-    return out
-
-
-class SparseMeanPredictor(torch.nn.Module):
-    r"""Frozen posterior-mean predictor ``output_mean + k(z(w), Z) @ weights`` in plain torch.
-
-    What gets deployed and timed: no solve and no gpytorch dispatch at call time (a gpytorch
-    kernel call costs ~1 ms of Python overhead per sample), only the closed form of eq. 9
-    with everything that depends on ``Z`` precomputed. With :math:`u = z/\lambda`,
-    :math:`U = (Z - c)/\lambda` (``c`` the centroid of ``Z``, which keeps
-    :math:`|u|^2 + |U|^2 - 2 u\cdot U` free of cancellation) and
-    :math:`\omega_v = 2\pi s_v / p`,
-
-    .. math::
-
-        m(w) = \bar y + \sum_m w_m \sigma_1^2 \exp\Big(-\tfrac12 |u - U_m|^2
-               - \frac{D - \cos(\omega z)\cdot\cos(\omega Z_m)
-                      - \sin(\omega z)\cdot\sin(\omega Z_m)}{4\lambda_{\sin}^2}\Big)
-               + \sum_{v \in \{0,1\}} (z_v - c^{\mathrm{lin}}_v)\,\beta_v,
-
-    :math:`\beta_v = \sigma_v^2 \sum_m w_m (Z_{mv} - c^{\mathrm{lin}}_v)` (the linear term
-    folded into two numbers). Works for any weights, e.g. the exact GP with ``Z = X``.
-    """
-
-    def __init__(
-        self,
-        kernel: Kernel,
-        inducing_z: Tensor,
-        weights: Tensor,
-        *,
-        input_mean: Tensor,
-        input_scale: Tensor,
-        output_mean: Tensor,
-    ) -> None:
-        super().__init__()
-        rbf, lin = _kernel_parts(kernel)
-        with torch.no_grad():
-            Z = inducing_z.detach().to(DTYPE)
-            w = weights.detach().to(DTYPE)
-            lam = rbf.lengthscale.detach().reshape(1, -1)
-            centre = Z.mean(0, keepdim=True)
-            U = (Z - centre) / lam
-            # log(sigma1^2 w_m) cannot be folded in (w_m may be negative): keep w separate.
-            const = rbf.outputscale.detach().log() - 0.5 * U.pow(2).sum(-1)
-            self.periodic = bool(rbf.periodic)
-            if self.periodic:
-                omega = 2.0 * math.pi * rbf.input_scale.detach().reshape(1, -1)
-                omega = omega / rbf.period_length.detach().reshape(())
-                kappa = 1.0 / (4.0 * rbf.periodic_lengthscale.detach().reshape(()) ** 2)
-                const = const - Z.shape[1] * kappa
-                feats = torch.cat(
-                    [U, kappa * torch.cos(omega * Z), kappa * torch.sin(omega * Z)], 1
-                )
-            else:
-                omega = torch.zeros(1, Z.shape[1], dtype=DTYPE)
-                feats = U
-            self.linear = lin is not None
-            if lin is not None:
-                dims = lin.active_dims.tolist()
-                c_lin = lin.offset.detach().reshape(-1).expand(len(dims))
-                var = lin.variance.detach().reshape(-1).expand(len(dims))
-                beta = var * ((Z[:, dims] - c_lin) * w[:, None]).sum(0)
-            else:
-                dims, c_lin, beta = [0], torch.zeros(1, dtype=DTYPE), torch.zeros(1, dtype=DTYPE)
-        self.lin_dims = [int(d) for d in dims]
-        self.register_buffer("input_mean", input_mean.detach().clone().to(DTYPE))
-        self.register_buffer("input_scale", input_scale.detach().clone().to(DTYPE))
-        self.register_buffer("output_mean", output_mean.detach().clone().to(DTYPE).reshape(()))
-        self.register_buffer("centre", centre)
-        self.register_buffer("inv_lam", 1.0 / lam)
-        self.register_buffer("omega", omega)
-        self.register_buffer("features_t", feats.mT.contiguous())
-        self.register_buffer("const", const)
-        self.register_buffer("weights", w.clone())
-        self.register_buffer("lin_offset", c_lin.clone())
-        self.register_buffer("lin_beta", beta.clone())
-
-    @torch.no_grad()
-    def forward(self, w: Tensor) -> Tensor:
-        """Posterior mean (B,) in N at physical inputs ``w`` (B x 8)."""
-        z = (w - self.input_mean) / self.input_scale
-        u = (z - self.centre) * self.inv_lam
-        if self.periodic:
-            t = z * self.omega
-            g = torch.cat([u, torch.cos(t), torch.sin(t)], -1)
-        else:
-            g = u
-        expo = g @ self.features_t + self.const - 0.5 * u.pow(2).sum(-1, keepdim=True)
-        out = expo.exp() @ self.weights + self.output_mean
-        if self.linear:
-            out = out + (z[:, self.lin_dims] - self.lin_offset) @ self.lin_beta
-        return out
 
 
 class SubsetOfRegressors(torch.nn.Module):
@@ -272,7 +157,7 @@ class SubsetOfRegressors(torch.nn.Module):
         inducing_z = _check_inducing(inducing_z, train_z.shape[0])
         self.covar_module = kernel
         self.likelihood = likelihood
-        self.rbf, self.linear = _kernel_parts(kernel)
+        self.rbf, self.linear = kernel_parts(kernel)
         self.kernel_name = kernel_name
         self.register_buffer("inducing_z", inducing_z.clone())
         self.register_buffer("train_z", train_z.clone())
@@ -327,7 +212,9 @@ class SubsetOfRegressors(torch.nn.Module):
         return (w - self.input_mean) / self.input_scale
 
     def hyperparameters(self) -> dict[str, object]:
-        return _hyperparameters(self.rbf, self.linear, self.noise_variance(), self.input_scale)
+        return kernel_hyperparameters(
+            self.rbf, self.linear, self.noise_variance(), self.input_scale
+        )
 
     # -- the factorisation everything uses -----------------------------------------------
     def _factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -415,76 +302,20 @@ class SubsetOfRegressors(torch.nn.Module):
             return mean
         return mean, torch.cat(stds).cpu().numpy()
 
-    def mean_predictor(self) -> SparseMeanPredictor:
-        """Frozen eager-torch predictor of the posterior mean (weights solved once)."""
-        return SparseMeanPredictor(
+    def posterior_mean(self, *, include_variance: bool = False) -> PosteriorMean:
+        """This SR posterior mean in plain arrays (weights solved once); with
+        ``include_variance`` also ``V`` (off by default: the SR variance cannot flag
+        far-away inputs, see :meth:`predict`)."""
+        return posterior_mean(
             self.covar_module,
+            self.kernel_name,
             self.inducing_z,
             self.posterior_weights(),
             input_mean=self.input_mean,
             input_scale=self.input_scale,
             output_mean=self.output_mean,
-        )
-
-    # -- export --------------------------------------------------------------------------
-    @torch.no_grad()
-    def to_predictor_spec(
-        self,
-        domain_low: np.ndarray | Tensor,
-        domain_high: np.ndarray | Tensor,
-        clamp: float,
-        metadata: dict[str, Any] | None = None,
-        *,
-        include_variance: bool = False,
-        std_threshold: float | None = None,
-    ) -> Any:
-        """The :class:`~napas_gpt.export.spec.PredictorSpec` of this SR posterior mean.
-
-        ``include_variance`` adds ``V`` (needs ``std_threshold``, in N); off by default
-        because the SR variance cannot flag far-away inputs (see :meth:`predict`).
-        """
-        from napas_gpt.export.spec import LINEAR_DIMS, PredictorSpec
-
-        if include_variance and std_threshold is None:
-            raise NapasError("include_variance=True needs a std_threshold (N)")
-        rbf, lin = self.rbf, self.linear
-        # The spec's periodic term assumes the kernel's input_scale IS the standardisation.
-        if rbf.periodic and not torch.allclose(
-            rbf.input_scale.reshape(-1), self.input_scale.reshape(-1), rtol=1e-12, atol=0.0
-        ):
-            raise NapasError("kernel input_scale differs from the model's standardisation scale")
-        fields: dict[str, Any] = {}
-        if rbf.periodic:
-            fields["period"] = float(rbf.period_length)
-            fields["periodic_lengthscale"] = float(rbf.periodic_lengthscale)
-        if lin is not None:
-            dims = tuple(int(d) for d in lin.active_dims.tolist())
-            if dims != tuple(LINEAR_DIMS):
-                raise NapasError(
-                    f"linear kernel acts on dims {dims}, the spec expects {LINEAR_DIMS}"
-                )
-            fields["linear_variance"] = lin.variance.reshape(-1).expand(len(dims))
-            fields["linear_offset"] = lin.offset.reshape(-1).expand(len(dims))
-        if include_variance:
-            fields["variance_matrix"] = self.variance_matrix()
-            fields["std_threshold"] = float(std_threshold)  # type: ignore[arg-type]
-        md = {"model": "sr", "kernel": self.kernel_name, "num_inducing": self.num_inducing}
-        md["hyperparameters"] = self.hyperparameters()
-        md.update(metadata or {})
-        return PredictorSpec(
-            kernel=self.kernel_name,
-            input_mean=self.input_mean,
-            input_scale=self.input_scale,
-            output_mean=float(self.output_mean),
-            inducing=self.inducing_z,
-            weights=self.posterior_weights(),
-            outputscale=float(rbf.outputscale),
-            rbf_lengthscale=rbf.lengthscale.reshape(-1),
-            domain_low=domain_low,
-            domain_high=domain_high,
-            clamp=float(clamp),
-            metadata=md,
-            **fields,
+            hyperparameters=self.hyperparameters(),
+            variance_matrix=self.variance_matrix() if include_variance else None,
         )
 
 
@@ -586,7 +417,7 @@ class SparseGPR(gpytorch.models.ExactGP):
         self.covar_module = gpytorch.kernels.InducingPointKernel(
             base_kernel, inducing_points=inducing_z.clone(), likelihood=likelihood
         )
-        self.rbf, self.linear = _kernel_parts(base_kernel)
+        self.rbf, self.linear = kernel_parts(base_kernel)
         self.kernel_name = kernel_name
         self.register_buffer("input_mean", torch.as_tensor(input_mean, dtype=DTYPE).clone())
         self.register_buffer("input_scale", torch.as_tensor(input_scale, dtype=DTYPE).clone())
@@ -652,7 +483,9 @@ class SparseGPR(gpytorch.models.ExactGP):
         return self.likelihood.noise.reshape(())
 
     def hyperparameters(self) -> dict[str, object]:
-        return _hyperparameters(self.rbf, self.linear, self.noise_variance(), self.input_scale)
+        return kernel_hyperparameters(
+            self.rbf, self.linear, self.noise_variance(), self.input_scale
+        )
 
     def collapsed_bound(self) -> Tensor:
         """Titsias' collapsed lower bound on the log marginal likelihood, per point."""

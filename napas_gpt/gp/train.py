@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tqdm.auto import tqdm
 
@@ -29,6 +28,13 @@ CHECKPOINT_FORMAT = 2
 
 @dataclass
 class TrainConfig:
+    """Adam on the exact marginal likelihood (``conf/train/adam.yaml`` selects these
+    defaults through Hydra's ConfigStore, :func:`napas_gpt.gp.config.register_configs`).
+
+    ``lr``: Adam step size; at most ``max_iter`` iterations, at least ``min_iter``; converged when the NLL/N improved by less than ``tol``
+    over ``window`` iterations. ``checkpoint_every``: iterations between checkpoints.
+    """
+
     lr: float = 0.05
     max_iter: int = 150
     min_iter: int = 15
@@ -42,11 +48,13 @@ class TrainConfig:
     #: subsets of increasing size (a list). The likelihood surface of a 1000-point subset
     #: has its optimum close to the full one at a tenth of the cost per step, so the
     #: expensive full-size steps only polish.
-    warm_start_points: int | list[int] | tuple[int, ...] = (1000, 2000)
+    #: (Typed ``Any`` for OmegaConf, which has no int-or-list type; checked by
+    #: :func:`warm_start_stages`.)
+    warm_start_points: Any = field(default_factory=lambda: [1000, 2000])
     #: Adam iterations per warm-start stage (each stops earlier once converged). Each
     #: stage starts a fresh Adam: carried moments were measured to slow the next stage
     #: (the second moments of the early, large gradients keep the steps small).
-    warm_start_max_iter: int = 300
+    warm_start_max_iter: int = 200
 
 
 @dataclass
@@ -222,11 +230,3 @@ def load_checkpoint(path: str | Path) -> tuple[DisturbanceGP, dict[str, Any]]:
     model.load_state_dict(payload["state_dict"])
     model.rbf.set_input_scale(model.input_scale)
     return model, payload.get("extra", {})
-
-
-def config_dict(cfg: TrainConfig) -> dict[str, Any]:
-    return asdict(cfg)
-
-
-def to_numpy(x: torch.Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy()

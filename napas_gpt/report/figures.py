@@ -108,22 +108,6 @@ def plot_bfr_vs_training_size(rows: Sequence[dict[str, Any]], path: str | Path) 
     return save_figure(fig, path)
 
 
-def plot_prediction(w: np.ndarray, y: np.ndarray, pred: np.ndarray, path: str | Path) -> Path:
-    """Held-out repetition: measured map, predicted map, residual map (same colour scale)."""
-    from napas_gpt.data.spatial import grid_values
-
-    maps = [grid_values(w[:, :2], vals) for vals in (y, pred, y - pred)]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
-    lim = float(np.nanmax(np.abs(y)))
-    for ax, m, title in zip(axes, maps, ("measured", "GP prediction", "residual")):
-        im = ax.pcolormesh(
-            m.x * 1e3, m.y * 1e3, m.values, shading="nearest", cmap="RdBu_r", vmin=-lim, vmax=lim
-        )
-        ax.set(title=title, xlabel="x [mm]", ylabel="y [mm]", aspect="equal")
-    fig.colorbar(im, ax=axes.tolist(), label="N")
-    return save_figure(fig, path)
-
-
 def plot_bfr_vs_inducing(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
     """Held-out BFR against the number of inducing points M, one line per selection method."""
     fig, ax = plt.subplots(figsize=(6.0, 4.0))

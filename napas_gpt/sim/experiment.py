@@ -581,8 +581,9 @@ def quick_predictor(
     Subset-of-Regressors mean on ``num_inducing`` random training points, exported through
     :mod:`napas_gpt.export`. Not the paper's model (use the main job for that).
     """
+    from napas_gpt.data.statistics import training_domain
     from napas_gpt.export import save_torch_export, save_torchscript
-    from napas_gpt.export.spec import training_domain
+    from napas_gpt.export.from_gp import spec_from_posterior
     from napas_gpt.gp.models import DisturbanceGP
     from napas_gpt.gp.sparse import SubsetOfRegressors
     from napas_gpt.twin.grid import GridSpec, grid_experiment
@@ -609,7 +610,8 @@ def quick_predictor(
     inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
     sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])
     box = training_domain(ds.w, np.asarray(model.hyperparameters()["rbf_lengthscale_physical"]))
-    spec = sr.to_predictor_spec(
+    spec = spec_from_posterior(
+        sr.posterior_mean(),
         domain_low=box[0],
         domain_high=box[1],
         clamp=5.0 * float(np.abs(ds.y).max()),

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from napas_gpt.data.dataset import GridDataset
+from napas_gpt.data.dataset import INPUT_NAMES, GridDataset
+
+# Re-exported for callers that still import it from here (tests/twin); its home is data.
+from napas_gpt.data.statistics import repeat_deviation  # noqa: F401
 from napas_gpt.errors import NapasError
 from napas_gpt.twin.plant import Twin
 
@@ -85,7 +88,7 @@ def grid_experiment(
     meta = {
         "source": "napas_gpt twin grid experiment",
         "units": {"w": "m, m, m, m, m, rad, rad, rad", "fz": "N", "fz_ff": "N"},
-        "input_names": list(_input_names()),
+        "input_names": list(INPUT_NAMES),
         "seed": seed,
         "grid": grid.__dict__,
         "mass": twin.mass,
@@ -105,28 +108,3 @@ def grid_experiment(
         meta=meta,
         source="twin",
     )
-
-
-def _input_names() -> tuple[str, ...]:
-    from napas_gpt.twin.effects import INPUT_NAMES
-
-    return INPUT_NAMES
-
-
-def repeat_deviation(ds: GridDataset, a: int = 0, b: int = 1) -> float:
-    """Mean absolute deviation of y between two repetitions of the same grid (N).
-
-    The paper reports 0.46 N for NAPAS. Points are matched by their commanded x-y location
-    (rounded to 0.1 mm) so it works on measured data with position noise too.
-    """
-
-    def by_xy(e: int) -> dict[tuple[int, int], float]:
-        m = ds.experiment == e
-        keys = np.round(ds.w[m, :2] * 1e4).astype(np.int64)
-        return {(int(k[0]), int(k[1])): float(v) for k, v in zip(keys, ds.y[m])}
-
-    ya, yb = by_xy(a), by_xy(b)
-    common = sorted(set(ya) & set(yb))
-    if not common:
-        raise NapasError(f"repetitions {a} and {b} share no grid points")
-    return float(np.mean([abs(ya[k] - yb[k]) for k in common]))

@@ -5,13 +5,33 @@ Parity with the numpy oracle is asserted normwise (see ``test_spec.py``'s module
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
-from test_export import make_spec
+from spec_helpers import (
+    CC,
+    _check_ood,
+    assert_parity,
+    in_domain_inputs,
+    make_spec,
+    needs_cc,
+)
 
 import napas_gpt
-from napas_gpt.export import write_c_predictor
+from napas_gpt.data.dataset import INPUT_NAMES
+from napas_gpt.errors import NapasError
+from napas_gpt.export import (
+    CPredictor,
+    compile_c_predictor,
+    load_predictor,
+    reference_predict,
+    write_c_predictor,
+)
 
 GOLDEN = Path(__file__).parent / "fixtures" / "c_golden"
 #: fixture folder -> (make_spec arguments, C name). The files were generated once from the
@@ -44,3 +64,134 @@ def test_generated_c_is_byte_identical_to_the_golden_files(
     for path in (h_path, c_path):
         golden = GOLDEN / case / path.name
         assert path.read_bytes() == golden.read_bytes(), f"{path.name} differs from {golden}"
+
+
+# ---------------------------------------------------------------------- parity
+@needs_cc
+def test_parity_c(case: dict[str, Any]) -> None:
+    h_path, c_path = write_c_predictor(case["spec"], case["dir"])
+    assert h_path.name == "napas_ff.h" and c_path.name == "napas_ff.c"
+    src = c_path.read_text()
+    includes = [ln for ln in src.splitlines() if ln.startswith("#include")]
+    assert includes == ["#include <math.h>", '#include "napas_ff.h"']
+    lib = compile_c_predictor(c_path, case["dir"] / f"napas_ff_{case['kernel']}.so")
+    cp = CPredictor(lib)
+    assert_parity(cp.predict_batch(case["w"]), case["y_ref"])
+    single = np.array([cp.predict(row) for row in case["w"][:50]])
+    np.testing.assert_array_equal(single, cp.predict_batch(case["w"][:50]))
+    assert cp.meta["kernel"] == case["kernel"]
+    # strict warnings: the generated C is clean C99
+    proc = subprocess.run(
+        [CC, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-c", str(c_path), "-o", os.devnull],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+def _openmp_build(c_path: Path, out: Path) -> Path | None:
+    """Build with -fopenmp, or None where the compiler has no OpenMP (e.g. plain clang)."""
+    try:
+        return compile_c_predictor(c_path, out, extra_flags=["-fopenmp"])
+    except NapasError:
+        return None
+
+
+@needs_cc
+def test_c_openmp_batch_matches_single_calls(tmp_path: Path) -> None:
+    """With -fopenmp the batch rows run on several threads, each bitwise a single call."""
+    spec = make_spec("linear_rbf_periodic", seed=3)
+    _, c_path = write_c_predictor(spec, tmp_path)
+    lib = _openmp_build(c_path, tmp_path / "napas_ff_omp.so")
+    if lib is None:
+        pytest.skip(f"{CC} cannot build with -fopenmp")
+    w = in_domain_inputs(3000, seed=4)  # above NFF_OMP_MIN_ROWS: the parallel branch
+    w[7, 2] = np.nan  # a bad row inside one thread's share stays local to that row
+    env = {**os.environ, "OMP_NUM_THREADS": "3"}
+    code = (
+        "import sys, numpy as np\n"
+        "from napas_gpt.export import CPredictor\n"
+        "cp = CPredictor(sys.argv[1]); w = np.load(sys.argv[2])\n"
+        "y, ood = cp.predict_checked_batch(w)\n"
+        "single = np.array([cp.predict(r) for r in w])\n"
+        "np.save(sys.argv[3], np.stack([cp.predict_batch(w), single, y, ood]))\n"
+    )
+    np.save(tmp_path / "w.npy", w)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(lib), str(tmp_path / "w.npy"), str(tmp_path / "y.npy")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    batch, single, checked, ood = np.load(tmp_path / "y.npy")
+    np.testing.assert_array_equal(batch, single)
+    np.testing.assert_array_equal(checked, single)
+    assert batch[7] == 0.0 and ood[7] == 1.0 and ood.sum() == 1.0
+    keep = np.ones(len(w), dtype=bool)
+    keep[7] = False
+    assert_parity(batch[keep], reference_predict(spec, w[keep]))
+    proc = subprocess.run(
+        [CC, "-std=c99", "-O2", "-fopenmp", "-Wall", "-Wextra", "-Werror", "-c", str(c_path)]
+        + ["-o", os.devnull],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+@needs_cc
+def test_c_constants_round_trip(tmp_path: Path) -> None:
+    """Every weight appears verbatim as a %.17g literal (round-trip exact)."""
+    spec = make_spec("rbf", m=30)
+    _, c_path = write_c_predictor(spec, tmp_path)
+    src = c_path.read_text()
+    block = src.split("nff_weights[NFF_M] = {", 1)[1].split("};", 1)[0]
+    values = np.array([float(x) for x in block.replace("\n", " ").split(",")])
+    np.testing.assert_array_equal(values, spec.weights)
+
+
+@needs_cc
+def test_ood_and_clamp_c(ood_case: dict[str, Any]) -> None:
+    _, c_path = write_c_predictor(ood_case["spec"], ood_case["dir"])
+    cp = CPredictor(compile_c_predictor(c_path, ood_case["dir"] / "ood.so"))
+    y, ood = cp.predict_checked_batch(ood_case["w"])
+    _check_ood(y, ood, ood_case)
+    np.testing.assert_array_equal(cp.predict_batch(ood_case["w"]), y)
+    flags = [cp.out_of_domain(row) for row in ood_case["w"]]
+    np.testing.assert_array_equal(flags, ood_case["ood"])
+
+
+@needs_cc
+def test_wrong_input_width_c(tmp_path: Path) -> None:
+    _, c_path = write_c_predictor(make_spec("rbf", m=10), tmp_path)
+    cp = CPredictor(compile_c_predictor(c_path, tmp_path / "w.so"))
+    with pytest.raises(NapasError, match="expects 8 inputs"):
+        cp.predict([0.0] * 7)
+    with pytest.raises(NapasError, match=r"shape \(B, 8\)"):
+        cp.predict_batch(np.zeros((2, 9)))
+
+
+@needs_cc
+def test_load_predictor_c_and_header_metadata(tmp_path: Path) -> None:
+    spec = make_spec("linear_rbf_periodic", m=20)
+    h_path, c_path = write_c_predictor(spec, tmp_path)
+    header = h_path.read_text()
+    for text in [
+        "#define NAPAS_FF_FORMAT_VERSION 1",
+        '#define NAPAS_FF_KERNEL "linear_rbf_periodic"',
+        '#define NAPAS_FF_DATASET_SHA256 "' + "ab" * 32 + '"',
+        '#define NAPAS_FF_PACKAGE_VERSION "0.1.0"',
+        "double napas_ff_predict(const double w[8]);",
+        "int napas_ff_out_of_domain(const double w[8]);",
+        "void napas_ff_predict_batch(const double *w, long n, double *out);",
+        "w[5] chi_M_C   [rad]",
+        "Standardisation: z = (w - mean) / scale",
+        '"period": 0.027',
+    ]:
+        assert text in header, text
+    loaded = load_predictor(compile_c_predictor(c_path, tmp_path / "napas_ff.so"))
+    assert loaded.kind == "c" and loaded.meta["input_names"] == list(INPUT_NAMES)
+    w = in_domain_inputs(32)
+    assert_parity(loaded.predict(w), reference_predict(spec, w))

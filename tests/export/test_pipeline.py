@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from test_export import make_spec
+from spec_helpers import make_spec
 
 from napas_gpt.errors import NapasError
 from napas_gpt.export import (
@@ -29,13 +29,13 @@ from napas_gpt.export import (
     save_spec,
     save_torchscript,
 )
+from napas_gpt.export.from_gp import spec_from_exact
 from napas_gpt.export.pipeline import (
     MANIFEST_NAME,
     PARITY_RTOL,
     export_all,
     parity_inputs,
     resolve_source,
-    spec_from_exact,
     spec_from_run,
     verify_artifact,
 )
@@ -156,12 +156,12 @@ def test_export_all_raises_on_failed_parity(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     """An exporter that writes a wrong model: export_all refuses it and writes no manifest."""
-    import napas_gpt.export.torch_export as te
+    import napas_gpt.export.pipeline as pipeline
 
     spec = make_spec("rbf", m=20, seed=1)
-    real = te.save_torchscript
+    real = pipeline.save_torchscript
     off = make_spec("rbf", m=20, seed=1, output_mean=0.3 + 1e-6)
-    monkeypatch.setattr(te, "save_torchscript", lambda _spec, path: real(off, path))
+    monkeypatch.setattr(pipeline, "save_torchscript", lambda _spec, path: real(off, path))
     out = tmp_path / "out"
     out.mkdir()
     (out / MANIFEST_NAME).write_text("{}")  # stale manifest of an older export

@@ -14,9 +14,9 @@ from napas_gpt.data.spatial import estimate_pitch
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.metrics import best_fit_ratio
 from napas_gpt.gp.models import DisturbanceGP
+from napas_gpt.gp.runner import selection_split
 from napas_gpt.gp.selection import SELECTION_METHODS, select_inducing, sr_score
 from napas_gpt.gp.sparse import SubsetOfRegressors
-from napas_gpt.gp.sparse_experiment import selection_split
 from napas_gpt.gp.train import TrainConfig, train_exact
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin

@@ -1,4 +1,8 @@
-"""Where a dataset comes from: a user's file (``data.path``) or a fresh twin experiment."""
+"""Where a dataset comes from: a user's file (``data.path``) or a fresh twin experiment.
+
+The choice lives with the twin, which may import :mod:`napas_gpt.data`; the data package
+itself never imports the twin.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from napas_gpt.data.dataset import GridDataset, load_dataset
+from napas_gpt.twin.grid import GridSpec, grid_experiment
+from napas_gpt.twin.plant import build_twin
 
 
 def dataset_from_config(cfg: Mapping[str, Any]) -> GridDataset:
@@ -16,9 +22,6 @@ def dataset_from_config(cfg: Mapping[str, Any]) -> GridDataset:
     path = data.get("path")
     if path:
         return load_dataset(Path(str(path)).expanduser())
-    from napas_gpt.twin.grid import GridSpec, grid_experiment
-    from napas_gpt.twin.plant import build_twin
-
     twin = build_twin(cfg["twin"])
     grid = GridSpec(**dict(cfg["grid"]))
     return grid_experiment(twin, grid, seed=int(cfg["twin"].get("seed", 0)))

@@ -1,0 +1,24 @@
+"""Hydra's ConfigStore entries of every package: call :func:`register_all` before composing.
+
+Each package owns the dataclasses of its config groups and a ``register_configs(cs)``;
+the YAML files under ``conf/`` select those schemas (``defaults: [base_..., _self_]``),
+so a default lives in one place. Scripts and tests that compose configs call
+:func:`register_all` first.
+"""
+
+from __future__ import annotations
+
+from hydra.core.config_store import ConfigStore
+
+from napas_gpt.data import config as data_config
+from napas_gpt.export import config as export_config
+from napas_gpt.gp import config as gp_config
+
+
+def register_all() -> None:
+    """Store every package's config schemas in Hydra's global ConfigStore (idempotent)."""
+    cs = ConfigStore.instance()
+    # ---- data / gp / export (issue 10, gp-export branch)
+    data_config.register_configs(cs)
+    gp_config.register_configs(cs)
+    export_config.register_configs(cs)

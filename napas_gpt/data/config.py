@@ -1,0 +1,31 @@
+"""The ``data`` configuration group: which dataset, and the paper's train / validation split.
+
+:class:`DataConfig` is the one source of the defaults; :func:`register_configs` stores it
+in Hydra's ConfigStore as ``data/base_data``, which ``conf/data/grid.yaml`` selects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["DataConfig", "register_configs"]
+
+
+@dataclass
+class DataConfig:
+    """``path``: a canonical grid dataset (.npz / .mat); None: generate one on the twin.
+    ``n_train``: training points drawn from the non-validation repetitions (the paper:
+    five repetitions subsampled to 3600). ``val_experiment``: the held-out repetition
+    (None: the last). ``seed``: of the subsampling (:func:`~napas_gpt.data.dataset.paper_split`).
+    """
+
+    path: str | None = None
+    n_train: int = 3600
+    val_experiment: int | None = None
+    seed: int = 0
+
+
+def register_configs(cs: Any) -> None:
+    """Store the ``data`` group's schema in Hydra's ConfigStore ``cs``."""
+    cs.store(group="data", name="base_data", node=DataConfig)

@@ -1,0 +1,295 @@
+"""One training run (``model=exact``, ``model=sr`` or ``model=sgpr``), as ``scripts/train.py``
+performs it through :func:`napas_gpt.export.training_run.train_and_export`.
+
+data -> paper split -> pitch from the spatial FFT -> physics initialisation -> Adam on the
+exact marginal likelihood (or the exact model of ``model.exact_checkpoint``) -> for the
+sparse models: inducing points (``model.selection``) -> SR / SGPR -> BFR on the held-out
+repetition. The exact model's checkpoint (``model.pt``, or ``exact_model.pt`` next to a
+sparse run) is written here; :func:`run_training` returns the metrics and, for a sparse
+model, its posterior mean in plain arrays (:class:`~napas_gpt.gp.posterior.PosteriorMean`),
+which the export stage turns into ``predictor_spec.pt`` before ``metrics.json`` is written
+last. This module never imports the exporters or the twin: the dataset comes in.
+
+**Selection split.** ``random_best_of`` ranks candidate subsets by their BFR, so it needs
+data that is neither the held-out validation repetition (else the reported BFR would have
+been selected on) nor the training subset (on which every SR fit looks good). The
+training repetitions hold more points than ``data.n_train``; ``model.selection_points`` of
+those left over are drawn at random (seed ``data.seed + 1``) as the selection split. The
+other methods only report their score on it.
+
+**Sparse models.**
+
+* ``sr``: Subset of Regressors on the selected points, hyperparameters of the exact
+  model (``train_hypers: false``, the paper's way) or re-trained on the SR marginal
+  likelihood (``train_hypers: true``, ``sr_iter`` Adam steps at ``sr_lr``).
+* ``sgpr``: SGPR started from the selected points (``selection: sgpr`` starts from
+  ``sgpr_init``) and the exact model's hyperparameters, ``sgpr_iter`` Adam steps at
+  ``lr`` on the collapsed bound; exported as the SR mean with the learned points and
+  hyperparameters (identical to the SGPR posterior mean).
+
+**Timings.** ``selection_seconds``: choosing the points; ``fit_seconds``: building the
+sparse predictor from the exact model (selection + any hyperparameter / SGPR training +
+the weight solve), or the exact training; ``exact_fit_seconds``: the exact training of a
+sparse run (``null`` when loaded).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from napas_gpt.data.dataset import GridDataset, Split, paper_split
+from napas_gpt.data.spatial import estimate_pitch
+from napas_gpt.data.statistics import noise_std_from_repetitions
+from napas_gpt.errors import NapasError
+from napas_gpt.gp.config import ModelConfig, model_config, train_config
+from napas_gpt.gp.kernels import count_hyperparameters
+from napas_gpt.gp.metrics import best_fit_ratio, bfr_ceiling
+from napas_gpt.gp.models import DisturbanceGP
+from napas_gpt.gp.posterior import PosteriorMean
+from napas_gpt.gp.selection import select_inducing
+from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, fit_sgpr, fit_sr_hyperparameters
+from napas_gpt.gp.train import TrainResult, load_checkpoint, train_exact
+
+__all__ = ["TrainingRun", "run_training", "selection_split"]
+
+
+@dataclass
+class TrainingRun:
+    """What :func:`run_training` found.
+
+    ``metrics``: the run's ``metrics.json`` contents (not yet written). For a sparse model
+    also ``posterior`` (the SR mean to export) and ``exact`` (the exact model's mean, for
+    comparison); ``train_w`` / ``train_y`` (training split, physical units) and ``w_val``
+    (validation inputs) in every run; ``model`` the checked model configuration.
+    """
+
+    metrics: dict[str, Any]
+    model: ModelConfig
+    train_w: np.ndarray
+    train_y: np.ndarray
+    w_val: np.ndarray
+    posterior: PosteriorMean | None = None
+    exact: PosteriorMean | None = None
+
+
+def selection_split(ds: GridDataset, split: Split, n_points: int, *, seed: int) -> np.ndarray:
+    """Indices of up to ``n_points`` training-repetition points outside ``split.train``
+    (never the validation repetition), drawn at random with ``seed``; sorted."""
+    pool = np.nonzero(np.isin(ds.experiment, split.train_experiments))[0]
+    pool = np.setdiff1d(pool, split.train)
+    if n_points <= 0 or len(pool) == 0:
+        return np.empty(0, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(pool, size=min(int(n_points), len(pool)), replace=False))
+
+
+def _split(cfg: DictConfig, ds: GridDataset) -> Split:
+    return paper_split(
+        ds,
+        n_train=int(cfg.data.n_train),
+        val_experiment=cfg.data.val_experiment,
+        seed=int(cfg.data.seed),
+    )
+
+
+def _train_here(
+    cfg: DictConfig, ds: GridDataset, split: Split, path: Path
+) -> tuple[DisturbanceGP, TrainResult, float]:
+    """Physics-initialised exact model trained on ``split.train``; checkpoint at ``path``.
+    Returns (model on the CPU, training result, FFT pitch estimate in m)."""
+    train_ds = ds.subset(np.isin(ds.experiment, split.train_experiments))
+    pitch = estimate_pitch(train_ds)
+    model = DisturbanceGP(ds.w[split.train], ds.y[split.train], str(cfg.kernel.name))
+    model.initialize_from_physics(pitch=pitch)
+    extra = {"config": OmegaConf.to_container(cfg, resolve=True), "dataset_sha256": ds.sha256()}
+    result = train_exact(model, train_config(cfg), checkpoint_path=path, extra=extra)
+    model.cpu()
+    return model, result, pitch
+
+
+def _loaded_exact(checkpoint: str, kernel: str, train_w: np.ndarray) -> DisturbanceGP:
+    """The exact model of ``model.exact_checkpoint``, checked against this run's split."""
+    model, _ = load_checkpoint(Path(str(checkpoint)).expanduser())
+    w_ck = (model.train_z * model.input_scale + model.input_mean).detach().numpy()
+    same = w_ck.shape == train_w.shape and np.allclose(w_ck, train_w, rtol=0, atol=1e-12)
+    if not same:
+        raise NapasError(
+            f"model.exact_checkpoint={checkpoint} was trained on different data "
+            f"({w_ck.shape[0]} points) than this run's training split ({train_w.shape[0]})"
+        )
+    if model.kernel_name != kernel:
+        raise NapasError(
+            f"model.exact_checkpoint={checkpoint} has kernel {model.kernel_name}, "
+            f"the run asks for kernel={kernel}"
+        )
+    return model
+
+
+def _common_metrics(
+    cfg: DictConfig, ds: GridDataset, split: Split, y_val: np.ndarray, pred: np.ndarray
+) -> dict[str, Any]:
+    """The metrics every run reports, exact or sparse."""
+    noise = noise_std_from_repetitions(ds)
+    return {
+        "kernel": str(cfg.kernel.name),
+        "n_train": int(len(split.train)),
+        "n_val": int(len(split.val)),
+        "bfr_val": best_fit_ratio(y_val, pred),
+        "bfr_ceiling": bfr_ceiling(y_val, noise),
+        "noise_std_from_repetitions": noise,
+        "rmse_val": float(np.sqrt(np.mean((y_val - pred) ** 2))),
+        "y_std_val": float(np.std(y_val)),
+        "val_experiment": split.val_experiment,
+        "dataset": ds.source,
+        "dataset_sha256": ds.sha256(),
+    }
+
+
+def run_training(cfg: DictConfig, out_dir: str | Path, dataset: GridDataset) -> TrainingRun:
+    """Train the model ``cfg.model`` asks for on ``dataset``; checkpoints go to ``out_dir``.
+
+    Raises:
+        NapasError: bad configuration (unknown keys, a sparse model without a selection
+            method or size, a selection split that ``random_best_of`` needs but cannot
+            have), or an exact checkpoint of other data or another kernel.
+    """
+    out_dir = Path(out_dir)
+    mc = model_config(cfg)
+    if mc.name == "exact":
+        return _run_exact(cfg, out_dir, dataset, mc)
+    return _run_sparse(cfg, out_dir, dataset, mc)
+
+
+def _run_exact(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig) -> TrainingRun:
+    split = _split(cfg, ds)
+    model, result, pitch = _train_here(cfg, ds, split, out_dir / "model.pt")
+    w_val, y_val = ds.w[split.val], ds.y[split.val]
+    metrics = {
+        **_common_metrics(cfg, ds, split, y_val, model.predict_mean(w_val)),
+        "model": "exact",
+        "n_hyper": count_hyperparameters(model),
+        "nll": result.nll,
+        "fit_seconds": result.fit_seconds,
+        "iterations": result.iterations,
+        "warm_start_iterations": result.warm_start_iterations,
+        "converged": result.converged,
+        "pitch_fft_m": pitch,
+        "hyperparameters": model.hyperparameters(),
+        "num_inducing": None,
+        "selection": None,
+    }
+    return TrainingRun(metrics, mc, ds.w[split.train], ds.y[split.train], w_val)
+
+
+def _sparse_model(
+    mc: ModelConfig, exact: DisturbanceGP, sel: Any, progress: bool
+) -> tuple[SubsetOfRegressors, SparseGPR | None, list[float], float]:
+    """(SR predictor, the SGPR it came from or None, loss history, -loss) from the points."""
+    if mc.name == "sgpr":
+        if sel.sgpr is not None:
+            sgpr = sel.sgpr
+            history = list(sel.info.get("bound_history", []))
+        else:
+            sgpr = SparseGPR.from_exact(exact, sel.points)
+            torch.manual_seed(int(mc.seed))
+            history, _ = fit_sgpr(sgpr, int(mc.sgpr_iter), float(mc.lr), progress=progress)
+        sr = sgpr.to_subset_of_regressors()
+        with torch.no_grad():
+            nll = float(-sgpr.collapsed_bound())
+        sgpr.eval()
+        return sr, sgpr, history, nll
+    sr = SubsetOfRegressors.from_exact(exact, sel.points)
+    history: list[float] = []
+    if mc.train_hypers:
+        history = fit_sr_hyperparameters(sr, int(mc.sr_iter), float(mc.sr_lr), progress=progress)
+    with torch.no_grad():
+        nll = float(-sr.marginal_log_likelihood())
+    return sr, None, history, nll
+
+
+def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig) -> TrainingRun:
+    split = _split(cfg, ds)
+    sel_idx = selection_split(ds, split, int(mc.selection_points), seed=int(cfg.data.seed) + 1)
+    if mc.selection == "random_best_of" and len(sel_idx) < 2:
+        raise NapasError(
+            "model.selection=random_best_of needs a selection split, but the training "
+            f"repetitions have no points left beyond data.n_train={cfg.data.n_train}; "
+            "lower data.n_train or use another selection"
+        )
+    sel_w = ds.w[sel_idx] if len(sel_idx) >= 2 else None
+    sel_y = ds.y[sel_idx] if len(sel_idx) >= 2 else None
+    train_w, train_y = ds.w[split.train], ds.y[split.train]
+
+    if mc.exact_checkpoint:
+        exact = _loaded_exact(mc.exact_checkpoint, str(cfg.kernel.name), train_w)
+        exact_fit_s, exact_source = None, str(mc.exact_checkpoint)
+        exact.eval()
+        with torch.no_grad():
+            exact_nll = float(-exact.marginal_log_likelihood())
+    else:
+        path = out_dir / "exact_model.pt"
+        exact, result, _ = _train_here(cfg, ds, split, path)
+        exact_fit_s, exact_nll, exact_source = result.fit_seconds, result.nll, str(path)
+        exact.eval()
+    progress = bool(cfg.train.get("progress", True))
+    M, method = int(mc.num_inducing), str(mc.selection)
+
+    t_fit = time.perf_counter()
+    sel = select_inducing(
+        method,
+        exact,
+        M,
+        seed=int(mc.seed),
+        selection_w=sel_w,
+        selection_y=sel_y,
+        n_candidates=int(mc.n_candidates),
+        progress=progress,
+        top_k=int(mc.top_k),
+        sgpr_iter=int(mc.sgpr_iter),
+        sgpr_lr=float(mc.lr),
+        sgpr_init=str(mc.sgpr_init),
+    )
+    sr, sgpr, sparse_history, nll = _sparse_model(mc, exact, sel, progress)
+    posterior = sr.posterior_mean()
+    fit_seconds = time.perf_counter() - t_fit
+
+    w_val, y_val = ds.w[split.val], ds.y[split.val]
+    pred = sr.predict(w_val)
+    pred_exact = exact.predict_mean(w_val)
+    bfr_sel = None if sel_w is None else best_fit_ratio(sel_y, sr.predict(sel_w))
+    metrics: dict[str, Any] = {
+        **_common_metrics(cfg, ds, split, y_val, pred),
+        "model": mc.name,
+        "n_selection_split": int(len(sel_idx)),
+        # Kernel + noise hyperparameters (as for the exact model); SGPR also learns the
+        # inducing locations, counted separately.
+        "n_hyper": count_hyperparameters(sr),
+        "n_inducing_parameters": 0 if sgpr is None else int(sgpr.inducing_z.numel()),
+        "bfr_exact": best_fit_ratio(y_val, pred_exact),
+        "bfr_selection_split": bfr_sel,
+        "max_abs_diff_to_exact_val": float(np.max(np.abs(pred - pred_exact))),
+        "nll": nll,
+        "nll_exact": exact_nll,
+        "fit_seconds": fit_seconds,
+        "exact_fit_seconds": exact_fit_s,
+        "exact_checkpoint": exact_source,
+        "num_inducing": M,
+        "selection": method,
+        "selection_seconds": sel.seconds,
+        "selection_score": sel.score,
+        "selection_info": {k: v for k, v in sel.info.items() if k != "bound_history"},
+        "train_hypers": bool(mc.train_hypers) if mc.name == "sr" else True,
+        "sparse_loss_history": sparse_history,
+        "hyperparameters": posterior.hyperparameters,
+        "hyperparameters_exact": exact.hyperparameters(),
+    }
+    return TrainingRun(
+        metrics, mc, train_w, train_y, w_val, posterior=posterior, exact=exact.posterior_mean()
+    )

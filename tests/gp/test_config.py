@@ -1,0 +1,91 @@
+"""Tests of napas_gpt.gp.config (and the other packages' schemas it is registered with):
+the composed CLI configs take every default from the dataclasses; overrides still work."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from napas_gpt.config import register_all
+from napas_gpt.data.config import DataConfig
+from napas_gpt.errors import NapasError
+from napas_gpt.export.config import ExportConfig
+from napas_gpt.gp.config import ModelConfig, model_config, train_config
+from napas_gpt.gp.train import TrainConfig
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
+
+
+def _compose(name: str, overrides: list[str] | None = None):
+    register_all()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name=name, overrides=overrides or [])
+
+
+def _plain(node) -> dict:
+    return OmegaConf.to_container(node, resolve=True)
+
+
+def test_train_cli_config_is_the_dataclass_defaults():
+    cfg = _compose("train")
+    assert cfg.train.warm_start_max_iter == TrainConfig().warm_start_max_iter == 200
+    expected = asdict(TrainConfig())
+    assert _plain(cfg.train) == expected
+    assert train_config(cfg) == TrainConfig()
+    assert _plain(cfg.data) == asdict(DataConfig())
+    assert _plain(cfg.model) == {
+        **asdict(ModelConfig(name="exact")),
+        "num_inducing": None,
+        "selection": None,
+    }
+
+
+@pytest.mark.parametrize("variant", ["sr", "sgpr"])
+def test_sparse_model_variants_only_name_the_model(variant):
+    cfg = _compose("train", [f"model={variant}"])
+    assert _plain(cfg.model) == asdict(ModelConfig(name=variant))
+    mc = model_config(cfg)
+    assert mc.name == variant and mc.seed == cfg.data.seed  # seed null -> data.seed
+
+
+def test_cli_overrides_still_work_and_are_type_checked():
+    cfg = _compose(
+        "train",
+        [
+            "train.warm_start_max_iter=7",
+            "train.warm_start_points=0",
+            "model=sr",
+            "model.num_inducing=50",
+            "data.n_train=100",
+        ],
+    )
+    tc = train_config(cfg)
+    assert tc.warm_start_max_iter == 7 and tc.warm_start_points == 0
+    assert model_config(cfg).num_inducing == 50 and cfg.data.n_train == 100
+    with pytest.raises(Exception, match="max_iter"):
+        _compose("train", ["train.max_iter=many"])
+    with pytest.raises(Exception, match="bogus"):
+        _compose("train", ["train.bogus=1"])
+
+
+def test_export_and_reproduce_configs_compose():
+    cfg = _compose("export", ["spec=a.pt", "check.n=5"])
+    expected = asdict(ExportConfig())
+    expected.update(spec="a.pt", check={**expected["check"], "n": 5})
+    assert _plain(cfg) == expected
+    main = _compose("reproduce")
+    assert train_config(main) == TrainConfig() and main.model.name == "exact"
+
+
+def test_hand_made_configs_are_checked():
+    with pytest.raises(NapasError, match="train: unknown key"):
+        train_config({"train": {"lr": 0.1, "nope": 1}})
+    with pytest.raises(NapasError, match="model.num_inducing must be set"):
+        model_config({"model": {"name": "sr", "num_inducing": None}, "data": {"seed": 0}})
+    with pytest.raises(NapasError, match="no data.seed"):
+        model_config({"model": {"name": "sr"}})
+    assert train_config({}) == TrainConfig()
