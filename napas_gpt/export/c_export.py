@@ -1,7 +1,8 @@
 """C99 export of the GP posterior-mean predictor, plus a ctypes wrapper for testing.
 
-:func:`write_c_predictor` writes ``napas_ff.h`` / ``napas_ff.c``: every constant as a
-``static const double`` array printed with ``%.17g`` (round-trip exact), only
+:func:`write_c_predictor` writes ``napas_ff.h`` / ``napas_ff.c`` from the templates in
+``napas_gpt/export/templates`` (``string.Template``, ``${key}`` placeholders): every
+constant as a ``static const double`` array printed with ``%.17g`` (round-trip exact), only
 ``<math.h>``, no allocation, no globals written. The generated API (prefix ``napas_ff``)::
 
     double napas_ff_predict(const double w[8]);          /* clamped F_z [N]           */
@@ -41,8 +42,10 @@ import json
 import os
 import re
 import shutil
+import string
 import subprocess
 from collections.abc import Sequence
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +62,8 @@ EXP_CUTOFF = 40.0
 """Exponents below ``log(outputscale) - EXP_CUTOFF`` are skipped in C (term < 4.3e-18)."""
 
 _NAME_RE = re.compile(r"^[a-z_][a-z0-9_]*$")
+_TEMPLATES = files("napas_gpt.export") / "templates"
+"""The C source templates (package data, ``pyproject.toml``)."""
 
 
 # ---------------------------------------------------------------------- formatting
@@ -155,60 +160,34 @@ def _header_comment(spec: PredictorSpec, meta: dict[str, Any], name: str) -> str
 
 
 # ---------------------------------------------------------------------- code generation
+def _template(name: str) -> string.Template:
+    """A C template of ``napas_gpt/export/templates`` (``${key}`` placeholders; package data)."""
+    return string.Template((_TEMPLATES / name).read_text(encoding="ascii"))
+
+
 def _gen_header(spec: PredictorSpec, meta: dict[str, Any], name: str) -> str:
     up = name.upper()
-    guard = f"{up}_H"
-    names = ", ".join(f'"{n}"' for n in INPUT_NAMES)
-    units = ", ".join(f'"{u}"' for u in INPUT_UNITS)
-    return f"""{_header_comment(spec, meta, name)}
-#ifndef {guard}
-#define {guard}
-
-#define {up}_FORMAT_VERSION {meta["format_version"]}
-#define {up}_N_INPUTS {N_INPUTS}
-#define {up}_N_INDUCING {spec.n_inducing}
-#define {up}_KERNEL {_c_string(spec.kernel, " ")}
-#define {up}_MODEL {_c_string(str(meta["model"]), " ")}
-#define {up}_PACKAGE_VERSION {_c_string(str(meta["package_version"]), " ")}
-#define {up}_DATASET_SHA256 {_c_string(str(meta["dataset_sha256"]), " ")}
-#define {up}_CLAMP {_num(spec.clamp)}
-#define {up}_HAS_VARIANCE {1 if spec.has_variance else 0}
-#define {up}_INPUT_NAMES {{{names}}}
-#define {up}_INPUT_UNITS {{{units}}}
-
-#ifdef __cplusplus
-extern "C" {{
-#endif
-
-/* Clamped prediction F_z [N] for one input w[8] (0 for a non-finite input). */
-double {name}_predict(const double w[{N_INPUTS}]);
-
-/* 1 if w is outside the training domain (box, non-finite, or std threshold), else 0. */
-int {name}_out_of_domain(const double w[{N_INPUTS}]);
-
-/* Prediction and out-of-domain flag in one pass (out_of_domain may be NULL). */
-double {name}_predict_checked(const double w[{N_INPUTS}], int *out_of_domain);
-
-/* n row-major inputs w[n][8] -> out[n]. Built with -fopenmp, the two batch functions share
- * the rows out over OpenMP threads from 512 rows on (each row bitwise a single call); keep
- * OpenMP out of hard real-time builds. */
-void {name}_predict_batch(const double *w, long n, double *out);
-
-/* n row-major inputs -> out[n] and ood[n] (either output may be NULL). */
-void {name}_predict_checked_batch(const double *w, long n, double *out, int *ood);
-
-/* The exported meta.json (format version, kernel, units, ...) as a C string. */
-const char *{name}_meta_json(void);
-
-#ifdef __cplusplus
-}}
-#endif
-
-#endif /* {guard} */
-"""
+    return _template("napas_ff.h.in").substitute(
+        header_comment=_header_comment(spec, meta, name),
+        guard=f"{up}_H",
+        UP=up,
+        name=name,
+        format_version=meta["format_version"],
+        n_inputs=N_INPUTS,
+        n_inducing=spec.n_inducing,
+        kernel=_c_string(spec.kernel, " "),
+        model=_c_string(str(meta["model"]), " "),
+        package_version=_c_string(str(meta["package_version"]), " "),
+        dataset_sha256=_c_string(str(meta["dataset_sha256"]), " "),
+        clamp=_num(spec.clamp),
+        has_variance=1 if spec.has_variance else 0,
+        names=", ".join(f'"{n}"' for n in INPUT_NAMES),
+        units=", ".join(f'"{u}"' for u in INPUT_UNITS),
+    )
 
 
-def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], name: str) -> str:
+def _constants(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], name: str) -> str:
+    """Includes, sizes and every constant of the folded predictor as ``static const``."""
     m, nf = f.n_inducing, f.n_features
     cutoff = float(np.log(spec.outputscale)) - EXP_CUTOFF
     parts: list[str] = [
@@ -254,48 +233,12 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
             )
     meta_json = json.dumps(meta, sort_keys=True, ensure_ascii=True)
     parts.append(f"static const char nff_meta_json[] =\n    {_c_string(meta_json)};\n\n")
+    return "".join(parts)
 
-    periodic_feats = (
-        """    /* cos and sin of theta without calls or branches (vectorised over v): theta =
-     * k pi/2 + r, k = round(theta 2/pi) by the shifter, r by Cody-Waite (pi/2 = hi + lo, hi
-     * with 33 bits: exact for |k| < 2^20), |r| <= pi/4, Taylor polynomials of degree 17
-     * (sin) and 16 (cos), truncation < 3e-18; the quadrant k mod 4 swaps and negates. */
-    for (v = 0; v < NFF_D; ++v) {
-        const double th = (w[v] - nff_input_mean[v]) * nff_omega;
-        nff_bits t;
-        double kf, r, r2, sr, cr, sv, cv;
-        unsigned long long q;
-        t.d = th * 0.63661977236758134308 + 6755399441055744.0;
-        kf = t.d - 6755399441055744.0;
-        q = t.u & 3ULL;
-        r = (th - kf * 1.57079632673412561417) - kf * 6.07710050650619224932e-11;
-        r2 = r * r;
-        sr = -1.0 / 355687428096000.0;
-        sr = sr * r2 + 1.0 / 1307674368000.0;
-        sr = sr * r2 - 1.0 / 6227020800.0;
-        sr = sr * r2 + 1.0 / 39916800.0;
-        sr = sr * r2 - 1.0 / 362880.0;
-        sr = sr * r2 + 1.0 / 5040.0;
-        sr = sr * r2 - 1.0 / 120.0;
-        sr = sr * r2 + 1.0 / 6.0;
-        sr = r - (r * r2) * sr;
-        cr = 1.0 / 20922789888000.0;
-        cr = cr * r2 - 1.0 / 87178291200.0;
-        cr = cr * r2 + 1.0 / 479001600.0;
-        cr = cr * r2 - 1.0 / 3628800.0;
-        cr = cr * r2 + 1.0 / 40320.0;
-        cr = cr * r2 - 1.0 / 720.0;
-        cr = cr * r2 + 1.0 / 24.0;
-        cr = (1.0 - 0.5 * r2) + (r2 * r2) * cr;
-        sv = (q & 1ULL) ? cr : sr;
-        cv = (q & 1ULL) ? sr : cr;
-        g[NFF_D + v] = ((q + 1ULL) & 2ULL) ? -cv : cv;
-        g[2 * NFF_D + v] = (q & 2ULL) ? -sv : sv;
-    }
-"""
-        if f.periodic
-        else ""
-    )
+
+def _mean_function(f: FoldedPredictor) -> str:
+    """``nff_mean`` and its helpers (``templates/mean.c.in``), unrolled for this M and F."""
+    m, nf = f.n_inducing, f.n_features
     # Exponents: the m-loops run over a local (provably unaliased) accumulator so they
     # vectorise at -O2; 8 features per pass keep loads/stores of a[] to F/8 passes.
     passes = []
@@ -306,10 +249,6 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
         lhs = "a[m] = (nff_b[m] + c0) + " if p0 == 0 else "a[m] += "
         terms = f"({terms})" if p0 == 0 else terms
         passes.append(f"    for (m = 0; m < NFF_M; ++m) {{\n        {lhs}{terms};\n    }}\n")
-    exponent_loops = (
-        "    /* a_m = b_m - |u|^2/2 + g . G_m, 8 features per pass over a local array */\n"
-        + "".join(passes)
-    )
     tail_sum = "".join(  # the last M % 8 terms, unrolled
         f"    acc[{j}] += nff_weights[{m - m % 8 + j}] * k[{m - m % 8 + j}];\n"
         for j in range(m % 8)
@@ -319,245 +258,29 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
         if f.linear
         else ""
     )
-    parts.append(
-        f"""static int nff_finite(const double w[NFF_D])
-{{
-    int v;
-    for (v = 0; v < NFF_D; ++v) {{
-        if (!isfinite(w[v])) {{
-            return 0;
-        }}
-    }}
-    return 1;
-}}
-
-static int nff_outside_box(const double w[NFF_D])
-{{
-    int v;
-    for (v = 0; v < NFF_D; ++v) {{
-        if (!(w[v] >= nff_low[v] && w[v] <= nff_high[v])) {{
-            return 1;
-        }}
-    }}
-    return 0;
-}}
-
-static double nff_clamp_output(double y)
-{{
-    if (y != y) {{
-        return 0.0;
-    }}
-    if (y > nff_clamp) {{
-        return nff_clamp;
-    }}
-    if (y < -nff_clamp) {{
-        return -nff_clamp;
-    }}
-    return y;
-}}
-
-/* The m-loops vectorise only if nff_exp is inlined into them: a compiler that declines
- * (other callers, a larger translation unit, LTO) would leave one scalar call per
- * inducing point, about 4x slower. C99 inline is a hint; GCC and clang are told. */
-#if defined(__GNUC__) || defined(__clang__)
-#define NFF_INLINE inline __attribute__((always_inline))
-#else
-#define NFF_INLINE inline
-#endif
-
-/* Bit pattern of a double (C99 union type punning; no <stdint.h>, no <string.h>). */
-typedef union {{
-    double d;
-    unsigned long long u;
-}} nff_bits;
-
-/* exp(a) for a in [nff_exp_cutoff, NFF_EXP_MAX], branch-free so the m-loop vectorises:
- * a = n ln2 + r (n = round(a / ln2) by the 1.5 * 2^52 shifter, Cody-Waite ln2 = hi + lo),
- * |r| <= ln2 / 2, exp(r) by its degree-13 Taylor polynomial (truncation < 5e-18
- * relative), times 2^n built in the exponent bits. About 2 ulp; no errno, no tables. */
-static NFF_INLINE double nff_exp(double a)
-{{
-    const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
-    nff_bits t;
-    double n, r, p;
-    t.d = a * 1.4426950408889634 + shifter; /* low mantissa bits = n (two's complement) */
-    n = t.d - shifter;
-    r = (a - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
-    p = 1.0 / 6227020800.0;
-    p = p * r + 1.0 / 479001600.0;
-    p = p * r + 1.0 / 39916800.0;
-    p = p * r + 1.0 / 3628800.0;
-    p = p * r + 1.0 / 362880.0;
-    p = p * r + 1.0 / 40320.0;
-    p = p * r + 1.0 / 5040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    t.u = (t.u + 1023ULL) << 52; /* 2^n: biased exponent n + 1023 in bits 52..62 */
-    return p * t.d;
-}}
-
-/* Raw posterior mean for a finite input; k[m] receives exp(a_m) (0 below the cutoff). */
-static double nff_mean(const double w[NFF_D], double k[NFF_M])
-{{
-    double g[NFF_F];
-    double a[NFF_M];
-    double acc[8] = {{0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}};
-    double c0 = 0.0;
-    double y;
-    int v, m, j;
-    for (v = 0; v < NFF_D; ++v) {{
-        const double u = (w[v] - nff_rbf_shift[v]) * nff_rbf_inv[v];
-        g[v] = u;
-        c0 -= 0.5 * u * u;
-    }}
-{periodic_feats}{exponent_loops}    /* exp without branches or calls (vectorised); below the cutoff the term is 0 */
-    for (m = 0; m < NFF_M; ++m) {{
-        const double am = a[m];
-        const double ac = am > nff_exp_cutoff ? (am < NFF_EXP_MAX ? am : NFF_EXP_MAX) : nff_exp_cutoff;
-        const double e = nff_exp(ac);
-        k[m] = am > nff_exp_cutoff ? e : 0.0;
-    }}
-    /* sum_m weights_m k_m with 8 partial sums (vectorised; the order is fixed) */
-    for (m = 0; m + 8 <= NFF_M; m += 8) {{
-        for (j = 0; j < 8; ++j) {{
-            acc[j] += nff_weights[m + j] * k[m + j];
-        }}
-    }}
-{tail_sum}    y = ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
-    y += nff_output_mean;
-{linear_mean}    return y;
-}}
-"""
+    return _template("mean.c.in").substitute(
+        periodic_features=_template("periodic_features.c.in").template if f.periodic else "",
+        exponent_loops="    /* a_m = b_m - |u|^2/2 + g . G_m, 8 features per pass over a local array */\n"
+        + "".join(passes),
+        tail_sum=tail_sum,
+        linear_mean=linear_mean,
     )
+
+
+def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], name: str) -> str:
+    parts = [_constants(spec, f, meta, name), _mean_function(f)]
     if f.variance_matrix is not None:
-        lin_k = (
-            """    {
-        const double d0 = w[0] - nff_lin_shift[0];
-        const double d1 = w[1] - nff_lin_shift[1];
-        for (m = 0; m < NFF_M; ++m) {
-            k[m] += d0 * nff_lin_basis[0][m] + d1 * nff_lin_basis[1][m];
-        }
-    }
-"""
-            if f.linear
-            else ""
-        )
-        parts.append(
-            f"""
-/* Latent predictive variance k^T V k; k is the full kernel vector (overwritten). */
-static double nff_variance(const double w[NFF_D], double k[NFF_M])
-{{
-    double t[NFF_M];
-    double var = 0.0;
-    int i, m;
-{lin_k}    for (m = 0; m < NFF_M; ++m) {{
-        t[m] = 0.0;
-    }}
-    for (i = 0; i < NFF_M; ++i) {{ /* t = V^T k, row by row (vectorisable axpy) */
-        const double ki = k[i];
-        if (ki != 0.0) {{
-            for (m = 0; m < NFF_M; ++m) {{
-                t[m] += ki * nff_V[i][m];
-            }}
-        }}
-    }}
-    for (m = 0; m < NFF_M; ++m) {{
-        var += t[m] * k[m];
-    }}
-    (void)w;
-    return var;
-}}
-"""
-        )
+        lin_k = _template("variance_linear.c.in").template if f.linear else ""
+        parts.append(_template("variance.c.in").substitute(variance_linear=lin_k))
         variance_check = "    ood = ood || nff_variance(w, k) > nff_var_threshold;\n"
-        ood_body = """    double k[NFF_M];
-    if (!nff_finite(w) || nff_outside_box(w)) {
-        return 1;
-    }
-    (void)nff_mean(w, k);
-    return nff_variance(w, k) > nff_var_threshold;"""
+        ood_body = _template("out_of_domain_variance.c.in").template
     else:
         variance_check = ""
         ood_body = "    return !nff_finite(w) || nff_outside_box(w);"
     parts.append(
-        f"""
-double {name}_predict(const double w[NFF_D])
-{{
-    double k[NFF_M];
-    if (!nff_finite(w)) {{
-        return 0.0;
-    }}
-    return nff_clamp_output(nff_mean(w, k));
-}}
-
-int {name}_out_of_domain(const double w[NFF_D])
-{{
-{ood_body}
-}}
-
-double {name}_predict_checked(const double w[NFF_D], int *out_of_domain)
-{{
-    double k[NFF_M];
-    double y;
-    int ood;
-    if (!nff_finite(w)) {{
-        if (out_of_domain) {{
-            *out_of_domain = 1;
-        }}
-        return 0.0;
-    }}
-    ood = nff_outside_box(w);
-    y = nff_mean(w, k);
-{variance_check}    if (out_of_domain) {{
-        *out_of_domain = ood;
-    }}
-    return nff_clamp_output(y);
-}}
-
-/* Built with OpenMP (-fopenmp), the batch functions share the rows out over its threads
- * (OMP_NUM_THREADS) from NFF_OMP_MIN_ROWS rows on; without it they run serially. Each
- * row's arithmetic is that of the single-sample call either way (bitwise equal). */
-#define NFF_OMP_MIN_ROWS 512
-
-void {name}_predict_batch(const double *w, long n, double *out)
-{{
-    long i;
-#ifdef _OPENMP
-#pragma omp parallel for schedule(static) if (n >= NFF_OMP_MIN_ROWS)
-#endif
-    for (i = 0; i < n; ++i) {{
-        out[i] = {name}_predict(w + NFF_D * i);
-    }}
-}}
-
-void {name}_predict_checked_batch(const double *w, long n, double *out, int *ood)
-{{
-    long i;
-#ifdef _OPENMP
-#pragma omp parallel for schedule(static) if (n >= NFF_OMP_MIN_ROWS)
-#endif
-    for (i = 0; i < n; ++i) {{
-        int flag;
-        const double y = {name}_predict_checked(w + NFF_D * i, &flag);
-        if (out) {{
-            out[i] = y;
-        }}
-        if (ood) {{
-            ood[i] = flag;
-        }}
-    }}
-}}
-
-const char *{name}_meta_json(void)
-{{
-    return nff_meta_json;
-}}
-"""
+        _template("api.c.in").substitute(
+            name=name, ood_body=ood_body, variance_check=variance_check
+        )
     )
     return "".join(parts)
 
