@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from napas_gpt.data.dataset import GridDataset
 from napas_gpt.data.statistics import (
+    noise_std_from_repetitions,
+    output_bound,
+    repeat_deviation,
     training_domain,
 )
 from napas_gpt.errors import NapasError
@@ -27,3 +31,35 @@ def test_training_domain_widens_the_box_by_lengthscales():
         training_domain(w, lengthscale, -1.0)
     with pytest.raises(NapasError, match="8 finite values"):
         training_domain(w, lengthscale[:3], 0.25)
+
+
+def test_repeat_deviation_and_noise_estimate(small_dataset):
+    mad = repeat_deviation(small_dataset, 0, 1)
+    assert 0 < mad < 5.0
+    noise = noise_std_from_repetitions(small_dataset)
+    # MAD of the difference of two N(0, s^2) is 2 s / sqrt(pi): the estimate inverts that
+    assert noise == pytest.approx(
+        np.mean([repeat_deviation(small_dataset, a, a + 1) for a in (0, 1)]) * np.sqrt(np.pi) / 2
+    )
+    one = small_dataset.subset(small_dataset.experiment == 0)
+    assert np.isnan(noise_std_from_repetitions(one))
+    a = small_dataset.subset(small_dataset.experiment == 0)
+    b = small_dataset.subset(small_dataset.experiment == 1)
+    w_b = b.w.copy()
+    w_b[:, 0] += 0.5  # no grid point in common any more
+    shifted = GridDataset(
+        w=np.vstack([a.w, w_b]),
+        fz=np.concatenate([a.fz, b.fz]),
+        fz_ff=np.concatenate([a.fz_ff, b.fz_ff]),
+        experiment=np.concatenate([a.experiment, b.experiment]),
+    )
+    with pytest.raises(NapasError, match="share no grid points"):
+        repeat_deviation(shifted, 0, 1)
+
+
+def test_output_bound():
+    assert output_bound(np.array([1.0, -3.0, 2.0])) == 15.0
+    assert output_bound(np.array([1.0, -3.0]), 2.0) == 6.0
+    assert output_bound(np.zeros(4)) == 1.0  # all-zero targets: any positive bound
+    with pytest.raises(NapasError, match="clamp_factor must be > 0"):
+        output_bound(np.ones(3), 0.0)
