@@ -1,4 +1,4 @@
-"""Helpers for tests and benchmarks only: small, fast stand-ins for the paper-size pipeline.
+"""Helpers that only tests and benchmarks need (never imported by the library).
 
 Nothing in the library imports this module; it may import every stage.
 """
@@ -9,15 +9,49 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
+from napas_gpt.data.dataset import GridDataset, Split, paper_split
+from napas_gpt.data.spatial import estimate_pitch
+from napas_gpt.data.statistics import training_domain
 from napas_gpt.export import save_torch_export, save_torchscript
-from napas_gpt.export.spec import training_domain
+from napas_gpt.export.from_gp import spec_from_posterior
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.sparse import SubsetOfRegressors
+from napas_gpt.gp.train import TrainConfig, train_exact
 from napas_gpt.twin.grid import GridSpec, grid_experiment
-from napas_gpt.twin.plant import Twin
+from napas_gpt.twin.plant import Twin, build_twin
 
-__all__ = ["quick_predictor"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small_twin_split(
+    step: float = 0.008, repetitions: int = 3, n_train: int = 200, seed: int = 0
+) -> tuple[GridDataset, Split]:
+    """A coarse twin grid (``conf/twin/napas.yaml``; 0.008 m: 12 x 12 points per
+    repetition) and its paper split with ``n_train`` training points."""
+    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    ds = grid_experiment(twin, GridSpec(step=step, repetitions=repetitions), seed=seed)
+    return ds, paper_split(ds, n_train=n_train, seed=seed)
+
+
+def quick_exact_model(
+    ds: GridDataset, split: Split, kernel: str = "linear_rbf_periodic", iters: int = 15
+) -> DisturbanceGP:
+    """An exact GP on ``split.train``: physics initialisation, then ``iters`` Adam steps
+    (sensible, not optimal, hyperparameters), in eval mode."""
+    model = DisturbanceGP(ds.w[split.train], ds.y[split.train], kernel)
+    model.initialize_from_physics(pitch=estimate_pitch(ds))
+    cfg = TrainConfig(max_iter=iters, min_iter=iters, warm_start_points=0, progress=False)
+    train_exact(model, cfg)
+    model.eval()
+    return model
+
+
+def max_rel_error(a: np.ndarray, b: np.ndarray) -> float:
+    """``max |a - b| / max |b|`` (normwise relative error)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
 
 
 def quick_predictor(
@@ -61,7 +95,8 @@ def quick_predictor(
     inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
     sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])
     box = training_domain(ds.w, np.asarray(model.hyperparameters()["rbf_lengthscale_physical"]))
-    spec = sr.to_predictor_spec(
+    spec = spec_from_posterior(
+        sr.posterior_mean(),
         domain_low=box[0],
         domain_high=box[1],
         clamp=5.0 * float(np.abs(ds.y).max()),

@@ -38,7 +38,6 @@ import math
 import torch
 from torch import Tensor
 
-from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS  # noqa: E402
 from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.effects import StaticEffect
 from napas_gpt.errors import NapasError
@@ -234,8 +233,6 @@ class FrameCoupling(StaticEffect):
 
 
 __all__ = [
-    "INPUT_NAMES",
-    "INPUT_UNITS",
     "FrameCoupling",
     "MagnetInconsistency",
     "MagnetPitchRipple",

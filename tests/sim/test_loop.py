@@ -378,7 +378,8 @@ def test_bad_input(twin, controller, short_move, tmp_path):
 
 
 def test_predictor_for_another_input_layout_is_refused(tmp_path):
-    from napas_gpt.export import INPUT_NAMES, PredictorSpec
+    from napas_gpt.data.dataset import INPUT_NAMES
+    from napas_gpt.export import PredictorSpec
 
     rng = np.random.default_rng(0)
     spec = PredictorSpec(
