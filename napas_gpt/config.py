@@ -13,12 +13,15 @@ from hydra.core.config_store import ConfigStore
 from napas_gpt.data import config as data_config
 from napas_gpt.export import config as export_config
 from napas_gpt.gp import config as gp_config
+from napas_gpt.sim import config as sim_config
+from napas_gpt.twin import config as twin_config
 
 
 def register_all() -> None:
     """Store every package's config schemas in Hydra's global ConfigStore (idempotent)."""
     cs = ConfigStore.instance()
-    # ---- data / gp / export (issue 10, gp-export branch)
+    twin_config.register_configs(cs)
     data_config.register_configs(cs)
     gp_config.register_configs(cs)
     export_config.register_configs(cs)
+    sim_config.register_configs(cs)

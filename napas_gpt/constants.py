@@ -14,6 +14,7 @@ __all__ = [
     "NAPAS_INERTIAS",
     "NAPAS_MASS",
     "NAPAS_MASSES",
+    "VALIDATION_BANDWIDTH_HZ",
 ]
 
 #: Rigid-body axes after commutation and decoupling, in the order of every 6-vector.
@@ -28,3 +29,5 @@ NAPAS_MASSES: tuple[float, ...] = (NAPAS_MASS,) * 3 + NAPAS_INERTIAS
 GRAVITY = 9.81
 #: Sample rate of the controller, the trajectories and the logs [Hz].
 CONTROL_RATE_HZ = 2000.0
+#: Crossover of the paper's low-bandwidth validation controller [Hz].
+VALIDATION_BANDWIDTH_HZ = 9.5

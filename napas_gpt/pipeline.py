@@ -353,7 +353,8 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     from napas_gpt.data.log import save_log
     from napas_gpt.gap import diagnose, write_report
     from napas_gpt.gap.report import format_parameters
-    from napas_gpt.sim.experiment import TrajectoryConfig, config_section, simulate_logs
+    from napas_gpt.sim.config import TrajectoryConfig
+    from napas_gpt.sim.experiment import config_section, simulate_logs
 
     demo = cfg.gap_demo
     withheld = [str(n) for n in demo.withheld]

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from napas_gpt.data.dataset import GridDataset, Split, paper_split
 from napas_gpt.data.spatial import estimate_pitch
@@ -19,6 +18,7 @@ from napas_gpt.export.from_gp import spec_from_posterior
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.sparse import SubsetOfRegressors
 from napas_gpt.gp.train import TrainConfig, train_exact
+from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
 
@@ -30,7 +30,7 @@ def small_twin_split(
 ) -> tuple[GridDataset, Split]:
     """A coarse twin grid (``conf/twin/napas.yaml``; 0.008 m: 12 x 12 points per
     repetition) and its paper split with ``n_train`` training points."""
-    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin = build_twin(twin_config())
     ds = grid_experiment(twin, GridSpec(step=step, repetitions=repetitions), seed=seed)
     return ds, paper_split(ds, n_train=n_train, seed=seed)
 

@@ -45,12 +45,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import OmegaConf
 
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap import diagnose
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
+from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.plant import AirMountDrift, Twin, build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,7 +139,7 @@ def trajectories(quick: bool) -> tuple[Trajectory, Trajectory]:
 
 
 def make_twin(drift_time: float = 2.0) -> Twin:
-    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin = build_twin(twin_config())
     twin.drift = AirMountDrift(correlation_time=float(drift_time))
     return twin
 

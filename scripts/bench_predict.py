@@ -94,6 +94,7 @@ from napas_gpt.export import (
     write_c_predictor,
 )
 from napas_gpt.export.pipeline import parity_inputs
+from napas_gpt.twin.config import twin_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = torch.float64
@@ -115,7 +116,6 @@ polynomial, scaling, cutoff blends; read off the ``-O3 -march=native`` assembly)
 # ---------------------------------------------------------------------- models
 def twin_model(n_train: int, m: int, iters: int, seed: int) -> tuple[PredictorSpec, Any, str]:
     """(spec, gpytorch SGPR model, description) from a quick exact fit on twin data."""
-    from omegaconf import OmegaConf
 
     from napas_gpt.data.dataset import paper_split
     from napas_gpt.data.spatial import estimate_pitch
@@ -126,7 +126,7 @@ def twin_model(n_train: int, m: int, iters: int, seed: int) -> tuple[PredictorSp
     from napas_gpt.twin.grid import GridSpec, grid_experiment
     from napas_gpt.twin.plant import build_twin
 
-    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin = build_twin(twin_config())
     ds = grid_experiment(twin, GridSpec(step=0.004, repetitions=3), seed=seed)
     split = paper_split(ds, n_train=n_train, seed=seed)
     train_ds = ds.subset(np.isin(ds.experiment, split.train_experiments))

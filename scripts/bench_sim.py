@@ -32,7 +32,6 @@ from pathlib import Path
 import control
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.feedforward import load_feedforward_predictor
@@ -40,6 +39,7 @@ from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.trajectory import paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.testing import quick_predictor
+from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    twin_cfg = OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml")
+    twin_cfg = twin_config()
     twin = build_twin(twin_cfg)
     controller = design_controller(args.bandwidth, args.fs)
     trajectory = trajectory_of(args.duration, args.fs)

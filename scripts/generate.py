@@ -7,11 +7,14 @@ python scripts/generate.py twin.effects.tilt_trend.enabled=false grid.repetition
 import hydra
 from omegaconf import DictConfig
 
+from napas_gpt.config import register_all
 from napas_gpt.data.dataset import save_dataset
 from napas_gpt.data.statistics import repeat_deviation
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
+
+register_all()
 
 
 @hydra.main(config_path="../conf", config_name="generate", version_base="1.3")

@@ -12,8 +12,11 @@ run folder (``out_dir``); the logic is :func:`napas_gpt.sim.experiment.run_valid
 import hydra
 from omegaconf import DictConfig
 
+from napas_gpt.config import register_all
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.sim.experiment import run_validation
+
+register_all()
 
 
 @hydra.main(config_path="../conf", config_name="simulate", version_base="1.3")

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from omegaconf import OmegaConf
 
+from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
 
@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="session")
 def twin_cfg():
-    return OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml")
+    return twin_config()
 
 
 @pytest.fixture(scope="session")

@@ -49,7 +49,13 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
-from napas_gpt.constants import AXIS_NAMES, CONTROL_RATE_HZ, GRAVITY, NAPAS_MASSES
+from napas_gpt.constants import (
+    AXIS_NAMES,
+    CONTROL_RATE_HZ,
+    GRAVITY,
+    NAPAS_MASSES,
+    VALIDATION_BANDWIDTH_HZ,
+)
 from napas_gpt.errors import NapasError
 
 __all__ = [
@@ -302,7 +308,7 @@ def _block_diagonal(matrices: Sequence[FloatArray]) -> FloatArray:
 
 
 def design_controller(
-    bandwidth_hz: float = 9.5,
+    bandwidth_hz: float = VALIDATION_BANDWIDTH_HZ,
     fs: float = CONTROL_RATE_HZ,
     masses: Sequence[float] = NAPAS_MASSES,
     **rules: float,

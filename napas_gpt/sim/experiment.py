@@ -25,7 +25,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -33,24 +33,20 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_write_json
+from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
 from napas_gpt.sim.control import StageController, design_controller
 from napas_gpt.sim.feedforward import load_feedforward_predictor
-from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
-from napas_gpt.sim.twin_plant import DEFAULT_ROTATION_NOISE, plant_from_twin
+from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.plant import Twin, build_twin
 
 __all__ = [
-    "ControlConfig",
-    "SimConfig",
-    "TrajectoryConfig",
     "build_controller",
     "build_trajectory",
     "config_section",
@@ -64,64 +60,6 @@ __all__ = [
 ]
 
 VARIANTS = ("none", "gp", "oracle")
-
-
-@dataclass
-class TrajectoryConfig:
-    """The validation trajectory (``conf/trajectory/paper.yaml``), SI units.
-
-    ``waypoints`` None means :func:`paper_validation_waypoints`.
-    """
-
-    vmax: float = 0.002
-    amax: float = 0.02
-    jmax: float = 0.5
-    dmax: float = 20.0
-    dwell: float = 1.0
-    lead_in: float = 0.5
-    lead_out: float = 1.0
-    z_reference: float = 0.0
-    waypoints: list[list[float]] | None = None
-
-
-@dataclass
-class ControlConfig:
-    """Feedback design (``conf/control/default.yaml``): the paper's low-bandwidth loop."""
-
-    bandwidth_hz: float = 9.5
-    fs: float = 2000.0
-    integrator_ratio: float = 5.0
-    lead_ratio: float = 3.0
-    lowpass_ratio: float = 8.0
-    lowpass_damping: float = 0.7
-    masses: list[float] = field(default_factory=lambda: list(NAPAS_MASSES))
-
-
-@dataclass
-class SimConfig:
-    """Simulation settings (``conf/sim/default.yaml``, key ``sim``)."""
-
-    method: str = "fixed_point"
-    tol: float = 1e-12
-    max_iter: int = 50
-    block_length: int = DEFAULT_BLOCK_LENGTH
-    noise: bool = True
-    rotation_noise: float = DEFAULT_ROTATION_NOISE
-    initial_state: str = "equilibrium"
-    speed_sweep: list[float] = field(default_factory=list)
-    #: torch intra-op threads during the run (0: leave torch's setting). The loop's ops are
-    #: small; on a shared 2-core machine extra threads mostly add contention.
-    threads: int = 1
-
-    def loop_options(self) -> dict[str, Any]:
-        """The keyword arguments of :func:`~napas_gpt.sim.loop.simulate` these settings set."""
-        return {
-            "initial_state": self.initial_state,
-            "method": self.method,
-            "tol": self.tol,
-            "max_iter": self.max_iter,
-            "block_length": self.block_length,
-        }
 
 
 @contextlib.contextmanager

@@ -17,6 +17,7 @@ import scipy.signal
 import torch
 from torch import Tensor
 
+from napas_gpt.constants import GRAVITY, NAPAS_INERTIAS, NAPAS_MASS
 from napas_gpt.effects import Effect, StaticEffect
 from napas_gpt.errors import NapasError
 
@@ -88,7 +89,7 @@ class Sensors:
     """
 
     pose_noise: tuple[float, ...] = (0.1e-6, 0.1e-6, 0.1e-6, 0.2e-6, 0.2e-6, 0.2e-6)
-    force_noise: float = 0.36
+    force_noise: float = 0.34
     position_noise: float = 5e-9
 
 
@@ -104,9 +105,9 @@ class Twin:
     """
 
     effects: dict[str, Effect]
-    mass: float = 9.4
-    inertia: tuple[float, float, float] = (0.07, 0.07, 0.14)
-    gravity: float = 9.81
+    mass: float = NAPAS_MASS
+    inertia: tuple[float, float, float] = NAPAS_INERTIAS
+    gravity: float = GRAVITY
     drift: AirMountDrift = field(default_factory=AirMountDrift)
     sensors: Sensors = field(default_factory=Sensors)
 
@@ -183,9 +184,9 @@ def build_twin(cfg: Mapping[str, Any]) -> Twin:
     sensors = Sensors(**OmegaConf.to_container(cfg.sensors)) if "sensors" in cfg else Sensors()
     return Twin(
         effects=effects,
-        mass=float(cfg.get("mass", 9.4)),
-        inertia=tuple(cfg.get("inertia", (0.07, 0.07, 0.14))),
-        gravity=float(cfg.get("gravity", 9.81)),
+        mass=float(cfg.get("mass", NAPAS_MASS)),
+        inertia=tuple(cfg.get("inertia", NAPAS_INERTIAS)),
+        gravity=float(cfg.get("gravity", GRAVITY)),
         drift=drift,
         sensors=sensors,
     )

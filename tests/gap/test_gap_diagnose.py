@@ -16,6 +16,7 @@ from napas_gpt.data.log import ClosedLoopLog, load_log, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.gap import diagnose, write_report
 from napas_gpt.gap.core import DEFAULTS, merged_config
+from napas_gpt.twin.config import twin_config
 
 REQUIRED = ("top_effect", "selected", "ranking", "gap_rms_before", "gap_rms_after", "shrink_pct")
 
@@ -137,7 +138,7 @@ def test_sim_predictor_file_is_the_learned_static_model(tmp_path, controller):
     from napas_gpt.testing import quick_predictor
     from napas_gpt.twin.plant import build_twin
 
-    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin = build_twin(twin_config())
     path = quick_predictor(
         twin,
         tmp_path / "p.pt",

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from napas_gpt.data.dataset import paper_split
 from napas_gpt.data.spatial import estimate_pitch
@@ -18,6 +17,7 @@ from napas_gpt.gp.runner import selection_split
 from napas_gpt.gp.selection import SELECTION_METHODS, select_inducing, sr_score
 from napas_gpt.gp.sparse import SubsetOfRegressors
 from napas_gpt.gp.train import TrainConfig, train_exact
+from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
 
@@ -28,7 +28,7 @@ FAST = {"n_candidates": 64, "sgpr_iter": 8, "sgpr_lr": 0.02, "progress": False}
 
 @pytest.fixture(scope="module")
 def setup():
-    twin = build_twin(OmegaConf.load(ROOT / "conf" / "twin" / "napas.yaml"))
+    twin = build_twin(twin_config())
     ds = grid_experiment(twin, GridSpec(step=0.008, repetitions=3), seed=0)
     split = paper_split(ds, n_train=200, seed=0)
     model = DisturbanceGP(ds.w[split.train], ds.y[split.train], "linear_rbf_periodic")

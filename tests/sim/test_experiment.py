@@ -13,9 +13,8 @@ from omegaconf import OmegaConf
 
 from napas_gpt.data.log import load_log
 from napas_gpt.errors import NapasError
+from napas_gpt.sim.config import ControlConfig, TrajectoryConfig
 from napas_gpt.sim.experiment import (
-    ControlConfig,
-    TrajectoryConfig,
     build_controller,
     build_trajectory,
     config_section,
