@@ -45,12 +45,12 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm.auto import tqdm
 
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.metrics import best_fit_ratio
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, check_num_inducing, fit_sgpr
+from napas_gpt.progress import progress_bar
 
 __all__ = ["SELECTION_METHODS", "SelectionResult", "select_inducing", "sr_score"]
 
@@ -241,12 +241,8 @@ def _screen(
 ) -> None:
     """Screen every candidate subset by its SR BFR on the selection split (into scores)."""
     n_candidates = cand.shape[0]
-    bar = tqdm(
-        range(0, n_candidates, batch_size),
-        desc=f"random_best_of M={M}",
-        disable=not progress,
-        leave=False,
-        mininterval=1.0,
+    bar = progress_bar(
+        range(0, n_candidates, batch_size), desc=f"random_best_of M={M}", enabled=progress
     )
     for start in bar:
         idx = cand[start : start + batch_size]

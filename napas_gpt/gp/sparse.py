@@ -67,13 +67,13 @@ import torch
 from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import GaussianLikelihood
 from torch import Tensor
-from tqdm.auto import tqdm
 
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.kernels import kernel_parts
 from napas_gpt.gp.mll import cholesky_with_jitter
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.gp.posterior import PosteriorMean, kernel_hyperparameters, posterior_mean
+from napas_gpt.progress import progress_bar
 
 __all__ = [
     "SparseGPR",
@@ -335,7 +335,7 @@ def _adam_loop(
     opt = torch.optim.Adam(params, lr=lr)
     history: list[float] = []
     last_good = copy.deepcopy(state_of.state_dict())
-    bar = tqdm(range(steps), desc=label, disable=not progress, leave=False, mininterval=1.0)
+    bar = progress_bar(range(steps), desc=label, enabled=progress)
     for it in bar:
         opt.zero_grad(set_to_none=True)
         try:
@@ -355,7 +355,7 @@ def _adam_loop(
         last_good = copy.deepcopy(state_of.state_dict())
         loss.backward()
         opt.step()
-        bar.set_postfix(loss=f"{value:.4f}")
+        bar.set_postfix(loss=f"{value:.4f}", refresh=False)
     bar.close()
     # Adam stepped once past the last evaluated loss; keep that step only if it is finite.
     with torch.no_grad():

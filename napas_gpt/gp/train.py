@@ -15,12 +15,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from napas_gpt import __version__
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.io import atomic_path
+from napas_gpt.progress import progress_bar
 
 # 2: RBF lengthscales / outputscale on the log scale (raw values of format 1 differ).
 CHECKPOINT_FORMAT = 2
@@ -141,12 +141,10 @@ def _adam(
     last_good = {k: v.detach().clone() for k, v in model.state_dict().items()}
     t0 = time.perf_counter()
     converged = False
-    bar = tqdm(
+    bar = progress_bar(
         range(cfg.max_iter),
         desc=f"{label} {model.kernel_name} (N={model.train_z.shape[0]})",
-        disable=not cfg.progress,
-        leave=False,
-        mininterval=1.0,
+        enabled=cfg.progress,
     )
     for it in bar:
         opt.zero_grad(set_to_none=True)
@@ -164,7 +162,7 @@ def _adam(
         last_good = {k: v.detach().clone() for k, v in model.state_dict().items()}
         loss.backward()
         opt.step()
-        bar.set_postfix(nll=f"{value:.4f}")
+        bar.set_postfix(nll=f"{value:.4f}", refresh=False)
         if (
             checkpoint_path is not None
             and cfg.checkpoint_every
