@@ -5,6 +5,7 @@ Parity with the numpy oracle is asserted normwise (see ``test_spec.py``'s module
 
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -33,19 +34,33 @@ from napas_gpt.export import (
     write_c_predictor,
 )
 
-GOLDEN = Path(__file__).parent / "fixtures" / "c_golden"
-#: fixture folder -> (make_spec arguments, C name). The files were generated once from the
-#: f-string generator that preceded the template files; the templates must reproduce them.
-GOLDEN_CASES: dict[str, tuple[dict, str]] = {
-    "rbf_m11": ({"kernel": "rbf", "m": 11, "seed": 0}, "napas_ff"),
+#: case -> (make_spec arguments, C name, sha256 of the .h, of the .c). The digests are of the
+#: files the f-string generator that preceded the template files wrote; the templates must
+#: reproduce them byte for byte (a change of the generated C is then a deliberate one).
+GOLDEN_CASES: dict[str, tuple[dict, str, str, str]] = {
+    "rbf_m11": (
+        {"kernel": "rbf", "m": 11, "seed": 0},
+        "napas_ff",
+        "d17b4b9652722e7f3a98faf1e7e247315595eaf9e73788c8bc6252a662a389ff",
+        "bd5d2067973942f2e5d660ee8c115d21e682dc3010ea8d8b9085ab54bcb456e6",
+    ),
     "linear_rbf_m16_var": (
         {"kernel": "linear_rbf", "m": 16, "seed": 1, "variance": True},
         "napas_ff",
+        "2b6652773912fc38be46e6a189e79b3d9b80d9b02164c93ce6366fd415f9a158",
+        "4d498d5935b443f5e5cc8d5e32b3fc8a3278dbc7b9a0b80b0278b6e2eb818246",
     ),
-    "periodic_m11": ({"kernel": "linear_rbf_periodic", "m": 11, "seed": 2}, "napas_ff"),
+    "periodic_m11": (
+        {"kernel": "linear_rbf_periodic", "m": 11, "seed": 2},
+        "napas_ff",
+        "c0cd83ce1369696f1fb85314e4bebd3161f5a51154dce4f00894e3d61ce12903",
+        "88416e14dfbda28b7d25e184db7570d287e5e445d0d75f972e0d8a6d5c1ba423",
+    ),
     "periodic_m13_var": (
         {"kernel": "linear_rbf_periodic", "m": 13, "seed": 3, "variance": True},
         "my_ff",
+        "07fa7d1afb46d18729a9ab6d8839092d90642c9d34ce06a39f83ccf80b4a58e0",
+        "08304381e4eac59cf8eb0e5f768e9509f9641b6b8e04e6587b0e2a905dffa75e",
     ),
 }
 
@@ -55,15 +70,14 @@ def test_generated_c_is_byte_identical_to_the_golden_files(
     case: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Every kernel, with and without a variance matrix, M % 8 != 0 and == 0, another name."""
-    kwargs, name = GOLDEN_CASES[case]
+    kwargs, name, h_digest, c_digest = GOLDEN_CASES[case]
     kwargs = dict(kwargs)
-    # The header comment and meta.json carry the exporter version: pin the fixtures' one.
+    # The header comment and meta.json carry the exporter version: pin the golden one.
     monkeypatch.setattr(napas_gpt, "__version__", "0.1.0")
     spec = make_spec(kwargs.pop("kernel"), **kwargs)
     h_path, c_path = write_c_predictor(spec, tmp_path, name=name)
-    for path in (h_path, c_path):
-        golden = GOLDEN / case / path.name
-        assert path.read_bytes() == golden.read_bytes(), f"{path.name} differs from {golden}"
+    for path, digest in ((h_path, h_digest), (c_path, c_digest)):
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == digest, f"{path.name} changed"
 
 
 # ---------------------------------------------------------------------- parity
