@@ -43,7 +43,6 @@ __all__ = [
     "LoopState",
     "SensorEffect",
     "StaticEffect",
-    "finite_number",
     "parse_axes",
     "parse_axis",
 ]
@@ -121,17 +120,6 @@ def parse_axis(axis: str | int, where: str) -> int:
     if axis == "all":
         raise NapasError(f"{where}: expected one axis of {AXIS_NAMES}, got 'all'")
     return parse_axes([axis], where)[0]
-
-
-def finite_number(value: Any, name: str, where: str) -> float:
-    """``float(value)``, or a one-line NapasError naming ``name`` and ``where``."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise NapasError(f"{where}: {name} must be a number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise NapasError(f"{where}: {name} must be finite, got {value!r}")
-    return number
 
 
 @dataclass(frozen=True)

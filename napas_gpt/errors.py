@@ -9,6 +9,7 @@ user never sees a deep traceback for bad input.
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -35,3 +36,34 @@ def exit_on_user_error(func: F) -> F:
             sys.exit(2)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _number(value: Any, name: str, where: str, kind: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise NapasError(f"{where}: {name} must be {kind}, got {value!r}") from None
+
+
+def finite_number(value: Any, name: str, where: str) -> float:
+    """``float(value)`` if finite, else a one-line NapasError naming ``name`` and ``where``."""
+    number = _number(value, name, where, "a number")
+    if not math.isfinite(number):
+        raise NapasError(f"{where}: {name} must be finite, got {value!r}")
+    return number
+
+
+def positive_number(value: Any, name: str, where: str) -> float:
+    """``float(value)`` if finite and > 0, else a one-line NapasError."""
+    number = _number(value, name, where, "a positive number")
+    if not math.isfinite(number) or number <= 0.0:
+        raise NapasError(f"{where}: {name} must be positive and finite, got {value!r}")
+    return number
+
+
+def nonnegative_number(value: Any, name: str, where: str) -> float:
+    """``float(value)`` if finite and >= 0, else a one-line NapasError."""
+    number = _number(value, name, where, "a number >= 0")
+    if not math.isfinite(number) or number < 0.0:
+        raise NapasError(f"{where}: {name} must be >= 0 and finite, got {value!r}")
+    return number

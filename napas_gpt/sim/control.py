@@ -56,7 +56,7 @@ from napas_gpt.constants import (
     NAPAS_MASSES,
     VALIDATION_BANDWIDTH_HZ,
 )
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, positive_number
 
 __all__ = [
     "AxisController",
@@ -84,16 +84,6 @@ ComplexArray = NDArray[np.complex128]
 _RULE_NAMES = ("integrator_ratio", "lead_ratio", "lowpass_ratio", "lowpass_damping")
 
 
-def _positive(value: Any, name: str, where: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise NapasError(f"{where}: {name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(number) or number <= 0.0:
-        raise NapasError(f"{where}: {name} must be positive and finite, got {value!r}")
-    return number
-
-
 def _evaluate_discrete(num: ArrayLike, den: ArrayLike, freq_hz: ArrayLike, fs: float) -> Any:
     """``H(e^{j 2 pi f / fs})`` of a transfer function in ``z^-1`` polynomials."""
     z_inv = np.exp(-2j * np.pi * np.asarray(freq_hz, dtype=np.float64) / fs)
@@ -107,8 +97,8 @@ def zoh_double_integrator(mass: float, fs: float) -> tuple[FloatArray, FloatArra
     ``P_d(z) = Ts^2 / (2 m) (z^-1 + z^-2) / (1 - 2 z^-1 + z^-2)``, i.e. the exact
     recursion ``x[k+1] = x[k] + Ts v[k] + Ts^2 / (2 m) F[k]``, ``v[k+1] = v[k] + Ts / m F[k]``.
     """
-    m = _positive(mass, "mass", "zoh_double_integrator")
-    ts = 1.0 / _positive(fs, "fs", "zoh_double_integrator")
+    m = positive_number(mass, "mass", "zoh_double_integrator")
+    ts = 1.0 / positive_number(fs, "fs", "zoh_double_integrator")
     gain = ts**2 / (2.0 * m)
     return np.array([0.0, gain, gain]), np.array([1.0, -2.0, 1.0])
 
@@ -211,13 +201,13 @@ def design_axis_controller(
             ZOH plant of ``mass`` that is unstable.
     """
     where = "design_axis_controller"
-    m = _positive(mass, "mass", where)
-    fc = _positive(bandwidth_hz, "bandwidth_hz", where)
-    fs = _positive(fs, "fs", where)
-    ri = _positive(integrator_ratio, "integrator_ratio", where)
-    rl = _positive(lead_ratio, "lead_ratio", where)
-    rlp = _positive(lowpass_ratio, "lowpass_ratio", where)
-    zeta = _positive(lowpass_damping, "lowpass_damping", where)
+    m = positive_number(mass, "mass", where)
+    fc = positive_number(bandwidth_hz, "bandwidth_hz", where)
+    fs = positive_number(fs, "fs", where)
+    ri = positive_number(integrator_ratio, "integrator_ratio", where)
+    rl = positive_number(lead_ratio, "lead_ratio", where)
+    rlp = positive_number(lowpass_ratio, "lowpass_ratio", where)
+    zeta = positive_number(lowpass_damping, "lowpass_damping", where)
     if rl < 1.0:
         raise NapasError(f"{where}: lead_ratio must be >= 1 (pole above zero), got {rl:g}")
     if fc >= fs / 2.0:
@@ -439,7 +429,7 @@ def loop_frequency_response(
     axis: AxisController, mass: float | None = None, freq_hz: ArrayLike | None = None
 ) -> LoopResponse:
     """Evaluate C, P_d, L, S, T and PS at ``freq_hz`` (default :func:`frequency_grid`)."""
-    m = axis.mass if mass is None else _positive(mass, "mass", "loop_frequency_response")
+    m = axis.mass if mass is None else positive_number(mass, "mass", "loop_frequency_response")
     f = frequency_grid(axis) if freq_hz is None else np.asarray(freq_hz, dtype=np.float64)
     controller = axis.frequency_response(f)
     plant = _evaluate_discrete(*zoh_double_integrator(m, axis.fs), f, axis.fs)
@@ -512,7 +502,7 @@ def loop_analysis(
     decided by the closed-loop poles, not by the margins. ``mass`` defaults to the
     design mass.
     """
-    m = axis.mass if mass is None else _positive(mass, "mass", "loop_analysis")
+    m = axis.mass if mass is None else positive_number(mass, "mass", "loop_analysis")
     num_p, den_p = zoh_double_integrator(m, axis.fs)
 
     def open_loop(f: Any) -> Any:

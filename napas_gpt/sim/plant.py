@@ -40,8 +40,8 @@ import numpy as np
 from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES, GRAVITY, NAPAS_MASSES
-from napas_gpt.effects import DynamicEffect, Effect, SensorEffect, finite_number
-from napas_gpt.errors import NapasError
+from napas_gpt.effects import DynamicEffect, Effect, SensorEffect
+from napas_gpt.errors import NapasError, finite_number
 
 __all__ = ["DriftModel", "RigidBodyPlant", "StaticDisturbance"]
 

@@ -42,7 +42,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, nonnegative_number, positive_number
 
 __all__ = [
     "CONSTANT_VELOCITY_SEGMENT",
@@ -91,26 +91,6 @@ class Phase(IntEnum):
     STANDSTILL = 0
     ACCELERATING = 1
     CONSTANT_VELOCITY = 2
-
-
-def _check_positive(value: float, name: str, where: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise NapasError(f"{where}: {name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(number) or number <= 0.0:
-        raise NapasError(f"{where}: {name} must be positive and finite, got {value!r}")
-    return number
-
-
-def _check_sampling_time(ts: float, where: str) -> float:
-    try:
-        number = float(ts)
-    except (TypeError, ValueError):
-        raise NapasError(f"{where}: ts must be a number >= 0, got {ts!r}") from None
-    if not math.isfinite(number) or number < 0.0:
-        raise NapasError(f"{where}: ts (sampling time) must be >= 0 and finite, got {ts!r}")
-    return number
 
 
 def _round_up_to_samples(duration: float, ts: float) -> int:
@@ -415,11 +395,11 @@ def fourth_order_profile(
         raise NapasError(f"{where}: distance must be a number, got {distance!r}") from None
     if not math.isfinite(p_signed):
         raise NapasError(f"{where}: distance must be finite, got {distance!r}")
-    v = _check_positive(vmax, "vmax (velocity bound)", where)
-    a = _check_positive(amax, "amax (acceleration bound)", where)
-    j = _check_positive(jmax, "jmax (jerk bound)", where)
-    d = _check_positive(dmax, "dmax (snap bound)", where)
-    ts = _check_sampling_time(ts, where)
+    v = positive_number(vmax, "vmax (velocity bound)", where)
+    a = positive_number(amax, "amax (acceleration bound)", where)
+    j = positive_number(jmax, "jmax (jerk bound)", where)
+    d = positive_number(dmax, "dmax (snap bound)", where)
+    ts = nonnegative_number(ts, "ts (sampling time)", where)
     bounds = (v, a, j, d)
     p = abs(p_signed)
 
@@ -586,13 +566,7 @@ def paper_validation_waypoints() -> FloatArray:
 
 
 def _dwell_samples(duration: float, ts: float, name: str) -> int:
-    try:
-        value = float(duration)
-    except (TypeError, ValueError):
-        raise NapasError(f"xy_path: {name} must be a number >= 0, got {duration!r}") from None
-    if not math.isfinite(value) or value < 0.0:
-        raise NapasError(f"xy_path: {name} must be >= 0 and finite, got {duration!r}")
-    return _round_up_to_samples(value, ts)
+    return _round_up_to_samples(nonnegative_number(duration, name, "xy_path"), ts)
 
 
 def xy_path(
@@ -655,11 +629,11 @@ def xy_path(
                 f"{where}: waypoint {i} ({x:g}, {y:g}) m is outside the stage range "
                 f"x in [{xmin:g}, {xmax:g}], y in [{ymin:g}, {ymax:g}] m"
             )
-    ts = _check_sampling_time(ts, where)
+    ts = nonnegative_number(ts, "ts (sampling time)", where)
     if ts == 0.0:
         raise NapasError(f"{where}: ts (sampling time) must be > 0 for a sampled trajectory")
     for value, name in ((vmax, "vmax"), (amax, "amax"), (jmax, "jmax"), (dmax, "dmax")):
-        _check_positive(value, name, where)
+        positive_number(value, name, where)
     n_dwell = _dwell_samples(dwell, ts, "dwell")
     n_lead_in = _dwell_samples(lead_in, ts, "lead_in")
     n_lead_out = _dwell_samples(lead_out, ts, "lead_out")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from napas_gpt.effects import DynamicEffect, Effect, SensorEffect, finite_number
-from napas_gpt.errors import NapasError
+from napas_gpt.effects import DynamicEffect, Effect, SensorEffect
+from napas_gpt.errors import NapasError, finite_number
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.twin.plant import Twin
 

@@ -12,27 +12,13 @@ under ``twin.effects`` (loop effects off by default) and are switched on like an
 Several actuator effects add: each sees the commanded wrench, not the output of another
 effect.
 
-Default magnitudes (z-error change on the default validation trajectory)
------------------------------------------------------------------------
-Each default switched on alone in the twin, on the paper trajectory of
-``conf/trajectory/paper.yaml`` (2 mm/s, 9.5 Hz loop, no GP feedforward, seed 0): the
-l2/sqrt(N) and l_inf of the *change* of the measured z error, against the part of the z
-error that the 5 nm interferometer noise makes (l2 5.1 nm, l_inf 25 nm). Computed with
-:func:`napas_gpt.sim.experiment.effect_z_error_change`;
-``tests/sim/test_loop.py`` checks the directions on a faster move.
-
-=========================  ==============================================  ======  =======
-effect                     default                                         l2      l_inf
-=========================  ==============================================  ======  =======
-``eddy_damping``           c_z = 40 N s/m, c_d = 20 N s/m, w = 2 m/s       10 nm   182 nm
-``force_crosstalk``        k_x = 0.02, k_y = -0.015 (1-2 % commutation)    15 nm   263 nm
-``actuator_delay``         tau = 1 ms (two samples at 2 kHz), all axes     6.8 nm  103 nm
-``gain_error``             eps = 1 % on z                                  76 nm   223 nm
-``sensor_periodic_error``  a = 5 nm, lambda_s = 316.4 nm (He-Ne / 2), y    3.5 nm  8.9 nm
-=========================  ==============================================  ======  =======
-
-At 2 mm/s the eddy lift is negligible; its z change comes from the in-plane drag, which
-moves x, y by ~um and so shifts ``F_dist``. Faster scans scale the motion effects up.
+Defaults (each physically plausible for a planar motor of this size; their z-error change
+on the validation trajectory is measured by
+:func:`napas_gpt.sim.experiment.effect_z_error_change`, table in ``docs/benchmarks.md``):
+``eddy_damping`` c_z = 40 N s/m, c_d = 20 N s/m, w = 2 m/s; ``force_crosstalk``
+k_x = 0.02, k_y = -0.015 (1-2 % commutation error); ``actuator_delay`` 1 ms (two samples
+at 2 kHz) on all axes; ``gain_error`` 1 % on z; ``sensor_periodic_error`` 5 nm at the
+316.4 nm He-Ne half wavelength on z from y.
 """
 
 from __future__ import annotations
@@ -48,11 +34,10 @@ from napas_gpt.effects import (
     DynamicEffect,
     LoopState,
     SensorEffect,
-    finite_number,
     parse_axes,
     parse_axis,
 )
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, finite_number
 
 __all__ = [
     "ActuatorDelay",
