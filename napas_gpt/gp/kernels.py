@@ -26,6 +26,7 @@ It is split into two :class:`gpytorch.kernels.Kernel` classes, one concept each:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Sequence
 
@@ -53,6 +54,29 @@ KERNEL_NAMES: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
 def _as_like(value: Tensor | float, like: Tensor) -> Tensor:
     # Straight to like's dtype: torch.as_tensor(1.7) would round through float32 first.
     return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+
+
+def _get_hyperparameter(name: str, module: Kernel) -> Tensor:
+    return getattr(module, name)
+
+
+def _set_hyperparameter(setter: str, module: Kernel, value: Tensor) -> None:
+    getattr(module, setter)(value)
+
+
+def _register_prior(kernel: Kernel, name: str, prior: Prior) -> None:
+    """Register ``<name>_prior`` on the constrained hyperparameter ``name``.
+
+    ``partial`` s of module functions (not lambdas) keep the kernel picklable with priors
+    set; gpytorch reads the closures' signatures.
+    """
+    _check_prior(prior)
+    kernel.register_prior(
+        f"{name}_prior",
+        prior,
+        functools.partial(_get_hyperparameter, name),
+        functools.partial(_set_hyperparameter, f"_set_{name}"),
+    )
 
 
 def _check_prior(prior: Prior | None) -> None:
@@ -149,13 +173,7 @@ class RBFPeriodicKernel(Kernel):
             Positive() if outputscale_constraint is None else outputscale_constraint,
         )
         if outputscale_prior is not None:
-            _check_prior(outputscale_prior)
-            self.register_prior(
-                "outputscale_prior",
-                outputscale_prior,
-                RBFPeriodicKernel._outputscale_param,
-                RBFPeriodicKernel._outputscale_closure,
-            )
+            _register_prior(self, "outputscale", outputscale_prior)
 
         # A buffer, not a parameter: it is a fixed property of the data standardisation. It
         # carries the batch shape (like the lengthscale) so Kernel.__getitem__/expand_batch,
@@ -172,13 +190,7 @@ class RBFPeriodicKernel(Kernel):
                 Positive() if period_length_constraint is None else period_length_constraint,
             )
             if period_length_prior is not None:
-                _check_prior(period_length_prior)
-                self.register_prior(
-                    "period_length_prior",
-                    period_length_prior,
-                    RBFPeriodicKernel._period_length_param,
-                    RBFPeriodicKernel._period_length_closure,
-                )
+                _register_prior(self, "period_length", period_length_prior)
             self.register_parameter(
                 "raw_periodic_lengthscale", torch.nn.Parameter(torch.zeros(*batch_shape, 1, 1))
             )
@@ -189,13 +201,7 @@ class RBFPeriodicKernel(Kernel):
                 else periodic_lengthscale_constraint,
             )
             if periodic_lengthscale_prior is not None:
-                _check_prior(periodic_lengthscale_prior)
-                self.register_prior(
-                    "periodic_lengthscale_prior",
-                    periodic_lengthscale_prior,
-                    RBFPeriodicKernel._periodic_lengthscale_param,
-                    RBFPeriodicKernel._periodic_lengthscale_closure,
-                )
+                _register_prior(self, "periodic_lengthscale", periodic_lengthscale_prior)
         elif any(
             p is not None
             for p in (
@@ -206,31 +212,6 @@ class RBFPeriodicKernel(Kernel):
             )
         ):
             raise ValueError("period/periodic-lengthscale options given with periodic=False")
-
-    # Static closures (not lambdas) keep the kernel picklable when priors are set.
-    @staticmethod
-    def _outputscale_param(m: RBFPeriodicKernel) -> Tensor:
-        return m.outputscale
-
-    @staticmethod
-    def _outputscale_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
-        m._set_outputscale(v)
-
-    @staticmethod
-    def _period_length_param(m: RBFPeriodicKernel) -> Tensor:
-        return m.period_length
-
-    @staticmethod
-    def _period_length_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
-        m._set_period_length(v)
-
-    @staticmethod
-    def _periodic_lengthscale_param(m: RBFPeriodicKernel) -> Tensor:
-        return m.periodic_lengthscale
-
-    @staticmethod
-    def _periodic_lengthscale_closure(m: RBFPeriodicKernel, v: Tensor) -> None:
-        m._set_periodic_lengthscale(v)
 
     def _set_lengthscale(self, value: Tensor | float) -> None:
         # Override only to avoid gpytorch's float32 round trip of a Python float.
@@ -426,41 +407,13 @@ class OffsetLinearKernel(Kernel):
             "raw_variance", Positive() if variance_constraint is None else variance_constraint
         )
         if variance_prior is not None:
-            _check_prior(variance_prior)
-            self.register_prior(
-                "variance_prior",
-                variance_prior,
-                OffsetLinearKernel._variance_param,
-                OffsetLinearKernel._variance_closure,
-            )
+            _register_prior(self, "variance", variance_prior)
         # Unconstrained: raw_offset *is* the offset (raw_ + property, like ConstantMean).
         self.register_parameter(
             "raw_offset", torch.nn.Parameter(torch.zeros(*batch_shape, 1, self.num_dims))
         )
         if offset_prior is not None:
-            _check_prior(offset_prior)
-            self.register_prior(
-                "offset_prior",
-                offset_prior,
-                OffsetLinearKernel._offset_param,
-                OffsetLinearKernel._offset_closure,
-            )
-
-    @staticmethod
-    def _variance_param(m: OffsetLinearKernel) -> Tensor:
-        return m.variance
-
-    @staticmethod
-    def _variance_closure(m: OffsetLinearKernel, v: Tensor) -> None:
-        m._set_variance(v)
-
-    @staticmethod
-    def _offset_param(m: OffsetLinearKernel) -> Tensor:
-        return m.offset
-
-    @staticmethod
-    def _offset_closure(m: OffsetLinearKernel, v: Tensor) -> None:
-        m._set_offset(v)
+            _register_prior(self, "offset", offset_prior)
 
     @property
     def offset(self) -> Tensor:
