@@ -22,8 +22,8 @@ constant within a 10 s log and frame coupling is a constant force that no single
 tell from a gain error (``--drift-time 900`` shows it).
 
 The diagnosis sees only the logs and the learned model (never ``meta.twin_ground_truth``).
-Without the closed-loop simulator (``napas_gpt.sim.loop``) the logs come from a fallback:
-the gap package's own per-axis loop with the effects as true-parameter plug-ins.
+The logs come from the closed-loop simulator with the twin's effects as plug-ins; the
+diagnosis re-simulates them with the same engine and the fitted candidates as plug-ins.
 
     python scripts/bench_gap.py                     # all cases, ~10 s logs
     python scripts/bench_gap.py --cases none,eddy_damping --quick
@@ -35,7 +35,6 @@ The last line is ``attribution accuracy: <x>`` (correct cases / cases).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import platform
@@ -45,12 +44,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from omegaconf import OmegaConf
 
+from napas_gpt.constants import CONTROL_RATE_HZ, NAPAS_MASS
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap import diagnose
 from napas_gpt.sim.control import design_controller
+from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
+from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.twin import loop_effects
 from napas_gpt.twin.plant import AirMountDrift, Twin, build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,7 +76,15 @@ CASES: dict[str, tuple[str, ...]] = {
     "jerk_force": ("jerk_force",),
 }
 OUT_OF_LIBRARY = ("floor_vibration", "jerk_force")
-TS = 1.0 / 2000.0
+TS = 1.0 / CONTROL_RATE_HZ
+#: The twin's loop-effect plug-ins of the dynamic / sensor cases (default magnitudes).
+PLUG_INS = {
+    "eddy_damping": loop_effects.EddyDamping,
+    "force_crosstalk": loop_effects.ForceCrosstalk,
+    "actuator_delay": loop_effects.ActuatorDelay,
+    "gain_error": loop_effects.GainError,
+    "sensor_periodic_error": loop_effects.SensorPeriodicError,
+}
 
 
 def expected(case: str) -> str:
@@ -163,7 +175,7 @@ def _exogenous_force(effects: tuple[str, ...], traj: Trajectory) -> np.ndarray |
             2 * np.pi * 4.3 * t + 1.1
         )
     if "jerk_force" in effects:
-        force[:, :2] += 9.4 * 2e-3 * traj.jerk
+        force[:, :2] += NAPAS_MASS * 2e-3 * traj.jerk
     return force if np.any(force) else None
 
 
@@ -173,11 +185,8 @@ def make_case(
     quick: bool = False,
     seed: int = 0,
     drift_time: float = 2.0,
-    fallback: bool = False,
 ) -> Case:
     """Simulate the two logs of case ``name`` (module docstring)."""
-    import torch
-
     effects = CASES[name]
     twin = make_twin(drift_time)
     learned_names = [n for n in twin.static_effects if n not in effects]
@@ -191,109 +200,21 @@ def make_case(
     train_traj, held_traj = trajectories(quick)
     controller = design_controller()
     logs = []
-    have_sim = not fallback and importlib.util.find_spec("napas_gpt.sim.loop") is not None
     for i, traj in enumerate((train_traj, held_traj)):
         force = _exogenous_force(effects, traj)
-        if have_sim:
-            from napas_gpt.sim.loop import simulate
-            from napas_gpt.sim.twin_plant import plant_from_twin
-            from napas_gpt.twin import loop_effects as sim_plant
-
-            plug_ins = {
-                "eddy_damping": sim_plant.EddyDamping,
-                "force_crosstalk": sim_plant.ForceCrosstalk,
-                "actuator_delay": sim_plant.ActuatorDelay,
-                "gain_error": sim_plant.GainError,
-                "sensor_periodic_error": sim_plant.SensorPeriodicError,
-            }
-            plant = plant_from_twin(twin, effects=[plug_ins[e]() for e in effects if e in plug_ins])
-            result = simulate(
-                traj,
-                controller,
-                plant,
-                feedforward=learned_torch,
-                seed=seed * 100 + 10 + i,
-                force_disturbance=None if force is None else torch.as_tensor(force)[None],
-            )
-            log = result.to_log()
-        else:
-            log = _fallback_log(
-                twin, effects, traj, controller, learned, force, seed * 100 + 10 + i
-            )
+        plant = plant_from_twin(twin, effects=[PLUG_INS[e]() for e in effects if e in PLUG_INS])
+        result = simulate(
+            traj,
+            controller,
+            plant,
+            feedforward=learned_torch,
+            seed=seed * 100 + 10 + i,
+            force_disturbance=None if force is None else torch.as_tensor(force)[None],
+        )
+        log = result.to_log()
         log.source = f"<{name} {'train' if i == 0 else 'heldout'}>"
         logs.append(log)
-    return Case(name, logs[0], logs[1], learned, "napas_gpt.sim.loop" if have_sim else "fallback")
-
-
-def _fallback_log(
-    twin: Twin,
-    effects: tuple[str, ...],
-    traj: Trajectory,
-    controller: Any,
-    learned: Any,
-    force: np.ndarray | None,
-    seed: int,
-) -> ClosedLoopLog:
-    """A twin log from the gap package's per-axis loop (no closed-loop simulator)."""
-    from napas_gpt.constants import NAPAS_MASSES
-    from napas_gpt.gap import candidates as cand
-    from napas_gpt.gap.replay import SimModel, replay
-    from napas_gpt.sim.control import rigid_body_feedforward
-
-    rng = np.random.default_rng(seed)
-    n = len(traj)
-    ref = np.zeros((n, 6))
-    ref[:, :2] = traj.pos
-    acc = np.zeros((n, 6))
-    acc[:, :2] = traj.acc
-    pose = twin.drift.sample(np.arange(n) * TS, rng)
-    pose_meas = pose + np.asarray(twin.sensors.pose_noise) * rng.standard_normal((n, 6))
-    w_ref = np.concatenate([ref[:, :2], pose_meas], axis=1)
-    f_ff = rigid_body_feedforward(acc) - np.pad(learned(w_ref)[:, None], ((0, 0), (2, 3)))
-    template = ClosedLoopLog(
-        t=np.arange(n) * TS,
-        ref=ref,
-        q=ref,
-        q_cm=pose_meas,
-        f_fb=np.zeros((n, 6)),
-        f_ff=f_ff,
-        meta={"sample_rate": 1.0 / TS},
-        source="<fallback>",
-    )
-    signals = cand.signals_from_log(template, NAPAS_MASSES)
-    true_static = np.zeros((n, 6))
-    true_static[:, 2] = twin.static_disturbance(np.concatenate([ref[:, :2], pose], axis=1)).numpy()
-    terms: list[cand.LoopTerm] = [cand.ExogenousTerm("static", "force", true_static)]
-    noise = np.zeros((n, 6))
-    noise[:, :3] = twin.sensors.position_noise * rng.standard_normal((n, 3))
-    noise[:, 3:] = 5e-8 * rng.standard_normal((n, 3))
-    terms.append(cand.ExogenousTerm("noise", "measurement", noise))
-    if force is not None:
-        terms.append(cand.ExogenousTerm("exogenous", "force", force))
-    true_params = {
-        "eddy_damping": (cand.EddyDamping(), [20.0, 20.0, 40.0, 10.0], {}),
-        "force_crosstalk": (cand.ForceCrosstalk(), [0.02, -0.015], {}),
-        "actuator_delay": (cand.ActuatorDelay(), [], {"delay": 1e-3}),
-        "gain_error": (cand.GainError(), [0.01], {}),
-    }
-    for e in effects:
-        if e in true_params:
-            c, th, nl = true_params[e]
-            terms.append(
-                cand.FittedCandidate(c, np.asarray(th, dtype=float), nl).loop_term(signals)
-            )
-    model = SimModel(controller=controller, masses=np.asarray(NAPAS_MASSES), static_model=None)
-    trace = replay(template, model, terms, signals)
-    return ClosedLoopLog(
-        t=template.t,
-        ref=ref,
-        q=trace.q,
-        q_cm=pose_meas,
-        f_fb=trace.f_fb,
-        f_ff=f_ff,
-        meta={"sample_rate": 1.0 / TS, "source": "fallback per-axis twin"},
-        source="<fallback>",
-    )
+    return Case(name, logs[0], logs[1], learned, "napas_gpt.sim.loop")
 
 
 def judge(case: str, report: Any) -> bool:
@@ -327,18 +248,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="~3 s logs instead of ~10 s")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--drift-time", type=float, default=2.0, help="air-mount sway time [s]")
-    parser.add_argument("--backend", default="auto", help="gap.sim.backend")
-    parser.add_argument(
-        "--fallback", action="store_true", help="twin logs from the gap package's own loop"
-    )
     parser.add_argument("--markdown", type=Path, default=None, help="write the tables here")
     args = parser.parse_args()
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = sorted(set(names) - set(CASES))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; expected {list(CASES)}")
-    import torch
-
     print(
         f"bench_gap: {len(names)} cases | {'quick' if args.quick else 'full'} logs | "
         f"torch {torch.__version__} | {os.cpu_count()} cpus | {platform.machine()} | "
@@ -347,18 +262,10 @@ def main() -> None:
     rows = []
     for name in names:
         t0 = time.perf_counter()
-        case = make_case(
-            name,
-            quick=args.quick,
-            seed=args.seed,
-            drift_time=args.drift_time,
-            fallback=args.fallback,
-        )
+        case = make_case(name, quick=args.quick, seed=args.seed, drift_time=args.drift_time)
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
-        report = diagnose(
-            case.train, case.heldout, {"sim": {"backend": args.backend}}, static_model=case.learned
-        )
+        report = diagnose(case.train, case.heldout, static_model=case.learned)
         t_diag = time.perf_counter() - t0
         ok = judge(name, report)
         top_row = report.ranking[0]

@@ -15,6 +15,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.config import register_all
 from napas_gpt.data.log import load_log
 from napas_gpt.errors import NapasError, exit_on_user_error
 from napas_gpt.gap import diagnose, write_report
@@ -27,6 +28,9 @@ def _path(value: object, key: str) -> Path:
     if not path.is_file():
         raise NapasError(f"{key}: log file {path} does not exist")
     return path
+
+
+register_all()  # the structured configs conf/ extends, before Hydra composes
 
 
 @hydra.main(config_path="../conf", config_name="diagnose", version_base="1.3")

@@ -8,8 +8,11 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from napas_gpt.config import register_all
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.pipeline import reproduce
+
+register_all()  # the structured configs conf/ extends, before Hydra composes
 
 
 @hydra.main(config_path="../conf", config_name="reproduce", version_base="1.3")

@@ -20,7 +20,7 @@ Bands
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -28,9 +28,11 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import NDArray
 
-from napas_gpt.data.log import AXES
-from napas_gpt.gap.attribution import NoiseModel
-from napas_gpt.gap.candidates import Signals, coil_frame_position
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.data.geometry import translator_in_coil_frame
+from napas_gpt.gap.config import LocalizeSection, section
+from napas_gpt.gap.noise import NoiseModel
+from napas_gpt.gap.signals import Signals, segments_mask
 
 FloatArray = NDArray[np.float64]
 
@@ -44,6 +46,7 @@ __all__ = [
     "derive_phases",
     "display_band",
     "estimate_pitch",
+    "localization",
 ]
 
 #: Phase label -> name (-1: invalid sample).
@@ -98,13 +101,6 @@ def display_band(
     return out
 
 
-def _mask(segments: Sequence[tuple[int, int]], n: int) -> NDArray[np.bool_]:
-    m = np.zeros(n, dtype=bool)
-    for a, b in segments:
-        m[a:b] = True
-    return m
-
-
 def _rms(x: FloatArray, axis: int = 0) -> FloatArray:
     return np.sqrt(np.nanmean(x**2, axis=axis)) if x.size else np.full(x.shape[1:], np.nan)
 
@@ -117,9 +113,9 @@ def by_axis(
     present: Sequence[str],
 ) -> dict[str, dict[str, float]]:
     """Per axis: error-gap rms [m / rad], display-band force rms [N / N m], excess."""
-    mask = _mask(segments, len(error_gap))
+    mask = segments_mask(segments, len(error_gap))
     out = {}
-    for i, a in enumerate(AXES):
+    for i, a in enumerate(AXIS_NAMES):
         out[a] = {
             "error_rms": float(_rms(error_gap[mask, i])),
             "error_peak": float(np.nanmax(np.abs(error_gap[mask, i]))) if mask.any() else math.nan,
@@ -137,7 +133,7 @@ def by_phase(
     segments: Sequence[tuple[int, int]],
 ) -> dict[str, dict[str, Any]]:
     """Per phase: share of samples, error-gap rms and display-band force rms per axis."""
-    mask = _mask(segments, len(phase))
+    mask = segments_mask(segments, len(phase))
     total = int(mask.sum())
     out: dict[str, dict[str, Any]] = {}
     for label, name in PHASE_NAMES.items():
@@ -147,10 +143,11 @@ def by_phase(
             "fraction": count / total if total else 0.0,
             "samples": count,
             "error_rms": {
-                a: float(_rms(error_gap[m, i])) if count else None for i, a in enumerate(AXES)
+                a: float(_rms(error_gap[m, i])) if count else None for i, a in enumerate(AXIS_NAMES)
             },
             "force_rms": {
-                a: float(_rms(force_display[m, i])) if count else None for i, a in enumerate(AXES)
+                a: float(_rms(force_display[m, i])) if count else None
+                for i, a in enumerate(AXIS_NAMES)
             },
         }
     return out
@@ -213,7 +210,7 @@ def by_band(
     excess = np.maximum(pf - noise_p, 0.0)
     excess_total = excess.sum(axis=0)
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for i, a in enumerate(AXES):
+    for i, a in enumerate(AXIS_NAMES):
         rows = {}
         for j in range(len(edges) - 1):
             rows[_band_name(edges[j], edges[j + 1], fs)] = {
@@ -236,10 +233,17 @@ def by_space(
     axis: int = 2,
 ) -> dict[str, Any]:
     """Binned x-y map (measured in-plane position) of one axis' display-band force gap."""
-    mask = _mask(segments, len(signals)) & np.isfinite(force_display[:, axis])
+    mask = segments_mask(segments, len(signals)) & np.isfinite(force_display[:, axis])
     xy = signals.q[:, :2]
     if not mask.any():
-        return {"axis": AXES[axis], "bin_size": bin_size, "x": [], "y": [], "mean": [], "count": []}
+        return {
+            "axis": AXIS_NAMES[axis],
+            "bin_size": bin_size,
+            "x": [],
+            "y": [],
+            "mean": [],
+            "count": [],
+        }
     lo = np.floor(xy[mask].min(axis=0) / bin_size) * bin_size
     hi = np.ceil(xy[mask].max(axis=0) / bin_size) * bin_size + bin_size
     nx = max(int(round((hi[0] - lo[0]) / bin_size)), 1)
@@ -252,7 +256,7 @@ def by_space(
     np.add.at(count, (iy, ix), 1.0)
     mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
     return {
-        "axis": AXES[axis],
+        "axis": AXIS_NAMES[axis],
         "bin_size": bin_size,
         "x": (lo[0] + (np.arange(nx) + 0.5) * bin_size).tolist(),
         "y": (lo[1] + (np.arange(ny) + 0.5) * bin_size).tolist(),
@@ -281,7 +285,7 @@ def estimate_pitch(
     Regressors ``cos/sin(2 pi u / p), cos/sin(2 pi v / p)`` in the coil frame; coarse
     log grid then a bounded refinement. Returns ``(pitch, R^2)``.
     """
-    u, v = coil_frame_position(signals.q[:, :2], signals.q_cm)
+    u, v = translator_in_coil_frame(signals.q[:, :2], signals.q_cm)
     u, v, y = u[mask], v[mask], z_gap[mask]
     if len(y) < 16 or float(np.std(y)) == 0.0:
         return math.nan, 0.0
@@ -320,7 +324,7 @@ def coherence(
     through the same display low-pass; ``r`` is Pearson's correlation on valid samples.
     """
     n = len(signals)
-    mask = _mask(segments, n) & np.all(np.isfinite(force_display), axis=1)
+    mask = segments_mask(segments, n) & np.all(np.isfinite(force_display), axis=1)
     pitch, r2_pitch = estimate_pitch(signals, force_display[:, 2], mask, pitch_range)
     speed2 = (signals.ref_vel[:, 0] ** 2 + signals.ref_vel[:, 1] ** 2)[:, None]
     regs = {
@@ -347,7 +351,7 @@ def coherence(
     filt = display_band(raw, segments, signals.fs, cutoff_hz)
     harmonics = None
     if math.isfinite(pitch):
-        u, v = coil_frame_position(signals.q[:, :2], signals.q_cm)
+        u, v = translator_in_coil_frame(signals.q[:, :2], signals.q_cm)
         k = 2 * math.pi / pitch
         harmonics = display_band(
             np.column_stack([np.cos(k * u), np.sin(k * u), np.cos(k * v), np.sin(k * v)]),
@@ -361,7 +365,7 @@ def coherence(
         rows = {}
         sy = float(np.std(y))
         for j, name in enumerate(names):
-            if name == f"f_cmd_{AXES[i]}":
+            if name == f"f_cmd_{AXIS_NAMES[i]}":
                 # An axis' own command is the loop's response to its gap (r ~ -1 for any
                 # gap the integrator holds): not evidence of a cause.
                 continue
@@ -374,7 +378,7 @@ def coherence(
             ((k, v) for k, v in rows.items() if k != "pitch_harmonics_r2"),
             key=lambda kv: -abs(kv[1]),
         )
-        out["axes"][AXES[i]] = {
+        out["axes"][AXIS_NAMES[i]] = {
             "correlation": rows,
             "strongest": [k for k, _ in ranked[:3]],
         }
@@ -390,10 +394,15 @@ def localization(
     noise: NoiseModel,
     excess_ratio: FloatArray,
     present: Sequence[str],
-    cfg: Mapping[str, Any],
+    cfg: LocalizeSection | Any = None,
 ) -> tuple[dict[str, Any], FloatArray]:
-    """All localizations of one part; returns ``(dict, display-band force)``."""
-    cutoff = float(cfg.get("display_lowpass_hz", 100.0))
+    """All localizations of one part; returns ``(dict, display-band force)``.
+
+    ``cfg`` is ``gap.localize`` (:class:`~napas_gpt.gap.config.LocalizeSection` or a
+    mapping of its keys).
+    """
+    cfg = section(LocalizeSection, cfg, "gap.localize")
+    cutoff = float(cfg.display_lowpass_hz)
     fd = display_band(np.nan_to_num(force), segments, signals.fs, cutoff)
     out = {
         "by_axis": by_axis(error_gap, fd, segments, excess_ratio, present),
@@ -404,11 +413,11 @@ def localization(
             segments,
             signals.fs,
             noise,
-            cfg.get("bands", (0.0, 1.0, 5.0, 20.0, 100.0, math.inf)),
+            [float(b) for b in cfg.bands],
         ),
-        "by_space": by_space(signals, fd, segments, float(cfg.get("space_bin", 0.002))),
+        "by_space": by_space(signals, fd, segments, float(cfg.space_bin)),
         "coherence": coherence(
-            signals, fd, segments, cutoff, tuple(cfg.get("pitch_range", (0.015, 0.04)))
+            signals, fd, segments, cutoff, tuple(float(p) for p in cfg.pitch_range)
         ),
     }
     return out, fd

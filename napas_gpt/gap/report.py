@@ -7,11 +7,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.patches import Patch
 
-from napas_gpt.data.log import AXES
-from napas_gpt.gap.attribution import segment_psd
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.gap.core import GapReport
+from napas_gpt.gap.noise import segment_psd
 from napas_gpt.io import atomic_write_json, atomic_write_text
+from napas_gpt.report.figures import plt, save_figure
 
 __all__ = ["plot_gap_time", "plot_ranking", "plot_spectrum", "plot_xy_map", "write_report"]
 
@@ -34,18 +37,12 @@ def _clean(obj: Any) -> Any:
 
 
 def _shade_phases(ax: Any, t: np.ndarray, phase: np.ndarray) -> None:
-    edges = np.flatnonzero(np.diff(phase)) + 1
-    starts = np.r_[0, edges]
-    stops = np.r_[edges, len(phase)]
-    for a, b in zip(starts, stops):
-        color = _PHASE_COLORS.get(int(phase[a]))
-        if color:
+    for label, color in _PHASE_COLORS.items():
+        for a, b in mask_to_runs(phase == label):
             ax.axvspan(t[a], t[min(b, len(t) - 1)], color=color, alpha=0.5, lw=0)
 
 
 def _phase_legend(ax: Any) -> None:
-    from matplotlib.patches import Patch
-
     handles = [
         Patch(color=_PHASE_COLORS[1], label="accelerating"),
         Patch(color=_PHASE_COLORS[2], label="constant velocity"),
@@ -56,17 +53,13 @@ def _phase_legend(ax: Any) -> None:
 
 def plot_gap_time(report: GapReport, path: str | Path) -> Path:
     """Equivalent-force gap (x, y, z) and z error gap against time, phases shaded."""
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     arr = report.arrays
     t, phase = arr["t_real"], arr["phase_real"]
     fig, axes = plt.subplots(4, 1, figsize=(9.0, 8.0), sharex=True)
     for ax, i in zip(axes[:3], (0, 1, 2)):
         _shade_phases(ax, t, phase)
         ax.plot(t, arr["force_display_real"][:, i], lw=0.7, color="k")
-        ax.set_ylabel(f"f_eq {AXES[i]} [N]")
+        ax.set_ylabel(f"f_eq {AXIS_NAMES[i]} [N]")
     _shade_phases(axes[3], t, phase)
     axes[3].plot(t, arr["error_real"][:, 2] * 1e6, lw=0.7, color="C3")
     axes[3].set(ylabel="e_real - e_sim, z [um]", xlabel="t [s]")
@@ -80,10 +73,6 @@ def plot_gap_time(report: GapReport, path: str | Path) -> Path:
 
 def plot_heldout(report: GapReport, path: str | Path) -> Path:
     """Held-out gap before and after adding the selected effects."""
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     arr = report.arrays
     t, phase = arr["t_held"], arr["phase_held"]
     fig, axes = plt.subplots(3, 1, figsize=(9.0, 6.5), sharex=True)
@@ -92,7 +81,7 @@ def plot_heldout(report: GapReport, path: str | Path) -> Path:
         ax.plot(t, arr["force_held_before"][:, i], lw=0.7, color="k", label="before")
         if arr["has_after"]:
             ax.plot(t, arr["force_held_after"][:, i], lw=0.7, color="C2", label="after")
-        ax.set_ylabel(f"f_eq {AXES[i]} [N]")
+        ax.set_ylabel(f"f_eq {AXIS_NAMES[i]} [N]")
     axes[0].legend(loc="upper left", fontsize=7)
     axes[0].set_title(
         f"held-out gap before / after adding {', '.join(report.selected) or 'nothing'} "
@@ -104,10 +93,6 @@ def plot_heldout(report: GapReport, path: str | Path) -> Path:
 
 def plot_spectrum(report: GapReport, path: str | Path) -> Path:
     """PSD of the equivalent force per axis with the noise model, and its cumulative excess."""
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     arr = report.arrays
     noise = arr["noise"]
     fs = arr["fs"]
@@ -120,12 +105,12 @@ def plot_spectrum(report: GapReport, path: str | Path) -> Path:
     model = noise.psd(f)
     fig, axes = plt.subplots(2, 1, figsize=(8.0, 7.0), sharex=True)
     for i in (0, 1, 2):
-        axes[0].loglog(f[1:], p[1:, i], lw=0.8, label=f"{AXES[i]}", color=f"C{i}")
+        axes[0].loglog(f[1:], p[1:, i], lw=0.8, label=f"{AXIS_NAMES[i]}", color=f"C{i}")
         axes[0].loglog(f[1:], model[1:, i], lw=0.8, ls="--", color=f"C{i}")
         excess = np.maximum(p[:, i] - model[:, i], 0.0)
         cum = np.cumsum(excess) * (f[1] - f[0])
-        if cum[-1] > 0 and AXES[i] in report.details.get("gap_present_axes", []):
-            axes[1].semilogx(f[1:], cum[1:] / cum[-1], color=f"C{i}", label=AXES[i])
+        if cum[-1] > 0 and AXIS_NAMES[i] in report.details.get("gap_present_axes", []):
+            axes[1].semilogx(f[1:], cum[1:] / cum[-1], color=f"C{i}", label=AXIS_NAMES[i])
     axes[0].set(ylabel="PSD of f_eq [N^2/Hz]", title="gap spectrum (dashed: noise floor model)")
     axes[0].legend(fontsize=8)
     axes[1].set(
@@ -142,10 +127,6 @@ def plot_spectrum(report: GapReport, path: str | Path) -> Path:
 
 def plot_xy_map(report: GapReport, path: str | Path) -> Path:
     """Binned x-y map of the z equivalent-force gap."""
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     space = report.localization["by_space"]
     fig, ax = plt.subplots(figsize=(5.6, 4.8))
     if space["x"]:
@@ -174,10 +155,6 @@ def plot_xy_map(report: GapReport, path: str | Path) -> Path:
 
 def plot_ranking(report: GapReport, path: str | Path) -> Path:
     """Bar chart: share of the held-out gap each candidate explains alone."""
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     rows = report.ranking
     fig, ax = plt.subplots(figsize=(7.0, 0.45 * len(rows) + 1.5))
     names = [r["effect"] for r in rows][::-1]
@@ -333,7 +310,7 @@ def markdown(report: GapReport) -> str:
     lines.append(f"- held-out: {data['split']}")
     sim = d["sim"]
     lines.append(
-        f"- sim: backend {sim['backend']}, static model {sim['static_model']}, "
+        f"- sim: {sim['engine']}, static model {sim['static_model']}, "
         f"controller {sim['controller']['bandwidth_hz']} Hz at {sim['controller']['fs']:g} Hz"
     )
     for note in sim["notes"]:

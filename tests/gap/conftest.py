@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from gap_helpers import load_bench
 
+from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.gap import diagnose
 from napas_gpt.sim.control import design_controller
 
 
@@ -31,3 +34,19 @@ def quick_case(bench):
 @pytest.fixture(scope="session")
 def controller():
     return design_controller()
+
+
+def _with_dropout(log: ClosedLoopLog, start: int, stop: int) -> ClosedLoopLog:
+    q = log.q.copy()
+    q[start:stop] = np.nan
+    f_fb = log.f_fb.copy()
+    f_fb[start + 50 : stop - 50, 2] = np.nan
+    return ClosedLoopLog(log.t, log.ref, q, log.q_cm, f_fb, log.f_ff, dict(log.meta), log.source)
+
+
+@pytest.fixture(scope="session")
+def ripple_report(quick_case):
+    """The diagnosis of the withheld magnet ripple, with a dropout in the training log."""
+    case = quick_case("magnet_pitch_ripple")
+    train = _with_dropout(case.train, 3000, 3400)
+    return diagnose(train, case.heldout, static_model=case.learned)

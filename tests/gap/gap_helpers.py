@@ -8,14 +8,19 @@ from pathlib import Path
 
 import numpy as np
 
-from napas_gpt.constants import NAPAS_MASSES
+from napas_gpt.constants import CONTROL_RATE_HZ, NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog
-from napas_gpt.gap.candidates import ExogenousTerm, signals_from_log
-from napas_gpt.gap.replay import SimModel, replay
+from napas_gpt.gap.equivalent_force import mass_second_difference, zoh_average
+from napas_gpt.gap.fit import PartData
+from napas_gpt.gap.signals import signals_from_log
+from napas_gpt.gap.sim_model import SimModel, resimulate
+from napas_gpt.gap.terms import exogenous_term
 from napas_gpt.sim.control import rigid_body_feedforward
 from napas_gpt.sim.trajectory import xy_path
 
 ROOT = Path(__file__).resolve().parents[2]
+FS = CONTROL_RATE_HZ
+MASSES = np.asarray(NAPAS_MASSES)
 
 
 def load_bench():
@@ -37,7 +42,11 @@ def synthetic_log(
     seed: int = 0,
     meta: dict | None = None,
 ) -> ClosedLoopLog:
-    """A short log from the gap package's own loop: one x-y move, optional true terms."""
+    """A short log from the closed-loop engine: one x-y move, optional true terms.
+
+    ``terms`` are simulator plug-ins (e.g. :func:`exogenous_term`, a fitted candidate's
+    ``effect``) of the "real" stage; ``noise`` [m] white measurement noise on every axis.
+    """
     ts = 1.0 / controller.fs
     traj = xy_path(
         np.array([[0.02, 0.02], [0.05, 0.04]]),
@@ -66,12 +75,13 @@ def synthetic_log(
         source="<synthetic>",
     )
     sig = signals_from_log(template, NAPAS_MASSES)
-    all_terms = [t(sig) if callable(t) else t for t in terms]
+    all_terms = list(terms)
     if noise:
         rng = np.random.default_rng(seed)
-        all_terms.append(ExogenousTerm("noise", "measurement", noise * rng.standard_normal((n, 6))))
+        values = noise * rng.standard_normal((n, 6))
+        all_terms.append(exogenous_term("noise", "measurement", values, controller.fs))
     model = SimModel(controller=controller, masses=np.asarray(NAPAS_MASSES))
-    trace = replay(template, model, all_terms, sig)
+    trace = resimulate(template, model, all_terms, sig)
     return ClosedLoopLog(
         t=template.t,
         ref=ref,
@@ -82,3 +92,29 @@ def synthetic_log(
         meta={"sample_rate": controller.fs, **(meta or {})},
         source="<synthetic>",
     )
+
+
+def equivalent_force_noise(n, sigma_w, sigma_n, seed):
+    """The equivalent force of pure noise: white force ``sigma_w`` [N] through A and white
+    sensor noise ``sigma_n`` [m] through m D2 (n x 6, the NaN head zeroed)."""
+    rng = np.random.default_rng(seed)
+    w = sigma_w * rng.standard_normal((n, 6))
+    s = sigma_n * rng.standard_normal((n, 6))
+    x = zoh_average(w) + mass_second_difference(s, MASSES, 1 / FS)
+    x[:2] = 0.0
+    return x
+
+
+def _still_signals(n):
+    z = np.zeros((n, 6))
+    log = ClosedLoopLog(
+        t=np.arange(n) / FS, ref=z, q=z, q_cm=z, f_fb=z, f_ff=z, meta={"sample_rate": FS}
+    )
+    return signals_from_log(log, NAPAS_MASSES)
+
+
+def noise_part(x, noise):
+    """A part whose gap is ``x`` (n x 6) on a standing stage, whitened with ``noise``."""
+    part = PartData("p", _still_signals(len(x)), x, [(2, len(x))])
+    part.prepare(noise)
+    return part

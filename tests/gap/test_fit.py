@@ -1,87 +1,29 @@
-"""Noise floor, whitening, the significance statistic and the Gram-based fits."""
+"""Fits: the significance statistic's noise variance, Gram-based least squares, errors."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from gap_helpers import FS, equivalent_force_noise, noise_part
 from scipy.signal import lfilter
 
-from napas_gpt.constants import NAPAS_MASSES
-from napas_gpt.gap.attribution import (
-    Block,
-    LinearFit,
-    PartData,
-    _noise_product_var,
-    estimate_noise,
-    part_stats,
-    predict_blocks,
-)
-from napas_gpt.gap.candidates import signals_from_log
-from napas_gpt.gap.replay import mass_second_difference, zoh_average
-
-FS = 2000.0
-MASSES = np.asarray(NAPAS_MASSES)
-
-
-def _noise(n, sigma_w, sigma_n, seed):
-    rng = np.random.default_rng(seed)
-    w = sigma_w * rng.standard_normal((n, 6))
-    s = sigma_n * rng.standard_normal((n, 6))
-    x = zoh_average(w) + mass_second_difference(s, MASSES, 1 / FS)
-    x[:2] = 0.0
-    return x
-
-
-def test_noise_model_recovers_white_and_sensor_parts():
-    sigma_w, sigma_n = 0.02, 5e-9
-    x = _noise(40000, sigma_w, sigma_n, 0)
-    model = estimate_noise(x, [(2, 40000)], FS, (20.0, 0.45), 50.0, 1024)
-    alpha = 2 * sigma_w**2 / FS
-    beta = MASSES**2 * sigma_n**2 * (2 / FS) * FS**4
-    assert np.allclose(model.white, alpha, rtol=0.1)
-    assert np.allclose(model.sensor, beta, rtol=0.05)
-    assert np.all(model.misfit < 0.1)
-
-
-def _part(x, noise, seed=0):
-    log = synthetic_log_stub(len(x))
-    part = PartData("p", log, x, [(2, len(x))])
-    part.prepare(noise)
-    return part
-
-
-def synthetic_log_stub(n):
-    from napas_gpt.data.log import ClosedLoopLog
-
-    z = np.zeros((n, 6))
-    log = ClosedLoopLog(
-        t=np.arange(n) / FS, ref=z, q=z, q_cm=z, f_fb=z, f_ff=z, meta={"sample_rate": FS}
-    )
-    return signals_from_log(log, NAPAS_MASSES)
-
-
-def test_whitened_noise_energy_matches_the_model():
-    x = _noise(30000, 0.01, 5e-9, 1)
-    noise = estimate_noise(x, [(2, 30000)], FS, (20.0, 0.45), 50.0, 1024)
-    fresh = _noise(30000, 0.01, 5e-9, 2)  # another realisation, same noise
-    part = _part(fresh, noise)
-    stats = part_stats(part.y, part)
-    # excess within a few noise-energy standard deviations of zero on every axis
-    assert np.all(np.abs(stats.excess()) < 4 * stats.noise_std + 0.01 * stats.noise)
-    assert part.whitener.burn_in > 0 and part.n == 30000 - 2 - part.whitener.burn_in
+from napas_gpt.gap.fit import Block, LinearFit, noise_product_var, predict_blocks
+from napas_gpt.gap.noise import estimate_noise
 
 
 def test_noise_product_variance_matches_monte_carlo():
-    noise = estimate_noise(_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512)
+    noise = estimate_noise(
+        equivalent_force_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512
+    )
     n = 4000
-    part = _part(np.zeros((n, 6)), noise)
+    part = noise_part(np.zeros((n, 6)), noise)
     rng = np.random.default_rng(4)
     p = np.zeros((part.n, 6))
     p[:, 2] = np.sin(np.arange(part.n) / 40.0) + 0.3 * rng.standard_normal(part.n)
-    predicted = _noise_product_var(p, part)
+    predicted = noise_product_var(p, part)
     draws = []
     for seed in range(150):
-        q = _part(_noise(n, 0.01, 5e-9, 100 + seed), noise)
+        q = noise_part(equivalent_force_noise(n, 0.01, 5e-9, 100 + seed), noise)
         draws.append(float(np.sum(p * q.y)))
     assert np.var(draws) == pytest.approx(predicted, rel=0.3)
 

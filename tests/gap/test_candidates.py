@@ -1,4 +1,4 @@
-"""Candidate library: bases, loop terms, configuration (built-ins and a user's own)."""
+"""Candidate library: bases, the delay operator, configuration (built-ins and a user's own)."""
 
 from __future__ import annotations
 
@@ -10,18 +10,17 @@ import pytest
 from gap_helpers import synthetic_log
 
 from napas_gpt.constants import NAPAS_MASSES
+from napas_gpt.data.signals import fractional_delay
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import (
     BUILTIN,
     ActuatorDelay,
     Candidate,
-    FittedCandidate,
-    LoopState,
     build_candidates,
     default_candidates,
-    signals_from_log,
 )
-from napas_gpt.gap.core import DEFAULTS
+from napas_gpt.gap.config import GapConfig
+from napas_gpt.gap.signals import signals_from_log
 
 LIBRARY = (
     "magnet_pitch_ripple",
@@ -44,33 +43,22 @@ def signals(controller):
 
 def test_library_names_kinds_and_entry_points():
     assert tuple(BUILTIN) == LIBRARY
-    kinds = {c.name: (c.kind, c.enters) for c in default_candidates()}
-    assert kinds["sensor_periodic_error"] == ("sensor", "measurement")
-    assert all(kinds[n][0] == "static" for n in LIBRARY[:3])
-    assert all(kinds[n] == ("dynamic", "force") for n in LIBRARY[3:7])
-    assert [c.name for c in build_candidates(DEFAULTS["candidates"])] == list(LIBRARY)
+    kinds = {c.name: (c.kind, c.enters, c.exogenous) for c in default_candidates()}
+    assert kinds["sensor_periodic_error"] == ("sensor", "measurement", True)
+    assert all(kinds[n] == ("static", "force", True) for n in LIBRARY[:3])
+    assert all(kinds[n] == ("dynamic", "force", False) for n in LIBRARY[3:7])
+    assert [c.name for c in build_candidates(GapConfig().candidates)] == list(LIBRARY)
 
 
 @pytest.mark.parametrize("name", LIBRARY)
-def test_basis_shapes_and_loop_terms_agree(name, signals):
+def test_basis_shapes_and_names(name, signals):
     cand = BUILTIN[name]()
     nl = {k: 0.5 * (lo + hi) for k, (lo, hi) in cand.nonlinear_bounds().items()}
     basis = cand.basis(signals, nl)
     n = len(signals)
     assert basis.columns.shape[:2] == (n, 6) and len(basis.names) == basis.columns.shape[2]
     assert np.all(np.isfinite(basis.columns))
-    rng = np.random.default_rng(1)
-    theta = rng.standard_normal(basis.columns.shape[2]) * 1e-3
-    fitted = FittedCandidate(cand, theta, nl)
-    term = fitted.loop_term(signals)
-    assert term.enters == cand.enters
-    # Along the logged signals the plug-in reproduces the fitted term (the basis uses the
-    # measured pose's velocity, the loop term the state's: give it that one).
-    state = LoopState(y=signals.q, vel=signals.vel, f_cmd=signals.f_cmd, ts=signals.ts)
-    whole = term.trajectory(state.y, state.vel, state.f_cmd, np.arange(n))
-    assert np.allclose(whole, basis.evaluate(theta), atol=1e-12)
-    rows = np.stack([term.step(k, state) for k in (0, 1, 17, n - 1)])
-    assert np.allclose(rows, whole[[0, 1, 17, n - 1]], atol=1e-12)
+    theta = np.random.default_rng(1).standard_normal(basis.columns.shape[2]) * 1e-3
     assert set(cand.parameters(theta, nl)) >= set(basis.names)
 
 
@@ -81,6 +69,8 @@ def test_delay_is_a_fixed_offset_with_linear_interpolation(signals):
     delayed = 0.75 * f[k - 1] + 0.25 * f[k - 2]
     assert basis.columns.shape[2] == 0
     assert np.allclose(basis.offset[k], delayed - f[k])
+    # ... which is the shared delay operator, the first sample held before the start
+    assert np.allclose(basis.offset, fractional_delay(f, 1.25) - f, atol=0.0)
 
 
 def test_user_candidate_through_config(tmp_path, monkeypatch, signals):
@@ -88,7 +78,8 @@ def test_user_candidate_through_config(tmp_path, monkeypatch, signals):
         textwrap.dedent(
             """
             import numpy as np
-            from napas_gpt.gap.candidates import Basis, Candidate
+            from napas_gpt.gap.candidates import Candidate
+            from napas_gpt.gap.terms import Basis
 
             class CableSlab(Candidate):
                 name = "cable_slab"
@@ -116,6 +107,7 @@ def test_user_candidate_through_config(tmp_path, monkeypatch, signals):
     )
     assert [c.name for c in cands] == ["gain_error", "my_slab"]
     assert cands[1].basis(signals, {}).columns[:, 1, 0].std() > 0
+    assert cands[1].exogenous  # a user's basis of the log is injected open loop
 
 
 @pytest.mark.parametrize(

@@ -8,8 +8,7 @@ import numpy as np
 from gap_helpers import synthetic_log
 
 from napas_gpt.constants import NAPAS_MASSES
-from napas_gpt.gap.attribution import NoiseModel
-from napas_gpt.gap.candidates import signals_from_log
+from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap.localize import (
     _band_powers,
     by_band,
@@ -18,6 +17,8 @@ from napas_gpt.gap.localize import (
     display_band,
     estimate_pitch,
 )
+from napas_gpt.gap.noise import NoiseModel
+from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.sim.trajectory import Phase, xy_path
 
 
@@ -34,8 +35,6 @@ def test_phases_follow_the_reference():
         lead_in=0.2,
         lead_out=0.6,
     )
-    from napas_gpt.data.log import ClosedLoopLog
-
     n = len(traj)
     ref = np.zeros((n, 6))
     ref[:, :2] = traj.pos

@@ -14,33 +14,11 @@ from omegaconf import OmegaConf
 
 from napas_gpt.data.log import ClosedLoopLog, load_log, save_log
 from napas_gpt.errors import NapasError
-from napas_gpt.gap import diagnose, write_report
-from napas_gpt.gap.core import DEFAULTS, merged_config
-
-REQUIRED = ("top_effect", "selected", "ranking", "gap_rms_before", "gap_rms_after", "shrink_pct")
+from napas_gpt.gap import diagnose
 
 
 def _run(case):
-    # The per-axis numpy backend (same model as the simulator's, see test_gap_replay):
-    # faster for short logs; the ripple test runs the default backend.
-    return diagnose(
-        case.train, case.heldout, {"sim": {"backend": "linear"}}, static_model=case.learned
-    )
-
-
-def _with_dropout(log: ClosedLoopLog, start: int, stop: int) -> ClosedLoopLog:
-    q = log.q.copy()
-    q[start:stop] = np.nan
-    f_fb = log.f_fb.copy()
-    f_fb[start + 50 : stop - 50, 2] = np.nan
-    return ClosedLoopLog(log.t, log.ref, q, log.q_cm, f_fb, log.f_ff, dict(log.meta), log.source)
-
-
-@pytest.fixture(scope="module")
-def ripple_report(quick_case):
-    case = quick_case("magnet_pitch_ripple")
-    train = _with_dropout(case.train, 3000, 3400)
-    return diagnose(train, case.heldout, static_model=case.learned)
+    return diagnose(case.train, case.heldout, static_model=case.learned)
 
 
 def test_withheld_static_effect_is_found_and_shrinks(ripple_report):
@@ -86,29 +64,6 @@ def test_effect_outside_the_library_is_unexplained(quick_case):
     assert "z" in r.details["gap_present_axes"]
 
 
-def test_report_files(ripple_report, tmp_path):
-    write_report(ripple_report, tmp_path)
-    for name in (
-        "gap_report.json",
-        "gap_report.md",
-        "gap_time.png",
-        "gap_heldout.png",
-        "gap_spectrum.png",
-        "gap_xy_map.png",
-        "gap_ranking.png",
-    ):
-        assert (tmp_path / name).stat().st_size > 0
-    text = (tmp_path / "gap_report.json").read_text()
-    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
-    for key in REQUIRED:
-        assert key in data
-    assert set(data["localization"]) >= {"by_axis", "by_phase", "by_band"}
-    row = data["ranking"][0]
-    assert set(row) >= {"effect", "explained_heldout_pct", "params"}
-    md = (tmp_path / "gap_report.md").read_text()
-    assert "Top effect: `magnet_pitch_ripple`" in md
-
-
 # ------------------------------------------------------------------------- bad input
 def test_log_with_missing_channel(tmp_path, controller):
     log = synthetic_log(controller)
@@ -127,7 +82,7 @@ def test_log_with_mismatched_lengths(controller):
 
 def test_single_log_is_held_out_against_itself(controller):
     log = synthetic_log(controller, seconds=3.0, noise=5e-9)
-    r = diagnose(log, config={"sim": {"backend": "linear"}})
+    r = diagnose(log)
     assert r.top_effect == "none"
     assert r.details["data"]["split"]["mode"] == "blocks"
     assert r.details["data"]["train_samples"] > r.details["data"]["heldout_samples"] > 0
@@ -148,7 +103,7 @@ def test_sim_predictor_file_is_the_learned_static_model(tmp_path, controller):
         adam_steps=0,
     )
     log = synthetic_log(controller, seconds=2.5, noise=5e-9)  # a stage without disturbance
-    r = diagnose(log, config={"sim": {"backend": "linear", "predictor": str(path)}})
+    r = diagnose(log, config={"sim": {"predictor": str(path)}})
     assert r.details["sim"]["static_model"] == str(path)
     # the sim carries a static z force the real stage lacks: a z gap, nothing in x, y
     assert r.details["gap_present_axes"] == ["z"] and r.top_effect != "none"
@@ -170,17 +125,6 @@ def test_log_at_another_rate_and_with_another_controller(controller):
     log2 = ClosedLoopLog(log.t, log.ref, log.q, log.q_cm, log.f_fb, log.f_ff, other, "<other>")
     with pytest.raises(NapasError, match="another controller"):
         diagnose(log2)
-
-
-def test_bad_config_key():
-    with pytest.raises(NapasError, match="unknown key"):
-        merged_config({"simm": {}})
-
-
-def test_conf_file_mirrors_the_library_defaults():
-    conf = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "gap" / "default.yaml"))
-    defaults = json.loads(json.dumps(DEFAULTS).replace('"inf"', "Infinity"))
-    assert json.dumps(conf, sort_keys=True) == json.dumps(defaults, sort_keys=True)
 
 
 def test_gap_package_never_touches_twin_internals():
@@ -208,13 +152,14 @@ def test_diagnose_script(tmp_path, controller):
         f"real={tmp_path / 'real.npz'}",
         f"heldout={tmp_path / 'held.npz'}",
         f"hydra.run.dir={out}",
-        "gap.sim.backend=linear",
+        "gap.localize.space_bin=0.004",  # a CLI override reaches diagnose
     ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "top effect: none" in done.stdout  # rigid body + noise: no gap
     data = json.loads((out / "gap_report.json").read_text())
     assert data["top_effect"] == "none" and data["data"]["split"]["mode"] == "second log"
+    assert data["localization"]["by_space"]["bin_size"] == 0.004
     for name in ("gap_report.md", "gap_time.png", "gap_spectrum.png", "gap_xy_map.png"):
         assert (out / name).exists()
 

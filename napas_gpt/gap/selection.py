@@ -1,0 +1,469 @@
+r"""Attribution: fit candidates to the gap, rank them on held-out data, decide significance.
+
+:func:`attribute` runs named stages: the noise floors (:func:`estimate_floors`, the
+two-step estimate of :mod:`napas_gpt.gap.noise`; each part, training and held-out, gets
+its own floor, its library residual, so held-out energies are compared with the floor of
+the same noise realisation), the single fits and the ranking (:func:`rank_candidates`),
+greedy forward selection (:func:`forward_select`), the joint refinement and final fit
+(:func:`final_fit`), and the decision (:func:`decide`).
+
+Significance rule
+-----------------
+Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its noise part
+(noise floor), ``sigma_E`` the standard deviation of the noise energy and ``z`` =
+``z_critical`` (default 5):
+
+* a *gap is present* on an axis if its held-out (or training) excess energy
+  ``SS_a - N_a > z sigma_E,a + gap_excess_min N_a`` (default 5 %);
+* greedy forward selection: each step refits every remaining candidate jointly with the
+  selected ones on the training part and takes the one that most lowers the held-out
+  residual energy ``SSR``; it is accepted if the improvement ``D = SSR_old - SSR_new``
+  passes (1) ``D / (2 sqrt(var(p . n))) > z``: ``p`` is the change of the held-out
+  prediction, ``var(p . n) = int S_w |P(f)|^2 df`` (4x zero-padded, so a DC regressor
+  sees the noise its segments' edges let in) is what the noise alone can give;
+  (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)`` (default 20 %): it explains
+  a real share of what is left, which is not known better than ``z sigma_E``; and
+  (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
+  only mops up the misfit of another effect is not a second effect. Selection stops at
+  the first rejected step (or ``max_effects``);
+* outcome: nothing selected and no gap present -> ``none``; nothing selected but a gap,
+  or the selected effects explain less than ``min_explained`` (50 %) of a clearly present
+  held-out gap -> ``unexplained`` (the partial candidates are listed, never asserted);
+  else the first selected effect is ``top_effect``.
+
+``explained_heldout_pct`` = 100 D / E: the share of the held-out gap above the noise floor,
+``E = max(SS - N, best significant single D, z sigma_E)``, that a candidate fitted on the
+training part removes (E is at least what the best candidate removes: near the detection
+limit the excess estimate is noisier than a good candidate's gain).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.gap.config import AttributionSection, NoiseSection, SignificanceSection, section
+from napas_gpt.gap.fit import (
+    CandidateSet,
+    LinearFit,
+    PartData,
+    PartStats,
+    library_residual,
+    noise_product_var,
+    part_stats,
+    predict_blocks,
+    search_nonlinear,
+    split_theta,
+)
+from napas_gpt.gap.noise import NoiseModel, estimate_noise
+from napas_gpt.gap.terms import Candidate, FittedCandidate
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "Attribution",
+    "Ranking",
+    "RankRow",
+    "Selection",
+    "attribute",
+    "decide",
+    "estimate_floors",
+    "final_fit",
+    "forward_select",
+    "rank_candidates",
+]
+
+#: Block length of the block-robust standard errors [s].
+STD_CLUSTER_S = 0.5
+
+
+@dataclass
+class RankRow:
+    """One candidate fitted alone: held-out and training explained shares, parameters."""
+
+    effect: str
+    kind: str
+    explained_heldout_pct: float
+    explained_heldout_total_pct: float
+    explained_train_pct: float
+    z_score: float
+    significant: bool
+    params: dict[str, float]
+    per_axis_explained_pct: dict[str, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "effect": self.effect,
+            "kind": self.kind,
+            "explained_heldout_pct": self.explained_heldout_pct,
+            "explained_heldout_total_pct": self.explained_heldout_total_pct,
+            "explained_train_pct": self.explained_train_pct,
+            "z_score": self.z_score,
+            "significant": self.significant,
+            "params": self.params,
+            "per_axis_explained_pct": self.per_axis_explained_pct,
+        }
+
+
+@dataclass
+class Attribution:
+    """Outcome of :func:`attribute` (see the module docstring for the rule)."""
+
+    top_effect: str
+    selected: list[FittedCandidate]
+    partial: list[FittedCandidate]
+    ranking: list[RankRow]
+    steps: list[dict[str, Any]]
+    noise: NoiseModel
+    heldout_noise: NoiseModel
+    heldout_stats: PartStats
+    train_stats: PartStats
+    gap_present_axes: list[str]
+    explained_pct: float
+    decision: str
+    final_heldout_residual: FloatArray
+    heldout_gap_energy: float = 0.0
+    heldout_selected_gain: float = 0.0
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _pct(num: float, den: float) -> float:
+    return float(100.0 * num / den) if den > 0 else 0.0
+
+
+def _z_score(gain: float, var: float) -> float:
+    """Held-out improvement over twice its noise-only std (the statistic of rule (1))."""
+    return gain / (2.0 * math.sqrt(var)) if var > 0 else (math.inf if gain > 0 else 0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Stage 1: noise floors and the single candidates' nonlinear parameters
+# --------------------------------------------------------------------------------------
+
+
+def estimate_floors(
+    candidates: Sequence[Candidate],
+    train: PartData,
+    heldout: PartData,
+    noise_cfg: NoiseSection,
+    cache: dict,
+) -> tuple[NoiseModel, dict[str, dict[str, float]]]:
+    """The final noise model (both parts whitened with it, the held-out part given its own
+    floor) and each candidate's nonlinear parameters fitted alone on the training part."""
+    fs = train.signals.fs
+    band, res_band = tuple(noise_cfg.band_hz), tuple(noise_cfg.residual_band_hz)
+    corner = float(noise_cfg.weight_corner_hz)
+    # 1. Initial noise model from the raw gap (inflated by broadband gaps; weights only).
+    target_train = np.where(np.isfinite(train.target), train.target, 0.0)
+    noise = estimate_noise(
+        target_train, train.segments, fs, band, corner, int(noise_cfg.nperseg), "raw gap"
+    )
+    train.prepare(noise)
+    single_nl = {c.name: search_nonlinear(c, None, [], train, cache) for c in candidates}
+
+    def residual_floor(part: PartData, source: str) -> NoiseModel:
+        full = CandidateSet(list(candidates), [single_nl[c.name] for c in candidates])
+        return estimate_noise(
+            library_residual(full, part, cache),
+            part.segments,
+            fs,
+            res_band,
+            corner,
+            int(noise_cfg.residual_nperseg),
+            source,
+        )
+
+    # 2. With the library's gaps removed, the band can reach down to where the white force
+    # noise dominates (its share at 250 Hz is a few % of the sensor part: badly determined).
+    noise = residual_floor(train, "training residual of the library")
+    # 3. Re-whiten with the final noise model and refine the single fits.
+    cache.clear()
+    train.prepare(noise)
+    heldout.prepare(noise)
+    for c in candidates:
+        single_nl[c.name] = search_nonlinear(c, single_nl[c.name], [], train, cache, local=True)
+    # The held-out part's own noise floor, from the residual of the whole library fitted
+    # to it (a nuisance: 2 numbers per axis). The held-out energies are then compared with
+    # the floor of the same noise realisation, which removes most of its +-sqrt(2/n)
+    # energy fluctuation from the excess (it matters for noise-like gaps).
+    heldout.floor = residual_floor(heldout, "held-out residual of the library")
+    return noise, single_nl
+
+
+# --------------------------------------------------------------------------------------
+# Stage 2: every candidate alone, ranked on held-out data
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Ranking:
+    """The single fits: ranking rows and the held-out energies they are measured against."""
+
+    rows: list[RankRow]
+    alone_ok: dict[str, bool]
+    stats_h: PartStats
+    stats_t: PartStats
+    gap_energy: float
+    sigma_h: float
+
+
+def rank_candidates(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    sig: SignificanceSection,
+    cache: dict,
+) -> Ranking:
+    """Fit each candidate alone on the training part and score it on the held-out part."""
+    assert train.y is not None and heldout.y is not None
+    z_crit = float(sig.z_critical)
+    fit_t = LinearFit(train)
+    stats_h, stats_t = part_stats(heldout.y, heldout), part_stats(train.y, train)
+    ss_h, n_h = float(stats_h.ss.sum()), float(stats_h.noise.sum())
+    ss_t = float(np.sum(train.y**2))
+    singles = []
+    for c in candidates:
+        nl = single_nl[c.name]
+        model = CandidateSet([c], [nl])
+        th, ssr_t = fit_t.solve(model.blocks(train, cache))
+        pred_h = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+        ssr_h_axes = np.sum((heldout.y - pred_h) ** 2, axis=0)
+        gain = ss_h - float(ssr_h_axes.sum())
+        z = _z_score(gain, noise_product_var(pred_h, heldout))
+        singles.append((c, nl, th, ssr_t, gain, z, stats_h.ss - ssr_h_axes, pred_h))
+    # The held-out gap above the floor: the excess energy, but at least what the best
+    # candidate removes (below the omnibus detection limit the excess estimate is noisier
+    # than a good candidate's gain).
+    best_gain = max((s[4] for s in singles if s[5] > z_crit), default=0.0)
+    sigma_h = float(np.sqrt(np.sum(stats_h.noise_std**2)))
+    gap_energy = max(ss_h - n_h, best_gain, z_crit * sigma_h, 1e-300)
+    gap_axes = np.maximum(stats_h.excess(), 0.0)
+    rows = []
+    for c, nl, th, ssr_t, gain, z, gain_axes, pred_h in singles:
+        active = np.any(pred_h != 0, axis=0)
+        per_axis = {}
+        for i, a in enumerate(AXIS_NAMES):
+            if active[i]:
+                den = max(gap_axes[i], gain_axes[i], z_crit * stats_h.noise_std[i], 1e-300)
+                per_axis[a] = _pct(gain_axes[i], den)
+        rows.append(
+            RankRow(
+                effect=c.name,
+                kind=c.kind,
+                explained_heldout_pct=_pct(gain, gap_energy),
+                explained_heldout_total_pct=_pct(gain, ss_h),
+                explained_train_pct=_pct(ss_t - ssr_t, ss_t),
+                z_score=float(z),
+                significant=bool(z > z_crit),
+                params=c.parameters(th, nl),
+                per_axis_explained_pct=per_axis,
+            )
+        )
+    rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
+    alone_ok = {s[0].name: bool(s[5] > z_crit and s[4] > 0) for s in singles}
+    return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h)
+
+
+# --------------------------------------------------------------------------------------
+# Stage 3: greedy forward selection on held-out improvement
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Selection:
+    """The accepted candidates (in order), their nonlinear parameters and the steps."""
+
+    candidates: list[Candidate]
+    nonlinear: list[dict[str, float]]
+    steps: list[dict[str, Any]]
+
+
+def forward_select(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    ranking: Ranking,
+    sig: SignificanceSection,
+    cache: dict,
+) -> Selection:
+    """Greedy forward selection under rules (1)-(3) of the module docstring."""
+    assert heldout.y is not None
+    z_crit, min_step = float(sig.z_critical), float(sig.min_step_fraction)
+    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
+    n_h = float(ranking.stats_h.noise.sum())
+    out = Selection([], [], [])
+    current_pred = np.zeros_like(heldout.y)
+    current_ssr = float(ranking.stats_h.ss.sum())
+    # No omnibus "is anything left" test here: a candidate's own z-test is far more
+    # powerful than the excess-energy test, and it guards against chance fits itself.
+    while len(out.candidates) < int(sig.max_effects):
+        best = None
+        for c in candidates:
+            # (3) a candidate must also explain held-out gap on its own: one that only
+            # mops up the misfit of an imperfectly modelled effect (negative alone) is not
+            # a second effect.
+            if c in out.candidates or not ranking.alone_ok[c.name]:
+                continue
+            model = CandidateSet(out.candidates + [c], out.nonlinear + [single_nl[c.name]])
+            th, _ = fit_t.solve(model.blocks(train, cache))
+            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+            if best is None or ssr < best[1]:
+                best = (c, ssr, th, model)
+        if best is None:
+            break
+        c, ssr, th, model = best
+        pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+        gain = current_ssr - ssr
+        z = _z_score(gain, noise_product_var(pred - current_pred, heldout))
+        # What is left above the floor cannot be known better than z sigma_E: a step must
+        # explain a share of at least that (a remainder "at the floor" is not free).
+        left = max(current_ssr - n_h, z_crit * ranking.sigma_h)
+        step = {
+            "candidate": c.name,
+            "heldout_gain": gain,
+            "z_score": float(z),
+            "fraction_of_remaining": gain / left if left > 0 else math.inf,
+        }
+        step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
+        out.steps.append(step)
+        if not step["accepted"]:
+            break
+        out.candidates.append(c)
+        out.nonlinear.append(single_nl[c.name])
+        current_pred, current_ssr = pred, ssr
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Stage 4: joint refinement and the final fit
+# --------------------------------------------------------------------------------------
+
+
+def final_fit(
+    selection: Selection, train: PartData, heldout: PartData, cache: dict
+) -> tuple[list[FittedCandidate], FloatArray]:
+    """Refine the selected set's nonlinear parameters jointly, fit it on the training part;
+    returns the fitted candidates and the held-out whitened residual."""
+    assert heldout.y is not None
+    selected, sel_nl = selection.candidates, selection.nonlinear
+    if len(selected) > 1:
+        for i, c in enumerate(selected):
+            if not c.nonlinear_bounds():
+                continue
+            others = CandidateSet(
+                [s for j, s in enumerate(selected) if j != i],
+                [n for j, n in enumerate(sel_nl) if j != i],
+            ).blocks(train, cache)
+            sel_nl[i] = search_nonlinear(c, sel_nl[i], others, train, cache, local=True)
+    if not selected:
+        return [], heldout.y.copy()
+    fit_t = LinearFit(train)
+    model = CandidateSet(selected, sel_nl)
+    bt = model.blocks(train, cache)
+    th, _ = fit_t.solve(bt)
+    th_std = fit_t.standard_errors(bt, th, int(round(STD_CLUSTER_S * train.signals.fs)))
+    fitted = [
+        FittedCandidate(c, np.asarray(t), dict(nl), np.asarray(t_std))
+        for c, nl, t, t_std in zip(selected, sel_nl, split_theta(th, bt), split_theta(th_std, bt))
+    ]
+    residual = heldout.y - predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+    return fitted, residual
+
+
+# --------------------------------------------------------------------------------------
+# Stage 5: the decision
+# --------------------------------------------------------------------------------------
+
+
+def decide(
+    fitted: list[FittedCandidate],
+    explained: float,
+    present_h: NDArray[np.bool_],
+    gap_present: bool,
+    min_explained: float,
+) -> tuple[str, str, list[FittedCandidate], list[FittedCandidate]]:
+    """``(top_effect, decision, selected, partial)`` from the final fit (module docstring)."""
+    if not fitted:
+        if gap_present:
+            return "unexplained", "a gap above the noise floor that no candidate explains", [], []
+        return "none", "no gap above the noise floor", [], []
+    if present_h.any() and explained < min_explained:
+        decision = (
+            f"the significant candidates explain only {100 * explained:.0f} % of the held-out "
+            f"gap above the noise floor (< {100 * min_explained:.0f} %)"
+        )
+        return "unexplained", decision, [], fitted
+    names = ", ".join(f.name for f in fitted)
+    return (
+        fitted[0].name,
+        f"{names} explain {100 * explained:.0f} % of the held-out gap",
+        fitted,
+        [],
+    )
+
+
+def attribute(
+    candidates: Sequence[Candidate],
+    train: PartData,
+    heldout: PartData,
+    cfg: AttributionSection | Any = None,
+) -> Attribution:
+    """Fit, rank and select candidates (module docstring); ``cfg`` is ``gap.attribution``
+    (:class:`~napas_gpt.gap.config.AttributionSection` or a mapping of its keys)."""
+    cfg = section(AttributionSection, cfg, "gap.attribution")
+    sig = cfg.significance
+    candidates = list(candidates)
+    cache: dict = {}
+    noise, single_nl = estimate_floors(candidates, train, heldout, cfg.noise, cache)
+    ranking = rank_candidates(candidates, single_nl, train, heldout, sig, cache)
+    selection = forward_select(candidates, single_nl, train, heldout, ranking, sig, cache)
+    fitted, final_res = final_fit(selection, train, heldout, cache)
+    stats_h, stats_t = ranking.stats_h, ranking.stats_t
+    ss_h = float(stats_h.ss.sum())
+    current_ssr = float(np.sum(final_res**2)) if fitted else ss_h
+    gap_energy = max(ranking.gap_energy, ss_h - current_ssr)
+    explained = (ss_h - current_ssr) / gap_energy
+    z_crit, excess_min = float(sig.z_critical), float(sig.gap_excess_min)
+    present_h = stats_h.present(z_crit, excess_min)
+    present_t = stats_t.present(z_crit, excess_min)
+    top, decision, selected, partial = decide(
+        fitted,
+        explained,
+        present_h,
+        bool(present_h.any() or present_t.any()),
+        float(sig.min_explained),
+    )
+    return Attribution(
+        top_effect=top,
+        selected=selected,
+        partial=partial,
+        ranking=ranking.rows,
+        steps=selection.steps,
+        noise=noise,
+        heldout_noise=heldout.noise_floor,
+        heldout_stats=stats_h,
+        train_stats=stats_t,
+        gap_present_axes=[a for a, p, q in zip(AXIS_NAMES, present_h, present_t) if p or q],
+        explained_pct=float(100.0 * explained),
+        decision=decision,
+        final_heldout_residual=final_res,
+        heldout_gap_energy=float(gap_energy),
+        heldout_selected_gain=float(ss_h - current_ssr),
+        settings={
+            "z_critical": z_crit,
+            "min_step_fraction": float(sig.min_step_fraction),
+            "min_explained": float(sig.min_explained),
+            "gap_excess_min": excess_min,
+            "max_effects": int(sig.max_effects),
+            "noise_band_hz": list(noise.band_hz),
+            "weight_corner_hz": float(cfg.noise.weight_corner_hz),
+        },
+    )

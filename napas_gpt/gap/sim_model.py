@@ -1,0 +1,331 @@
+r"""Sim side of the gap: the nominal model, matched to a log, and its re-simulation.
+
+The nominal model (:class:`SimModel`) is what the sim knows: the rigid body (per-axis mass
+or inertia, :math:`P(s) = 1/(m s^2)` after decoupling, exact zero-order-hold discretisation),
+the feedback controller, the logged feedforward, and what has been learned so far -- a
+static disturbance model :math:`\hat d(w)` (the GP) as a z plant force. Per sample ``k``::
+
+    q_k   = y_k + s_k                         measured pose (s: measurement terms)
+    u_k   = C(z) (r_k - q_k)                  feedback wrench, controller state space
+    F_k   = u_k + f_ff,k + d_hat(w_k) + sum(force terms) - m g e_z
+    y_k+1 = y_k + Ts v_k + Ts^2 / (2m) F_k,   v_k+1 = v_k + Ts / m F_k
+
+started at equilibrium on the first reference sample (controller integrator preloaded with
+the force that holds the stage), with the log's reference, feedforward and coil/metrology
+pose as exogenous inputs.
+
+:func:`resimulate` runs it through the project's one closed-loop engine
+(:func:`napas_gpt.sim.replay.replay`) with the fitted candidates as its plug-ins
+(:meth:`napas_gpt.gap.terms.FittedCandidate.effect`). The learned static model enters
+along the *logged* in-plane position (where the real stage was): one evaluation, and a
+gap in x, y does not leak into z through the static map's gradient.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from napas_gpt.constants import GRAVITY, NAPAS_MASSES
+from napas_gpt.data.controller_meta import ControllerMeta
+from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
+from napas_gpt.errors import NapasError
+from napas_gpt.gap.config import SimSection, section
+from napas_gpt.gap.signals import Signals, hold_nan, signals_from_log
+from napas_gpt.gap.terms import LinearForce, LinearSensorError, exogenous_term
+from napas_gpt.sim.control import StageController, design_controller
+from napas_gpt.sim.plant import RigidBodyPlant
+
+FloatArray = NDArray[np.float64]
+StaticModel = Callable[[FloatArray], FloatArray]
+Term = LinearForce | LinearSensorError
+
+__all__ = [
+    "SimModel",
+    "SimTrace",
+    "StaticModel",
+    "build_sim_model",
+    "check_log",
+    "controller_meta",
+    "resimulate",
+    "run_engine",
+    "static_model_from_predictor",
+]
+
+#: Fixed-point tolerance of the re-simulation [m]: 500x below the interferometer noise,
+#: and fewer passes than the simulator's default 1e-12 m.
+REPLAY_TOL = 1e-11
+_RULES = ("integrator_ratio", "lead_ratio", "lowpass_ratio", "lowpass_damping")
+
+
+def controller_meta(controller: StageController) -> ControllerMeta:
+    """The settings of ``controller`` in the log's ``meta.controller`` vocabulary."""
+    axis = controller.axes[0]
+    return ControllerMeta(
+        bandwidth_hz=tuple(a.bandwidth_hz for a in controller.axes),
+        fs=controller.fs,
+        masses=tuple(controller.masses),
+        integrator_ratio=axis.integrator_ratio,
+        lead_ratio=axis.lead_ratio,
+        lowpass_ratio=axis.lowpass_ratio,
+        lowpass_damping=axis.lowpass_damping,
+    )
+
+
+@dataclass
+class SimModel:
+    """The sim's current model of the stage (see module docstring).
+
+    Attributes:
+        controller: the feedback controller (six decoupled axes).
+        masses: plant mass / inertia per axis [kg, kg m^2].
+        gravity: [m/s^2] (z up).
+        static_model: learned static z disturbance ``w (T x 8) -> F_z (T,)`` [N], or None.
+        static_name: where the static model came from (for the report).
+        notes: how the model was matched to the log (controller source, ...).
+    """
+
+    controller: StageController
+    masses: FloatArray
+    gravity: float = GRAVITY
+    static_model: StaticModel | None = None
+    static_name: str = "none"
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def fs(self) -> float:
+        return self.controller.fs
+
+    @property
+    def gravity_wrench(self) -> FloatArray:
+        g = np.zeros(6)
+        g[2] = self.masses[2] * self.gravity
+        return g
+
+
+def static_model_from_predictor(path: str) -> StaticModel:
+    """Wrap an exported GP predictor file (any :func:`load_predictor` format)."""
+    from napas_gpt.export.torch_export import load_predictor  # loaded only when one is named
+
+    predictor = load_predictor(path)
+
+    def model(w: FloatArray) -> FloatArray:
+        return np.asarray(predictor.predict(np.asarray(w, dtype=np.float64)), dtype=np.float64)
+
+    return model
+
+
+def _check_rate(sim: SimSection, log: ClosedLoopLog) -> None:
+    fs_log = log.sample_rate
+    if sim.fs is not None and not math.isclose(float(sim.fs), fs_log, rel_tol=1e-9):
+        raise NapasError(
+            f"{log.source}: sample_rate {fs_log:g} Hz differs from the sim's {float(sim.fs):g} Hz "
+            f"(gap.sim.fs); the replay runs the controller at the log's rate, so set "
+            f"gap.sim.fs={fs_log:g} if the controller ran at that rate (decimated logs cannot "
+            "be replayed), or gap.sim.fs=null to follow the log"
+        )
+
+
+def _rebuild_from_log(
+    log_meta: ControllerMeta, masses: tuple[float, ...], fs: float, where: str
+) -> StageController:
+    """The controller of the log's ``meta.controller`` (equal-bandwidth designs only)."""
+    bandwidth = log_meta.uniform_bandwidth_hz
+    if bandwidth is None:
+        raise NapasError(
+            f"{where}: meta.controller has per-axis bandwidths {list(log_meta.bandwidth_hz)}; "
+            "gap.sim.controller_mismatch=use_log rebuilds equal-bandwidth designs only"
+        )
+    rules = {k: getattr(log_meta, k) for k in _RULES if getattr(log_meta, k) is not None}
+    try:
+        return design_controller(bandwidth, fs, log_meta.masses or masses, **rules)
+    except NapasError as err:
+        raise NapasError(f"{where}: meta.controller cannot be rebuilt: {err}") from None
+
+
+def _match_controller(
+    sim: SimSection, log: ClosedLoopLog, masses: tuple[float, ...], notes: list[str]
+) -> StageController:
+    """The sim's controller, checked against (or rebuilt from) the log's ``meta.controller``."""
+    where = log.source
+    ctrl = sim.controller
+    rules = {k: float(getattr(ctrl, k)) for k in _RULES if getattr(ctrl, k) is not None}
+    controller = design_controller(float(ctrl.bandwidth_hz), log.sample_rate, masses, **rules)
+    if sim.controller_mismatch not in ("error", "use_log"):
+        raise NapasError(
+            "gap.sim.controller_mismatch must be 'error' or 'use_log', "
+            f"got {sim.controller_mismatch!r}"
+        )
+    raw = log.meta.get("controller")
+    if raw is None:
+        notes.append("log has no meta.controller: assumed to match the sim's controller")
+        return controller
+    log_meta = ControllerMeta.from_dict(raw, where)
+    diffs = log_meta.differences(controller_meta(controller), names=("log", "sim"))
+    if not diffs:
+        return controller
+    if sim.controller_mismatch == "error":
+        raise NapasError(
+            f"{where}: log was made with another controller ({'; '.join(diffs)}); "
+            "set gap.sim.controller to the log's settings or gap.sim.controller_mismatch=use_log"
+        )
+    notes.append(f"controller rebuilt from the log's meta.controller ({'; '.join(diffs)})")
+    return _rebuild_from_log(log_meta, masses, log.sample_rate, where)
+
+
+def build_sim_model(
+    cfg: SimSection | Any,
+    log: ClosedLoopLog,
+    static_model: StaticModel | None = None,
+) -> SimModel:
+    """The nominal model from the ``gap.sim`` config (:class:`~napas_gpt.gap.config.SimSection`
+    or a mapping of its keys), checked against ``log``.
+
+    * ``fs``: the sim's sample rate [Hz]; null follows the log. A log at another rate is an
+      error (the controller and the ZOH plant are discrete at the control rate; a decimated
+      log cannot be replayed).
+    * ``controller``: ``bandwidth_hz`` and design rules; ``controller_mismatch`` decides
+      what happens when the log's ``meta.controller`` (:class:`ControllerMeta`) differs:
+      ``error`` (default) or ``use_log`` (rebuild the sim's controller from the log's
+      settings, noted in the report). Settings the log does not carry are not compared; a
+      log without ``meta.controller`` is assumed to match.
+    * ``masses``, ``gravity``: the rigid body.
+    * ``predictor``: path of an exported GP predictor used as the learned static plant
+      term (``static_model`` given programmatically takes precedence).
+    """
+    sim = section(SimSection, cfg, "gap.sim")
+    _check_rate(sim, log)
+    masses = tuple(float(m) for m in (sim.masses or NAPAS_MASSES))
+    if len(masses) != 6 or not all(m > 0 for m in masses):
+        raise NapasError(f"gap.sim.masses must be 6 positive values, got {masses}")
+    notes: list[str] = []
+    controller = _match_controller(sim, log, masses, notes)
+    static_name = "none"
+    if static_model is not None:
+        static_name = getattr(static_model, "__name__", "given")
+    elif sim.predictor:
+        static_model = static_model_from_predictor(str(sim.predictor))
+        static_name = str(sim.predictor)
+    return SimModel(
+        controller=controller,
+        masses=np.asarray(masses, dtype=np.float64),
+        gravity=float(sim.gravity),
+        static_model=static_model,
+        static_name=static_name,
+        notes=notes,
+    )
+
+
+def check_log(log: ClosedLoopLog) -> None:
+    """Checks beyond the log format: finite time, enough finite samples per channel."""
+    for name in LOG_CHANNELS[1:]:
+        a = getattr(log, name)
+        if not np.isfinite(a).any(axis=1).any():
+            raise NapasError(f"{log.source}: channel '{name}' has no finite sample")
+    bad = sum(stop - start for start, stop in nan_segments(log))
+    if bad > 0.5 * len(log):
+        raise NapasError(
+            f"{log.source}: {bad} of {len(log)} samples have NaN channels (> 50 %); "
+            "too little data to diagnose"
+        )
+
+
+@dataclass
+class SimTrace:
+    """One re-simulation's signals (T x 6): measured pose ``q``, true pose ``y``, wrenches."""
+
+    q: FloatArray
+    y: FloatArray
+    f_fb: FloatArray
+    f_ff: FloatArray
+    static: FloatArray
+    terms: list[str]
+
+    @property
+    def f_cmd(self) -> FloatArray:
+        return self.f_fb + self.f_ff
+
+
+def _static_values(model: SimModel, signals: Signals) -> FloatArray:
+    """The learned static model along the logged path as a (T x 6) z force [N]."""
+    n = len(signals)
+    static = np.zeros((n, 6))
+    if model.static_model is None:
+        return static
+    values = np.asarray(model.static_model(signals.w), dtype=np.float64).reshape(-1)
+    if values.shape[0] != n:
+        raise NapasError(
+            f"static model ({model.static_name}) returned {values.shape[0]} values for {n} samples"
+        )
+    if not np.all(np.isfinite(values)):
+        raise NapasError(f"static model ({model.static_name}) returned non-finite values")
+    static[:, 2] = values
+    return static
+
+
+def run_engine(
+    log: ClosedLoopLog,
+    model: SimModel,
+    terms: Sequence[Term] = (),
+    signals: Signals | None = None,
+) -> tuple[Any, FloatArray]:
+    """The closed-loop engine's result (torch, differentiable in the terms' parameters)
+    for ``log`` on ``model`` + ``terms``, and the static model's values (T x 6).
+
+    Across a NaN segment the sim is fed the last valid input (it must keep running); those
+    samples are excluded from every statistic downstream.
+    """
+    from napas_gpt.sim.loop import replay  # merge: napas_gpt.sim.replay
+
+    if signals is None:
+        signals = signals_from_log(log, model.masses)
+    static = _static_values(model, signals)
+    effects = list(terms)
+    if model.static_model is not None:
+        effects.append(exogenous_term("static_model", "force", static, signals.fs))
+    filled = ClosedLoopLog(
+        t=log.t,
+        ref=np.ascontiguousarray(signals.ref),
+        q=log.q,
+        q_cm=np.ascontiguousarray(signals.q_cm),
+        f_fb=log.f_fb,
+        f_ff=hold_nan(log.f_ff),
+        meta=dict(log.meta),
+        source=log.source,
+    )
+    plant = RigidBodyPlant.nominal(model.masses, model.gravity)
+    result = replay(filled, model.controller, plant, extra_effects=effects, tol=REPLAY_TOL)
+    return result, static
+
+
+def resimulate(
+    log: ClosedLoopLog,
+    model: SimModel,
+    terms: Sequence[Term] = (),
+    signals: Signals | None = None,
+) -> SimTrace:
+    """Replay ``log``'s reference, feedforward and pose through ``model`` (+ ``terms``).
+
+    ``terms`` are fitted candidates as plug-ins (:meth:`FittedCandidate.effect`): force
+    terms add to the plant input, measurement terms to the measured pose.
+    """
+    with torch.no_grad():
+        result, static = run_engine(log, model, terms, signals)
+
+    def arr(x: torch.Tensor) -> FloatArray:
+        return x[0].detach().cpu().numpy().copy()
+
+    return SimTrace(
+        q=arr(result.q_meas),
+        y=arr(result.q),
+        f_fb=arr(result.f_fb),
+        f_ff=arr(result.f_ff),
+        static=static,
+        terms=[t.name for t in terms],
+    )
