@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.config import register_all
 from napas_gpt.data.dataset import GridDataset, save_dataset
 from napas_gpt.data.source import dataset_from_config
 from napas_gpt.data.spatial import force_map, spatial_spectrum
@@ -23,6 +24,10 @@ from napas_gpt.report.figures import plot_ablation, plot_force_maps, plot_spectr
 from napas_gpt.report.markdown import Report
 from napas_gpt.report.tables import write_tables
 from napas_gpt.twin.grid import repeat_deviation
+
+# Section 7's cfg.gap extends the structured GapConfig in Hydra's ConfigStore: registered on
+# import, so that composing the main job's config after importing this module works.
+register_all()
 
 ABLATION_COLUMNS = (
     "kernel",

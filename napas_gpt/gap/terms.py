@@ -322,31 +322,27 @@ class LinearTerm(nn.Module):
         return out if offset is None else out + offset
 
 
-class LinearForce(DynamicEffect):
-    """A fitted force candidate as a simulator plug-in (:class:`LinearTerm`)."""
+class _TermPlugIn:
+    """What both plug-in kinds share: a :class:`LinearTerm`, its name and causal window."""
 
     def __init__(self, term: LinearTerm) -> None:
-        super().__init__()
+        super().__init__()  # the effect base (enabled, scale 1)
         self.term = term
         self.name = term.name
 
     def history_samples(self, ts: float) -> int:
         return self.term.history
+
+
+class LinearForce(_TermPlugIn, DynamicEffect):
+    """A fitted force candidate as a simulator plug-in (:class:`LinearTerm`)."""
 
     def force(self, state: LoopState) -> Tensor:
         return self.term(state)
 
 
-class LinearSensorError(SensorEffect):
+class LinearSensorError(_TermPlugIn, SensorEffect):
     """A fitted measurement-error candidate as a simulator plug-in (:class:`LinearTerm`)."""
-
-    def __init__(self, term: LinearTerm) -> None:
-        super().__init__()
-        self.term = term
-        self.name = term.name
-
-    def history_samples(self, ts: float) -> int:
-        return self.term.history
 
     def measurement_error(self, state: LoopState) -> Tensor:
         return self.term(state)
