@@ -197,10 +197,9 @@ def format_parameters(params: dict[str, float], std: dict[str, float]) -> str:
     return ", ".join(out)
 
 
-def markdown(report: GapReport) -> str:
-    """The readable report."""
-    d = report.to_dict()
-    lines = ["# Sim-to-real gap diagnosis", ""]
+def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """Title, top effect, selection and shrink."""
+    lines: list[str] = []
     lines += [
         f"**Top effect: `{report.top_effect}`** - {d['decision']}.",
         "",
@@ -223,6 +222,12 @@ def markdown(report: GapReport) -> str:
             "- partially explaining (not asserted): "
             + ", ".join(f"`{p['effect']}`" for p in d["partial"])
         )
+    return lines
+
+
+def _md_ranking(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """Ranking table and the fitted parameters of the selected effects."""
+    lines: list[str] = []
     lines += ["", "## Ranking (each candidate alone, fitted on training data)", ""]
     lines += [
         "| effect | kind | held-out explained % | total % | train % | z | significant |",
@@ -245,6 +250,12 @@ def markdown(report: GapReport) -> str:
             "two standard errors of zero: these logs barely excite that term, or it is confounded "
             "with a structured residual.)"
         )
+    return lines
+
+
+def _md_before_after(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """The held-out gap before / after, per axis."""
+    lines: list[str] = []
     lines += ["", "## Gap before / after (held-out)", ""]
     lines += [
         "| axis | error rms before | after | force rms before [N] | after [N] | shrink of the excess % |",
@@ -256,6 +267,12 @@ def markdown(report: GapReport) -> str:
             f"| {a} | {_fmt(row['error_rms_before'], unit, 1e6)} | {_fmt(row['error_rms_after'], unit, 1e6)} | "
             f"{_fmt(row['force_rms_before'])} | {_fmt(row['force_rms_after'])} | {row['excess_shrink_pct']:.1f} |"
         )
+    return lines
+
+
+def _md_where(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """Where the gap lies on the real log: axis, phase, band, regressors."""
+    lines: list[str] = []
     loc = report.localization
     lines += ["", "## Where the gap lies (real log)", "", "### By axis", ""]
     lines += [
@@ -296,6 +313,12 @@ def markdown(report: GapReport) -> str:
             f"- {a}: "
             + ", ".join(f"{k} (r = {row['correlation'][k]:+.2f})" for k in row["strongest"])
         )
+    return lines
+
+
+def _md_data_and_rule(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """The data, the sim, the significance rule, figures and timing."""
+    lines: list[str] = []
     data = d["data"]
     lines += ["", "## Data", ""]
     for key in ("real", "heldout"):
@@ -336,6 +359,15 @@ def markdown(report: GapReport) -> str:
         "",
         f"Timing: {', '.join(f'{k} {v:.1f} s' for k, v in d['timing_s'].items())}.",
     ]
+    return lines
+
+
+def markdown(report: GapReport) -> str:
+    """The readable report."""
+    d = report.to_dict()
+    lines = ["# Sim-to-real gap diagnosis", ""]
+    for part in (_md_summary, _md_ranking, _md_before_after, _md_where, _md_data_and_rule):
+        lines += part(report, d)
     return "\n".join(lines) + "\n"
 
 
