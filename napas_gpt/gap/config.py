@@ -44,12 +44,12 @@ Section = TypeVar("Section")
 class ControllerSection:
     """The sim's feedback controller (:func:`napas_gpt.sim.control.design_controller`).
 
-    ``bandwidth_hz`` [Hz]; the design rules (``integrator_ratio``, ``lead_ratio``,
-    ``lowpass_ratio``, ``lowpass_damping``, dimensionless) are None for the design's own
-    defaults.
+    ``bandwidth_hz`` [Hz] and the design rules (``integrator_ratio``, ``lead_ratio``,
+    ``lowpass_ratio``, ``lowpass_damping``, dimensionless); None takes the design's own
+    default (the paper's validation controller), so it has one home.
     """
 
-    bandwidth_hz: float = 9.5
+    bandwidth_hz: float | None = None
     integrator_ratio: float | None = None
     lead_ratio: float | None = None
     lowpass_ratio: float | None = None

@@ -155,8 +155,10 @@ def _match_controller(
     """The sim's controller, checked against (or rebuilt from) the log's ``meta.controller``."""
     where = log.source
     ctrl = sim.controller
-    rules = {k: float(getattr(ctrl, k)) for k in _RULES if getattr(ctrl, k) is not None}
-    controller = design_controller(float(ctrl.bandwidth_hz), log.sample_rate, masses, **rules)
+    settings = {k: float(getattr(ctrl, k)) for k in _RULES if getattr(ctrl, k) is not None}
+    if ctrl.bandwidth_hz is not None:
+        settings["bandwidth_hz"] = float(ctrl.bandwidth_hz)
+    controller = design_controller(fs=log.sample_rate, masses=masses, **settings)
     if sim.controller_mismatch not in ("error", "use_log"):
         raise NapasError(
             "gap.sim.controller_mismatch must be 'error' or 'use_log', "
