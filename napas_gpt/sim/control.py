@@ -56,6 +56,7 @@ from napas_gpt.constants import (
     NAPAS_MASSES,
     VALIDATION_BANDWIDTH_HZ,
 )
+from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.errors import NapasError, positive_number
 
 __all__ = [
@@ -639,15 +640,16 @@ def rigid_body_feedforward(
     return np.asarray(acc, dtype=np.float64) * masses_array + offset
 
 
-def controller_meta(controller: StageController) -> dict[str, Any]:
+def controller_meta(controller: StageController) -> ControllerMeta:
+    """The design settings of ``controller``, as logs store them (``meta.controller``)."""
     axis = controller.axes[0]
-    return {
-        "type": "PID + lead + 2nd-order low-pass per axis (napas_gpt.sim.control)",
-        "bandwidth_hz": [a.bandwidth_hz for a in controller.axes],
-        "fs": controller.fs,
-        "masses": list(controller.masses),
-        "integrator_ratio": axis.integrator_ratio,
-        "lead_ratio": axis.lead_ratio,
-        "lowpass_ratio": axis.lowpass_ratio,
-        "lowpass_damping": axis.lowpass_damping,
-    }
+    return ControllerMeta(
+        bandwidth_hz=tuple(a.bandwidth_hz for a in controller.axes),
+        fs=controller.fs,
+        masses=tuple(controller.masses),
+        integrator_ratio=axis.integrator_ratio,
+        lead_ratio=axis.lead_ratio,
+        lowpass_ratio=axis.lowpass_ratio,
+        lowpass_damping=axis.lowpass_damping,
+        type="PID + lead + 2nd-order low-pass per axis (napas_gpt.sim.control)",
+    )

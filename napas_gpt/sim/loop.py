@@ -315,7 +315,7 @@ def simulate(
         sample_rate=controller.fs,
         info=info,
         meta={
-            "controller": controller_meta(controller),
+            "controller": controller_meta(controller).to_dict(),
             "feedforward": ff_info,
             "twin_ground_truth": plant_model.ground_truth,
         },

@@ -141,7 +141,7 @@ def replay(
         sample_rate=fs,
         info=dict(solution.info),
         meta={
-            "controller": controller_meta(controller),
+            "controller": controller_meta(controller).to_dict(),
             "feedforward": [ff_info],
             "replay_of": log.source,
             "twin_ground_truth": model.ground_truth,
