@@ -1,6 +1,6 @@
 # Export a trained GP predictor to TorchScript, torch.export and C; every artifact is read
 # back and checked against the numpy oracle on check.n in-domain inputs (check.rtol normwise).
-#   python scripts/export.py run=outputs/train/2026-12-13/10-00-00        # sr/sgpr or exact run
+#   python scripts/export.py run=outputs/train/<date>/<time>        # sr/sgpr or exact run
 #   python scripts/export.py spec=predictor_spec.pt out=deploy formats=[torchscript,c]
 #   python scripts/export.py spec=predictor_spec.pt 'c_flags=["-march=native","-ffp-contract=fast"]'
 #   (quote each flag: Hydra's override grammar does not take a bare '=' inside a list;

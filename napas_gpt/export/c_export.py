@@ -29,7 +29,7 @@ Exponents below ``log(sigma1^2) - 40`` give 0: those terms are below
 :func:`compile_c_predictor` builds a shared library with the system compiler
 (``cc -O3 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
 For the machine it runs on, ``extra_flags=["-march=native", "-ffp-contract=fast"]`` (FMA)
-is about 3-4x faster; the default build is portable. Built with ``-fopenmp`` as well, the
+is faster (vectorised FMA); the default build is portable. Built with ``-fopenmp`` as well, the
 two batch functions spread their rows over the OpenMP threads (``OMP_NUM_THREADS``; from
 512 rows on), each row bitwise equal to the single-sample call. Loading a shared library runs native
 code: load only libraries you built yourself.

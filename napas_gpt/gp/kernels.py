@@ -469,9 +469,8 @@ def log_positive() -> Positive:
     gpytorch's default (softplus) is the identity for large values, so Adam moves a long
     lengthscale by about ``lr`` per step. The pose inputs' lengthscales drift far along a
     flat ridge of the likelihood (the frame-coupling and tilt terms are nearly linear in
-    the pose): on the log scale Adam covers that in relative steps. Measured on the twin
-    (N=1000, linear_rbf_periodic, lr 0.05): converged in 222 Adam steps at NLL/N 0.789
-    against 694 steps to a worse 0.834 with softplus.
+    the pose): on the log scale Adam covers that in relative steps (it converges in about
+    a third of the steps, to a better optimum; ``docs/benchmarks.md``).
     """
     return Positive(transform=torch.exp, inv_transform=torch.log)
 

@@ -22,8 +22,7 @@ when the noise is passed separately). :func:`exact_mll` implements these in a cu
 :class:`torch.autograd.Function`:
 differentiating *through* ``torch.linalg.cholesky`` costs several triangular solves and
 Phi-products of ``N x N`` matrices, whereas :math:`K^{-1}` from ``torch.cholesky_inverse``
-is a single LAPACK ``potri``: at N = 3600 the backward takes 1.0 s of CPU instead of 6.4 s
-(one thread, 2026-12-13).
+is a single LAPACK ``potri``, several times cheaper (figures in ``docs/benchmarks.md``).
 """
 
 from __future__ import annotations

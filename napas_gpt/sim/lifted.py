@@ -20,8 +20,8 @@ closed-loop poles bunch near z = 1). Two coordinate changes keep it as accurate 
 per-sample recursion (see :class:`LiftedLoop`): the loop runs for the *deviation* from
 exact tracking of ``s`` (the cm-scale reference never enters the filter, only its second
 difference), in *real modal* coordinates (the physical ``A`` is strongly non-normal,
-``max_k ||A^k|| ~ 2e5``, which ruins products of its powers). Measured against a
-long-double recursion: 4e-15 m on a 2e-4 m error with a cm-scale reference.
+``max_k ||A^k|| ~ 2e5``, which ruins products of its powers); ``tests/sim`` checks it
+against a 40-digit recursion and python-control.
 """
 
 from __future__ import annotations

@@ -214,9 +214,9 @@ def simulate(
             feedforward 'oracle' without a static disturbance, unreadable predictor file
             or one for another input layout, a diverging loop.
 
-    Performance: the torch ops are small; on a busy 2-core host ``torch.set_num_threads(1)``
-    was 30x faster than 2 threads (``docs/benchmarks.md``). The first call for a controller
-    builds the lifted filter (~50 ms, cached for later calls).
+    Performance: the torch ops are small, so one torch thread is usually fastest
+    (``docs/benchmarks.md``). The first call for a controller builds the lifted filter,
+    cached for later calls.
     """
     where = "simulate"
     plant_model = _plant_of(plant, noise, where)
