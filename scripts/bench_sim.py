@@ -36,6 +36,7 @@ import torch
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.feedforward import load_feedforward_predictor
 from napas_gpt.sim.loop import simulate
+from napas_gpt.sim.solver import LoopOptions
 from napas_gpt.sim.trajectory import paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.testing import quick_predictor
@@ -133,7 +134,12 @@ def main() -> None:
     # python-control on the same exogenous signals. It starts from the zero state, i.e. at
     # rest with the integrator empty: ours with initial_state="rest" is the same loop.
     rest = simulate(
-        trajectory, controller, plant, feedforward=predictor, seed=0, initial_state="rest"
+        trajectory,
+        controller,
+        plant,
+        feedforward=predictor,
+        seed=0,
+        options=LoopOptions(initial_state="rest"),
     )
     setpoint = (rest.ref - (rest.q_meas - rest.q))[0].numpy()  # s = r - n - g
     force = rest.f_ff[0].numpy().copy()  # d = u_ff + F_dist e_z - m g e_z

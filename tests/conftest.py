@@ -6,11 +6,16 @@ from pathlib import Path
 
 import pytest
 
+from napas_gpt.config import register_all
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# The YAML under conf/ selects the packages' structured configs: store them before any
+# test composes a config (as every script does at import).
+register_all()
 
 
 @pytest.fixture(scope="session")

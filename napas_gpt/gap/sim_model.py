@@ -42,6 +42,7 @@ from napas_gpt.gap.terms import LinearForce, LinearSensorError, exogenous_term
 from napas_gpt.sim.control import StageController, controller_meta, design_controller
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.replay import replay
+from napas_gpt.sim.solver import LoopOptions
 
 FloatArray = NDArray[np.float64]
 StaticModel = Callable[[FloatArray], FloatArray]
@@ -286,7 +287,9 @@ def run_engine(
         source=log.source,
     )
     plant = RigidBodyPlant.nominal(model.masses, model.gravity)
-    result = replay(filled, model.controller, plant, extra_effects=effects, tol=REPLAY_TOL)
+    result = replay(
+        filled, model.controller, plant, extra_effects=effects, options=LoopOptions(tol=REPLAY_TOL)
+    )
     return result, static
 
 

@@ -8,12 +8,12 @@ which the YAML files under ``conf/trajectory``, ``conf/control`` and ``conf/sim`
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
 from napas_gpt.constants import CONTROL_RATE_HZ, NAPAS_MASSES, VALIDATION_BANDWIDTH_HZ
 from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH
+from napas_gpt.sim.solver import LoopOptions
 from napas_gpt.sim.twin_plant import DEFAULT_ROTATION_NOISE
 
 __all__ = ["ControlConfig", "SimConfig", "TrajectoryConfig", "register_configs"]
@@ -66,15 +66,15 @@ class SimConfig:
     #: small; on a shared 2-core machine extra threads mostly add contention.
     threads: int = 1
 
-    def loop_options(self) -> dict[str, Any]:
-        """The keyword arguments of :func:`~napas_gpt.sim.loop.simulate` these settings set."""
-        return {
-            "initial_state": self.initial_state,
-            "method": self.method,
-            "tol": self.tol,
-            "max_iter": self.max_iter,
-            "block_length": self.block_length,
-        }
+    def loop_options(self) -> LoopOptions:
+        """The solver settings of :func:`~napas_gpt.sim.loop.simulate` these settings set."""
+        return LoopOptions(
+            initial_state=self.initial_state,
+            method=self.method,
+            tol=self.tol,
+            max_iter=self.max_iter,
+            block_length=self.block_length,
+        )
 
 
 def register_configs(cs: ConfigStore) -> None:

@@ -237,7 +237,7 @@ def _validate(
         seed=seed,
         shared_noise=True,
         z_reference=traj_cfg.z_reference,
-        **sim_cfg.loop_options(),
+        options=sim_cfg.loop_options(),
     )
     per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
     metrics: dict[str, Any] = {}
@@ -338,7 +338,7 @@ def simulate_logs(
                 feedforward=predictor,
                 seed=seed + i,
                 z_reference=traj_cfg.z_reference,
-                **sim_cfg.loop_options(),
+                options=sim_cfg.loop_options(),
             )
             meta = {"trajectory": asdict(traj_cfg), "variant": name}
             logs[name] = result.to_log(meta)
@@ -438,7 +438,7 @@ def speed_sweep(
             plant,
             seed=seed,
             z_reference=config.z_reference,
-            **sim.loop_options(),
+            options=sim.loop_options(),
         )
         rows.append({"vmax": float(speed), "duration_s": traj.duration, **z_error_metrics(result)})
     return rows

@@ -39,10 +39,9 @@ engine.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -53,12 +52,12 @@ from napas_gpt.effects import DTYPE
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import FeedforwardSpec, feedforward_label, feedforward_z
-from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH, lifted_loop
+from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
 from napas_gpt.sim.problem import LoopProblem
 from napas_gpt.sim.reference import Reference, as_reference
 from napas_gpt.sim.result import SimResult
-from napas_gpt.sim.solver import check_initial, solve
+from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 from napas_gpt.sim.trajectory import Trajectory
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.plant import Twin
@@ -171,12 +170,8 @@ def simulate(
     rigid_body: bool = True,
     pose_offset: Any = None,
     force_disturbance: Any = None,
-    initial_state: Literal["equilibrium", "rest"] = "equilibrium",
     z_reference: float = 0.0,
-    method: Literal["fixed_point", "dense"] = "fixed_point",
-    tol: float = 1e-12,
-    max_iter: int = 50,
-    block_length: int = DEFAULT_BLOCK_LENGTH,
+    options: LoopOptions = DEFAULT_OPTIONS,
 ) -> SimResult:
     """Simulate the 6-DOF closed loop (module docstring) for a batch of experiments.
 
@@ -199,12 +194,9 @@ def simulate(
         rigid_body: add ``m a_ref + m g`` (design masses) to the feedforward.
         pose_offset: (6,) or (B x 6) air-mount offsets instead of random ones [m, rad].
         force_disturbance: extra exogenous wrench broadcastable to (B, T, 6) [N, N m].
-        initial_state: ``"equilibrium"`` or ``"rest"`` (module docstring).
         z_reference: z level of a Trajectory reference [m].
-        method: ``"fixed_point"`` (fast) or ``"dense"`` (per-step reference loop).
-        tol: fixed-point tolerance on the position change [m].
-        max_iter: fixed-point pass limit before falling back to ``"dense"``.
-        block_length: lifted-filter block length L.
+        options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`:
+            initial state, method, tolerance, passes, block length).
 
     Returns:
         :class:`SimResult` (torch tensors; ``to_log(meta, index)`` gives a log).
@@ -222,7 +214,7 @@ def simulate(
     plant_model = _plant_of(plant, noise, where)
     ref = as_reference(reference, z_reference, where)
     ref.validate(where)
-    loop = lifted_loop(controller, plant_model.masses, block_length, where)
+    loop = lifted_loop(controller, plant_model.masses, options.block_length, where)
     if abs(ref.ts - 1.0 / controller.fs) > 1e-9 * ref.ts:
         raise NapasError(
             f"{where}: reference sampled at {1 / ref.ts:g} Hz but the controller runs at "
@@ -246,8 +238,6 @@ def simulate(
         specs = [feedforward] * n_batch
     elif len(specs) == 1:
         specs = specs * n_batch
-    if not (math.isfinite(tol) and tol > 0):
-        raise NapasError(f"{where}: tol must be > 0 m, got {tol}")
 
     exogenous = _exogenous(
         ref,
@@ -289,13 +279,19 @@ def simulate(
         feedforward=u_ff,
         q_cm_true=exogenous.q_cm_true,
         t=torch.as_tensor(ref.t, dtype=DTYPE),
-        initial_state=check_initial(initial_state, where),
+        initial_state=options.initial_state,
         reference0=exogenous.ref[:, 0],
     )
-    solution = solve(problem, method, tol, max_iter, where)
+    solution = solve(problem, options, where)
     ood = [i.get("out_of_domain_fraction") for i in ff_info if "out_of_domain_fraction" in i]
     info = dict(solution.info)
-    info.update({"seed": int(seed), "initial_state": initial_state, "block_length": block_length})
+    info.update(
+        {
+            "seed": int(seed),
+            "initial_state": options.initial_state,
+            "block_length": options.block_length,
+        }
+    )
     if ood:
         info["gp_out_of_domain_fraction"] = max(ood)
     return SimResult(

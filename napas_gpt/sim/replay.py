@@ -25,11 +25,11 @@ from napas_gpt.effects import DTYPE, DynamicEffect, SensorEffect
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
-from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH, lifted_loop
+from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.problem import LoopProblem
 from napas_gpt.sim.result import SimResult
-from napas_gpt.sim.solver import check_initial, solve
+from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 
 __all__ = ["replay"]
 
@@ -44,11 +44,7 @@ def replay(
     *,
     feedforward: Literal["logged", "rigid_body"] | Any = "logged",
     extra_effects: Sequence[DynamicEffect | SensorEffect] = (),
-    initial_state: Literal["equilibrium", "rest"] = "equilibrium",
-    method: Literal["fixed_point", "dense"] = "fixed_point",
-    tol: float = 1e-12,
-    max_iter: int = 50,
-    block_length: int = DEFAULT_BLOCK_LENGTH,
+    options: LoopOptions = DEFAULT_OPTIONS,
 ) -> SimResult:
     """Re-simulate a logged experiment on a nominal model (module docstring).
 
@@ -83,7 +79,7 @@ def replay(
         effects=list(plant_model.effects) + list(extra_effects),
         ground_truth=plant_model.ground_truth,
     )
-    loop = lifted_loop(controller, model.masses, block_length, where)
+    loop = lifted_loop(controller, model.masses, options.block_length, where)
     ts = 1.0 / fs
     n = len(log)
     t = np.arange(n) * ts
@@ -115,10 +111,10 @@ def replay(
         feedforward=u_ff,
         q_cm_true=q_cm,
         t=torch.as_tensor(t, dtype=DTYPE),
-        initial_state=check_initial(initial_state, where),
+        initial_state=options.initial_state,
         reference0=ref[:, 0],
     )
-    solution = solve(problem, method, tol, max_iter, where)
+    solution = solve(problem, options, where)
     phase = log.meta.get("constant_velocity")
     mask = np.zeros(n, dtype=bool)
     if isinstance(phase, list):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -31,9 +32,10 @@ from torch import Tensor
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.dense import solve_dense
+from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH
 from napas_gpt.sim.problem import LoopProblem, LoopSolution, StaticCache, effect_terms, loop_state
 
-__all__ = ["check_initial", "solve", "solve_fixed_point"]
+__all__ = ["DEFAULT_OPTIONS", "LoopOptions", "solve", "solve_fixed_point"]
 
 N_AXES = len(AXIS_NAMES)
 Z = AXIS_NAMES.index("z")
@@ -121,12 +123,55 @@ def solve_fixed_point(problem: LoopProblem, tol: float, max_iter: int) -> LoopSo
     )
 
 
-def solve(problem: LoopProblem, method: str, tol: float, max_iter: int, where: str) -> LoopSolution:
-    if method not in ("fixed_point", "dense"):
-        raise NapasError(f"{where}: method must be 'fixed_point' or 'dense', got {method!r}")
+@dataclass(frozen=True)
+class LoopOptions:
+    """How the closed loop is solved (the ``sim`` config's solver keys), SI units.
+
+    Attributes:
+        initial_state: ``"equilibrium"`` (settled at the first sample's inputs) or
+            ``"rest"`` (plant at the first reference, empty controller).
+        method: ``"fixed_point"`` (lifted filter + fixed point) or ``"dense"`` (per step).
+        tol: fixed-point stop, largest position change between passes [m].
+        max_iter: fixed-point passes before falling back to ``"dense"``.
+        block_length: samples per block of the lifted filter.
+    """
+
+    initial_state: str = "equilibrium"
+    method: str = "fixed_point"
+    tol: float = 1e-12
+    max_iter: int = 50
+    block_length: int = DEFAULT_BLOCK_LENGTH
+
+    def __post_init__(self) -> None:
+        where = "sim options"
+        if self.initial_state not in ("equilibrium", "rest"):
+            raise NapasError(
+                f"{where}: initial_state must be 'equilibrium' or 'rest', "
+                f"got {self.initial_state!r}"
+            )
+        if self.method not in ("fixed_point", "dense"):
+            raise NapasError(
+                f"{where}: method must be 'fixed_point' or 'dense', got {self.method!r}"
+            )
+        if not (math.isfinite(float(self.tol)) and float(self.tol) > 0):
+            raise NapasError(f"{where}: tol must be > 0 m, got {self.tol}")
+        if int(self.max_iter) < 1 or int(self.block_length) < 1:
+            raise NapasError(
+                f"{where}: max_iter and block_length must be >= 1, got "
+                f"{self.max_iter}, {self.block_length}"
+            )
+
+
+#: The default solver settings (frozen, so shareable as a default argument).
+DEFAULT_OPTIONS = LoopOptions()
+
+
+def solve(problem: LoopProblem, options: LoopOptions, where: str) -> LoopSolution:
+    """The solution by ``options.method``; the dense loop if the fixed point diverges."""
+    max_iter = options.max_iter
     solution = None
-    if method == "fixed_point":
-        solution = solve_fixed_point(problem, tol, max_iter)
+    if options.method == "fixed_point":
+        solution = solve_fixed_point(problem, options.tol, max_iter)
         if solution is None:
             names = [e.name for e in problem.plant.dynamic_effects + problem.plant.sensor_effects]
             warnings.warn(
@@ -145,11 +190,3 @@ def solve(problem: LoopProblem, method: str, tol: float, max_iter: int, where: s
             f"effects {names}: the controller is unstable with this plant"
         )
     return solution
-
-
-def check_initial(initial_state: str, where: str) -> str:
-    if initial_state not in ("equilibrium", "rest"):
-        raise NapasError(
-            f"{where}: initial_state must be 'equilibrium' or 'rest', got {initial_state!r}"
-        )
-    return initial_state

@@ -152,7 +152,7 @@ def test_bad_input(cfg, tmp_path):
 
 
 def test_config_composes_and_switches_loop_effects(tmp_path):
-    """conf/simulate.yaml (with the _global_ sim group) as the script composes it."""
+    """conf/simulate.yaml as the script composes it; loop effects are twin effects."""
     from hydra import compose, initialize_config_dir
 
     overrides = [

@@ -26,6 +26,7 @@ from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.replay import replay
+from napas_gpt.sim.solver import LoopOptions
 from napas_gpt.sim.trajectory import fourth_order_profile, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.twin.grid import GridSpec, grid_experiment
@@ -116,7 +117,7 @@ def test_matches_python_control_forced_response(controller):
         plant,
         rigid_body=False,
         force_disturbance=force,
-        initial_state="rest",
+        options=LoopOptions(initial_state="rest"),
     )
     q_pc = (
         python_control_z(
@@ -182,7 +183,14 @@ def test_grid_settling_reproduces_quasi_static_grid(twin):
     position = np.zeros((len(xy), 6))
     position[:, :2] = xy
     settle = Reference.constant(position, duration=1.5, ts=1.0 / fs)
-    result = simulate(settle, controller, quiet, seed=1, pose_offset=offset, initial_state="rest")
+    result = simulate(
+        settle,
+        controller,
+        quiet,
+        seed=1,
+        pose_offset=offset,
+        options=LoopOptions(initial_state="rest"),
+    )
     tail = slice(-500, None)  # last 0.5 s, > 10 time constants of the slowest pole
     fz_command = (result.f_fb + result.f_ff)[:, tail, 2].mean(dim=1).numpy()
     expected = dataset.fz  # = m g - F_dist(w_true), no force noise
@@ -206,7 +214,7 @@ def test_fixed_point_equals_dense_loop(light_twin, controller):
     ]
     plant = plant_from_twin(light_twin, effects=effects)
     fast = simulate(move, controller, plant, seed=4)
-    dense = simulate(move, controller, plant, seed=4, method="dense")
+    dense = simulate(move, controller, plant, seed=4, options=LoopOptions(method="dense"))
     assert fast.info["method"] == "fixed_point" and fast.info["passes"] > 2
     assert float((fast.q - dense.q).abs().max()) < 1e-10
     assert float((fast.f_fb - dense.f_fb).abs().max()) < 1e-6
@@ -358,7 +366,7 @@ def test_bad_input(twin, controller, short_move, tmp_path):
     with pytest.raises(NapasError, match="batch sizes disagree"):
         simulate(short_move, controller, twin, feedforward=[None, "oracle"], batch=3)
     with pytest.raises(NapasError, match="initial_state"):
-        simulate(short_move, controller, twin, initial_state="settled")
+        simulate(short_move, controller, twin, options=LoopOptions(initial_state="settled"))
     with pytest.raises(NapasError, match="force_disturbance"):
         simulate(short_move, controller, twin, force_disturbance=np.zeros((5, 6)))
     with pytest.raises(NapasError, match="does not exist"):
