@@ -72,6 +72,18 @@ class Effect(nn.Module):
     def extra_repr(self) -> str:
         return f"enabled={self.enabled}, scale={self.scale}"
 
+    def forward(self, x: Any) -> Tensor:
+        """``scale`` times the effect's term at ``x`` (``w`` or a :class:`LoopState`); 0 if off."""
+        if not self.enabled or self.scale == 0.0:
+            return self._zeros(x)
+        return self.scale * self._term(x)
+
+    def _term(self, x: Any) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _zeros(self, x: Any) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
 
 class StaticEffect(Effect):
     """A static z force F(w) in newtons. Subclasses implement :meth:`force`."""
@@ -81,10 +93,11 @@ class StaticEffect(Effect):
     def force(self, w: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def forward(self, w: Tensor) -> Tensor:
-        if not self.enabled or self.scale == 0.0:
-            return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
-        return self.scale * self.force(w)
+    def _term(self, w: Tensor) -> Tensor:
+        return self.force(w)
+
+    def _zeros(self, w: Tensor) -> Tensor:
+        return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
 
 
 def parse_axes(axes: str | Iterable[str] | Iterable[int], where: str) -> tuple[int, ...]:
@@ -189,10 +202,8 @@ class DynamicEffect(LoopEffect):
         """Additive wrench (B, T, 6) [N, N m]; causal in time (module docstring)."""
         raise NotImplementedError
 
-    def forward(self, state: LoopState) -> Tensor:
-        if not self.enabled or self.scale == 0.0:
-            return self._zeros(state)
-        return self.scale * self.force(state)
+    def _term(self, state: LoopState) -> Tensor:
+        return self.force(state)
 
 
 class SensorEffect(LoopEffect):
@@ -204,7 +215,5 @@ class SensorEffect(LoopEffect):
         """Error added to the measured pose (B, T, 6) [m, rad]; causal in time."""
         raise NotImplementedError
 
-    def forward(self, state: LoopState) -> Tensor:
-        if not self.enabled or self.scale == 0.0:
-            return self._zeros(state)
-        return self.scale * self.measurement_error(state)
+    def _term(self, state: LoopState) -> Tensor:
+        return self.measurement_error(state)
