@@ -60,8 +60,8 @@ def _get_hyperparameter(name: str, module: Kernel) -> Tensor:
     return getattr(module, name)
 
 
-def _set_hyperparameter(setter: str, module: Kernel, value: Tensor) -> None:
-    getattr(module, setter)(value)
+def _set_hyperparameter(name: str, module: Kernel, value: Tensor) -> None:
+    setattr(module, name, value)
 
 
 def _register_prior(kernel: Kernel, name: str, prior: Prior) -> None:
@@ -75,13 +75,65 @@ def _register_prior(kernel: Kernel, name: str, prior: Prior) -> None:
         f"{name}_prior",
         prior,
         functools.partial(_get_hyperparameter, name),
-        functools.partial(_set_hyperparameter, f"_set_{name}"),
+        functools.partial(_set_hyperparameter, name),
     )
+
+
+def _register_positive(
+    kernel: Kernel,
+    name: str,
+    shape: tuple[int, ...],
+    constraint: Interval | None,
+    prior: Prior | None,
+) -> None:
+    """Register ``raw_<name>`` (zeros of ``shape``), its constraint (``Positive()`` by
+    default) and the optional prior of the hyperparameter ``name``."""
+    kernel.register_parameter(f"raw_{name}", torch.nn.Parameter(torch.zeros(shape)))
+    kernel.register_constraint(f"raw_{name}", Positive() if constraint is None else constraint)
+    if prior is not None:
+        _register_prior(kernel, name, prior)
 
 
 def _check_prior(prior: Prior | None) -> None:
     if prior is not None and not isinstance(prior, Prior):
         raise TypeError("Expected gpytorch.priors.Prior but got " + type(prior).__name__)
+
+
+class _Hyperparameter:
+    """A kernel hyperparameter ``name`` backed by the parameter ``raw_<name>`` (gpytorch's
+    convention): reading gives ``raw_<name>_constraint.transform(raw)``, setting stores the
+    inverse transform of the value cast straight to the raw parameter's dtype (no float32
+    round trip). Without a registered constraint the raw parameter is the value itself.
+    ``periodic``: defined only on an ``RBFPeriodicKernel(periodic=True)`` (else
+    AttributeError, so ``hasattr`` is False).
+    """
+
+    def __init__(self, doc: str, *, periodic: bool = False) -> None:
+        self.__doc__ = doc
+        self.periodic = periodic
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name, self.raw = name, f"raw_{name}"
+
+    def _constraint(self, kernel: Kernel) -> Interval | None:
+        if self.periodic and not kernel.periodic:
+            raise AttributeError(
+                f"{self.name} is not defined for RBFPeriodicKernel(periodic=False)"
+            )
+        return getattr(kernel, f"{self.raw}_constraint", None)
+
+    def __get__(self, kernel: Kernel | None, owner: type | None = None) -> Tensor:
+        if kernel is None:
+            return self  # type: ignore[return-value]
+        constraint = self._constraint(kernel)
+        raw = getattr(kernel, self.raw)
+        return raw if constraint is None else constraint.transform(raw)
+
+    def __set__(self, kernel: Kernel, value: Tensor | float) -> None:
+        constraint = self._constraint(kernel)
+        value = _as_like(value, getattr(kernel, self.raw))
+        raw = value if constraint is None else constraint.inverse_transform(value)
+        kernel.initialize(**{self.raw: raw})
 
 
 class RBFPeriodicKernel(Kernel):
@@ -167,13 +219,9 @@ class RBFPeriodicKernel(Kernel):
         self.periodic = bool(periodic)
         batch_shape = self.batch_shape
 
-        self.register_parameter("raw_outputscale", torch.nn.Parameter(torch.zeros(batch_shape)))
-        self.register_constraint(
-            "raw_outputscale",
-            Positive() if outputscale_constraint is None else outputscale_constraint,
+        _register_positive(
+            self, "outputscale", batch_shape, outputscale_constraint, outputscale_prior
         )
-        if outputscale_prior is not None:
-            _register_prior(self, "outputscale", outputscale_prior)
 
         # A buffer, not a parameter: it is a fixed property of the data standardisation. It
         # carries the batch shape (like the lengthscale) so Kernel.__getitem__/expand_batch,
@@ -182,26 +230,17 @@ class RBFPeriodicKernel(Kernel):
         self.register_buffer("input_scale", torch.ones(*batch_shape, 1, num_scale_dims))
 
         if self.periodic:
-            self.register_parameter(
-                "raw_period_length", torch.nn.Parameter(torch.zeros(*batch_shape, 1, 1))
+            shape = (*batch_shape, 1, 1)
+            _register_positive(
+                self, "period_length", shape, period_length_constraint, period_length_prior
             )
-            self.register_constraint(
-                "raw_period_length",
-                Positive() if period_length_constraint is None else period_length_constraint,
+            _register_positive(
+                self,
+                "periodic_lengthscale",
+                shape,
+                periodic_lengthscale_constraint,
+                periodic_lengthscale_prior,
             )
-            if period_length_prior is not None:
-                _register_prior(self, "period_length", period_length_prior)
-            self.register_parameter(
-                "raw_periodic_lengthscale", torch.nn.Parameter(torch.zeros(*batch_shape, 1, 1))
-            )
-            self.register_constraint(
-                "raw_periodic_lengthscale",
-                Positive()
-                if periodic_lengthscale_constraint is None
-                else periodic_lengthscale_constraint,
-            )
-            if periodic_lengthscale_prior is not None:
-                _register_prior(self, "periodic_lengthscale", periodic_lengthscale_prior)
         elif any(
             p is not None
             for p in (
@@ -218,61 +257,14 @@ class RBFPeriodicKernel(Kernel):
         value = _as_like(value, self.raw_lengthscale)
         self.initialize(raw_lengthscale=self.raw_lengthscale_constraint.inverse_transform(value))
 
-    # --- outputscale -------------------------------------------------------------------
-    @property
-    def outputscale(self) -> Tensor:
-        """:math:`\\sigma_1^2`, shape ``batch_shape``."""
-        return self.raw_outputscale_constraint.transform(self.raw_outputscale)
-
-    @outputscale.setter
-    def outputscale(self, value: Tensor | float) -> None:
-        self._set_outputscale(value)
-
-    def _set_outputscale(self, value: Tensor | float) -> None:
-        value = _as_like(value, self.raw_outputscale)
-        self.initialize(raw_outputscale=self.raw_outputscale_constraint.inverse_transform(value))
-
-    # --- period length -----------------------------------------------------------------
-    def _require_periodic(self, what: str) -> None:
-        if not self.periodic:
-            raise AttributeError(f"{what} is not defined for RBFPeriodicKernel(periodic=False)")
-
-    @property
-    def period_length(self) -> Tensor:
-        """Shared period :math:`p` in physical input units, shape ``... x 1 x 1``."""
-        self._require_periodic("period_length")
-        return self.raw_period_length_constraint.transform(self.raw_period_length)
-
-    @period_length.setter
-    def period_length(self, value: Tensor | float) -> None:
-        self._set_period_length(value)
-
-    def _set_period_length(self, value: Tensor | float) -> None:
-        self._require_periodic("period_length")
-        value = _as_like(value, self.raw_period_length)
-        self.initialize(
-            raw_period_length=self.raw_period_length_constraint.inverse_transform(value)
-        )
-
-    # --- periodic lengthscale ----------------------------------------------------------
-    @property
-    def periodic_lengthscale(self) -> Tensor:
-        """Shared :math:`\\lambda_{\\sin}`, shape ``... x 1 x 1``."""
-        self._require_periodic("periodic_lengthscale")
-        return self.raw_periodic_lengthscale_constraint.transform(self.raw_periodic_lengthscale)
-
-    @periodic_lengthscale.setter
-    def periodic_lengthscale(self, value: Tensor | float) -> None:
-        self._set_periodic_lengthscale(value)
-
-    def _set_periodic_lengthscale(self, value: Tensor | float) -> None:
-        self._require_periodic("periodic_lengthscale")
-        value = _as_like(value, self.raw_periodic_lengthscale)
-        self.initialize(
-            raw_periodic_lengthscale=self.raw_periodic_lengthscale_constraint.inverse_transform(
-                value
-            )
-        )
+    outputscale = _Hyperparameter(""":math:`\\sigma_1^2`, shape ``batch_shape``.""")
+    period_length = _Hyperparameter(
+        """Shared period :math:`p` in physical input units, shape ``... x 1 x 1``.""",
+        periodic=True,
+    )
+    periodic_lengthscale = _Hyperparameter(
+        """Shared :math:`\\lambda_{\\sin}`, shape ``... x 1 x 1``.""", periodic=True
+    )
 
     # --- input scale -------------------------------------------------------------------
     def set_input_scale(self, scale: Tensor) -> None:
@@ -400,45 +392,15 @@ class OffsetLinearKernel(Kernel):
         super().__init__(ard_num_dims=int(num_dims) if num_dims > 1 else None, **kernel_kwargs)
         self.num_dims = int(num_dims)
         batch_shape = self.batch_shape
-        self.register_parameter(
-            "raw_variance", torch.nn.Parameter(torch.zeros(*batch_shape, 1, self.num_dims))
-        )
-        self.register_constraint(
-            "raw_variance", Positive() if variance_constraint is None else variance_constraint
-        )
-        if variance_prior is not None:
-            _register_prior(self, "variance", variance_prior)
+        shape = (*batch_shape, 1, self.num_dims)
+        _register_positive(self, "variance", shape, variance_constraint, variance_prior)
         # Unconstrained: raw_offset *is* the offset (raw_ + property, like ConstantMean).
-        self.register_parameter(
-            "raw_offset", torch.nn.Parameter(torch.zeros(*batch_shape, 1, self.num_dims))
-        )
+        self.register_parameter("raw_offset", torch.nn.Parameter(torch.zeros(shape)))
         if offset_prior is not None:
             _register_prior(self, "offset", offset_prior)
 
-    @property
-    def offset(self) -> Tensor:
-        """:math:`c_v` (unconstrained), shape ``... x 1 x num_dims``."""
-        return self.raw_offset
-
-    @offset.setter
-    def offset(self, value: Tensor | float) -> None:
-        self._set_offset(value)
-
-    def _set_offset(self, value: Tensor | float) -> None:
-        self.initialize(raw_offset=_as_like(value, self.raw_offset))
-
-    @property
-    def variance(self) -> Tensor:
-        """:math:`\\sigma_v^2`, shape ``... x 1 x num_dims``."""
-        return self.raw_variance_constraint.transform(self.raw_variance)
-
-    @variance.setter
-    def variance(self, value: Tensor | float) -> None:
-        self._set_variance(value)
-
-    def _set_variance(self, value: Tensor | float) -> None:
-        value = _as_like(value, self.raw_variance)
-        self.initialize(raw_variance=self.raw_variance_constraint.inverse_transform(value))
+    offset = _Hyperparameter(""":math:`c_v` (unconstrained), shape ``... x 1 x num_dims``.""")
+    variance = _Hyperparameter(""":math:`\\sigma_v^2`, shape ``... x 1 x num_dims``.""")
 
     def forward(
         self,
