@@ -9,6 +9,7 @@ on the GP package, never the other way round.
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from napas_gpt.data.statistics import CLAMP_FACTOR, output_bound, training_domai
 from napas_gpt.errors import NapasError
 from napas_gpt.export.spec import LINEAR_DIMS, PredictorSpec
 from napas_gpt.gp.models import DisturbanceGP
-from napas_gpt.gp.posterior import PosteriorMean
+from napas_gpt.gp.posterior import PosteriorFields, PosteriorMean
 from napas_gpt.io import json_safe, now_utc
 
 __all__ = ["check_spec_trained", "spec_from_exact", "spec_from_posterior"]
@@ -49,43 +50,26 @@ def spec_from_posterior(
         NapasError: a linear term on other inputs than (0, 1), a variance matrix without
             ``std_threshold``, or a value the spec refuses.
     """
-    fields: dict[str, Any] = {}
-    if post.period is not None:
-        fields["period"] = post.period
-        fields["periodic_lengthscale"] = post.periodic_lengthscale
-    if post.linear_variance is not None:
-        if tuple(post.linear_dims) != tuple(LINEAR_DIMS):
-            raise NapasError(
-                f"linear kernel acts on dims {post.linear_dims}, the spec expects {LINEAR_DIMS}"
-            )
-        fields["linear_variance"] = post.linear_variance
-        fields["linear_offset"] = post.linear_offset
-    if post.variance_matrix is not None:
-        if std_threshold is None:
-            raise NapasError("a predictor with a variance matrix needs a std_threshold (N)")
-        fields["variance_matrix"] = post.variance_matrix
-        fields["std_threshold"] = float(std_threshold)
+    if post.linear_variance is not None and tuple(post.linear_dims) != tuple(LINEAR_DIMS):
+        raise NapasError(
+            f"linear kernel acts on dims {post.linear_dims}, the spec expects {LINEAR_DIMS}"
+        )
+    if post.variance_matrix is not None and std_threshold is None:
+        raise NapasError("a predictor with a variance matrix needs a std_threshold (N)")
     md: dict[str, Any] = {
         "model": model,
         "kernel": post.kernel,
-        "num_inducing": post.num_inducing,
+        "num_inducing": post.n_inducing,
         "hyperparameters": post.hyperparameters,
     }
     md.update(metadata or {})
     return PredictorSpec(
-        kernel=post.kernel,
-        input_mean=post.input_mean,
-        input_scale=post.input_scale,
-        output_mean=post.output_mean,
-        inducing=post.inducing,
-        weights=post.weights,
-        outputscale=post.outputscale,
-        rbf_lengthscale=post.rbf_lengthscale,
+        **{f.name: getattr(post, f.name) for f in fields(PosteriorFields)},
         domain_low=domain_low,
         domain_high=domain_high,
         clamp=float(clamp),
+        std_threshold=None if post.variance_matrix is None else float(std_threshold),
         metadata=md,
-        **fields,
     )
 
 

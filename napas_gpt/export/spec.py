@@ -40,6 +40,7 @@ import torch
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
+from napas_gpt.gp.posterior import PosteriorFields
 from napas_gpt.io import atomic_path
 
 KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
@@ -150,52 +151,29 @@ def _plain_metadata(value: Any) -> Any:
     return value
 
 
-@dataclass
-class PredictorSpec:
+@dataclass(kw_only=True)
+class PredictorSpec(PosteriorFields):
     """A GP posterior-mean predictor in plain numbers (see the module docstring).
 
-    Arrays are stored as float64 numpy arrays; tensors, arrays or nested lists are
-    accepted and converted. The spec validates itself on construction
-    (:meth:`validate`); bad values raise :class:`~napas_gpt.errors.NapasError`.
+    The posterior numbers are those of :class:`~napas_gpt.gp.posterior.PosteriorFields`
+    (``input_scale > 0``, ``M >= 1``; the linear term on :data:`LINEAR_DIMS`, so
+    ``linear_variance`` (2,) ``>= 0`` and ``linear_offset`` (2,)). Arrays are stored as
+    float64 numpy arrays; tensors, arrays or nested lists are accepted and converted. The
+    spec validates itself on construction (:meth:`validate`); bad values raise
+    :class:`~napas_gpt.errors.NapasError`.
 
     Attributes:
-        kernel: ``"rbf"``, ``"linear_rbf"`` or ``"linear_rbf_periodic"``.
-        input_mean, input_scale: (8,) standardisation ``z = (w - input_mean) / input_scale``
-            in physical units (m, rad); ``input_scale > 0``.
-        output_mean: N, added to the prediction.
-        inducing: (M, 8) inducing / subset points in standardised units, ``M >= 1``.
-        weights: (M,) posterior-mean weights.
-        outputscale: ``sigma1^2 > 0``.
-        rbf_lengthscale: (8,) ``lambda_v > 0`` in standardised units.
         domain_low, domain_high: (8,) physical training-domain box (``low <= high``).
         clamp: N, bound on ``|output|`` (``> 0``).
-        period: ``p`` in metres (periodic kernel only, else ``None``).
-        periodic_lengthscale: ``lambda_sin`` (periodic kernel only, else ``None``).
-        linear_variance: (2,) ``sigma_v^2 >= 0`` on dims (0, 1) (linear kernels only).
-        linear_offset: (2,) ``c_v`` in standardised units (linear kernels only).
-        variance_matrix: optional (M, M) ``V`` with latent predictive variance
-            ``k_*^T V k_*``; requires ``std_threshold`` (N) and vice versa.
+        std_threshold: N, given exactly when ``variance_matrix`` is.
         input_names, input_units: must equal :data:`INPUT_NAMES` / :data:`INPUT_UNITS`.
         metadata: JSON-able dict (``package_version``, ``dataset_sha256``, ``model``,
             ``hyperparameters``, ``created``, ...).
     """
 
-    kernel: str
-    input_mean: np.ndarray
-    input_scale: np.ndarray
-    output_mean: float
-    inducing: np.ndarray
-    weights: np.ndarray
-    outputscale: float
-    rbf_lengthscale: np.ndarray
     domain_low: np.ndarray
     domain_high: np.ndarray
     clamp: float
-    period: float | None = None
-    periodic_lengthscale: float | None = None
-    linear_variance: np.ndarray | None = None
-    linear_offset: np.ndarray | None = None
-    variance_matrix: np.ndarray | None = None
     std_threshold: float | None = None
     input_names: list[str] = field(default_factory=lambda: list(INPUT_NAMES))
     input_units: list[str] = field(default_factory=lambda: list(INPUT_UNITS))
@@ -220,11 +198,6 @@ class PredictorSpec:
         self.validate()
 
     # ------------------------------------------------------------------ properties
-    @property
-    def n_inducing(self) -> int:
-        """Number of inducing points M."""
-        return int(self.inducing.shape[0])
-
     @property
     def has_linear(self) -> bool:
         """Whether the kernel has the linear term on dims (0, 1)."""

@@ -11,6 +11,7 @@ as in the paper.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import gpytorch
 import numpy as np
@@ -25,7 +26,70 @@ from napas_gpt.gp.posterior import PosteriorMean, kernel_hyperparameters, poster
 DTYPE = torch.float64
 
 
-class DisturbanceGP(gpytorch.models.ExactGP):
+class StandardisedModel:
+    """What the exact and the sparse models share (a mixin of their torch modules).
+
+    Buffers ``input_mean`` / ``input_scale`` (physical units) and ``output_mean`` (N) with
+    ``z = (w - input_mean) / input_scale`` and targets centred by ``output_mean``; the
+    kernel ``covar_module`` with its parts ``rbf`` / ``linear``; a Gaussian ``likelihood``.
+    First in the bases, so :meth:`hyperparameters` overrides gpytorch's generator.
+    """
+
+    def _register_standardisation(
+        self, input_mean: Tensor, input_scale: Tensor, output_mean: Tensor, kernel_name: str
+    ) -> None:
+        self.kernel_name = kernel_name
+        for name, value in (("input_mean", input_mean), ("input_scale", input_scale)):
+            self.register_buffer(name, torch.as_tensor(value, dtype=DTYPE).clone())
+        self.register_buffer(
+            "output_mean", torch.as_tensor(output_mean, dtype=DTYPE).clone().reshape(())
+        )
+
+    def standardisation(self) -> dict[str, Any]:
+        """The standardisation and kernel name, as the sparse models' constructor keywords."""
+        return {
+            "input_mean": self.input_mean,
+            "input_scale": self.input_scale,
+            "output_mean": self.output_mean,
+            "kernel_name": self.kernel_name,
+        }
+
+    def standardize(self, w: Tensor | np.ndarray) -> Tensor:
+        w = torch.as_tensor(w, dtype=DTYPE, device=self.input_mean.device)
+        if w.ndim != 2 or w.shape[-1] != 8:
+            raise NapasError(f"inputs must be B x 8 (w in paper order), got shape {tuple(w.shape)}")
+        return (w - self.input_mean) / self.input_scale
+
+    def kernel_matrix(self, z1: Tensor, z2: Tensor | None = None) -> Tensor:
+        return self.covar_module(z1, z2 if z2 is not None else z1).to_dense()
+
+    def noise_variance(self) -> Tensor:
+        return self.likelihood.noise.reshape(())
+
+    def hyperparameters(self) -> dict[str, object]:
+        """Hyperparameters in readable form; lengthscales also converted to physical units."""
+        return kernel_hyperparameters(
+            self.rbf, self.linear, self.noise_variance(), self.input_scale
+        )
+
+    @torch.no_grad()
+    def _posterior_mean(
+        self, inducing_z: Tensor, weights: Tensor, variance_matrix: Tensor | None = None
+    ) -> PosteriorMean:
+        return posterior_mean(
+            self.covar_module,
+            self.kernel_name,
+            inducing_z,
+            weights,
+            input_mean=self.input_mean,
+            input_scale=self.input_scale,
+            output_mean=self.output_mean,
+            hyperparameters=self.hyperparameters(),
+            variance_matrix=variance_matrix,
+        )
+
+
+class DisturbanceGP(StandardisedModel, gpytorch.models.ExactGP):
     """Exact GP F_z^dist(w) with internal input standardisation.
 
     Args:
@@ -64,10 +128,7 @@ class DisturbanceGP(gpytorch.models.ExactGP):
             noise_constraint=gpytorch.constraints.GreaterThan(noise_lower_bound)
         ).to(DTYPE)
         super().__init__((train_w - mean) / scale, train_y - y_mean, likelihood)
-        self.kernel_name = kernel
-        self.register_buffer("input_mean", mean)
-        self.register_buffer("input_scale", scale)
-        self.register_buffer("output_mean", y_mean.reshape(()))
+        self._register_standardisation(mean, scale, y_mean, kernel)
         self.mean_module = gpytorch.means.ZeroMean()
         self.covar_module = build_kernel(kernel)
         self.rbf, self.linear = kernel_parts(self.covar_module)
@@ -75,12 +136,6 @@ class DisturbanceGP(gpytorch.models.ExactGP):
         self.to(DTYPE)
 
     # -- coordinates ---------------------------------------------------------------------
-    def standardize(self, w: Tensor) -> Tensor:
-        w = torch.as_tensor(w, dtype=DTYPE, device=self.input_mean.device)
-        if w.ndim != 2 or w.shape[-1] != 8:
-            raise NapasError(f"inputs must be B x 8 (w in paper order), got shape {tuple(w.shape)}")
-        return (w - self.input_mean) / self.input_scale
-
     @property
     def train_z(self) -> Tensor:
         return self.train_inputs[0]
@@ -93,12 +148,6 @@ class DisturbanceGP(gpytorch.models.ExactGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(z), self.covar_module(z))
 
     # -- training objective --------------------------------------------------------------
-    def kernel_matrix(self, z1: Tensor, z2: Tensor | None = None) -> Tensor:
-        return self.covar_module(z1, z2 if z2 is not None else z1).to_dense()
-
-    def noise_variance(self) -> Tensor:
-        return self.likelihood.noise.reshape(())
-
     def marginal_log_likelihood(self) -> Tensor:
         """Exact log marginal likelihood / N (fast custom backward, see :mod:`mll`)."""
         # The noise goes in through exact_mll's own argument: no N x N copy for K + s^2 I.
@@ -162,23 +211,7 @@ class DisturbanceGP(gpytorch.models.ExactGP):
             2 * self.likelihood.noise_covar.raw_noise_constraint.lower_bound.item(),
         )
 
-    def hyperparameters(self) -> dict[str, object]:
-        """Hyperparameters in readable form; lengthscales also converted to physical units."""
-        return kernel_hyperparameters(
-            self.rbf, self.linear, self.noise_variance(), self.input_scale
-        )
-
-    @torch.no_grad()
     def posterior_mean(self) -> PosteriorMean:
         """The exact posterior mean in plain arrays: inducing points = all N standardised
         training inputs, weights ``alpha`` (:meth:`posterior_weights`)."""
-        return posterior_mean(
-            self.covar_module,
-            self.kernel_name,
-            self.train_z,
-            self.posterior_weights(),
-            input_mean=self.input_mean,
-            input_scale=self.input_scale,
-            output_mean=self.output_mean,
-            hyperparameters=self.hyperparameters(),
-        )
+        return self._posterior_mean(self.train_z, self.posterior_weights())

@@ -30,22 +30,25 @@ from napas_gpt.errors import NapasError
 from napas_gpt.gp.kernels import OffsetLinearKernel, RBFPeriodicKernel, kernel_parts
 
 
-@dataclass(frozen=True)
-class PosteriorMean:
-    """Posterior-mean predictor of one GP, float64 numpy (see the module docstring).
+@dataclass(kw_only=True)
+class PosteriorFields:
+    r"""The numbers of the posterior mean :math:`m(w)` of the module docstring, float64
+    numpy: the one home of what :class:`PosteriorMean` (GP side) and
+    :class:`~napas_gpt.export.spec.PredictorSpec` (export side) share.
 
     Attributes:
         kernel: ``rbf``, ``linear_rbf`` or ``linear_rbf_periodic``.
         input_mean, input_scale: (8,) standardisation, physical units (m, rad).
-        output_mean: N.
+        output_mean: N, added to the prediction.
         inducing: (M, 8) standardised inducing points.
         weights: (M,) posterior-mean weights.
-        outputscale: :math:`\\sigma_1^2` (N^2).
-        rbf_lengthscale: (8,) standardised RBF lengthscales.
-        period, periodic_lengthscale: periodic term (None without it).
-        linear_dims, linear_variance, linear_offset: linear term (empty / None without it).
-        variance_matrix: optional (M, M) ``V`` of the latent variance ``k^T V k``.
-        hyperparameters: the readable layout of :func:`kernel_hyperparameters`.
+        outputscale: :math:`\sigma_1^2` (N^2).
+        rbf_lengthscale: (8,) RBF lengthscales :math:`\lambda_v`, standardised units.
+        period, periodic_lengthscale: :math:`p` (m) and :math:`\lambda_{\sin}` of the
+            periodic term (None without it).
+        linear_variance, linear_offset: :math:`\sigma_v^2` and :math:`c_v` (standardised)
+            of the linear term (None without it).
+        variance_matrix: optional (M, M) ``V`` of the latent variance ``k_*^T V k_*``.
     """
 
     kernel: str
@@ -56,17 +59,26 @@ class PosteriorMean:
     weights: np.ndarray
     outputscale: float
     rbf_lengthscale: np.ndarray
-    hyperparameters: dict[str, Any]
     period: float | None = None
     periodic_lengthscale: float | None = None
-    linear_dims: tuple[int, ...] = ()
     linear_variance: np.ndarray | None = None
     linear_offset: np.ndarray | None = None
     variance_matrix: np.ndarray | None = None
 
     @property
-    def num_inducing(self) -> int:
+    def n_inducing(self) -> int:
+        """Number of inducing points M."""
         return int(self.inducing.shape[0])
+
+
+@dataclass(kw_only=True)
+class PosteriorMean(PosteriorFields):
+    """Posterior-mean predictor of one GP (:class:`PosteriorFields`), plus ``linear_dims``
+    (input columns of the linear term, empty without it) and ``hyperparameters`` (the
+    readable layout of :func:`kernel_hyperparameters`)."""
+
+    hyperparameters: dict[str, Any]
+    linear_dims: tuple[int, ...] = ()
 
     @property
     def rbf_lengthscale_physical(self) -> np.ndarray:

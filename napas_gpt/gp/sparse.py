@@ -71,8 +71,8 @@ from torch import Tensor
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.kernels import kernel_parts
 from napas_gpt.gp.mll import cholesky_with_jitter
-from napas_gpt.gp.models import DTYPE, DisturbanceGP
-from napas_gpt.gp.posterior import PosteriorMean, kernel_hyperparameters, posterior_mean
+from napas_gpt.gp.models import DTYPE, DisturbanceGP, StandardisedModel
+from napas_gpt.gp.posterior import PosteriorMean
 from napas_gpt.progress import progress_bar
 
 __all__ = [
@@ -112,7 +112,7 @@ def _check_inducing(z: Tensor, n: int) -> Tensor:
     return z
 
 
-class SubsetOfRegressors(torch.nn.Module):
+class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
     r"""Subset-of-Regressors GP (see the module docstring for the math).
 
     Args:
@@ -158,15 +158,10 @@ class SubsetOfRegressors(torch.nn.Module):
         self.covar_module = kernel
         self.likelihood = likelihood
         self.rbf, self.linear = kernel_parts(kernel)
-        self.kernel_name = kernel_name
         self.register_buffer("inducing_z", inducing_z.clone())
         self.register_buffer("train_z", train_z.clone())
         self.register_buffer("train_y_centered", train_y_centered.clone())
-        self.register_buffer("input_mean", torch.as_tensor(input_mean, dtype=DTYPE).clone())
-        self.register_buffer("input_scale", torch.as_tensor(input_scale, dtype=DTYPE).clone())
-        self.register_buffer(
-            "output_mean", torch.as_tensor(output_mean, dtype=DTYPE).clone().reshape(())
-        )
+        self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self._warned_std = False
         _check_finite_params(self, "SR model")
 
@@ -188,33 +183,13 @@ class SubsetOfRegressors(torch.nn.Module):
             inducing_z,
             model.train_z.detach(),
             model.train_y_centered.detach(),
-            input_mean=model.input_mean,
-            input_scale=model.input_scale,
-            output_mean=model.output_mean,
-            kernel_name=model.kernel_name,
+            **model.standardisation(),
         )
 
     # -- basics --------------------------------------------------------------------------
     @property
     def num_inducing(self) -> int:
         return int(self.inducing_z.shape[0])
-
-    def noise_variance(self) -> Tensor:
-        return self.likelihood.noise.reshape(())
-
-    def kernel_matrix(self, z1: Tensor, z2: Tensor | None = None) -> Tensor:
-        return self.covar_module(z1, z2 if z2 is not None else z1).to_dense()
-
-    def standardize(self, w: Tensor | np.ndarray) -> Tensor:
-        w = torch.as_tensor(w, dtype=DTYPE, device=self.input_mean.device)
-        if w.ndim != 2 or w.shape[-1] != 8:
-            raise NapasError(f"inputs must be B x 8 (w in paper order), got shape {tuple(w.shape)}")
-        return (w - self.input_mean) / self.input_scale
-
-    def hyperparameters(self) -> dict[str, object]:
-        return kernel_hyperparameters(
-            self.rbf, self.linear, self.noise_variance(), self.input_scale
-        )
 
     # -- the factorisation everything uses -----------------------------------------------
     def _factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -306,16 +281,10 @@ class SubsetOfRegressors(torch.nn.Module):
         """This SR posterior mean in plain arrays (weights solved once); with
         ``include_variance`` also ``V`` (off by default: the SR variance cannot flag
         far-away inputs, see :meth:`predict`)."""
-        return posterior_mean(
-            self.covar_module,
-            self.kernel_name,
+        return self._posterior_mean(
             self.inducing_z,
             self.posterior_weights(),
-            input_mean=self.input_mean,
-            input_scale=self.input_scale,
-            output_mean=self.output_mean,
-            hyperparameters=self.hyperparameters(),
-            variance_matrix=self.variance_matrix() if include_variance else None,
+            self.variance_matrix() if include_variance else None,
         )
 
 
@@ -385,7 +354,7 @@ def fit_sr_hyperparameters(
     )
 
 
-class SparseGPR(gpytorch.models.ExactGP):
+class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
     """SGPR (Titsias' collapsed bound) via :class:`gpytorch.kernels.InducingPointKernel`.
 
     Args:
@@ -418,12 +387,7 @@ class SparseGPR(gpytorch.models.ExactGP):
             base_kernel, inducing_points=inducing_z.clone(), likelihood=likelihood
         )
         self.rbf, self.linear = kernel_parts(base_kernel)
-        self.kernel_name = kernel_name
-        self.register_buffer("input_mean", torch.as_tensor(input_mean, dtype=DTYPE).clone())
-        self.register_buffer("input_scale", torch.as_tensor(input_scale, dtype=DTYPE).clone())
-        self.register_buffer(
-            "output_mean", torch.as_tensor(output_mean, dtype=DTYPE).clone().reshape(())
-        )
+        self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self.to(DTYPE)
         _check_finite_params(self, "SGPR model")
 
@@ -436,10 +400,7 @@ class SparseGPR(gpytorch.models.ExactGP):
             copy.deepcopy(model.covar_module),
             copy.deepcopy(model.likelihood),
             inducing_z,
-            input_mean=model.input_mean,
-            input_scale=model.input_scale,
-            output_mean=model.output_mean,
-            kernel_name=model.kernel_name,
+            **model.standardisation(),
         )
 
     @classmethod
@@ -479,14 +440,6 @@ class SparseGPR(gpytorch.models.ExactGP):
     def forward(self, z: Tensor) -> gpytorch.distributions.MultivariateNormal:
         return gpytorch.distributions.MultivariateNormal(self.mean_module(z), self.covar_module(z))
 
-    def noise_variance(self) -> Tensor:
-        return self.likelihood.noise.reshape(())
-
-    def hyperparameters(self) -> dict[str, object]:
-        return kernel_hyperparameters(
-            self.rbf, self.linear, self.noise_variance(), self.input_scale
-        )
-
     def collapsed_bound(self) -> Tensor:
         """Titsias' collapsed lower bound on the log marginal likelihood, per point."""
         self.train()
@@ -514,10 +467,7 @@ class SparseGPR(gpytorch.models.ExactGP):
             self.inducing_z.detach(),
             self.train_z.detach(),
             self.train_targets.detach(),
-            input_mean=self.input_mean,
-            input_scale=self.input_scale,
-            output_mean=self.output_mean,
-            kernel_name=self.kernel_name,
+            **self.standardisation(),
         )
 
 

@@ -70,8 +70,8 @@ def test_sparse_run_reports_metrics_and_the_posterior(tmp_path, data, exact):
     assert m["n_train"] == N_TRAIN and m["exact_fit_seconds"] is None
     w_val, y_val = ds.w[split.val], ds.y[split.val]
     assert m["bfr_exact"] == pytest.approx(best_fit_ratio(y_val, exact.predict_mean(w_val)))
-    assert run.posterior is not None and run.posterior.num_inducing == 30
-    assert run.exact is not None and run.exact.num_inducing == N_TRAIN
+    assert run.posterior is not None and run.posterior.n_inducing == 30
+    assert run.exact is not None and run.exact.n_inducing == N_TRAIN
     np.testing.assert_array_equal(run.train_w, ds.w[split.train])
     np.testing.assert_array_equal(run.w_val, w_val)
     assert not (tmp_path / "run" / "metrics.json").exists()  # the export stage writes it
