@@ -55,7 +55,7 @@ from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
 from napas_gpt.export.folded import FoldedPredictor, fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
-from napas_gpt.export.spec import N_INPUTS, PredictorSpec
+from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows
 from napas_gpt.io import atomic_path, atomic_write_text
 
 EXP_CUTOFF = 40.0
@@ -412,24 +412,16 @@ class CPredictor:
         vals = self._one(w)
         return bool(self._ood(vals.ctypes.data_as(_DOUBLE_P)))
 
-    def _rows(self, w: Any) -> np.ndarray:
-        arr = np.ascontiguousarray(np.asarray(w, dtype=np.float64))
-        if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
-            raise NapasError(
-                f"C predictor {self.path} expects inputs of shape (B, {N_INPUTS}), got {arr.shape}"
-            )
-        return arr
-
     def predict_batch(self, w: Any) -> np.ndarray:
         """Clamped predictions (B,) for inputs (B, 8) in one C call."""
-        arr = self._rows(w)
+        arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
         self._batch(arr.ctypes.data_as(_DOUBLE_P), arr.shape[0], out.ctypes.data_as(_DOUBLE_P))
         return out
 
     def predict_checked_batch(self, w: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(y, out_of_domain)`` for inputs (B, 8) in one C call."""
-        arr = self._rows(w)
+        arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
         ood = np.empty(arr.shape[0], dtype=np.intc)
         self._checked_batch(

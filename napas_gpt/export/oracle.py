@@ -12,21 +12,14 @@ from typing import Any
 import numpy as np
 
 from napas_gpt.errors import NapasError
-from napas_gpt.export.spec import LINEAR_DIMS, N_INPUTS, PredictorSpec, as_array
+from napas_gpt.export.spec import LINEAR_DIMS, PredictorSpec, as_array, input_rows
 
 __all__ = ["reference_kernel", "reference_out_of_domain", "reference_predict", "reference_std"]
 
 
-def _as_inputs(w: Any) -> np.ndarray:
-    arr = as_array(w, "w")
-    if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
-        raise NapasError(f"predictor expects inputs of shape (B, {N_INPUTS}), got {arr.shape}")
-    return arr
-
-
 def reference_kernel(spec: PredictorSpec, w: Any) -> np.ndarray:
     """Kernel matrix ``k(z(w_b), Z_m)`` (B, M), literally from the formula (float64)."""
-    wn = _as_inputs(w)
+    wn = input_rows(as_array(w, "w"), "predictor")
     s = spec.input_scale
     z = (wn - spec.input_mean) / s
     zi = spec.inducing
@@ -72,7 +65,7 @@ def reference_std(spec: PredictorSpec, w: Any) -> np.ndarray:
 
 def reference_out_of_domain(spec: PredictorSpec, w: Any) -> np.ndarray:
     """Boolean (B,): outside the domain box, non-finite, or std above ``std_threshold``."""
-    wn = _as_inputs(w)
+    wn = input_rows(as_array(w, "w"), "predictor")
     with np.errstate(invalid="ignore"):
         ood = (wn < spec.domain_low).any(1) | (wn > spec.domain_high).any(1)
     ood |= ~np.isfinite(wn).all(1)

@@ -93,6 +93,15 @@ def as_array(value: Any, name: str) -> np.ndarray:
         raise NapasError(f"predictor spec field {name} is not numeric ({err})") from None
 
 
+def input_rows(w: Any, what: str) -> np.ndarray:
+    """``w`` as a C-contiguous float64 (B, 8) array (no copy if it already is one); a
+    NapasError naming ``what`` for any other shape."""
+    arr = np.ascontiguousarray(np.asarray(w, dtype=np.float64))
+    if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
+        raise NapasError(f"{what} expects inputs of shape (B, {N_INPUTS}), got {arr.shape}")
+    return arr
+
+
 def _to_float(value: Any, name: str) -> float:
     if hasattr(value, "detach"):
         if value.numel() != 1:

@@ -65,7 +65,7 @@ from napas_gpt.errors import NapasError
 from napas_gpt.export.c_export import CPredictor
 from napas_gpt.export.folded import fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
-from napas_gpt.export.spec import N_INPUTS, PredictorSpec, load_spec, open_checked_zip
+from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows, load_spec, open_checked_zip
 from napas_gpt.io import atomic_path
 
 DEFAULT_MAX_BATCH = 1 << 20
@@ -424,12 +424,7 @@ class LoadedPredictor:
     _checked: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None
 
     def _inputs(self, w: Any) -> np.ndarray:
-        arr = np.ascontiguousarray(np.asarray(w, dtype=np.float64))
-        if arr.ndim != 2 or arr.shape[1] != N_INPUTS:
-            raise NapasError(
-                f"predictor {self.path} expects inputs of shape (B, {N_INPUTS}), got {arr.shape}"
-            )
-        return arr
+        return input_rows(w, f"predictor {self.path}")
 
     def predict(self, w: Any) -> np.ndarray:
         """Clamped prediction (B,) for inputs (B, 8)."""

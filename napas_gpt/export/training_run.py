@@ -80,18 +80,19 @@ def measure_latency(
     with torch.no_grad():
         for _ in range(10):
             predictor(one)
-        t_one = []
-        for _ in range(single_repeats):
-            t0 = time.perf_counter()
-            predictor(one)
-            t_one.append(time.perf_counter() - t0)
+        t_one = _median_seconds(predictor, one, single_repeats)
         predictor(big)
-        t_big = []
-        for _ in range(batch_repeats):
-            t0 = time.perf_counter()
-            predictor(big)
-            t_big.append(time.perf_counter() - t0)
-    return float(np.median(t_one) * 1e6), float(np.median(t_big) * 1e3)
+        t_big = _median_seconds(predictor, big, batch_repeats)
+    return t_one * 1e6, t_big * 1e3
+
+
+def _median_seconds(predictor: torch.nn.Module, w: torch.Tensor, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        predictor(w)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def _latencies(run: TrainingRun, spec: PredictorSpec) -> dict[str, Any]:
