@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -220,15 +221,26 @@ def parse_meta(raw: Any, where: str) -> dict[str, Any]:
     return meta
 
 
-def load_dataset(path: str | Path) -> GridDataset:
-    """Load and validate a grid dataset from ``.npz`` or ``.mat``."""
+def read_named(
+    path: str | Path, required: Sequence[str], what: str, need: str
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The arrays of ``path`` (:func:`read_arrays`) and its parsed ``meta``.
+
+    Raises:
+        NapasError: ``"{path}: missing {what}(s) ... ({need} <required>, meta)"``.
+    """
     arrays = read_arrays(path)
-    missing = [k for k in REQUIRED_KEYS if k not in arrays]
+    missing = [k for k in required if k not in arrays]
     if missing:
         raise NapasError(
-            f"{path}: missing key(s) {', '.join(missing)} (need {', '.join(REQUIRED_KEYS)}, meta)"
+            f"{path}: missing {what}(s) {', '.join(missing)} ({need} {', '.join(required)}, meta)"
         )
-    meta = parse_meta(arrays.get("meta"), str(path))
+    return arrays, parse_meta(arrays.get("meta"), str(path))
+
+
+def load_dataset(path: str | Path) -> GridDataset:
+    """Load and validate a grid dataset from ``.npz`` or ``.mat``."""
+    arrays, meta = read_named(path, REQUIRED_KEYS, "key", "need")
     return GridDataset(
         w=np.asarray(arrays["w"]),
         fz=np.asarray(arrays["fz"]).reshape(-1),

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from napas_gpt.data.dataset import parse_meta, read_arrays, write_arrays
+from napas_gpt.data.dataset import read_named, write_arrays
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 
@@ -100,13 +100,7 @@ def nan_segments(log: ClosedLoopLog) -> list[tuple[int, int]]:
 
 
 def load_log(path: str | Path) -> ClosedLoopLog:
-    arrays = read_arrays(path)
-    missing = [k for k in LOG_CHANNELS if k not in arrays]
-    if missing:
-        raise NapasError(
-            f"{path}: missing channel(s) {', '.join(missing)} (a log needs {', '.join(LOG_CHANNELS)}, meta)"
-        )
-    meta = parse_meta(arrays.get("meta"), str(path))
+    arrays, meta = read_named(path, LOG_CHANNELS, "channel", "a log needs")
     return ClosedLoopLog(
         t=np.asarray(arrays["t"]).reshape(-1),
         ref=arrays["ref"],
