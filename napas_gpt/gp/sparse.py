@@ -289,19 +289,13 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
 
 
 def _adam_loop(
-    params: list[Tensor],
-    loss_fn: Any,
-    steps: int,
-    lr: float,
-    *,
-    label: str,
-    progress: bool,
-    state_of: torch.nn.Module,
+    state_of: torch.nn.Module, loss_fn: Any, steps: int, lr: float, *, label: str, progress: bool
 ) -> list[float]:
-    """Adam on ``loss_fn``; a non-finite loss restores the last good state and raises."""
+    """Adam on ``loss_fn`` over the trainable parameters of ``state_of``; a non-finite loss
+    restores its last good state and raises."""
     if steps < 0 or not lr > 0:
         raise NapasError(f"{label}: need steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = torch.optim.Adam([p for p in state_of.parameters() if p.requires_grad], lr=lr)
     history: list[float] = []
     last_good = copy.deepcopy(state_of.state_dict())
     bar = progress_bar(range(steps), desc=label, enabled=progress)
@@ -344,13 +338,12 @@ def fit_sr_hyperparameters(
     (inducing points fixed) with Adam, in place. Returns the loss (-mll/N) history."""
     model.train()
     return _adam_loop(
-        [p for p in model.parameters() if p.requires_grad],
+        model,
         lambda: -model.marginal_log_likelihood(),
         steps,
         lr,
         label=f"SR hypers (M={model.num_inducing})",
         progress=progress,
-        state_of=model,
     )
 
 
@@ -483,15 +476,13 @@ def fit_sgpr(
     ``train_inducing=False``) with Adam, in place. Returns (loss history, seconds)."""
     t0 = time.perf_counter()
     model.covar_module.inducing_points.requires_grad_(train_inducing)
-    params = [p for p in model.parameters() if p.requires_grad]
     history = _adam_loop(
-        params,
+        model,
         lambda: -model.collapsed_bound(),
         iters,
         lr,
         label=f"SGPR (M={model.num_inducing})",
         progress=progress,
-        state_of=model,
     )
     model.eval()
     return history, time.perf_counter() - t0
