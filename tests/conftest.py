@@ -1,17 +1,21 @@
-"""Shared fixtures: small twin datasets (a coarse grid keeps the suite fast)."""
+"""Shared fixtures: small twin datasets (a coarse grid keeps the suite fast), a quick exact
+GP on one, and the CLI configs composed from ``conf/``."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+from hydra import compose, initialize_config_dir
 
 from napas_gpt.config import register_all
+from napas_gpt.testing import quick_exact_model, small_twin_split
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
 
 ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
 
 # The YAML under conf/ selects the packages' structured configs: store them before any
 # test composes a config (as every script does at import).
@@ -37,3 +41,34 @@ def small_grid() -> GridSpec:
 @pytest.fixture(scope="session")
 def small_dataset(twin, small_grid):
     return grid_experiment(twin, small_grid, seed=0)
+
+
+@pytest.fixture(scope="module")
+def data():
+    """``(dataset, split)`` of :func:`~napas_gpt.testing.small_twin_split`, once per module."""
+    return small_twin_split()
+
+
+@pytest.fixture(scope="module")
+def exact(data):
+    """A quick exact GP fit on ``data`` (:func:`~napas_gpt.testing.quick_exact_model`)."""
+    return quick_exact_model(*data)
+
+
+@pytest.fixture(scope="module")
+def val_data(data):
+    """``(w, y)`` of ``data``'s validation split."""
+    ds, split = data
+    return ds.w[split.val], ds.y[split.val]
+
+
+@pytest.fixture(scope="session")
+def compose_config():
+    """``compose_config(name, overrides=None)``: the CLI config ``conf/<name>.yaml`` as the
+    scripts compose it."""
+
+    def _compose(name: str, overrides: list[str] | None = None):
+        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+            return compose(config_name=name, overrides=overrides or [])
+
+    return _compose

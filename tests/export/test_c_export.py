@@ -34,34 +34,25 @@ from napas_gpt.export import (
     write_c_predictor,
 )
 
-#: case -> (make_spec arguments, C name, sha256 of the .h, of the .c). The digests are of the
-#: files the f-string generator that preceded the template files wrote; the templates must
-#: reproduce them byte for byte (a change of the generated C is then a deliberate one).
-GOLDEN_CASES: dict[str, tuple[dict, str, str, str]] = {
-    "rbf_m11": (
-        {"kernel": "rbf", "m": 11, "seed": 0},
-        "napas_ff",
-        "d17b4b9652722e7f3a98faf1e7e247315595eaf9e73788c8bc6252a662a389ff",
-        "bd5d2067973942f2e5d660ee8c115d21e682dc3010ea8d8b9085ab54bcb456e6",
-    ),
-    "linear_rbf_m16_var": (
-        {"kernel": "linear_rbf", "m": 16, "seed": 1, "variance": True},
-        "napas_ff",
-        "2b6652773912fc38be46e6a189e79b3d9b80d9b02164c93ce6366fd415f9a158",
-        "4d498d5935b443f5e5cc8d5e32b3fc8a3278dbc7b9a0b80b0278b6e2eb818246",
-    ),
-    "periodic_m11": (
-        {"kernel": "linear_rbf_periodic", "m": 11, "seed": 2},
-        "napas_ff",
-        "c0cd83ce1369696f1fb85314e4bebd3161f5a51154dce4f00894e3d61ce12903",
-        "88416e14dfbda28b7d25e184db7570d287e5e445d0d75f972e0d8a6d5c1ba423",
-    ),
-    "periodic_m13_var": (
-        {"kernel": "linear_rbf_periodic", "m": 13, "seed": 3, "variance": True},
-        "my_ff",
-        "07fa7d1afb46d18729a9ab6d8839092d90642c9d34ce06a39f83ccf80b4a58e0",
-        "08304381e4eac59cf8eb0e5f768e9509f9641b6b8e04e6587b0e2a905dffa75e",
-    ),
+#: case -> (kernel, M, seed, with a variance matrix, C name); GOLDEN_SHA256: file -> sha256.
+#: The digests are of the files the f-string generator that preceded the template files
+#: wrote; the templates must reproduce them byte for byte (a change of the generated C is
+#: then a deliberate one).
+GOLDEN_CASES: dict[str, tuple[str, int, int, bool, str]] = {
+    "rbf_m11": ("rbf", 11, 0, False, "napas_ff"),
+    "linear_rbf_m16_var": ("linear_rbf", 16, 1, True, "napas_ff"),
+    "periodic_m11": ("linear_rbf_periodic", 11, 2, False, "napas_ff"),
+    "periodic_m13_var": ("linear_rbf_periodic", 13, 3, True, "my_ff"),
+}
+GOLDEN_SHA256 = {
+    "rbf_m11.h": "d17b4b9652722e7f3a98faf1e7e247315595eaf9e73788c8bc6252a662a389ff",
+    "rbf_m11.c": "bd5d2067973942f2e5d660ee8c115d21e682dc3010ea8d8b9085ab54bcb456e6",
+    "linear_rbf_m16_var.h": "2b6652773912fc38be46e6a189e79b3d9b80d9b02164c93ce6366fd415f9a158",
+    "linear_rbf_m16_var.c": "4d498d5935b443f5e5cc8d5e32b3fc8a3278dbc7b9a0b80b0278b6e2eb818246",
+    "periodic_m11.h": "c0cd83ce1369696f1fb85314e4bebd3161f5a51154dce4f00894e3d61ce12903",
+    "periodic_m11.c": "88416e14dfbda28b7d25e184db7570d287e5e445d0d75f972e0d8a6d5c1ba423",
+    "periodic_m13_var.h": "07fa7d1afb46d18729a9ab6d8839092d90642c9d34ce06a39f83ccf80b4a58e0",
+    "periodic_m13_var.c": "08304381e4eac59cf8eb0e5f768e9509f9641b6b8e04e6587b0e2a905dffa75e",
 }
 
 
@@ -70,13 +61,12 @@ def test_generated_c_is_byte_identical_to_the_golden_files(
     case: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Every kernel, with and without a variance matrix, M % 8 != 0 and == 0, another name."""
-    kwargs, name, h_digest, c_digest = GOLDEN_CASES[case]
-    kwargs = dict(kwargs)
+    kernel, m, seed, variance, name = GOLDEN_CASES[case]
     # The header comment and meta.json carry the exporter version: pin the golden one.
     monkeypatch.setattr(napas_gpt, "__version__", "0.1.0")
-    spec = make_spec(kwargs.pop("kernel"), **kwargs)
-    h_path, c_path = write_c_predictor(spec, tmp_path, name=name)
-    for path, digest in ((h_path, h_digest), (c_path, c_digest)):
+    spec = make_spec(kernel, m=m, seed=seed, variance=variance)
+    for path in write_c_predictor(spec, tmp_path, name=name):
+        digest = GOLDEN_SHA256[f"{case}{path.suffix}"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == digest, f"{path.name} changed"
 
 

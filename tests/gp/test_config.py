@@ -4,34 +4,23 @@ the composed CLI configs take every default from the dataclasses; overrides stil
 from __future__ import annotations
 
 from dataclasses import asdict
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from napas_gpt.config import register_all
 from napas_gpt.data.config import DataConfig
 from napas_gpt.errors import NapasError
 from napas_gpt.export.config import ExportConfig
 from napas_gpt.gp.config import ModelConfig, model_config, train_config
 from napas_gpt.gp.train import TrainConfig
 
-CONF = Path(__file__).resolve().parents[2] / "conf"
-
-
-def _compose(name: str, overrides: list[str] | None = None):
-    register_all()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name=name, overrides=overrides or [])
-
 
 def _plain(node) -> dict:
     return OmegaConf.to_container(node, resolve=True)
 
 
-def test_train_cli_config_is_the_dataclass_defaults():
-    cfg = _compose("train")
+def test_train_cli_config_is_the_dataclass_defaults(compose_config):
+    cfg = compose_config("train")
     assert cfg.train.warm_start_max_iter == TrainConfig().warm_start_max_iter == 200
     expected = asdict(TrainConfig())
     assert _plain(cfg.train) == expected
@@ -45,15 +34,15 @@ def test_train_cli_config_is_the_dataclass_defaults():
 
 
 @pytest.mark.parametrize("variant", ["sr", "sgpr"])
-def test_sparse_model_variants_only_name_the_model(variant):
-    cfg = _compose("train", [f"model={variant}"])
+def test_sparse_model_variants_only_name_the_model(variant, compose_config):
+    cfg = compose_config("train", [f"model={variant}"])
     assert _plain(cfg.model) == asdict(ModelConfig(name=variant))
     mc = model_config(cfg)
     assert mc.name == variant and mc.seed == cfg.data.seed  # seed null -> data.seed
 
 
-def test_cli_overrides_still_work_and_are_type_checked():
-    cfg = _compose(
+def test_cli_overrides_still_work_and_are_type_checked(compose_config):
+    cfg = compose_config(
         "train",
         [
             "train.warm_start_max_iter=7",
@@ -67,17 +56,17 @@ def test_cli_overrides_still_work_and_are_type_checked():
     assert tc.warm_start_max_iter == 7 and tc.warm_start_points == 0
     assert model_config(cfg).num_inducing == 50 and cfg.data.n_train == 100
     with pytest.raises(Exception, match="max_iter"):
-        _compose("train", ["train.max_iter=many"])
+        compose_config("train", ["train.max_iter=many"])
     with pytest.raises(Exception, match="bogus"):
-        _compose("train", ["train.bogus=1"])
+        compose_config("train", ["train.bogus=1"])
 
 
-def test_export_and_reproduce_configs_compose():
-    cfg = _compose("export", ["spec=a.pt", "check.n=5"])
+def test_export_and_reproduce_configs_compose(compose_config):
+    cfg = compose_config("export", ["spec=a.pt", "check.n=5"])
     expected = asdict(ExportConfig())
     expected.update(spec="a.pt", check={**expected["check"], "n": 5})
     assert _plain(cfg) == expected
-    main = _compose("reproduce")
+    main = compose_config("reproduce")
     assert train_config(main) == TrainConfig() and main.model.name == "exact"
 
 

@@ -21,31 +21,15 @@ from napas_gpt.gp.sparse import (
     fit_sr_hyperparameters,
 )
 from napas_gpt.testing import max_rel_error as _rel
-from napas_gpt.testing import quick_exact_model, small_twin_split
 
 DT = torch.float64
 
 
-@pytest.fixture(scope="module")
-def data():
-    return small_twin_split()
-
-
-@pytest.fixture(scope="module")
-def exact(data):
-    return quick_exact_model(*data)
-
-
-def _val(data):
-    ds, split = data
-    return ds.w[split.val], ds.y[split.val]
-
-
 # ---------------------------------------------------------------------- SR algebra
-def test_sr_with_all_points_is_the_exact_posterior_mean(data, exact):
+def test_sr_with_all_points_is_the_exact_posterior_mean(exact, val_data):
     # Z = X: (K^2 + s^2 K)^-1 K y = (K + s^2 I)^-1 y, the exact weights.
     sr = SubsetOfRegressors.from_exact(exact, exact.train_z)
-    w_val, _ = _val(data)
+    w_val, _ = val_data
     assert _rel(sr.predict(w_val), exact.predict_mean(w_val)) < 1e-6
     assert _rel(sr.posterior_weights(), exact.posterior_weights()) < 1e-5
 
@@ -85,9 +69,9 @@ def test_sr_hyperparameter_training_improves_evidence_and_leaves_exact_alone(exa
         assert torch.equal(v, before[k]), k
 
 
-def test_sr_std_warns_once(exact, data):
+def test_sr_std_warns_once(exact, val_data):
     sr = SubsetOfRegressors.from_exact(exact, exact.train_z[::10])
-    w_val, _ = _val(data)
+    w_val, _ = val_data
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         _, std = sr.predict(w_val[:5], return_std=True)
@@ -103,7 +87,7 @@ def test_sr_std_warns_once(exact, data):
 
 
 # ---------------------------------------------------------------------- SGPR
-def test_sgpr_eval_mean_equals_its_sr_mean(exact, data):
+def test_sgpr_eval_mean_equals_its_sr_mean(exact, val_data):
     sgpr = SparseGPR.from_exact(exact, exact.train_z[::10])
     z0 = sgpr.inducing_z.detach().clone()
     history, seconds = fit_sgpr(sgpr, iters=15, lr=0.02)
@@ -111,7 +95,7 @@ def test_sgpr_eval_mean_equals_its_sr_mean(exact, data):
     assert not torch.equal(sgpr.inducing_z.detach(), z0)  # the locations were learned
     sr = sgpr.to_subset_of_regressors()
     assert torch.equal(sr.inducing_z, sgpr.inducing_z.detach())
-    w_val, _ = _val(data)
+    w_val, _ = val_data
     mean_gp = sgpr.predict_mean(w_val)
     mean_sr = sr.predict(w_val)
     assert _rel(mean_sr, mean_gp) < 1e-8

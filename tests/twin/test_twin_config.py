@@ -4,25 +4,14 @@ the same machine, because every default has one source (the classes' own)."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from napas_gpt.config import register_all
 from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
 from napas_gpt.twin.config import TWIN_EFFECTS, grid_config, twin_config
 from napas_gpt.twin.effects import MagnetInconsistency, MagnetPitchRipple
 from napas_gpt.twin.plant import Sensors, Twin, build_twin
-
-CONF = Path(__file__).resolve().parents[2] / "conf"
-
-
-def _compose(name: str, overrides: list[str] | None = None):
-    register_all()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name=name, overrides=overrides or [])
 
 
 def _plain(node) -> dict:
@@ -30,8 +19,8 @@ def _plain(node) -> dict:
 
 
 @pytest.mark.parametrize("name", ["generate", "simulate", "reproduce"])
-def test_cli_twin_is_the_python_twin(name):
-    cfg = _compose(name)
+def test_cli_twin_is_the_python_twin(name, compose_config):
+    cfg = compose_config(name)
     assert _plain(cfg.twin) == _plain(twin_config())
     if "grid" in cfg:
         assert _plain(cfg.grid) == _plain(grid_config())
@@ -56,24 +45,24 @@ def test_python_defaults_build_the_config_twin():
     assert [e.enabled for e in twin.effects.values()] == [True] * 4 + [False] * 5
 
 
-def test_interpolated_ripple_follows_an_override():
-    cfg = _compose("generate", ["twin.effects.magnet_pitch_ripple.amplitude=2.0"])
+def test_interpolated_ripple_follows_an_override(compose_config):
+    cfg = compose_config("generate", ["twin.effects.magnet_pitch_ripple.amplitude=2.0"])
     twin = build_twin(cfg.twin)
     assert twin.effects["magnet_inconsistency"].ripple_amplitude == 2.0
     assert MagnetInconsistency().ripple_amplitude == MagnetPitchRipple().amplitude
 
 
-def test_cli_sim_groups_are_the_dataclass_defaults():
-    cfg = _compose("simulate")
+def test_cli_sim_groups_are_the_dataclass_defaults(compose_config):
+    cfg = compose_config("simulate")
     assert _plain(cfg.sim) == dataclasses.asdict(SimConfig())
     assert _plain(cfg.control) == dataclasses.asdict(ControlConfig())
     assert _plain(cfg.trajectory) == dataclasses.asdict(TrajectoryConfig())
-    overridden = _compose("simulate", ["sim.tol=1e-10", "control.bandwidth_hz=20"])
+    overridden = compose_config("simulate", ["sim.tol=1e-10", "control.bandwidth_hz=20"])
     assert overridden.sim.tol == 1e-10 and overridden.control.bandwidth_hz == 20.0
 
 
-def test_unknown_or_mistyped_keys_are_refused():
+def test_unknown_or_mistyped_keys_are_refused(compose_config):
     with pytest.raises(Exception, match="no_such_key"):
-        _compose("simulate", ["sim.no_such_key=1"])
+        compose_config("simulate", ["sim.no_such_key=1"])
     with pytest.raises(Exception, match="tol"):
-        _compose("simulate", ["sim.tol=fast"])
+        compose_config("simulate", ["sim.tol=fast"])
