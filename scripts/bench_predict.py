@@ -80,20 +80,17 @@ import numpy as np
 import torch
 
 from napas_gpt.errors import NapasError, exit_on_user_error
-from napas_gpt.export import (
+from napas_gpt.export.c_export import compile_c_predictor, find_c_compiler, write_c_predictor
+from napas_gpt.export.oracle import reference_predict
+from napas_gpt.export.pipeline import parity_inputs
+from napas_gpt.export.spec import PredictorSpec, load_spec
+from napas_gpt.export.torch_export import (
     GPMeanPredictor,
-    PredictorSpec,
-    compile_c_predictor,
-    find_c_compiler,
-    load_spec,
     load_torch_export,
     load_torchscript,
-    reference_predict,
     save_torch_export,
     save_torchscript,
-    write_c_predictor,
 )
-from napas_gpt.export.pipeline import parity_inputs
 from napas_gpt.twin.config import twin_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -501,14 +498,13 @@ def main() -> None:
     # ------------------------------------------------------------ single sample, 1 thread
     torch.set_num_threads(1)
     ts_fwd, eager_fwd = ts_mod.forward, eager.forward
-    single_fns: dict[str, Callable[[], Any]] = {
-        name: (lambda f=fn: f(w1)) for name, fn in gp_fns.items()
-    }
-    single_fns |= {
-        "eager": lambda: eager_fwd(w1),
-        "torchscript": lambda: ts_fwd(w1),
-        "torch_export": lambda: ex_fn(w1),
-    }
+
+    def torch_calls(x: torch.Tensor) -> dict[str, Callable[[], Any]]:
+        """Every torch-side predictor called on ``x`` (the gpytorch models first)."""
+        fns = {**gp_fns, "eager": eager_fwd, "torchscript": ts_fwd, "torch_export": ex_fn}
+        return {name: (lambda f=fn: f(x)) for name, fn in fns.items()}
+
+    single_fns = torch_calls(w1)
     for name, lib in libs.items():
         if name != OPENMP:  # the same single-call code as "native"
             single_fns[f"c_ctypes ({name})"] = lambda f=lib.napas_ff_predict: f(w1_p)
@@ -522,14 +518,7 @@ def main() -> None:
     # torch modes at each thread count (on a loaded machine 1 thread often wins: OpenMP
     # barriers spin when the cores are oversubscribed); the best count is reported.
     w_c = np.ascontiguousarray(w_all)
-    torch_fns: dict[str, Callable[[], Any]] = {
-        name: (lambda f=fn: f(w_t)) for name, fn in gp_fns.items()
-    }
-    torch_fns |= {
-        "eager": lambda: eager_fwd(w_t),
-        "torchscript": lambda: ts_fwd(w_t),
-        "torch_export": lambda: ex_fn(w_t),
-    }
+    torch_fns = torch_calls(w_t)
     batch: dict[str, dict[str, float]] = {}
     with torch.no_grad():
         for threads in sorted({1, batch_threads}):
