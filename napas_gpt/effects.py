@@ -65,9 +65,14 @@ class Effect(nn.Module):
     def __init__(self, *, enabled: bool = True, scale: float = 1.0) -> None:
         super().__init__()
         if not math.isfinite(float(scale)):
-            raise NapasError(f"effect {self.name}: scale must be finite, got {scale}")
+            raise NapasError(f"{self.where}: scale must be finite, got {scale}")
         self.enabled = bool(enabled)
         self.scale = float(scale)
+
+    @property
+    def where(self) -> str:
+        """Where a bad parameter of this effect is reported: ``effect <name>``."""
+        return f"effect {self.name}"
 
     def extra_repr(self) -> str:
         return f"enabled={self.enabled}, scale={self.scale}"

@@ -99,55 +99,42 @@ def expected(case: str) -> str:
 
 def trajectories(quick: bool) -> tuple[Trajectory, Trajectory]:
     """Training and held-out trajectories (different paths and speeds), ~10 s each."""
+
+    def path(
+        points: Any,
+        vmax: float,
+        amax: float,
+        jmax: float,
+        dmax: float,
+        dwell: float,
+        lead: tuple[float, float],
+    ) -> Trajectory:
+        return xy_path(
+            np.asarray(points),
+            vmax,
+            amax,
+            jmax,
+            dmax,
+            TS,
+            dwell=dwell,
+            lead_in=lead[0],
+            lead_out=lead[1],
+        )
+
     if quick:
         # Short, but each path still has x, y and diagonal moves: a static map needs 2-D
         # coverage to generalise to another path.
-        train = xy_path(
-            np.array([[0.015, 0.015], [0.055, 0.015], [0.055, 0.055], [0.015, 0.02]]),
-            0.06,
-            0.6,
-            12.0,
-            600.0,
-            TS,
-            dwell=0.3,
-            lead_in=0.3,
-            lead_out=0.3,
+        corners = [[0.015, 0.015], [0.055, 0.015], [0.055, 0.055], [0.015, 0.02]]
+        held = [[0.03, 0.08], [0.09, 0.08], [0.09, 0.04], [0.05, 0.06]]
+        return (
+            path(corners, 0.06, 0.6, 12.0, 600.0, 0.3, (0.3, 0.3)),
+            path(held, 0.05, 0.6, 12.0, 600.0, 0.3, (0.3, 0.3)),
         )
-        held = xy_path(
-            np.array([[0.03, 0.08], [0.09, 0.08], [0.09, 0.04], [0.05, 0.06]]),
-            0.05,
-            0.6,
-            12.0,
-            600.0,
-            TS,
-            dwell=0.3,
-            lead_in=0.3,
-            lead_out=0.3,
-        )
-        return train, held
-    train = xy_path(
-        paper_validation_waypoints(),
-        0.05,
-        0.5,
-        10.0,
-        500.0,
-        TS,
-        dwell=1.0,
-        lead_in=1.0,
-        lead_out=1.0,
+    held = [[0.03, 0.08], [0.09, 0.08], [0.09, 0.03], [0.03, 0.03], [0.06, 0.06]]
+    return (
+        path(paper_validation_waypoints(), 0.05, 0.5, 10.0, 500.0, 1.0, (1.0, 1.0)),
+        path(held, 0.04, 0.5, 10.0, 500.0, 0.4, (0.5, 0.5)),
     )
-    held = xy_path(
-        np.array([[0.03, 0.08], [0.09, 0.08], [0.09, 0.03], [0.03, 0.03], [0.06, 0.06]]),
-        0.04,
-        0.5,
-        10.0,
-        500.0,
-        TS,
-        dwell=0.4,
-        lead_in=0.5,
-        lead_out=0.5,
-    )
-    return train, held
 
 
 def make_twin(drift_time: float = 2.0) -> Twin:

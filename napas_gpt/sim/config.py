@@ -7,7 +7,7 @@ which the YAML files under ``conf/trajectory``, ``conf/control`` and ``conf/sim`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from hydra.core.config_store import ConfigStore
 
@@ -68,13 +68,7 @@ class SimConfig:
 
     def loop_options(self) -> LoopOptions:
         """The solver settings of :func:`~napas_gpt.sim.loop.simulate` these settings set."""
-        return LoopOptions(
-            initial_state=self.initial_state,
-            method=self.method,
-            tol=self.tol,
-            max_iter=self.max_iter,
-            block_length=self.block_length,
-        )
+        return LoopOptions(**{f.name: getattr(self, f.name) for f in fields(LoopOptions)})
 
 
 def register_configs(cs: ConfigStore) -> None:

@@ -115,15 +115,7 @@ def build_trajectory(config: TrajectoryConfig, fs: float) -> Trajectory:
 
 def build_controller(config: ControlConfig) -> StageController:
     """:func:`design_controller` of ``config``; an unstable design raises (margins shown)."""
-    return design_controller(
-        bandwidth_hz=config.bandwidth_hz,
-        fs=config.fs,
-        masses=config.masses,
-        integrator_ratio=config.integrator_ratio,
-        lead_ratio=config.lead_ratio,
-        lowpass_ratio=config.lowpass_ratio,
-        lowpass_damping=config.lowpass_damping,
-    )
+    return design_controller(**asdict(config))
 
 
 def z_error_metrics(result: SimResult, index: int = 0) -> dict[str, float]:

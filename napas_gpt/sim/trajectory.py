@@ -502,7 +502,7 @@ class PathSegment:
 
 
 @dataclass(frozen=True)
-class Trajectory:
+class Trajectory(Setpoint):
     """A sampled x-y reference, all arrays float64 at ``t_k = k ts`` unless noted.
 
     Attributes:
@@ -518,12 +518,6 @@ class Trajectory:
         segments: the moves, in order.
     """
 
-    t: FloatArray
-    pos: FloatArray
-    vel: FloatArray
-    acc: FloatArray
-    jerk: FloatArray
-    snap: FloatArray
     segment: NDArray[np.int64]
     constant_velocity: NDArray[np.bool_]
     phase: NDArray[np.int8]

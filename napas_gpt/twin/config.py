@@ -62,9 +62,11 @@ def _plain(value: Any) -> Any:
 def effect_node(cls: type[Effect], **overrides: Any) -> dict[str, Any]:
     """``{_target_, <every keyword of cls.__init__>: its default}``, then ``overrides``."""
     node: dict[str, Any] = {"_target_": f"{cls.__module__}.{cls.__qualname__}"}
-    for name, parameter in inspect.signature(cls.__init__).parameters.items():
-        if parameter.kind is inspect.Parameter.KEYWORD_ONLY:
-            node[name] = _plain(parameter.default)
+    # The effect's own keywords, then the switches every effect takes (Effect.__init__).
+    for init in (cls.__init__, Effect.__init__):
+        for name, parameter in inspect.signature(init).parameters.items():
+            if parameter.kind is inspect.Parameter.KEYWORD_ONLY:
+                node.setdefault(name, _plain(parameter.default))
     node.update(overrides)
     return node
 

@@ -34,6 +34,7 @@ means the effect's default, realistic magnitude.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -67,10 +68,9 @@ class MagnetPitchRipple(StaticEffect):
         harmonics: tuple[tuple[float, float, float], ...] | list = ((2, 0.35, 0.6), (3, 0.45, 1.3)),
         phase_x: float = 0.4,
         phase_y: float = -0.9,
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
+        super().__init__(**switches)
         if not pitch > 0:
             raise NapasError(f"effect {self.name}: pitch must be > 0 m, got {pitch}")
         self.pitch = float(pitch)
@@ -119,10 +119,9 @@ class MagnetInconsistency(StaticEffect):
         phase_y: float = -0.9,
         num_features: int = 256,
         seed: int = 7,
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
+        super().__init__(**switches)
         if not length > 0:
             raise NapasError(f"effect {self.name}: length must be > 0 m, got {length}")
         g = torch.Generator().manual_seed(int(seed))
@@ -183,10 +182,9 @@ class TiltTrend(StaticEffect):
         chi0: float = -120e-6,
         psi0: float = 180e-6,
         center: tuple[float, float] | list = (0.055, 0.055),
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
+        super().__init__(**switches)
         self.gap_stiffness = float(gap_stiffness)
         self.chi0 = float(chi0)
         self.psi0 = float(psi0)
@@ -216,10 +214,9 @@ class FrameCoupling(StaticEffect):
         gap_stiffness: float = 1.0e5,
         x_stiffness: float = 1.5e4,
         y_stiffness: float = -1.0e4,
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
+        super().__init__(**switches)
         self.gap_stiffness = float(gap_stiffness)
         self.x_stiffness = float(x_stiffness)
         self.y_stiffness = float(y_stiffness)

@@ -24,6 +24,7 @@ at 2 kHz) on all axes; ``gain_error`` 1 % on z; ``sensor_periodic_error`` 5 nm a
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -80,11 +81,10 @@ class EddyDamping(DynamicEffect):
         drag: float = 20.0,
         characteristic_speed: float = 2.0,
         in_plane_drag: bool = True,
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
-        where = f"effect {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.damping = finite_number(damping, "damping", where)
         self.drag = finite_number(drag, "drag", where)
         self.characteristic_speed = finite_number(
@@ -124,10 +124,9 @@ class ForceCrosstalk(DynamicEffect):
         *,
         x_to_z: float = 0.02,
         y_to_z: float = -0.015,
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
+        super().__init__(**switches)
         self.x_to_z = finite_number(x_to_z, "x_to_z", f"effect {self.name}")
         self.y_to_z = finite_number(y_to_z, "y_to_z", f"effect {self.name}")
 
@@ -160,11 +159,10 @@ class ActuatorDelay(DynamicEffect):
         *,
         delay: float = 1e-3,
         axes: str | list[str] = "all",
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
-        where = f"effect {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.delay = finite_number(delay, "delay", where)
         if self.delay < 0.0:
             raise NapasError(f"{where}: delay must be >= 0 s, got {delay}")
@@ -205,11 +203,10 @@ class GainError(DynamicEffect):
         *,
         error: float = 0.01,
         axes: str | list[str] = "z",
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
-        where = f"effect {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.error = finite_number(error, "error", where)
         if self.error <= -1.0:
             raise NapasError(
@@ -246,11 +243,10 @@ class SensorPeriodicError(SensorEffect):
         phase: float = 0.0,
         axis: str = "z",
         source_axis: str = "y",
-        enabled: bool = True,
-        scale: float = 1.0,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, scale=scale)
-        where = f"effect {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.amplitude = finite_number(amplitude, "amplitude", where)
         self.period = finite_number(period, "period", where)
         if self.period <= 0.0:
