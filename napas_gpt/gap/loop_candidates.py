@@ -25,6 +25,7 @@ from napas_gpt.gap.terms import (
     Basis,
     Candidate,
     LoopSignals,
+    period_search,
     place_columns,
     place_offset,
     value_range,
@@ -62,11 +63,10 @@ class EddyDamping(Candidate):
         *,
         axes: Sequence[str] = ("x", "y", "z"),
         lift: bool = True,
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        self.axes = parse_axes(axes, f"candidate {self.name}")
+        super().__init__(**switches)
+        self.axes = parse_axes(axes, f"{self.where}")
         self.lift = bool(lift)
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
@@ -99,11 +99,10 @@ class ForceCrosstalk(Candidate):
         *,
         targets: Sequence[str] = ("z",),
         sources: Sequence[str] = ("x", "y"),
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        where = f"candidate {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.targets = parse_axes(targets, where)
         self.sources = parse_axes(sources, where)
         if set(self.targets) & set(self.sources):
@@ -141,11 +140,10 @@ class ActuatorDelay(Candidate):
         *,
         delay_range: Sequence[float] = (0.0, 0.005),
         axes: Sequence[str] = AXES,
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        where = f"candidate {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.delay_range = value_range(delay_range, where, "delay_range")
         if self.delay_range[0] < 0:
             raise NapasError(f"{where}: delay_range must be >= 0 s, got {delay_range}")
@@ -184,11 +182,10 @@ class GainError(Candidate):
         self,
         *,
         axes: Sequence[str] = ("z",),
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        self.axes = parse_axes(axes, f"candidate {self.name}")
+        super().__init__(**switches)
+        self.axes = parse_axes(axes, f"{self.where}")
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         return [f"gain_error_{AXES[a]}" for a in self.axes]
@@ -233,11 +230,10 @@ class SensorPeriodicError(Candidate):
         period_range: Sequence[float] = (0.5e-3, 5e-3),
         harmonics: int = 2,
         source_lowpass_hz: float = 100.0,
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        where = f"candidate {self.name}"
+        super().__init__(**switches)
+        where = self.where
         self.source_lowpass_hz = float(source_lowpass_hz)
         try:
             self.pairs = [(parse_axis(m, where), parse_axis(src, where)) for m, src in pairs]
@@ -247,15 +243,9 @@ class SensorPeriodicError(Candidate):
             ) from None
         if not self.pairs:
             raise NapasError(f"{where}: pairs must not be empty")
-        self.period = None if period is None else float(period)
-        if self.period is not None and not self.period > 0:
-            raise NapasError(f"{where}: period must be > 0 m, got {period}")
-        self.period_range = value_range(period_range, where, "period_range")
-        if self.period_range[0] <= 0:
-            raise NapasError(f"{where}: period_range must be > 0 m, got {period_range}")
-        self.harmonics = int(harmonics)
-        if self.harmonics < 1:
-            raise NapasError(f"{where}: harmonics must be >= 1, got {harmonics}")
+        self.period, self.period_range, self.harmonics = period_search(
+            period, period_range, harmonics, where, "period"
+        )
 
     def nonlinear_bounds(self) -> dict[str, tuple[float, float]]:
         return {} if self.period is not None else {"period": self.period_range}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,7 +21,7 @@ from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.effects import parse_axis
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
-from napas_gpt.gap.terms import Basis, Candidate, place_columns, value_range
+from napas_gpt.gap.terms import Basis, Candidate, period_search, place_columns
 
 FloatArray = NDArray[np.float64]
 
@@ -58,20 +59,13 @@ class MagnetPitchRipple(Candidate):
         harmonics: int = 3,
         cross_terms: bool = True,
         axis: str = "z",
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
-        where = f"candidate {self.name}"
-        self.pitch = None if pitch is None else float(pitch)
-        if self.pitch is not None and not self.pitch > 0:
-            raise NapasError(f"{where}: pitch must be > 0 m, got {pitch}")
-        self.pitch_range = value_range(pitch_range, where, "pitch_range")
-        if self.pitch_range[0] <= 0:
-            raise NapasError(f"{where}: pitch_range must be > 0 m, got {pitch_range}")
-        self.harmonics = int(harmonics)
-        if self.harmonics < 1:
-            raise NapasError(f"{where}: harmonics must be >= 1, got {harmonics}")
+        super().__init__(**switches)
+        where = self.where
+        self.pitch, self.pitch_range, self.harmonics = period_search(
+            pitch, pitch_range, harmonics, where, "pitch"
+        )
         self.cross_terms = bool(cross_terms)
         self.axis = parse_axis(axis, where)
 
@@ -133,14 +127,13 @@ class FrameCoupling(Candidate):
         *,
         smoothing: float = 0.0,
         axis: str = "z",
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
+        super().__init__(**switches)
         self.smoothing = float(smoothing)
         if not (self.smoothing >= 0 and math.isfinite(self.smoothing)):
-            raise NapasError(f"candidate {self.name}: smoothing must be >= 0 s, got {smoothing}")
-        self.axis = parse_axis(axis, f"candidate {self.name}")
+            raise NapasError(f"{self.where}: smoothing must be >= 0 s, got {smoothing}")
+        self.axis = parse_axis(axis, f"{self.where}")
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         return ["x_stiffness", "y_stiffness", "gap_stiffness"]
@@ -183,19 +176,18 @@ class TiltTrend(Candidate):
         drift_terms: bool = True,
         intercept: bool = False,
         axis: str = "z",
-        enabled: bool = True,
-        name: str | None = None,
+        **switches: Any,
     ) -> None:
-        super().__init__(enabled=enabled, name=name)
+        super().__init__(**switches)
         try:
             self.center = (float(center[0]), float(center[1]))
         except (TypeError, ValueError, IndexError):
             raise NapasError(
-                f"candidate {self.name}: center must be [u0, v0] in m, got {center!r}"
+                f"{self.where}: center must be [u0, v0] in m, got {center!r}"
             ) from None
         self.drift_terms = bool(drift_terms)
         self.intercept = bool(intercept)
-        self.axis = parse_axis(axis, f"candidate {self.name}")
+        self.axis = parse_axis(axis, f"{self.where}")
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         names = ["slope_u", "slope_v"]

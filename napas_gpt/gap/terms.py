@@ -84,6 +84,7 @@ __all__ = [
     "exogenous_term",
     "place_columns",
     "place_offset",
+    "period_search",
     "value_range",
 ]
 
@@ -188,6 +189,22 @@ def value_range(value: Sequence[float], where: str, name: str) -> tuple[float, f
     return lo, hi
 
 
+def period_search(
+    fixed: float | None, search: Sequence[float], harmonics: int, where: str, name: str
+) -> tuple[float | None, tuple[float, float], int]:
+    """A periodic basis' spatial period: ``fixed`` [m] (None: searched in ``search``) and
+    its number of ``harmonics``, checked (positive period and range, >= 1 harmonic)."""
+    period = None if fixed is None else float(fixed)
+    if period is not None and not period > 0:
+        raise NapasError(f"{where}: {name} must be > 0 m, got {fixed}")
+    low_high = value_range(search, where, f"{name}_range")
+    if low_high[0] <= 0:
+        raise NapasError(f"{where}: {name}_range must be > 0 m, got {search}")
+    if int(harmonics) < 1:
+        raise NapasError(f"{where}: harmonics must be >= 1, got {harmonics}")
+    return period, low_high, int(harmonics)
+
+
 # --------------------------------------------------------------------------------------
 # Candidate base
 # --------------------------------------------------------------------------------------
@@ -218,6 +235,11 @@ class Candidate:
             raise NapasError(
                 f"candidate {self.name}: enters must be one of {ENTRY_POINTS}, got {self.enters!r}"
             )
+
+    @property
+    def where(self) -> str:
+        """Where a bad setting of this candidate is reported: ``candidate <name>``."""
+        return f"candidate {self.name}"
 
     # -- to implement ------------------------------------------------------------------
     def nonlinear_bounds(self) -> dict[str, tuple[float, float]]:
