@@ -361,20 +361,25 @@ def _characteristic_polynomial(axis: AxisController, mass: float) -> FloatArray:
     return np.trim_zeros(char, "b")
 
 
-def sensitivity(axis: AxisController, mass: float | None = None) -> tuple[FloatArray, FloatArray]:
-    """Discrete ``S = 1 / (1 + C P_d) = den_C den_P / char`` as ``(num, den)`` in ``z^-1``."""
+def _closed_loop(
+    axis: AxisController, mass: float | None, numerator: Any
+) -> tuple[FloatArray, FloatArray]:
+    """``numerator(num_P, den_P) / char`` for the ZOH plant of ``mass`` (default: design)."""
     m = axis.mass if mass is None else mass
     num_p, den_p = zoh_double_integrator(m, axis.fs)
-    return _multiply(axis.den, den_p), _characteristic_polynomial(axis, m)
+    return numerator(num_p, den_p), _characteristic_polynomial(axis, m)
+
+
+def sensitivity(axis: AxisController, mass: float | None = None) -> tuple[FloatArray, FloatArray]:
+    """Discrete ``S = 1 / (1 + C P_d) = den_C den_P / char`` as ``(num, den)`` in ``z^-1``."""
+    return _closed_loop(axis, mass, lambda num_p, den_p: _multiply(axis.den, den_p))
 
 
 def complementary_sensitivity(
     axis: AxisController, mass: float | None = None
 ) -> tuple[FloatArray, FloatArray]:
     """Discrete ``T = C P_d / (1 + C P_d)`` (reference to position) as ``(num, den)``."""
-    m = axis.mass if mass is None else mass
-    num_p, _ = zoh_double_integrator(m, axis.fs)
-    return _multiply(axis.num, num_p), _characteristic_polynomial(axis, m)
+    return _closed_loop(axis, mass, lambda num_p, den_p: _multiply(axis.num, num_p))
 
 
 def process_sensitivity(
@@ -386,9 +391,7 @@ def process_sensitivity(
     position ``y = PS f_d``; the position error ``e = r - y`` is ``-PS f_d``.
     ``mass`` defaults to the design mass.
     """
-    m = axis.mass if mass is None else mass
-    num_p, _ = zoh_double_integrator(m, axis.fs)
-    return _multiply(num_p, axis.den), _characteristic_polynomial(axis, m)
+    return _closed_loop(axis, mass, lambda num_p, den_p: _multiply(num_p, axis.den))
 
 
 def frequency_grid(

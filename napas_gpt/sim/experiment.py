@@ -113,6 +113,28 @@ def build_trajectory(config: TrajectoryConfig, fs: float) -> Trajectory:
     )
 
 
+def _fly(
+    config: TrajectoryConfig,
+    controller: StageController,
+    plant: RigidBodyPlant,
+    sim: SimConfig,
+    seed: int,
+    feedforward: Any = None,
+) -> tuple[Trajectory, SimResult]:
+    """One closed-loop run of the trajectory ``config`` describes (its own z level)."""
+    trajectory = build_trajectory(config, controller.fs)
+    result = simulate(
+        trajectory,
+        controller,
+        plant,
+        feedforward=feedforward,
+        seed=seed,
+        z_reference=config.z_reference,
+        options=sim.loop_options(),
+    )
+    return trajectory, result
+
+
 def build_controller(config: ControlConfig) -> StageController:
     """:func:`design_controller` of ``config``; an unstable design raises (margins shown)."""
     return design_controller(**asdict(config))
@@ -322,16 +344,7 @@ def simulate_logs(
     logs: dict[str, ClosedLoopLog] = {}
     with _torch_threads(sim_cfg.threads):
         for i, (name, traj_cfg) in enumerate(trajectories.items()):
-            trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
-            result = simulate(
-                trajectory,
-                controller,
-                plant,
-                feedforward=predictor,
-                seed=seed + i,
-                z_reference=traj_cfg.z_reference,
-                options=sim_cfg.loop_options(),
-            )
+            _, result = _fly(traj_cfg, controller, plant, sim_cfg, seed + i, predictor)
             meta = {"trajectory": asdict(traj_cfg), "variant": name}
             logs[name] = result.to_log(meta)
             logs[name].source = f"<twin log '{name}'>"
@@ -423,15 +436,7 @@ def speed_sweep(
     rows = []
     for speed in speeds:
         config = TrajectoryConfig(**{**asdict(trajectory), "vmax": float(speed)})
-        traj = build_trajectory(config, controller.fs)
-        result = simulate(
-            traj,
-            controller,
-            plant,
-            seed=seed,
-            z_reference=config.z_reference,
-            options=sim.loop_options(),
-        )
+        traj, result = _fly(config, controller, plant, sim, seed)
         rows.append({"vmax": float(speed), "duration_s": traj.duration, **z_error_metrics(result)})
     return rows
 
