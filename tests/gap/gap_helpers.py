@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
@@ -82,16 +83,8 @@ def synthetic_log(
         all_terms.append(exogenous_term("noise", "measurement", values, controller.fs))
     model = SimModel(controller=controller, masses=np.asarray(NAPAS_MASSES))
     trace = resimulate(template, model, all_terms, sig)
-    return ClosedLoopLog(
-        t=template.t,
-        ref=ref,
-        q=trace.q,
-        q_cm=template.q_cm,
-        f_fb=trace.f_fb,
-        f_ff=f_ff,
-        meta={"sample_rate": controller.fs, **(meta or {})},
-        source="<synthetic>",
-    )
+    meta = {"sample_rate": controller.fs, **(meta or {})}
+    return dataclasses.replace(template, q=trace.q, f_fb=trace.f_fb, meta=meta)
 
 
 def equivalent_force_noise(n, sigma_w, sigma_n, seed):
