@@ -34,9 +34,9 @@ __all__ = [
 ]
 
 # Rows per call of a static disturbance model. The twin's random Fourier-feature field
-# makes (rows x 256) temporaries; ~1 MB ones stay in the allocator's cache, larger ones are
-# fresh page-faulted memory every call.
-STATIC_CHUNK = 1024
+# makes (rows x 2 x 256) temporaries; ~2 MB ones stay in the allocator's cache, larger ones
+# are fresh page-faulted memory every call.
+STATIC_CHUNK = 512
 
 #: What may be passed as feedforward augmentation for one experiment: None (rigid body
 #: only), "oracle", a predictor file path, a loaded predictor or a callable w -> F_hat.

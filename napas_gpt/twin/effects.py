@@ -140,6 +140,10 @@ class MagnetInconsistency(StaticEffect):
         self.phase_x = float(phase_x)
         self.phase_y = float(phase_y)
         self.num_features = n
+        # Contiguous u and v frequencies: broadcasting over a strided view of ``freq``
+        # costs more than the multiply itself.
+        self.register_buffer("freq_u", self.freq[..., 0].contiguous())
+        self.register_buffer("freq_v", self.freq[..., 1].contiguous())
 
     def _fields(self, u: Tensor, v: Tensor) -> Tensor:
         """Both random-feature fields (..., 2): ``sqrt(2/n) sum_j cos(f_j . (u, v) + phi_j)``.
@@ -148,8 +152,8 @@ class MagnetInconsistency(StaticEffect):
         bit of the result) is that of the two fields evaluated one by one, with a third
         of the memory traffic. This field is the costliest part of a closed-loop run.
         """
-        arg = u[..., None, None] * self.freq[..., 0]
-        arg.add_(v[..., None, None] * self.freq[..., 1]).add_(self.phase)
+        arg = u[..., None, None] * self.freq_u
+        arg.add_(v[..., None, None] * self.freq_v).add_(self.phase)
         return math.sqrt(2.0 / self.num_features) * arg.cos_().sum(-1)
 
     def force(self, w: Tensor) -> Tensor:
