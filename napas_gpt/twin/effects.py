@@ -144,17 +144,44 @@ class MagnetInconsistency(StaticEffect):
         # costs more than the multiply itself.
         self.register_buffer("freq_u", self.freq[..., 0].contiguous())
         self.register_buffer("freq_v", self.freq[..., 1].contiguous())
+        self._scratch_pair: tuple[Tensor, Tensor] | None = None
 
     def _fields(self, u: Tensor, v: Tensor) -> Tensor:
         """Both random-feature fields (..., 2): ``sqrt(2/n) sum_j cos(f_j . (u, v) + phi_j)``.
 
-        One (..., 2, n) argument tensor, updated in place: the arithmetic (and so every
+        One (rows, 2, n) argument tensor, updated in place: the arithmetic (and so every
         bit of the result) is that of the two fields evaluated one by one, with a third
-        of the memory traffic. This field is the costliest part of a closed-loop run.
+        of the memory traffic. This field is the costliest part of a closed-loop run, and
+        fresh multi-MB temporaries on every call cost as much again (page faults), so
+        without autograd it reuses two scratch tensors of this effect.
         """
-        arg = u[..., None, None] * self.freq_u
-        arg.add_(v[..., None, None] * self.freq_v).add_(self.phase)
-        return math.sqrt(2.0 / self.num_features) * arg.cos_().sum(-1)
+        shape = u.shape
+        u, v = u.reshape(-1), v.reshape(-1)
+        if torch.is_grad_enabled() and (u.requires_grad or v.requires_grad):
+            arg = u[:, None, None] * self.freq_u
+            arg.add_(v[:, None, None] * self.freq_v)
+        else:
+            arg, tmp = self._scratch(u)
+            torch.mul(u[:, None, None], self.freq_u, out=arg)
+            arg.add_(torch.mul(v[:, None, None], self.freq_v, out=tmp))
+        arg.add_(self.phase)
+        fields = math.sqrt(2.0 / self.num_features) * arg.cos_().sum(-1)
+        return fields.reshape(shape + (2,))
+
+    def _scratch(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """Two (rows, 2, n) scratch tensors for ``like``'s rows, dtype and device."""
+        rows = like.shape[0]
+        held = self._scratch_pair
+        if (
+            held is None
+            or held[0].shape[0] < rows
+            or held[0].dtype != like.dtype
+            or (held[0].device != like.device)
+        ):
+            size = (rows,) + tuple(self.freq_u.shape)
+            held = (like.new_empty(size), like.new_empty(size))
+            self._scratch_pair = held
+        return held[0][:rows], held[1][:rows]
 
     def force(self, w: Tensor) -> Tensor:
         u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
