@@ -37,6 +37,8 @@ __all__ = [
 # makes (rows x 2 x 256) temporaries; ~2 MB ones stay in the allocator's cache, larger ones
 # are fresh page-faulted memory every call.
 STATIC_CHUNK = 512
+# Rows per call of an exported predictor: (rows x M) temporaries, and a per-call overhead.
+PREDICTOR_CHUNK = 4096
 
 #: What may be passed as feedforward augmentation for one experiment: None (rigid body
 #: only), "oracle", a predictor file path, a loaded predictor or a callable w -> F_hat.
@@ -171,7 +173,7 @@ def feedforward_z(
         f_hat = evaluate_static(mean, w)
     else:
         with torch.no_grad():
-            parts = [checked(w[i : i + STATIC_CHUNK]) for i in range(0, n, STATIC_CHUNK)]
+            parts = [checked(w[i : i + PREDICTOR_CHUNK]) for i in range(0, n, PREDICTOR_CHUNK)]
         f_hat = torch.cat([torch.as_tensor(p[0], dtype=DTYPE).reshape(-1) for p in parts])
         flags = torch.cat([torch.as_tensor(p[1]).reshape(-1) for p in parts])
     info: dict[str, Any] = {

@@ -68,8 +68,8 @@ def solve_fixed_point(problem: LoopProblem, tol: float, max_iter: int) -> LoopSo
     trend: list[float] = []  # deltas since the last F_dist update, for the divergence check
     converged = False
     for _ in range(max_iter):
-        state = loop_state(problem, q, v, f_fb)
-        f_eff, g_err = effect_terms(plant, state)
+        if has_effects:
+            f_eff, g_err = effect_terms(plant, loop_state(problem, q, v, f_fb))
         s_new = setpoint - g_err
         d_new = (force + f_eff).index_add(-1, torch.tensor([Z]), f_dist.unsqueeze(-1))
         # Only axes whose inputs changed are re-filtered (x, y usually never are).
