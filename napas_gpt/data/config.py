@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from napas_gpt.data.dataset import PAPER_TRAINING_POINTS
+
 __all__ = ["DataConfig", "register_configs"]
 
 
@@ -21,7 +23,7 @@ class DataConfig:
     """
 
     path: str | None = None
-    n_train: int = 3600
+    n_train: int = PAPER_TRAINING_POINTS
     val_experiment: int | None = None
     seed: int = 0
 

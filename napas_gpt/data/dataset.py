@@ -290,8 +290,16 @@ class Split:
     train_experiments: list[int]
 
 
+#: The paper's training-set size (Section 3.2: five repetitions subsampled to 3600 points).
+PAPER_TRAINING_POINTS = 3600
+
+
 def paper_split(
-    ds: GridDataset, *, n_train: int = 3600, val_experiment: int | None = None, seed: int = 0
+    ds: GridDataset,
+    *,
+    n_train: int = PAPER_TRAINING_POINTS,
+    val_experiment: int | None = None,
+    seed: int = 0,
 ) -> Split:
     """Paper Section 3.2: train on the other repetitions subsampled to ``n_train`` points,
     validate on one held-out repetition (default: the last)."""
