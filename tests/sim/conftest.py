@@ -1,0 +1,45 @@
+"""Fixtures of the simulator tests: the 9.5 Hz stage controller, a short move, a light twin."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from napas_gpt.sim.control import design_controller
+from napas_gpt.sim.trajectory import xy_path
+
+FS = 2000.0
+TS = 1.0 / FS
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_thread():
+    """The loop's torch ops are small: on a shared 2-core machine intra-op threads only add
+    contention (10x slower under load). Restored after the module."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def controller():
+    return design_controller(9.5, FS)
+
+
+@pytest.fixture(scope="module")
+def short_move():
+    """20 mm +y at 20 mm/s (~1.9 s): motion, constant velocity and settling."""
+    return xy_path(
+        [[0.03, 0.02], [0.03, 0.04]], 0.02, 0.2, 5.0, 200.0, TS, lead_in=0.2, lead_out=0.5
+    )
+
+
+@pytest.fixture(scope="module")
+def light_twin(twin):
+    """The twin without its expensive random-field effect (the dense loop calls F_dist per step)."""
+    light = copy.deepcopy(twin)
+    light.effects["magnet_inconsistency"].enabled = False
+    return light
