@@ -1,5 +1,8 @@
 """Per-axis feedback design for the rigid-body-decoupled NAPAS stage.
 
+(One module past 600 lines on purpose: the design rules and the loop analysis that checks
+them -- S, T, PS, margins, stability -- are one controller family's, read together.)
+
 After commutation and rigid-body decoupling the plant seen by the feedback controller
 is treated as diagonal in the six physical axes x, y, z, rx, ry, rz, each a double
 integrator

@@ -1,5 +1,8 @@
 """Fourth-order (snap-limited) reference trajectories and x-y move sequences.
 
+(One module past 600 lines on purpose: the make4 timing, the exact piecewise polynomials
+and the synchronised x-y moves built from them are one algorithm.)
+
 The point-to-point profile follows Lambrechts, Boerlage and Steinbuch (2005),
 "Trajectory planning and feedforward design for electromechanical motion systems",
 Control Engineering Practice 13(2), and its ``make4.m`` timing algorithm.

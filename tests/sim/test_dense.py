@@ -6,13 +6,7 @@ from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.solver import LoopOptions
 from napas_gpt.sim.trajectory import xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
-from napas_gpt.twin.loop_effects import (
-    ActuatorDelay,
-    EddyDamping,
-    ForceCrosstalk,
-    GainError,
-    SensorPeriodicError,
-)
+from napas_gpt.twin import loop_effects
 
 FS = 2000.0
 TS = 1.0 / FS
@@ -22,11 +16,11 @@ def test_fixed_point_equals_dense_loop(light_twin, controller):
     """All five effects on, noise on: fixed point == per-step loop within 1e-10 m."""
     move = xy_path([[0.03, 0.02], [0.033, 0.024]], 0.03, 0.6, 20.0, 1000.0, TS, lead_in=0.02)
     effects = [
-        EddyDamping(characteristic_speed=0.05),
-        ForceCrosstalk(),
-        ActuatorDelay(delay=7e-4),
-        GainError(error=0.05, axes=["z", "x"]),
-        SensorPeriodicError(source_axis="y"),
+        loop_effects.EddyDamping(characteristic_speed=0.05),
+        loop_effects.ForceCrosstalk(),
+        loop_effects.ActuatorDelay(delay=7e-4),
+        loop_effects.GainError(error=0.05, axes=["z", "x"]),
+        loop_effects.SensorPeriodicError(source_axis="y"),
     ]
     plant = plant_from_twin(light_twin, effects=effects)
     fast = simulate(move, controller, plant, seed=4)
