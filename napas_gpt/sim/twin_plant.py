@@ -24,7 +24,7 @@ def plant_from_twin(
 ) -> RigidBodyPlant:
     """The twin as a plant: its masses, static effects, drift, sensors, loop effects.
 
-    The twin's ``dynamic`` and ``sensor`` effects (see the module docstring) plus
+    The twin's ``dynamic`` and ``sensor`` effects (:mod:`napas_gpt.twin.loop_effects`) plus
     ``effects`` are applied; ``noise=False`` switches the interferometer and pose
     estimate noise off (the air-mount motion stays).
     """
