@@ -73,14 +73,9 @@ def solve_fixed_point(problem: LoopProblem, tol: float, max_iter: int) -> LoopSo
         s_new = setpoint - g_err
         d_new = (force + f_eff).index_add(-1, torch.tensor([Z]), f_dist.unsqueeze(-1))
         # Only axes whose inputs changed are re-filtered (x, y usually never are).
-        changed = [
-            i
-            for i in range(N_AXES)
-            if not (
-                torch.equal(s_new[..., i], s_used[..., i])
-                and torch.equal(d_new[..., i], d_used[..., i])
-            )
-        ]
+        # One pass over the inputs per axis set (NaN counts as changed, as in torch.equal).
+        differs = ((s_new != s_used) | (d_new != d_used)).flatten(0, 1).any(dim=0)
+        changed = torch.nonzero(differs).flatten().tolist()
         delta = 0.0
         if changed:
             axes = torch.tensor(changed)
