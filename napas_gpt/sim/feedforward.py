@@ -33,10 +33,9 @@ __all__ = [
     "predictor_function",
 ]
 
-# Rows per call of a static disturbance model. The twin's random Fourier-feature field
-# makes (rows x 2 x 256) temporaries; ~2 MB ones stay in the allocator's cache, larger ones
-# are fresh page-faulted memory every call.
-STATIC_CHUNK = 512
+# Rows per call of a static disturbance model: large enough to amortise the per-call cost
+# of the effects, small enough that the twin's (rows x 2 x 256) field scratch stays in cache.
+STATIC_CHUNK = 2048
 # Rows per call of an exported predictor: (rows x M) temporaries, and a per-call overhead.
 PREDICTOR_CHUNK = 4096
 
