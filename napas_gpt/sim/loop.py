@@ -54,7 +54,7 @@ from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import FeedforwardSpec, feedforward_label, feedforward_z
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
-from napas_gpt.sim.problem import LoopProblem
+from napas_gpt.sim.problem import LoopProblem, gravity_wrench, rigid_body_feedforward
 from napas_gpt.sim.reference import Reference, as_reference
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
@@ -249,12 +249,11 @@ def simulate(
         force_disturbance=force_disturbance,
         where=where,
     )
-    masses = torch.as_tensor(controller.masses, dtype=DTYPE)
-    u_ff = exogenous.acc * masses if rigid_body else torch.zeros_like(exogenous.acc)
-    gravity = torch.zeros(N_AXES, dtype=DTYPE)
-    gravity[Z] = plant_model.masses[Z] * plant_model.gravity
+    gravity = gravity_wrench(plant_model)
     if rigid_body:
-        u_ff = u_ff + gravity * (controller.masses[Z] / plant_model.masses[Z])
+        u_ff = rigid_body_feedforward(exogenous.acc, controller.masses, plant_model, gravity)
+    else:
+        u_ff = torch.zeros_like(exogenous.acc)
     cache: dict[int, tuple[StaticDisturbance, Any]] = {}
     ff_info = []
     ff_z = []

@@ -8,12 +8,23 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from napas_gpt.effects import LoopState
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.effects import DTYPE, LoopState
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs
 from napas_gpt.sim.lifted import LiftedLoop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
 
-__all__ = ["LoopProblem", "LoopSolution", "StaticCache", "effect_terms", "loop_state"]
+__all__ = [
+    "LoopProblem",
+    "LoopSolution",
+    "StaticCache",
+    "effect_terms",
+    "gravity_wrench",
+    "loop_state",
+    "rigid_body_feedforward",
+]
+
+_Z = AXIS_NAMES.index("z")
 
 
 @dataclass
@@ -94,3 +105,18 @@ def effect_terms(plant: RigidBodyPlant, state: LoopState) -> tuple[Tensor, Tenso
     for effect in plant.sensor_effects:
         errors = errors + effect(state)
     return forces, errors
+
+
+def gravity_wrench(plant: RigidBodyPlant) -> Tensor:
+    """``m_z g e_z`` (6,) [N]: the weight of the plant's translator on z."""
+    gravity = torch.zeros(len(AXIS_NAMES), dtype=DTYPE)
+    gravity[_Z] = plant.masses[_Z] * plant.gravity
+    return gravity
+
+
+def rigid_body_feedforward(
+    acc: Tensor, design_masses: Any, plant: RigidBodyPlant, gravity: Tensor
+) -> Tensor:
+    """``m a_ref + m g e_z`` (..., 6) with the controller's design masses [N, N m]."""
+    masses = torch.as_tensor(design_masses, dtype=DTYPE)
+    return acc * masses + gravity * (design_masses[_Z] / plant.masses[_Z])

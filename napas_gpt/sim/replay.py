@@ -27,7 +27,7 @@ from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant
-from napas_gpt.sim.problem import LoopProblem
+from napas_gpt.sim.problem import LoopProblem, gravity_wrench, rigid_body_feedforward
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 
@@ -87,16 +87,14 @@ def replay(
     acc[1:-1] = (log.ref[2:] - 2.0 * log.ref[1:-1] + log.ref[:-2]) / ts**2
     ref = torch.as_tensor(log.ref, dtype=DTYPE).unsqueeze(0)
     q_cm = torch.as_tensor(log.q_cm, dtype=DTYPE).unsqueeze(0)
-    gravity = torch.zeros(N_AXES, dtype=DTYPE)
-    gravity[Z] = model.masses[Z] * model.gravity
+    gravity = gravity_wrench(model)
     ff_info: dict[str, Any]
     if isinstance(feedforward, str) and feedforward == "logged":
         u_ff = torch.as_tensor(log.f_ff, dtype=DTYPE).unsqueeze(0)
         ff_info = {"type": "logged"}
     else:
-        masses = torch.as_tensor(controller.masses, dtype=DTYPE)
-        u_ff = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0) * masses
-        u_ff = u_ff + gravity * (controller.masses[Z] / model.masses[Z])
+        acc_t = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0)
+        u_ff = rigid_body_feedforward(acc_t, controller.masses, model, gravity)
         ff_info = {"type": "rigid_body"}
         if not (isinstance(feedforward, str) and feedforward == "rigid_body"):
             mean, _ = predictor_function(feedforward)
