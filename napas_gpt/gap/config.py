@@ -20,6 +20,7 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 from napas_gpt.constants import CONTROL_RATE_HZ, GRAVITY
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import BUILTIN
+from napas_gpt.gap.generic_candidates import GENERIC
 from napas_gpt.gap.signals import POSE_LOWPASS_HZ
 
 __all__ = [
@@ -93,6 +94,10 @@ class SplitSection:
     mode: str = "blocks"
     block_s: float = 0.5
     heldout_fraction: float = 0.4
+    #: The held-out part is cut again into alternating blocks of this length [s]: one
+    #: half ranks and selects, the other (the *test* part) gives every reported figure,
+    #: so the numbers a reader sees were not used to choose the effects. 0: no test part.
+    test_block_s: float = 1.0
 
 
 @dataclass
@@ -117,16 +122,19 @@ class SignificanceSection:
 
     ``z_critical``: held-out improvement vs its noise-only std; ``min_step_fraction``: and
     at least this share of the remaining held-out gap above the floor; ``min_explained``:
-    selected effects explaining less of a clear gap give 'unexplained'; ``gap_excess_min``:
-    a gap is present if its excess energy is at least this share of the noise (and z
-    sigma); ``max_effects``: most effects selected.
+    an axis whose selected terms explain less of its clear gap is 'unexplained';
+    ``gap_excess_min``: a gap is present if its excess energy is at least this share of
+    the noise (and z sigma); ``max_effects``: most terms selected (named and generic);
+    ``min_axis_share``: a named effect is named on an axis where it explains at least this
+    share of the axis' gap (and significantly).
     """
 
     z_critical: float = 5.0
     min_step_fraction: float = 0.2
     min_explained: float = 0.5
     gap_excess_min: float = 0.05
-    max_effects: int = 4
+    max_effects: int = 8
+    min_axis_share: float = 0.1
 
 
 @dataclass
@@ -159,13 +167,22 @@ def _builtin_library() -> dict[str, Any]:
     }
 
 
+def _generic_library() -> dict[str, Any]:
+    return {
+        name: {"_target_": f"napas_gpt.gap.generic_candidates.{cls.__name__}"}
+        for name, cls in GENERIC.items()
+    }
+
+
 @dataclass
 class GapConfig:
     """The whole ``gap`` config.
 
     ``min_segment_s`` [s]: valid stretches shorter than this are not used. ``candidates``:
     the library, ``name -> {_target_, enabled, <parameters>}``; a given mapping replaces it
-    as a whole (:func:`gap_config`).
+    as a whole (:func:`gap_config`). ``generic``: the generic (nuisance) terms a named
+    effect must beat (:mod:`napas_gpt.gap.generic_candidates`), same layout, merged key by
+    key (``generic.static_map.enabled=false`` drops one).
     """
 
     sim: SimSection = field(default_factory=SimSection)
@@ -174,6 +191,7 @@ class GapConfig:
     attribution: AttributionSection = field(default_factory=AttributionSection)
     localize: LocalizeSection = field(default_factory=LocalizeSection)
     candidates: dict[str, Any] = field(default_factory=_builtin_library)
+    generic: dict[str, Any] = field(default_factory=_generic_library)
 
 
 def register_configs(cs: Any) -> None:

@@ -38,10 +38,11 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
-from napas_gpt.gap.candidates import build_candidates
+from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, SplitSection, gap_config
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
 from napas_gpt.gap.fit import PartData, part_stats
+from napas_gpt.gap.generic_candidates import finding_rms
 from napas_gpt.gap.localize import (
     PHASE_NAMES,
     by_band,
@@ -198,6 +199,8 @@ class Parts:
     split: dict[str, Any]
     min_segment: int
     heldout_given: bool
+    #: The part every reported figure comes from (``heldout`` itself without a test split).
+    test: PartData | None = None
 
 
 def _log_part(log: ClosedLoopLog, model: SimModel, cfg: GapConfig) -> LogPart:
@@ -226,15 +229,38 @@ def replay_parts(
         train_runs = mask_to_runs(real.gap.valid, min_seg)
         held_runs = mask_to_runs(held.gap.valid, min_seg)
         split = {"mode": "second log", "heldout_source": heldout_log.source}
+    test_runs: list[tuple[int, int]] = []
+    test_block = float(cfg.split.test_block_s)
+    if test_block > 0:
+        held_runs, test_runs = alternate_runs(held_runs, int(round(test_block * fs)), min_seg)
+        split["test"] = f"held-out part in alternating {test_block:g} s blocks: rank / test"
     train = PartData("train", real.signals, real.gap.force, train_runs)
     heldout = PartData("heldout", held.signals, held.gap.force, held_runs)
-    for part in (train, heldout):
+    test = PartData("test", held.signals, held.gap.force, test_runs) if test_runs else heldout
+    for part in (train, heldout, test):
         if part.n < 4 * min_seg:
             raise NapasError(
                 f"diagnose: the {part.name} part has only {part.n} valid samples "
                 f"(need >= {4 * min_seg}); give a longer log or a held-out log"
             )
-    return Parts(real, held, train, heldout, split, min_seg, heldout_log is not None)
+    return Parts(real, held, train, heldout, split, min_seg, heldout_log is not None, test)
+
+
+def alternate_runs(
+    runs: list[tuple[int, int]], block: int, min_samples: int
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """Cut ``runs`` into consecutive ``block``-sample pieces dealt alternately to two parts
+    (pieces shorter than ``min_samples`` are dropped)."""
+    first: list[tuple[int, int]] = []
+    second: list[tuple[int, int]] = []
+    k = 0
+    for a, b in runs:
+        for start in range(a, b, max(block, 1)):
+            end = min(start + block, b)
+            if end - start >= min_samples:
+                (first if k % 2 == 0 else second).append((start, end))
+                k += 1
+    return first, second
 
 
 # --------------------------------------------------------------------------------------
@@ -322,8 +348,10 @@ def _shrink_by(
 
 
 def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -> Shrink:
-    """Re-simulate the held-out log with the selected effects; the gap before and after."""
-    held, segments = parts.held, parts.heldout.segments
+    """Re-simulate the held-out log with the selected effects; the gap before and after
+    (on the test part)."""
+    held = parts.held
+    segments = (parts.test or parts.heldout).segments
     terms = [f.effect(held.signals) for f in result.selected]
     gap_after = held.gap
     if terms:
@@ -430,13 +458,49 @@ def _alternatives(result: Attribution) -> list[dict[str, Any]]:
     ]
 
 
+def _effects_share(verdicts: Any) -> float:
+    """Share (%) of the test gap that the named effects alone explain (what the shrink,
+    which adds only them, can reach: shrink ~ 100 (1 - sqrt(1 - share/100)))."""
+    total = sum(
+        v.shares_pct.get(n, 0.0) * v.gap_energy
+        for v in verdicts.per_axis.values()
+        for n in verdicts.selected
+    )
+    return float(total / verdicts.gap_energy) if verdicts.gap_energy > 0 else 0.0
+
+
+def generic_findings(result: Attribution, signals: Signals) -> list[dict[str, Any]]:
+    """The generic terms' findings on each axis their verdict lists (the fitted term's rms
+    along the real log [N, N m] and its share of the axis' test gap [%])."""
+    assert result.verdicts is not None
+    fitted = {f.name: f for f in result.accepted}
+    out = []
+    for axis, v in result.verdicts.per_axis.items():
+        a = AXIS_NAMES.index(axis)
+        for name in v.generic:
+            f = fitted[name]
+            cand = f.candidate
+            force = cand.basis(signals, f.nonlinear).evaluate(f.theta)[:, a]
+            cols = [i for i, ax in enumerate(cand.axis_of_columns()) if ax == a]
+            finding = cand.finding(a, f.theta[cols], signals, finding_rms(force))
+            finding["share_pct"] = v.shares_pct.get(name, 0.0)
+            out.append(finding)
+    return out
+
+
 def _details(
     parts: Parts, result: Attribution, model: SimModel, after: Shrink, cfg: GapConfig
 ) -> dict[str, Any]:
     stats_before = result.heldout_stats
     per_axis = after.detail["per_axis"]
+    verdicts = result.verdicts
+    assert verdicts is not None
     return {
         "decision": result.decision,
+        "per_axis": {a: v.to_dict() for a, v in verdicts.per_axis.items()},
+        "generic_findings": generic_findings(result, parts.real.signals),
+        "partial_effects": list(verdicts.partial),
+        "effects_explained_pct": _effects_share(verdicts),
         "alternatives": _alternatives(result),
         "display_lowpass_hz": float(cfg.localize.display_lowpass_hz),
         "explained_heldout_pct": result.explained_pct,
@@ -467,6 +531,7 @@ def _details(
             "split": parts.split,
             "train_samples": parts.train.n,
             "heldout_samples": parts.heldout.n,
+            "test_samples": (parts.test or parts.heldout).n,
         },
         "sim": {
             "engine": "napas_gpt.sim replay (lifted closed loop, fitted candidates as plug-ins)",
@@ -502,7 +567,7 @@ def _arrays(
         "segments_real": real_segments,
         "t_held": held.log.t,
         "phase_held": held.phase,
-        "held_segments": parts.heldout.segments,
+        "held_segments": (parts.test or parts.heldout).segments,
         "error_held_before": held.gap.error,
         "error_held_after": after.gap_after.error,
         "force_held_before": after.force_before,
@@ -543,6 +608,7 @@ def diagnose(
     cfg = gap_config(config)
     _check_logs(real_log, heldout_log)
     library = candidates if candidates is not None else build_candidates(cfg.candidates)
+    library = list(library) + build_generic(cfg.generic)
     model = build_sim_model(cfg.sim, real_log, static_model)
     if heldout_log is not None:
         # The held-out log must match the same sim (controller, rate): checked, not reused.
@@ -553,7 +619,7 @@ def diagnose(
     timing["replay_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with _single_threaded_blas():
-        result = attribute(library, parts.train, parts.heldout, cfg.attribution)
+        result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
     timing["attribution_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     loc, force_display_real, real_segments = localize_real(parts, result, cfg)

@@ -36,6 +36,7 @@ __all__ = [
     "candidate_block",
     "library_residual",
     "noise_product_var",
+    "nonlinear_on_bound",
     "part_stats",
     "predict_blocks",
     "search_nonlinear",
@@ -334,6 +335,26 @@ class CandidateSet:
                 cache[key] = candidate_block(c, nl, part)
             out.append(cache[key])
         return out
+
+
+#: A nonlinear parameter within this share of its search range of a bound is "on the bound".
+BOUND_TOLERANCE = 0.01
+
+
+def nonlinear_on_bound(cand: Candidate, nonlinear: Mapping[str, float]) -> list[str]:
+    """Names of ``cand``'s searched nonlinear parameters that ended on a search bound.
+
+    The least-squares optimum then lies at or beyond the edge of the range: the value is
+    the search's, not the data's (a pitch "found" at the upper end of ``pitch_range`` is
+    a smooth residual the periodic basis bends to fit), so it must be flagged, never
+    reported as a finding.
+    """
+    out = []
+    for name, (lo, hi) in cand.nonlinear_bounds().items():
+        value = float(nonlinear.get(name, 0.5 * (lo + hi)))
+        if min(value - lo, hi - value) <= BOUND_TOLERANCE * (hi - lo):
+            out.append(name)
+    return out
 
 
 def _train_ssr(blocks: list[Block], train: PartData) -> float:

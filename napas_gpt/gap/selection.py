@@ -58,11 +58,13 @@ from napas_gpt.gap.fit import (
     noise_product_var,
     part_stats,
     predict_blocks,
+    nonlinear_on_bound,
     search_nonlinear,
     split_theta,
 )
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.terms import Candidate, FittedCandidate
+from napas_gpt.gap.verdict import Verdicts, axis_verdicts, contributions
 
 FloatArray = NDArray[np.float64]
 
@@ -72,7 +74,6 @@ __all__ = [
     "RankRow",
     "Selection",
     "attribute",
-    "decide",
     "estimate_floors",
     "final_fit",
     "forward_select",
@@ -96,6 +97,9 @@ class RankRow:
     significant: bool
     params: dict[str, float]
     per_axis_explained_pct: dict[str, float]
+    #: Nonlinear parameters that ended on their search bound: not identified, so the
+    #: candidate is not selectable (its fit is the search range, not the data).
+    on_bound: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -108,6 +112,7 @@ class RankRow:
             "significant": self.significant,
             "params": self.params,
             "per_axis_explained_pct": self.per_axis_explained_pct,
+            "on_bound": list(self.on_bound),
         }
 
 
@@ -131,6 +136,13 @@ class Attribution:
     heldout_gap_energy: float = 0.0
     heldout_selected_gain: float = 0.0
     settings: dict[str, Any] = field(default_factory=dict)
+    #: Per-axis verdicts on the test part (:mod:`napas_gpt.gap.verdict`).
+    verdicts: Verdicts | None = None
+    #: Every term the selection accepted (named and generic), fitted, in order.
+    accepted: list[FittedCandidate] = field(default_factory=list)
+    #: The test part's stats and noise floor (the reported figures' data).
+    test_stats: PartStats | None = None
+    test_noise: NoiseModel | None = None
 
 
 def _pct(num: float, den: float) -> float:
@@ -153,6 +165,7 @@ def estimate_floors(
     heldout: PartData,
     noise_cfg: NoiseSection,
     cache: dict,
+    test: PartData | None = None,
 ) -> tuple[NoiseModel, dict[str, dict[str, float]]]:
     """The final noise model (both parts whitened with it, the held-out part given its own
     floor) and each candidate's nonlinear parameters fitted alone on the training part."""
@@ -193,6 +206,9 @@ def estimate_floors(
     # the floor of the same noise realisation, which removes most of its +-sqrt(2/n)
     # energy fluctuation from the excess (it matters for noise-like gaps).
     heldout.floor = residual_floor(heldout, "held-out residual of the library")
+    if test is not None and test is not heldout:
+        test.prepare(noise)
+        test.floor = residual_floor(test, "test residual of the library")
     return noise, single_nl
 
 
@@ -264,10 +280,14 @@ def rank_candidates(
                 significant=bool(z > z_crit),
                 params=c.parameters(th, nl),
                 per_axis_explained_pct=per_axis,
+                on_bound=nonlinear_on_bound(c, nl),
             )
         )
     rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
-    alone_ok = {s[0].name: bool(s[5] > z_crit and s[4] > 0) for s in singles}
+    bounded = {r.effect for r in rows if r.on_bound}
+    alone_ok = {
+        s[0].name: bool(s[5] > z_crit and s[4] > 0 and s[0].name not in bounded) for s in singles
+    }
     return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h)
 
 
@@ -379,35 +399,8 @@ def final_fit(
 
 
 # --------------------------------------------------------------------------------------
-# Stage 5: the decision
+# Stage 5: the decision, per axis on the test part
 # --------------------------------------------------------------------------------------
-
-
-def decide(
-    fitted: list[FittedCandidate],
-    explained: float,
-    present_h: NDArray[np.bool_],
-    gap_present: bool,
-    min_explained: float,
-) -> tuple[str, str, list[FittedCandidate], list[FittedCandidate]]:
-    """``(top_effect, decision, selected, partial)`` from the final fit (module docstring)."""
-    if not fitted:
-        if gap_present:
-            return "unexplained", "a gap above the noise floor that no candidate explains", [], []
-        return "none", "no gap above the noise floor", [], []
-    if present_h.any() and explained < min_explained:
-        decision = (
-            f"the significant candidates explain only {100 * explained:.0f} % of the held-out "
-            f"gap above the noise floor (< {100 * min_explained:.0f} %)"
-        )
-        return "unexplained", decision, [], fitted
-    names = ", ".join(f.name for f in fitted)
-    return (
-        fitted[0].name,
-        f"{names} explain {100 * explained:.0f} % of the held-out gap",
-        fitted,
-        [],
-    )
 
 
 def attribute(
@@ -415,55 +408,81 @@ def attribute(
     train: PartData,
     heldout: PartData,
     cfg: AttributionSection | Any = None,
+    *,
+    test: PartData | None = None,
 ) -> Attribution:
     """Fit, rank and select candidates (module docstring); ``cfg`` is ``gap.attribution``
-    (:class:`~napas_gpt.gap.config.AttributionSection` or a mapping of its keys)."""
+    (:class:`~napas_gpt.gap.config.AttributionSection` or a mapping of its keys).
+
+    ``heldout`` ranks and selects; ``test`` (default: ``heldout`` itself) gives the
+    reported figures and the per-axis verdicts (:mod:`napas_gpt.gap.verdict`).
+    """
     cfg = section(AttributionSection, cfg, "gap.attribution")
     sig = cfg.significance
     candidates = list(candidates)
     cache: dict = {}
-    noise, single_nl = estimate_floors(candidates, train, heldout, cfg.noise, cache)
+    noise, single_nl = estimate_floors(candidates, train, heldout, cfg.noise, cache, test)
+    test = heldout if test is None else test
     ranking = rank_candidates(candidates, single_nl, train, heldout, sig, cache)
     selection = forward_select(candidates, single_nl, train, heldout, ranking, sig, cache)
-    fitted, final_res = final_fit(selection, train, heldout, cache)
-    stats_h, stats_t = ranking.stats_h, ranking.stats_t
-    ss_h = float(stats_h.ss.sum())
-    current_ssr = float(np.sum(final_res**2)) if fitted else ss_h
-    gap_energy = max(ranking.gap_energy, ss_h - current_ssr)
-    explained = (ss_h - current_ssr) / gap_energy
+    fitted, _ = final_fit(selection, train, heldout, cache)
+    assert test.y is not None
     z_crit, excess_min = float(sig.z_critical), float(sig.gap_excess_min)
-    present_h = stats_h.present(z_crit, excess_min)
-    present_t = stats_t.present(z_crit, excess_min)
-    top, decision, selected, partial = decide(
-        fitted,
-        explained,
-        present_h,
-        bool(present_h.any() or present_t.any()),
-        float(sig.min_explained),
+    stats_test = part_stats(test.y, test)
+    contrib = contributions(fitted, train, test, cache)
+    verdicts = axis_verdicts(
+        contrib,
+        stats_test,
+        z_critical=z_crit,
+        gap_excess_min=excess_min,
+        min_axis_share=float(sig.min_axis_share),
+        min_explained=float(sig.min_explained),
     )
+    by_name = {f.name: f for f in fitted}
+    selected = [by_name[n] for n in verdicts.selected]
+    partial = [by_name[n] for n in verdicts.partial]
+    # The re-simulation adds the named effects and the generic terms: what the sim would
+    # have to gain to match the machine (the generic part is reported, not asserted).
+    final_res = test.y - np.asarray(
+        predict_blocks(
+            CandidateSet([f.candidate for f in fitted], [f.nonlinear for f in fitted]).blocks(
+                test, cache
+            ),
+            np.concatenate([f.theta for f in fitted]) if fitted else np.zeros(0),
+            test.n,
+        )
+    )
+    stats_t = ranking.stats_t
+    present_h = stats_test.present(z_crit, excess_min)
+    present_t = stats_t.present(z_crit, excess_min)
     return Attribution(
-        top_effect=top,
+        top_effect=verdicts.top_effect,
         selected=selected,
         partial=partial,
         ranking=ranking.rows,
         steps=selection.steps,
         noise=noise,
-        heldout_noise=heldout.noise_floor,
-        heldout_stats=stats_h,
+        heldout_noise=test.noise_floor,
+        heldout_stats=stats_test,
         train_stats=stats_t,
         gap_present_axes=[a for a, p, q in zip(AXIS_NAMES, present_h, present_t) if p or q],
-        explained_pct=float(100.0 * explained),
-        decision=decision,
+        explained_pct=verdicts.explained_pct,
+        decision=verdicts.decision,
         final_heldout_residual=final_res,
-        heldout_gap_energy=float(gap_energy),
-        heldout_selected_gain=float(ss_h - current_ssr),
+        heldout_gap_energy=verdicts.gap_energy,
+        heldout_selected_gain=float(np.maximum(contrib.gain, 0.0).sum()),
         settings={
             "z_critical": z_crit,
             "min_step_fraction": float(sig.min_step_fraction),
             "min_explained": float(sig.min_explained),
+            "min_axis_share": float(sig.min_axis_share),
             "gap_excess_min": excess_min,
             "max_effects": int(sig.max_effects),
             "noise_band_hz": list(noise.band_hz),
             "weight_corner_hz": float(cfg.noise.weight_corner_hz),
         },
+        verdicts=verdicts,
+        accepted=fitted,
+        test_stats=stats_test,
+        test_noise=test.noise_floor,
     )

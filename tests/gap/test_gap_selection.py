@@ -10,32 +10,83 @@ from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.gap.candidates import GainError, MagnetPitchRipple
 from napas_gpt.gap.config import GapConfig, SignificanceSection
 from napas_gpt.gap.core import replay_parts
-from napas_gpt.gap.selection import attribute, decide
+from napas_gpt.gap.fit import PartStats
+from napas_gpt.gap.selection import attribute
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.sim_model import build_sim_model
 from napas_gpt.gap.terms import FittedCandidate
+from napas_gpt.gap.verdict import Contributions, axis_verdicts
 
 
-def _fitted(name="gain_error"):
-    return [FittedCandidate(GainError(name=name), np.array([0.01]), {})]
+def _stats(excess_z: float = 100.0) -> PartStats:
+    """Test-part stats: unit noise per axis, a gap of ``excess_z`` noise stds on z only."""
+    noise = np.full(6, 1000.0)
+    std = np.full(6, 10.0)
+    ss = noise.copy()
+    ss[2] += excess_z * 10.0
+    return PartStats(ss=ss, noise=noise, noise_std=std)
 
 
-@pytest.mark.parametrize(
-    "fitted, explained, present, gap, top, n_selected, n_partial",
-    [
-        ([], 0.0, False, False, "none", 0, 0),
-        ([], 0.0, True, True, "unexplained", 0, 0),
-        (_fitted(), 0.3, True, True, "unexplained", 0, 1),  # < min_explained of a clear gap
-        (_fitted(), 0.3, False, True, "gain_error", 1, 0),  # no clear held-out gap: kept
-        (_fitted(), 0.9, True, True, "gain_error", 1, 0),
-    ],
-)
-def test_decision_rule(fitted, explained, present, gap, top, n_selected, n_partial):
-    present_h = np.array([present] + [False] * 5)
-    min_explained = SignificanceSection().min_explained
-    got, decision, selected, partial = decide(fitted, explained, present_h, gap, min_explained)
-    assert got == top and len(selected) == n_selected and len(partial) == n_partial
-    assert decision
+def _contrib(rows: list[tuple[str, str, int, float]]) -> Contributions:
+    """Contributions from ``(name, kind, axis, gain)`` rows (z = gain / 2, noise var 1)."""
+    gain = np.zeros((len(rows), 6))
+    for i, (_, _, a, g) in enumerate(rows):
+        gain[i, a] = g
+    return Contributions(
+        names=[r[0] for r in rows],
+        kinds=[r[1] for r in rows],
+        gain=gain,
+        z=gain / 2.0,
+        ssr_final=np.zeros(6),
+    )
+
+
+def _verdicts(contrib: Contributions, stats: PartStats):
+    sig = SignificanceSection()
+    return axis_verdicts(
+        contrib,
+        stats,
+        z_critical=sig.z_critical,
+        gap_excess_min=sig.gap_excess_min,
+        min_axis_share=sig.min_axis_share,
+        min_explained=sig.min_explained,
+    )
+
+
+def test_verdict_none_without_gap_or_terms():
+    v = _verdicts(_contrib([]), _stats(0.0))
+    assert v.top_effect == "none" and not v.selected
+    assert all(a.verdict == "none" for a in v.per_axis.values())
+
+
+def test_verdict_unexplained_gap_and_generic_only():
+    # Nothing selected on a clear z gap; then only a generic term explaining it.
+    assert _verdicts(_contrib([]), _stats()).per_axis["z"].verdict == "unexplained"
+    v = _verdicts(_contrib([("static_map", "generic", 2, 900.0)]), _stats())
+    assert v.top_effect == "unexplained" and not v.selected
+    assert v.per_axis["z"].verdict == "unexplained" and v.per_axis["z"].generic == ["static_map"]
+
+
+def test_verdict_names_effects_per_axis_beside_generic_terms():
+    rows = [
+        ("static_map", "generic", 2, 700.0),
+        ("force_crosstalk", "dynamic", 2, 250.0),
+        ("eddy_damping", "dynamic", 0, 300.0),
+    ]
+    stats = _stats()
+    stats.ss[0] += 300.0
+    v = _verdicts(_contrib(rows), stats)
+    assert v.per_axis["z"].verdict == "effect" and v.per_axis["z"].effects == ["force_crosstalk"]
+    assert v.per_axis["x"].effects == ["eddy_damping"]
+    assert v.selected == ["force_crosstalk", "eddy_damping"]  # order of selection
+    assert v.top_effect == "eddy_damping"  # the largest contribution
+
+
+def test_verdict_small_share_is_partial_not_named():
+    # 5 % of the z gap: below min_axis_share (10 %), listed as partial.
+    v = _verdicts(_contrib([("gain_error", "dynamic", 2, 50.0)]), _stats())
+    assert v.per_axis["z"].verdict == "unexplained" and v.partial == ["gain_error"]
+    assert v.top_effect == "unexplained"
 
 
 def test_stages_find_and_fit_a_gain_error(controller):

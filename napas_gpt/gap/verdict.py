@@ -1,0 +1,236 @@
+r"""Per-axis verdicts: which terms explain how much of each axis' gap, on the test part.
+
+The forward selection (:mod:`napas_gpt.gap.selection`) picks terms, named effects and
+generic terms alike, on the pooled gap of all six axes. Pooling must not hide anything, so
+the verdict is given per axis (x, y, z, rx, ry, rz) from the *test* part, which played no
+role in the selection:
+
+* the selected terms are refitted on the training part in the order of selection,
+  ``M_0 = {} \subset M_1 \subset ... \subset M_K``; term ``k``'s contribution on axis
+  ``a`` is the drop of the test residual energy ``g_{k,a} = SSR_{k-1,a} - SSR_{k,a}``
+  (whitened), with ``z_{k,a} = g_{k,a} / (2 \sqrt{var(\Delta p_{k,a} \cdot n)})``, the
+  statistic of the selection rule restricted to the axis;
+* the axis' gap above the noise floor is
+  ``E_a = max(SS_a - N_a, \sum_k g_{k,a}, z \sigma_{E,a})``;
+* a named effect is *named on axis a* if ``z_{k,a} > z_critical`` and
+  ``g_{k,a} >= min_axis_share E_a``; a generic term likewise gives a *generic finding*;
+* the verdict of axis ``a``: ``effect`` if an effect is named on it and all selected
+  terms together explain at least ``min_explained`` of ``E_a``; else ``unexplained`` if a
+  gap is present on it (or a term is significant on it); else ``none``.
+
+Derived: ``selected`` lists the named effects with an ``effect`` verdict on some axis (in
+the order of selection), ``top_effect`` the one with the largest contribution summed over
+axes; with none, ``unexplained`` if any axis is unexplained, else ``none``. Named effects
+the selection accepted but that carry no axis are ``partial`` (listed, not asserted).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.gap.fit import (
+    CandidateSet,
+    LinearFit,
+    PartData,
+    PartStats,
+    noise_product_var,
+    predict_blocks,
+)
+from napas_gpt.gap.terms import FittedCandidate
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["AxisVerdict", "Contributions", "Verdicts", "axis_verdicts", "contributions"]
+
+GENERIC_KIND = "generic"
+
+
+@dataclass
+class Contributions:
+    """Per-term, per-axis test-part energy drops ``gain`` (K, 6) and their ``z`` (K, 6)."""
+
+    names: list[str]
+    kinds: list[str]
+    gain: FloatArray
+    z: FloatArray
+    ssr_final: FloatArray
+
+
+def contributions(
+    selected: Sequence[FittedCandidate], train: PartData, test: PartData, cache: dict
+) -> Contributions:
+    """Refit the nested models of the selection order on ``train``; drops on ``test``."""
+    assert test.y is not None
+    k = len(selected)
+    gain = np.zeros((k, 6))
+    z = np.zeros((k, 6))
+    fit_t = LinearFit(train)
+    previous_pred = np.zeros_like(test.y)
+    previous_ssr = np.sum(test.y**2, axis=0)
+    for i in range(k):
+        model = CandidateSet(
+            [f.candidate for f in selected[: i + 1]], [dict(f.nonlinear) for f in selected[: i + 1]]
+        )
+        theta, _ = fit_t.solve(model.blocks(train, cache))
+        pred = predict_blocks(model.blocks(test, cache), theta, test.n)
+        ssr = np.sum((test.y - pred) ** 2, axis=0)
+        gain[i] = previous_ssr - ssr
+        delta = pred - previous_pred
+        for a in range(6):
+            if not np.any(delta[:, a]):
+                continue
+            only = np.zeros_like(delta)
+            only[:, a] = delta[:, a]
+            var = noise_product_var(only, test)
+            z[i, a] = gain[i, a] / (2.0 * math.sqrt(var)) if var > 0 else 0.0
+        previous_pred, previous_ssr = pred, ssr
+    return Contributions(
+        names=[f.name for f in selected],
+        kinds=[f.candidate.kind for f in selected],
+        gain=gain,
+        z=z,
+        ssr_final=previous_ssr,
+    )
+
+
+@dataclass
+class AxisVerdict:
+    """The verdict of one axis (module docstring); shares in % of the axis' gap ``E_a``."""
+
+    axis: str
+    verdict: str
+    effects: list[str]
+    generic: list[str]
+    explained_pct: float
+    shares_pct: dict[str, float]
+    gap_present: bool
+    gap_energy: float
+    explained_ci: list[float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "verdict": self.verdict,
+            "effects": list(self.effects),
+            "generic": list(self.generic),
+            "explained_pct": self.explained_pct,
+            "explained_ci": self.explained_ci,
+            "shares_pct": dict(self.shares_pct),
+            "gap_present": self.gap_present,
+        }
+
+
+@dataclass
+class Verdicts:
+    """Per-axis verdicts and what they derive at the top level."""
+
+    per_axis: dict[str, AxisVerdict]
+    selected: list[str]
+    partial: list[str]
+    generic: list[str]
+    top_effect: str
+    explained_pct: float
+    gap_energy: float
+    decision: str
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+def _decision(per_axis: dict[str, AxisVerdict], top: str) -> str:
+    parts = []
+    for a, v in per_axis.items():
+        if v.verdict == "none":
+            continue
+        named = ", ".join(v.effects) if v.effects else "no library effect"
+        generic = f"; generic: {', '.join(v.generic)}" if v.generic else ""
+        parts.append(f"{a}: {v.verdict} ({named}{generic}, {v.explained_pct:.0f} % explained)")
+    if not parts:
+        return "no gap above the noise floor on any axis"
+    return f"{top}: " + " | ".join(parts)
+
+
+def axis_verdicts(
+    contrib: Contributions,
+    stats: PartStats,
+    *,
+    z_critical: float,
+    gap_excess_min: float,
+    min_axis_share: float,
+    min_explained: float,
+) -> Verdicts:
+    """The per-axis verdicts of the module docstring from the test-part contributions."""
+    present = stats.present(z_critical, gap_excess_min)
+    gains = np.maximum(contrib.gain, 0.0)
+    energy = np.maximum.reduce(
+        [stats.excess(), gains.sum(axis=0), z_critical * stats.noise_std, np.full(6, 1e-300)]
+    )
+    per_axis: dict[str, AxisVerdict] = {}
+    for a, axis in enumerate(AXIS_NAMES):
+        significant = [
+            i
+            for i in range(len(contrib.names))
+            if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * energy[a]
+        ]
+        effects = [contrib.names[i] for i in significant if contrib.kinds[i] != GENERIC_KIND]
+        generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
+        explained = float(gains[:, a].sum() / energy[a])
+        if effects and explained >= min_explained:
+            verdict = "effect"
+        elif present[a] or significant:
+            verdict = "unexplained"
+        else:
+            verdict = "none"
+        per_axis[axis] = AxisVerdict(
+            axis=axis,
+            verdict=verdict,
+            effects=effects if verdict == "effect" else [],
+            generic=generic,
+            explained_pct=100.0 * explained,
+            shares_pct={
+                n: float(100.0 * gains[i, a] / energy[a])
+                for i, n in enumerate(contrib.names)
+                if gains[i, a] > 0
+            },
+            gap_present=bool(present[a]),
+            gap_energy=float(energy[a]),
+        )
+    named = {e for v in per_axis.values() for e in v.effects}
+    selected = [n for n in contrib.names if n in named]
+    partial = [
+        n for n, k in zip(contrib.names, contrib.kinds) if k != GENERIC_KIND and n not in named
+    ]
+    generic = [n for n, k in zip(contrib.names, contrib.kinds) if k == GENERIC_KIND]
+    if selected:
+        totals = {n: float(gains[contrib.names.index(n)].sum()) for n in selected}
+        top = max(selected, key=lambda n: totals[n])
+    elif any(v.verdict == "unexplained" for v in per_axis.values()):
+        top = "unexplained"
+    else:
+        top = "none"
+    # Pooled over the axes that have something to explain (an axis with neither a gap nor
+    # a term would only add its z sigma floor to the denominator).
+    total_energy = float(
+        sum(energy[a] for a, axis in enumerate(AXIS_NAMES) if per_axis[axis].verdict != "none")
+    )
+    total_energy = max(total_energy, 1e-300)
+    return Verdicts(
+        per_axis=per_axis,
+        selected=selected,
+        partial=partial,
+        generic=generic,
+        top_effect=top,
+        explained_pct=float(
+            100.0
+            * sum(
+                gains[:, a].sum() for a, x in enumerate(AXIS_NAMES) if per_axis[x].verdict != "none"
+            )
+            / total_energy
+        ),
+        gap_energy=total_energy,
+        decision=_decision(per_axis, top),
+    )
