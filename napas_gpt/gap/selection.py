@@ -56,9 +56,9 @@ from napas_gpt.gap.fit import (
     PartStats,
     library_residual,
     noise_product_var,
+    nonlinear_on_bound,
     part_stats,
     predict_blocks,
-    nonlinear_on_bound,
     search_nonlinear,
     split_theta,
 )
