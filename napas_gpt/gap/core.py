@@ -40,6 +40,7 @@ from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, SplitSection, gap_config
+from napas_gpt.gap.detection import axis_limits, detection_limits
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
 from napas_gpt.gap.fit import PartData, part_stats
 from napas_gpt.gap.generic_candidates import finding_rms
@@ -622,6 +623,14 @@ def diagnose(
         result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
     timing["attribution_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    limits = detection_limits(
+        library,
+        result.single_nonlinear,
+        parts.test or parts.heldout,
+        float(result.settings["z_critical"]),
+    )
+    timing["detection_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     loc, force_display_real, real_segments = localize_real(parts, result, cfg)
     timing["localization_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -630,6 +639,14 @@ def diagnose(
     timing["total_s"] = time.perf_counter() - t_start
 
     details = _details(parts, result, model, after, cfg)
+    named = [c.name for c in library if c.kind != "generic"]
+    details["detection_limits"] = limits
+    for axis, limit in axis_limits(limits, named).items():
+        entry = details["per_axis"][axis]
+        entry["detection_limit"] = limit
+        if entry["verdict"] == "none" and limit is not None:
+            unit = "N" if axis in ("x", "y", "z") else "N m"
+            entry["note"] = f"nothing above {limit:.2g} {unit} rms on {axis}"
     details["timing_s"] = timing
     return GapReport(
         top_effect=result.top_effect,

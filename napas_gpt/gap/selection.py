@@ -143,6 +143,8 @@ class Attribution:
     #: The test part's stats and noise floor (the reported figures' data).
     test_stats: PartStats | None = None
     test_noise: NoiseModel | None = None
+    #: Every candidate's nonlinear parameters fitted alone (training part).
+    single_nonlinear: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def _pct(num: float, den: float) -> float:
@@ -485,4 +487,5 @@ def attribute(
         accepted=fitted,
         test_stats=stats_test,
         test_noise=test.noise_floor,
+        single_nonlinear=single_nl,
     )
