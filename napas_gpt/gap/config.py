@@ -25,6 +25,7 @@ from napas_gpt.gap.signals import POSE_LOWPASS_HZ
 
 __all__ = [
     "AttributionSection",
+    "BootstrapSection",
     "ControllerSection",
     "GapConfig",
     "LocalizeSection",
@@ -138,9 +139,20 @@ class SignificanceSection:
 
 
 @dataclass
+class BootstrapSection:
+    """Block bootstrap (:mod:`napas_gpt.gap.bootstrap`): ``n_resamples`` draws of blocks of
+    ``block_s`` [s], seeded by ``seed``; 0 resamples switches it off."""
+
+    n_resamples: int = 40
+    block_s: float = 0.5
+    seed: int = 0
+
+
+@dataclass
 class AttributionSection:
     noise: NoiseSection = field(default_factory=NoiseSection)
     significance: SignificanceSection = field(default_factory=SignificanceSection)
+    bootstrap: BootstrapSection = field(default_factory=BootstrapSection)
 
 
 @dataclass

@@ -38,6 +38,7 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
+from napas_gpt.gap.bootstrap import BlockResampler, energy_interval
 from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, SplitSection, gap_config
 from napas_gpt.gap.detection import axis_limits, detection_limits
@@ -389,8 +390,26 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
             "force_rms_after": _display_rms(fd_after, i),
             "excess_shrink_pct": 100.0 * (1.0 - math.sqrt(ea / eb)) if eb > 0 and terms else 0.0,
         }
+    shrink_ci = None
+    boot = cfg.attribution.bootstrap
+    test = parts.test or parts.heldout
+    if terms and int(boot.n_resamples) > 0 and test.y is not None and after.whitener is not None:
+        weights = after.whitener.noise
+        axes = [i for i in range(6) if stats_before.excess()[i] > 0]
+        shrink_ci = energy_interval(
+            BlockResampler.of(after, float(boot.block_s)),
+            test.y,
+            after.y,
+            after.noise_floor.whitened_variance(weights),
+            after.noise_floor.whitened_energy_std_per_sample(weights),
+            axes,
+            float(result.settings["z_critical"]),
+            int(boot.n_resamples),
+            int(boot.seed) + 2,
+        )["shrink_ci"]
     detail = {
         "on": held.log.source + ("" if parts.heldout_given else " (held-out part)"),
+        "ci_90": shrink_ci,
         "definition": "100 (1 - sqrt(E_after / E_before)), E = held-out whitened gap energy "
         "above the noise floor (the gap itself, not the sensor noise); E_before is at least "
         "what the selected effects remove in the fit (a gap near the detection limit)",
@@ -639,6 +658,19 @@ def diagnose(
     timing["total_s"] = time.perf_counter() - t_start
 
     details = _details(parts, result, model, after, cfg)
+    unc = result.uncertainty
+    details["bootstrap"] = {
+        "shrink_ci": after.detail.get("ci_90"),
+        "explained_ci": unc.get("explained_ci"),
+        "selection_frequency": unc.get("selection_frequency", {}),
+        "n_resamples": unc.get("n_resamples", 0),
+        "block_s": unc.get("block_s"),
+        "level": "90 % (5-95 % percentiles of a moving-block bootstrap of the test part)",
+    }
+    details["confusion_pairs"] = unc.get("confusion", {}).get("confused", [])
+    details["signature_correlation"] = unc.get("confusion", {})
+    for axis, ci in unc.get("per_axis_explained_ci", {}).items():
+        details["per_axis"][axis]["explained_ci"] = ci
     named = [c.name for c in library if c.kind != "generic"]
     details["detection_limits"] = limits
     for axis, limit in axis_limits(limits, named).items():

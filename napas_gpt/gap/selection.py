@@ -48,6 +48,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.gap.bootstrap import (
+    BlockResampler,
+    confusion_pairs,
+    energy_interval,
+    selection_frequency,
+)
 from napas_gpt.gap.config import AttributionSection, NoiseSection, SignificanceSection, section
 from napas_gpt.gap.fit import (
     CandidateSet,
@@ -145,6 +151,8 @@ class Attribution:
     test_noise: NoiseModel | None = None
     #: Every candidate's nonlinear parameters fitted alone (training part).
     single_nonlinear: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: Block-bootstrap intervals, selection frequency, confusion pairs (:mod:`.bootstrap`).
+    uncertainty: dict[str, Any] = field(default_factory=dict)
 
 
 def _pct(num: float, den: float) -> float:
@@ -454,6 +462,19 @@ def attribute(
             test.n,
         )
     )
+    uncertainty = _uncertainty(
+        candidates,
+        single_nl,
+        ranking,
+        selection,
+        verdicts,
+        train,
+        heldout,
+        test,
+        final_res,
+        cfg,
+        cache,
+    )
     stats_t = ranking.stats_t
     present_h = stats_test.present(z_crit, excess_min)
     present_t = stats_t.present(z_crit, excess_min)
@@ -488,4 +509,78 @@ def attribute(
         test_stats=stats_test,
         test_noise=test.noise_floor,
         single_nonlinear=single_nl,
+        uncertainty=uncertainty,
     )
+
+
+def _uncertainty(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    ranking: Ranking,
+    selection: Selection,
+    verdicts: Verdicts,
+    train: PartData,
+    heldout: PartData,
+    test: PartData,
+    final_res: FloatArray,
+    cfg: AttributionSection,
+    cache: dict,
+) -> dict[str, Any]:
+    """Explained-share intervals, selection frequency and confusion pairs (module
+    :mod:`napas_gpt.gap.bootstrap`)."""
+    boot, sig = cfg.bootstrap, cfg.significance
+    accepted = [c.name for c in selection.candidates]
+    runners = [
+        r.effect
+        for r in ranking.rows
+        if r.effect not in accepted and r.kind != "generic" and r.significant
+    ][:3]
+    out: dict[str, Any] = {
+        "confusion": confusion_pairs(
+            candidates, single_nl, accepted + runners, train, heldout, cache
+        )
+    }
+    if int(boot.n_resamples) <= 0:
+        return out
+    assert test.y is not None and test.whitener is not None
+    weights = test.whitener.noise
+    floor = test.noise_floor
+    axes = [i for i, a in enumerate(AXIS_NAMES) if verdicts.per_axis[a].verdict != "none"]
+    intervals = energy_interval(
+        BlockResampler.of(test, float(boot.block_s)),
+        test.y,
+        final_res,
+        floor.whitened_variance(weights),
+        floor.whitened_energy_std_per_sample(weights),
+        axes,
+        float(sig.z_critical),
+        int(boot.n_resamples),
+        int(boot.seed),
+    )
+    assert heldout.whitener is not None
+    noise_var = float(np.max(heldout.noise_floor.whitened_variance(heldout.whitener.noise)))
+    frequency = selection_frequency(
+        candidates,
+        single_nl,
+        ranking.alone_ok,
+        train,
+        heldout,
+        cache,
+        z_critical=float(sig.z_critical),
+        min_step_fraction=float(sig.min_step_fraction),
+        max_effects=int(sig.max_effects),
+        noise_var=noise_var,
+        block_s=float(boot.block_s),
+        n_resamples=int(boot.n_resamples),
+        seed=int(boot.seed) + 1,
+    )
+    out.update(
+        explained_ci=intervals["explained_ci"],
+        per_axis_explained_ci={
+            AXIS_NAMES[a]: v for a, v in intervals["per_axis_explained_ci"].items()
+        },
+        selection_frequency=frequency,
+        n_resamples=int(boot.n_resamples),
+        block_s=float(boot.block_s),
+    )
+    return out
