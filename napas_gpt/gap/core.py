@@ -44,7 +44,7 @@ from napas_gpt.gap.config import GapConfig, SplitSection, gap_config
 from napas_gpt.gap.detection import axis_limits, detection_limits
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
 from napas_gpt.gap.fit import PartData, part_stats
-from napas_gpt.gap.generic_candidates import finding_rms
+from napas_gpt.gap.generic_candidates import StaticMapError, finding_rms
 from napas_gpt.gap.localize import (
     PHASE_NAMES,
     by_band,
@@ -634,6 +634,10 @@ def diagnose(
         # The held-out log must match the same sim (controller, rate): checked, not reused.
         build_sim_model(cfg.sim, heldout_log, model.static_model)
 
+    if model.static_model is not None:
+        for cand in library:
+            if isinstance(cand, StaticMapError):
+                cand.attach(model.static_model)
     t0 = time.perf_counter()
     parts = replay_parts(real_log, heldout_log, model, cfg)
     timing["replay_s"] = time.perf_counter() - t0

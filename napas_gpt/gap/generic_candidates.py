@@ -232,15 +232,34 @@ class StaticMapError(GenericCandidate):
 
     with Legendre polynomials :math:`P` of the coil-frame position scaled to [-1, 1] over
     the stage range. Degree 3 (9 columns) resolves the map error on the scale of the
-    stroke; a ripple-scale error (the magnet pitch) is beyond it, on purpose: that one
-    has a physical candidate.
+    stroke.
+
+    With the learned map :math:`\hat F(w)` attached (:meth:`attach`; the diagnosis does
+    this with the sim's static model), three more columns describe an error *of the map
+    itself*, which also transfers to a path in another region of the stroke:
+
+    .. math:: \theta_s \hat F + \theta_x \partial_x \hat F + \theta_y \partial_y \hat F
+
+    a scale error and an x / y shift of what was learned (a ripple learned with the wrong
+    amplitude or phase), the derivatives by central differences of ``shift_step`` [m].
     """
 
     name = "static_map"
     label = "learned static map error"
 
-    def __init__(self, *, degree: int = 3, axis: str = "z", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *,
+        degree: int = 3,
+        axis: str = "z",
+        map_terms: bool = True,
+        shift_step: float = 1e-4,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(axes=(axis,), **kwargs)
+        self.map_terms = bool(map_terms)
+        self.shift_step = positive_number(shift_step, "shift_step", self.where)
+        self.static_model: Any = None
         self.axis = parse_axis(axis, self.where)
         if int(degree) < 1:
             raise NapasError(f"{self.where}: degree must be >= 1, got {degree}")
@@ -251,18 +270,56 @@ class StaticMapError(GenericCandidate):
         (x0, x1), (y0, y1) = DEFAULT_STAGE_RANGE
         self.scale = ((0.5 * (x0 + x1), 0.5 * (x1 - x0)), (0.5 * (y0 + y1), 0.5 * (y1 - y0)))
 
+    def attach(self, static_model: Any) -> None:
+        """Use the learned map ``w (T x 8) -> F (T,)`` [N] for the map-error columns."""
+        self.static_model = static_model
+
+    @property
+    def _with_map(self) -> bool:
+        return self.map_terms and self.static_model is not None
+
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
-        return [f"P{i}(u)P{j}(v)" for i, j in self.powers]
+        names = [f"P{i}(u)P{j}(v)" for i, j in self.powers]
+        return names + (["map_scale", "map_shift_x", "map_shift_y"] if self._with_map else [])
 
     def axis_of_columns(self) -> list[int]:
-        return [self.axis] * len(self.powers)
+        return [self.axis] * len(self.basis_names({}))
 
     def columns_per_axis(self, signals: Signals) -> list[tuple[int, FloatArray]]:
         u, v = translator_in_coil_frame(signals.xy, signals.q_cm)
         (cu, hu), (cv, hv) = self.scale
         pu = legendre.legvander((u - cu) / hu, self.degree)
         pv = legendre.legvander((v - cv) / hv, self.degree)
-        return [(self.axis, pu[:, i] * pv[:, j]) for i, j in self.powers]
+        out = [(self.axis, pu[:, i] * pv[:, j]) for i, j in self.powers]
+        if self._with_map:
+            # The low-passed pose: a derivative of the map must not see the pose noise.
+            w = np.concatenate([signals.xy, signals.q_cm], axis=1)
+            h = self.shift_step
+
+            def at(dx: float, dy: float) -> FloatArray:
+                shifted = w.copy()
+                shifted[:, 0] += dx
+                shifted[:, 1] += dy
+                return np.asarray(self.static_model(shifted), dtype=np.float64).reshape(-1)
+
+            out += [
+                (self.axis, at(0.0, 0.0)),
+                (self.axis, (at(h, 0.0) - at(-h, 0.0)) / (2 * h)),
+                (self.axis, (at(0.0, h) - at(0.0, -h)) / (2 * h)),
+            ]
+        return out
+
+    def finding(self, axis, theta, signals, force_rms):  # type: ignore[no-untyped-def]
+        out = super().finding(axis, theta, signals, force_rms)
+        if self._with_map and len(theta) >= 3:
+            scale, sx, sy = (float(t) for t in theta[-3:])
+            out.update(
+                map_scale=scale,
+                map_shift_m=[sx, sy],
+                text=f"learned static map error on {AXIS_NAMES[axis]}, {force_rms:.3g} N rms "
+                f"(scale {100 * scale:+.2g} %, shift {1e6 * sx:+.3g} / {1e6 * sy:+.3g} um)",
+            )
+        return out
 
 
 #: The generic terms, in report order.

@@ -56,6 +56,7 @@ from napas_gpt.gap.bootstrap import (
 )
 from napas_gpt.gap.config import AttributionSection, NoiseSection, SignificanceSection, section
 from napas_gpt.gap.fit import (
+    Block,
     CandidateSet,
     LinearFit,
     PartData,
@@ -70,7 +71,7 @@ from napas_gpt.gap.fit import (
 )
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.terms import Candidate, FittedCandidate
-from napas_gpt.gap.verdict import Verdicts, axis_verdicts, contributions
+from napas_gpt.gap.verdict import GENERIC_KIND, Verdicts, axis_verdicts, contributions
 
 FloatArray = NDArray[np.float64]
 
@@ -188,7 +189,11 @@ def estimate_floors(
         target_train, train.segments, fs, band, corner, int(noise_cfg.nperseg), "raw gap"
     )
     train.prepare(noise)
-    single_nl = {c.name: search_nonlinear(c, None, [], train, cache) for c in candidates}
+    single_nl = {c.name: {} for c in candidates if c.kind == GENERIC_KIND}
+    base = generic_blocks(candidates, single_nl, train, cache)
+    for c in candidates:
+        if c.kind != GENERIC_KIND:
+            single_nl[c.name] = search_nonlinear(c, None, base, train, cache)
 
     def residual_floor(part: PartData, source: str) -> NoiseModel:
         full = CandidateSet(list(candidates), [single_nl[c.name] for c in candidates])
@@ -209,8 +214,12 @@ def estimate_floors(
     cache.clear()
     train.prepare(noise)
     heldout.prepare(noise)
+    base = generic_blocks(candidates, single_nl, train, cache)
     for c in candidates:
-        single_nl[c.name] = search_nonlinear(c, single_nl[c.name], [], train, cache, local=True)
+        if c.kind != GENERIC_KIND:
+            single_nl[c.name] = search_nonlinear(
+                c, single_nl[c.name], base, train, cache, local=True
+            )
     # The held-out part's own noise floor, from the residual of the whole library fitted
     # to it (a nuisance: 2 numbers per axis). The held-out energies are then compared with
     # the floor of the same noise realisation, which removes most of its +-sqrt(2/n)
@@ -220,6 +229,59 @@ def estimate_floors(
         test.prepare(noise)
         test.floor = residual_floor(test, "test residual of the library")
     return noise, single_nl
+
+
+def nuisance_model(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    sig: SignificanceSection,
+    cache: dict,
+) -> list[Candidate]:
+    """The generic terms a named effect is ranked beyond: a forward selection among the
+    generic terms alone, under the held-out rule (a generic term that does not transfer
+    to the held-out data -- a static-map polynomial extrapolated to another region -- is
+    not part of it, or it would make every named effect look good by repairing it)."""
+    generic = [c for c in candidates if c.kind == GENERIC_KIND]
+    if not generic:
+        return []
+    assert heldout.y is not None
+    z_crit = float(sig.z_critical)
+    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
+    chosen: list[Candidate] = []
+    current_pred = np.zeros_like(heldout.y)
+    current_ssr = float(np.sum(heldout.y**2))
+    while True:
+        best = None
+        for c in generic:
+            if c in chosen:
+                continue
+            model = CandidateSet(chosen + [c], [single_nl[k.name] for k in chosen + [c]])
+            th, _ = fit_t.solve(model.blocks(train, cache))
+            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+            if best is None or ssr < best[1]:
+                best = (c, ssr, th, model)
+        if best is None:
+            return chosen
+        c, ssr, th, model = best
+        pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+        z = _z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
+        if not z > z_crit:
+            return chosen
+        chosen.append(c)
+        current_pred, current_ssr = pred, ssr
+
+
+def generic_blocks(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    part: PartData,
+    cache: dict,
+) -> list[Block]:
+    """The generic terms' blocks on ``part`` (the base a named effect is fitted beyond)."""
+    generic = [c for c in candidates if c.kind == GENERIC_KIND]
+    return CandidateSet(generic, [single_nl.get(c.name, {}) for c in generic]).blocks(part, cache)
 
 
 # --------------------------------------------------------------------------------------
@@ -247,23 +309,39 @@ def rank_candidates(
     sig: SignificanceSection,
     cache: dict,
 ) -> Ranking:
-    """Fit each candidate alone on the training part and score it on the held-out part."""
+    """Fit each candidate on the training part and score it on the held-out part: a
+    generic term alone, a named effect beyond all the generic terms (fitted with them; its
+    gain is what it adds to theirs)."""
     assert train.y is not None and heldout.y is not None
     z_crit = float(sig.z_critical)
     fit_t = LinearFit(train)
     stats_h, stats_t = part_stats(heldout.y, heldout), part_stats(train.y, train)
     ss_h, n_h = float(stats_h.ss.sum()), float(stats_h.noise.sum())
     ss_t = float(np.sum(train.y**2))
+    generic = nuisance_model(candidates, single_nl, train, heldout, sig, cache)
+    base = CandidateSet(generic, [single_nl[c.name] for c in generic])
+    th0, ssr0_t = fit_t.solve(base.blocks(train, cache))
+    pred0_h = predict_blocks(base.blocks(heldout, cache), th0, heldout.n)
     singles = []
     for c in candidates:
         nl = single_nl[c.name]
-        model = CandidateSet([c], [nl])
+        is_generic = c.kind == GENERIC_KIND
+        model = (
+            CandidateSet([c], [nl])
+            if is_generic
+            else CandidateSet(generic + [c], base.nonlinear + [nl])
+        )
         th, ssr_t = fit_t.solve(model.blocks(train, cache))
         pred_h = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+        ref_h = np.zeros_like(pred_h) if is_generic else pred0_h
+        ref_axes = np.sum((heldout.y - ref_h) ** 2, axis=0)
         ssr_h_axes = np.sum((heldout.y - pred_h) ** 2, axis=0)
-        gain = ss_h - float(ssr_h_axes.sum())
-        z = _z_score(gain, noise_product_var(pred_h, heldout))
-        singles.append((c, nl, th, ssr_t, gain, z, stats_h.ss - ssr_h_axes, pred_h))
+        gain = float(ref_axes.sum() - ssr_h_axes.sum())
+        z = _z_score(gain, noise_product_var(pred_h - ref_h, heldout))
+        if not is_generic:
+            th = split_theta(th, model.blocks(train, cache))[-1]
+            ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
+        singles.append((c, nl, th, ssr_t, gain, z, ref_axes - ssr_h_axes, pred_h - ref_h))
     # The held-out gap above the floor: the excess energy, but at least what the best
     # candidate removes (below the omnibus detection limit the excess estimate is noisier
     # than a good candidate's gain).
@@ -334,21 +412,24 @@ def forward_select(
     current_ssr = float(ranking.stats_h.ss.sum())
     # No omnibus "is anything left" test here: a candidate's own z-test is far more
     # powerful than the excess-energy test, and it guards against chance fits itself.
+    rejected: set[str] = set()
     while len(out.candidates) < int(sig.max_effects):
-        best = None
+        trials: dict[bool, tuple] = {}
         for c in candidates:
-            # (3) a candidate must also explain held-out gap on its own: one that only
-            # mops up the misfit of an imperfectly modelled effect (negative alone) is not
-            # a second effect.
-            if c in out.candidates or not ranking.alone_ok[c.name]:
+            # (3) a candidate must also explain held-out gap on its own (a named effect:
+            # beyond the generic terms): one that only mops up the misfit of an imperfectly
+            # modelled effect (negative alone) is not a second effect.
+            if c in out.candidates or c.name in rejected or not ranking.alone_ok[c.name]:
                 continue
             model = CandidateSet(out.candidates + [c], out.nonlinear + [single_nl[c.name]])
             th, _ = fit_t.solve(model.blocks(train, cache))
             ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            if best is None or ssr < best[1]:
-                best = (c, ssr, th, model)
-        if best is None:
+            key = c.kind == GENERIC_KIND
+            if key not in trials or ssr < trials[key][1]:
+                trials[key] = (c, ssr, th, model)
+        if not trials:
             break
+        best, beat = _must_beat(trials, heldout, cache, z_crit)
         c, ssr, th, model = best
         pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
         gain = current_ssr - ssr
@@ -361,15 +442,35 @@ def forward_select(
             "heldout_gain": gain,
             "z_score": float(z),
             "fraction_of_remaining": gain / left if left > 0 else math.inf,
+            **beat,
         }
         step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
         out.steps.append(step)
         if not step["accepted"]:
-            break
+            # Another term may still pass: a small generic term rejected here must not end
+            # the search for a named effect (and the other way round).
+            rejected.add(c.name)
+            continue
         out.candidates.append(c)
         out.nonlinear.append(single_nl[c.name])
         current_pred, current_ssr = pred, ssr
     return out
+
+
+def _must_beat(
+    trials: dict[bool, tuple], heldout: PartData, cache: dict, z_crit: float
+) -> tuple[tuple, dict[str, Any]]:
+    """The step's term: the best named effect only if it beats the best generic term
+    significantly, ``(SSR_g - SSR_n) / (2 sqrt(var((p_n - p_g) . n))) > z`` (the
+    selection statistic of their difference); else the generic term."""
+    named, generic = trials.get(False), trials.get(True)
+    if named is None or generic is None:
+        return (named or generic), {}  # type: ignore[return-value]
+    p_n = predict_blocks(named[3].blocks(heldout, cache), named[2], heldout.n)
+    p_g = predict_blocks(generic[3].blocks(heldout, cache), generic[2], heldout.n)
+    z = _z_score(generic[1] - named[1], noise_product_var(p_n - p_g, heldout))
+    info = {"versus_generic": generic[0].name, "z_versus_generic": float(z)}
+    return (named if z > z_crit else generic), info
 
 
 # --------------------------------------------------------------------------------------
