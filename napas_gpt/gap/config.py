@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
-from napas_gpt.constants import CONTROL_RATE_HZ, GRAVITY
+from napas_gpt.constants import GRAVITY
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import BUILTIN
 from napas_gpt.gap.signals import POSE_LOWPASS_HZ
@@ -46,7 +46,9 @@ class ControllerSection:
 
     ``bandwidth_hz`` [Hz] and the design rules (``integrator_ratio``, ``lead_ratio``,
     ``lowpass_ratio``, ``lowpass_damping``, dimensionless); None takes the design's own
-    default (the paper's validation controller), so it has one home.
+    default (the paper's validation controller), so it has one home. It is the sim's
+    hypothesis only: a log's own controller (``meta.controller`` coefficients or settings,
+    else identified from the log) takes precedence, see ``SimSection.controller_mismatch``.
     """
 
     bandwidth_hz: float | None = None
@@ -61,23 +63,34 @@ class SimSection:
     """The nominal model the logs are re-simulated with (:mod:`napas_gpt.gap.sim_model`).
 
     Attributes:
-        fs: the sim's control rate [Hz]; a log at another rate is an error; None follows
-            the log.
+        fs: the sim's control rate [Hz]; None (default) follows the log's own rate; a set
+            rate the log does not have is an error.
         masses: (x, y, z, rx, ry, rz) [kg, kg m^2]; None = :data:`napas_gpt.constants.NAPAS_MASSES`.
         gravity: [m/s^2].
-        controller: the feedback controller's design.
-        controller_mismatch: a log made with another controller: ``error`` or ``use_log``
-            (rebuild the sim's controller from the log's ``meta.controller``).
+        controller: the sim's feedback controller design.
+        controller_mismatch: a log made with another controller: ``use_log`` (default:
+            re-simulate with the log's controller -- its ``meta.controller`` coefficients
+            ``sos`` / ``tf`` / ``ss`` as given, its design settings rebuilt, or, without
+            ``meta.controller``, the one identified from its error -> f_fb) or ``error``
+            (refuse it).
+        identify_order: ARX order ``n`` (``n`` poles, ``n + 1`` numerator coefficients) of
+            a controller identified from a log without ``meta.controller``; None: the
+            smallest order 1..12 that fits the held-out tail of the log
+            (:mod:`napas_gpt.gap.controller_id`).
+        identify_min_vaf: the least held-out fit (variance accounted for) [%] an identified
+            controller needs; below it the log is refused (one-line error with the fit).
         predictor: exported GP predictor file: the learned static model as a plant term.
         pose_lowpass_hz: zero-phase low-pass of the logged coil/metrology pose [Hz] (its
             estimate is noisy); None or 0: raw.
     """
 
-    fs: float | None = CONTROL_RATE_HZ
+    fs: float | None = None
     masses: list[float] | None = None
     gravity: float = GRAVITY
     controller: ControllerSection = field(default_factory=ControllerSection)
-    controller_mismatch: str = "error"
+    controller_mismatch: str = "use_log"
+    identify_order: int | None = None
+    identify_min_vaf: float = 90.0
     predictor: str | None = None
     pose_lowpass_hz: float | None = POSE_LOWPASS_HZ
 

@@ -1,9 +1,10 @@
 r"""Sim side of the gap: the nominal model, matched to a log, and its re-simulation.
 
 The nominal model (:class:`SimModel`) is what the sim knows: the rigid body (per-axis mass
-or inertia, :math:`P(s) = 1/(m s^2)` after decoupling, exact zero-order-hold discretisation),
-the feedback controller, the logged feedforward, and what has been learned so far -- a
-static disturbance model :math:`\hat d(w)` (the GP) as a z plant force. Per sample ``k``::
+or inertia, :math:`P(s) = 1/(m s^2)` after decoupling, exact zero-order-hold discretisation
+at the log's own sample rate), the feedback controller, the logged feedforward, and what
+has been learned so far -- a static disturbance model :math:`\hat d(w)` (the GP) as a z
+plant force. Per sample ``k``::
 
     q_k   = y_k + s_k                         measured pose (s: measurement terms)
     u_k   = C(z) (r_k - q_k)                  feedback wrench, controller state space
@@ -13,6 +14,15 @@ static disturbance model :math:`\hat d(w)` (the GP) as a z plant force. Per samp
 started at equilibrium on the first reference sample (controller integrator preloaded with
 the force that holds the stage), with the log's reference, feedforward and coil/metrology
 pose as exogenous inputs.
+
+*The controller* is the log's, whichever it is (the equivalent-force gap does not need it;
+the error-domain gap and the shrink re-simulate with it), found in this order
+(:func:`build_sim_model`): coefficients in ``meta.controller`` (``sos``, ``tf`` or ``ss``,
+:class:`~napas_gpt.data.controller_meta.ControllerMeta`) are used as given
+(:class:`~napas_gpt.sim.lti_controller.LTIStageController`); design settings are the sim's
+design, or rebuilt from the log where they differ; without ``meta.controller`` it is read
+from the log's error -> f_fb (:mod:`napas_gpt.gap.controller_id`: the sim's design if it
+reproduces the log, else a least-squares ARX fit, its fit reported).
 
 :func:`resimulate` runs it through the project's one closed-loop engine
 (:func:`napas_gpt.sim.replay.replay`) with the fitted candidates as its plug-ins
@@ -32,14 +42,16 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from napas_gpt.constants import GRAVITY, NAPAS_MASSES
+from napas_gpt.constants import AXIS_NAMES, GRAVITY, NAPAS_MASSES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.config import SimSection, section
+from napas_gpt.gap.controller_id import controller_fit, identify_controller
 from napas_gpt.gap.signals import Signals, hold_nan, signals_from_log
 from napas_gpt.gap.terms import LinearForce, LinearSensorError, exogenous_term
 from napas_gpt.sim.control import StageController, controller_meta, design_controller
+from napas_gpt.sim.lti_controller import LTIStageController
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.replay import replay
 from napas_gpt.sim.solver import LoopOptions
@@ -75,7 +87,15 @@ class SimModel:
         gravity: [m/s^2] (z up).
         static_model: learned static z disturbance ``w (T x 8) -> F_z (T,)`` [N], or None.
         static_name: where the static model came from (for the report).
-        notes: how the model was matched to the log (controller source, ...).
+        notes: how the model was matched to the log (controller source, fit, ...).
+        controller_source: ``'sim'`` (the sim's design), ``'log settings'`` (rebuilt from
+            the log's design settings), ``'meta.controller sos'`` / ``tf`` / ``ss`` (the
+            log's coefficients) or ``'identified'`` (from the log's error -> f_fb).
+        controller_fit: per axis, the held-out VAF [%] of the controller against the
+            log's error -> f_fb (:func:`napas_gpt.gap.controller_id.tail_vaf`), where it
+            was evaluated (coefficients, identification); empty otherwise.
+        matched_to: the log the model was matched to (:func:`build_sim_model`), or None.
+        sim: the ``gap.sim`` config it was built from (to match another log the same way).
     """
 
     controller: StageController
@@ -84,6 +104,11 @@ class SimModel:
     static_model: StaticModel | None = None
     static_name: str = "none"
     notes: list[str] = field(default_factory=list)
+    controller_source: str = "sim"
+    controller_fit: dict[str, float] = field(default_factory=dict)
+    matched_to: str | None = None
+    sim: SimSection | None = field(default=None, repr=False)
+    _checked: set[int] = field(default_factory=set, repr=False, compare=False)
 
     @property
     def fs(self) -> float:
@@ -136,10 +161,28 @@ def _rebuild_from_log(
         raise NapasError(f"{where}: meta.controller cannot be rebuilt: {err}") from None
 
 
+def _response_difference(a: StageController, b: StageController) -> tuple[float, str, float]:
+    """Largest ``|C_a - C_b| / (|C_a| + |C_b|)`` over the axes and a log grid up to 0.45 fs,
+    with its axis and frequency [Hz]."""
+    grid = np.logspace(math.log10(a.fs * 1e-5), math.log10(0.45 * a.fs), 200)
+    worst = (0.0, AXIS_NAMES[0], float(grid[0]))
+    for name, ca, cb in zip(AXIS_NAMES, a.axes, b.axes):
+        ha, hb = ca.frequency_response(grid), cb.frequency_response(grid)
+        rel = np.abs(ha - hb) / np.maximum(np.abs(ha) + np.abs(hb), 1e-300)
+        i = int(np.argmax(rel))
+        if rel[i] > worst[0]:
+            worst = (float(rel[i]), name, float(grid[i]))
+    return worst
+
+
+#: Two controllers whose responses differ by less than this share are the same one.
+SAME_RESPONSE_RTOL = 1e-4
+
+
 def _match_controller(
     sim: SimSection, log: ClosedLoopLog, masses: tuple[float, ...], notes: list[str]
-) -> StageController:
-    """The sim's controller, checked against (or rebuilt from) the log's ``meta.controller``."""
+) -> tuple[StageController, str, dict[str, float]]:
+    """The log's controller (module docstring): ``(controller, source, fit)``."""
     where = log.source
     ctrl = sim.controller
     settings = {k: float(getattr(ctrl, k)) for k in _RULES if getattr(ctrl, k) is not None}
@@ -151,21 +194,63 @@ def _match_controller(
             "gap.sim.controller_mismatch must be 'error' or 'use_log', "
             f"got {sim.controller_mismatch!r}"
         )
+    strict = sim.controller_mismatch == "error"
     raw = log.meta.get("controller")
     if raw is None:
-        notes.append("log has no meta.controller: assumed to match the sim's controller")
-        return controller
+        found, fits = identify_controller(
+            log,
+            controller,
+            masses,
+            order=sim.identify_order,
+            min_vaf=float(sim.identify_min_vaf),
+            design_only=strict,
+        )
+        fit = {f.axis: f.vaf_pct for f in fits}
+        if found is controller:
+            notes.append(
+                "log has no meta.controller: the sim's controller reproduces its error -> f_fb "
+                f"(held-out fit >= {min(fit.values()):.4g} % on every axis)"
+            )
+            return controller, "sim", fit
+        notes.append(
+            "log has no meta.controller: controller identified from its error -> f_fb "
+            f"(least-squares ARX, held-out fit per axis: {'; '.join(f.describe() for f in fits)})"
+        )
+        return found, "identified", fit
     log_meta = ControllerMeta.from_dict(raw, where)
+    form = log_meta.coefficient_form
+    if form is not None:
+        if not math.isclose(log_meta.fs, log.sample_rate, rel_tol=1e-9):
+            raise NapasError(
+                f"{where}: meta.controller.fs {log_meta.fs:g} Hz differs from the log's "
+                f"sample_rate {log.sample_rate:g} Hz; the coefficients ({form}) are discrete "
+                "at the rate the controller ran, so the log must be at that rate"
+            )
+        given = LTIStageController.from_meta(log_meta, masses, where)
+        fit = controller_fit(given, log)
+        if strict:
+            rel, axis, freq = _response_difference(given, controller)
+            if rel > SAME_RESPONSE_RTOL:
+                raise NapasError(
+                    f"{where}: log was made with another controller (meta.controller.{form} "
+                    f"differs from the sim's on axis {axis} by {100 * rel:.3g} % at "
+                    f"{freq:.4g} Hz); set gap.sim.controller_mismatch=use_log"
+                )
+        notes.append(
+            f"controller from the log's meta.controller ({form} coefficients, used as given; "
+            f"held-out fit to its error -> f_fb >= {min(fit.values()):.4g} %)"
+        )
+        return given, f"meta.controller {form}", fit
     diffs = log_meta.differences(controller_meta(controller), names=("log", "sim"))
     if not diffs:
-        return controller
-    if sim.controller_mismatch == "error":
+        return controller, "sim", {}
+    if strict:
         raise NapasError(
             f"{where}: log was made with another controller ({'; '.join(diffs)}); "
             "set gap.sim.controller to the log's settings or gap.sim.controller_mismatch=use_log"
         )
     notes.append(f"controller rebuilt from the log's meta.controller ({'; '.join(diffs)})")
-    return _rebuild_from_log(log_meta, masses, log.sample_rate, where)
+    return _rebuild_from_log(log_meta, masses, log.sample_rate, where), "log settings", {}
 
 
 def build_sim_model(
@@ -176,14 +261,21 @@ def build_sim_model(
     """The nominal model from the ``gap.sim`` config (:class:`~napas_gpt.gap.config.SimSection`
     or a mapping of its keys), checked against ``log``.
 
-    * ``fs``: the sim's sample rate [Hz]; null follows the log. A log at another rate is an
-      error (the controller and the ZOH plant are discrete at the control rate; a decimated
-      log cannot be replayed).
-    * ``controller``: ``bandwidth_hz`` and design rules; ``controller_mismatch`` decides
-      what happens when the log's ``meta.controller`` (:class:`ControllerMeta`) differs:
-      ``error`` (default) or ``use_log`` (rebuild the sim's controller from the log's
-      settings, noted in the report). Settings the log does not carry are not compared; a
-      log without ``meta.controller`` is assumed to match.
+    * ``fs``: the sim's sample rate [Hz]; null (default) follows the log. A set rate the log
+      does not have is an error (the controller and the ZOH plant are discrete at the
+      control rate; a decimated log cannot be replayed).
+    * The controller, in this order: (1) coefficients in the log's ``meta.controller``
+      (``sos``, ``tf`` or ``ss`` at the log's rate): used exactly, checked stable with the
+      nominal masses; (2) design settings in ``meta.controller`` that differ from the sim's
+      ``controller`` (``bandwidth_hz`` + design rules): rebuilt from the log (settings the
+      log does not carry are not compared); (3) no ``meta.controller``: the sim's design if
+      it reproduces the log's error -> f_fb, else identified from it
+      (:func:`~napas_gpt.gap.controller_id.identify_controller`, ``identify_order``,
+      ``identify_min_vaf``); the fit is in ``notes`` and ``controller_fit``.
+      ``controller_mismatch``: ``use_log`` (default) as above; ``error`` refuses a log whose
+      controller is not the sim's (settings that differ, coefficients whose response
+      differs by more than 1e-4, or a log without meta that the sim's design does not
+      reproduce).
     * ``masses``, ``gravity``: the rigid body.
     * ``predictor``: path of an exported GP predictor used as the learned static plant
       term (``static_model`` given programmatically takes precedence).
@@ -194,7 +286,7 @@ def build_sim_model(
     if len(masses) != 6 or not all(m > 0 for m in masses):
         raise NapasError(f"gap.sim.masses must be 6 positive values, got {masses}")
     notes: list[str] = []
-    controller = _match_controller(sim, log, masses, notes)
+    controller, source, fit = _match_controller(sim, log, masses, notes)
     static_name = "none"
     if static_model is not None:
         static_name = getattr(static_model, "__name__", "given")
@@ -208,6 +300,10 @@ def build_sim_model(
         static_model=static_model,
         static_name=static_name,
         notes=notes,
+        controller_source=source,
+        controller_fit=fit,
+        matched_to=log.source,
+        sim=sim,
     )
 
 
@@ -258,6 +354,34 @@ def _static_values(model: SimModel, signals: Signals) -> FloatArray:
     return static
 
 
+def _check_same_controller(log: ClosedLoopLog, model: SimModel) -> None:
+    """A log other than the one ``model`` was matched to (a held-out log) must carry the
+    same controller: with ``controller_mismatch=use_log`` it would otherwise be replayed
+    with another log's controller. Checked once per log, for logs with ``meta.controller``
+    against a model whose controller is not an estimate (a log without it is not
+    identified again here)."""
+    if model.sim is None or model.matched_to is None or log.source == model.matched_to:
+        return
+    if model.controller_source == "identified":
+        return  # an estimate: compared with an exact description it would differ a little
+    if log.meta.get("controller") is None or not math.isclose(
+        log.sample_rate, model.fs, rel_tol=1e-9
+    ):
+        return  # (a log at another rate is the replay's one-line error)
+    key = id(log)
+    if key in model._checked:
+        return
+    other, _, _ = _match_controller(model.sim, log, tuple(float(m) for m in model.masses), [])
+    rel, axis, freq = _response_difference(other, model.controller)
+    if rel > SAME_RESPONSE_RTOL:
+        raise NapasError(
+            f"{log.source}: was made with another controller than {model.matched_to} (axis "
+            f"{axis}: the response differs by {100 * rel:.3g} % at {freq:.4g} Hz); logs "
+            "diagnosed together must share one controller"
+        )
+    model._checked.add(key)
+
+
 def run_engine(
     log: ClosedLoopLog,
     model: SimModel,
@@ -270,6 +394,7 @@ def run_engine(
     Across a NaN segment the sim is fed the last valid input (it must keep running); those
     samples are excluded from every statistic downstream.
     """
+    _check_same_controller(log, model)
     if signals is None:
         signals = signals_from_log(log, model.masses)
     static = _static_values(model, signals)

@@ -647,7 +647,14 @@ def rigid_body_feedforward(
 
 
 def controller_meta(controller: StageController) -> ControllerMeta:
-    """The design settings of ``controller``, as logs store them (``meta.controller``)."""
+    """The design settings of ``controller``, as logs store them (``meta.controller``).
+
+    A controller outside the design family (:class:`~napas_gpt.sim.lti_controller.LTIStageController`)
+    writes its own (its coefficients).
+    """
+    own = getattr(controller, "controller_meta", None)
+    if callable(own):
+        return own()  # type: ignore[no-any-return]
     axis = controller.axes[0]
     return ControllerMeta(
         bandwidth_hz=tuple(a.bandwidth_hz for a in controller.axes),

@@ -34,10 +34,12 @@ def test_log_made_with_another_controller(controller):
     other["bandwidth_hz"] = [20.0] * 6
     log = synthetic_log(controller, meta={"controller": other})
     with pytest.raises(NapasError, match="another controller .*bandwidth_hz"):
-        build_sim_model({"fs": 2000.0}, log)
-    model = build_sim_model({"fs": 2000.0, "controller_mismatch": "use_log"}, log)
-    assert model.controller.axes[0].bandwidth_hz == 20.0
-    assert any("rebuilt from the log" in note for note in model.notes)
+        build_sim_model({"fs": 2000.0, "controller_mismatch": "error"}, log)
+    for cfg in ({"fs": 2000.0}, {"fs": 2000.0, "controller_mismatch": "use_log"}):  # default
+        model = build_sim_model(cfg, log)
+        assert model.controller.axes[0].bandwidth_hz == 20.0
+        assert model.controller_source == "log settings"
+        assert any("rebuilt from the log" in note for note in model.notes)
     same = synthetic_log(controller, meta={"controller": controller_meta(controller).to_dict()})
     assert build_sim_model({"fs": 2000.0}, same).notes == []
 
