@@ -124,7 +124,7 @@ def test_log_at_another_rate_and_with_another_controller(controller):
     other["controller"] = {"bandwidth_hz": 15.0, "fs": 2000.0}
     log2 = ClosedLoopLog(log.t, log.ref, log.q, log.q_cm, log.f_fb, log.f_ff, other, "<other>")
     with pytest.raises(NapasError, match="another controller"):
-        diagnose(log2)
+        diagnose(log2, config={"sim": {"controller_mismatch": "error"}})
 
 
 def test_gap_package_never_touches_twin_internals():
