@@ -30,6 +30,14 @@ diagnosis re-simulates them with the same engine and the fitted candidates as pl
     python scripts/bench_gap.py --markdown bench_gap.md
 
 The last line is ``attribution accuracy: <x>`` (correct cases / cases).
+
+``--suite misspecified`` (:mod:`bench_gap_misspecified`) runs the cases whose truth lies
+outside the diagnosis' model -- the main job's real exported GP (``--predictor``), a mass
+error, coloured noise, a flexible mode, effects of other forms, combinations -- over
+``--seeds`` seeds in a process pool, prints the per-case answers and, on the last line,
+``misattribution <x>, false alarm <y>, secondary recall <z>, top-1 <w>``::
+
+    python scripts/bench_gap.py --suite misspecified --predictor <run>/predictor/predictor.pt
 """
 
 from __future__ import annotations
@@ -229,15 +237,71 @@ def confusion_matrix(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def main_misspecified(args: argparse.Namespace) -> None:
+    """The misspecification suite (module docstring)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import bench_gap_misspecified as mis
+
+    if args.predictor is None or not Path(args.predictor).is_file():
+        raise SystemExit(
+            "bench_gap --suite misspecified: --predictor must name the main job's exported GP "
+            "(python scripts/reproduce.py writes <run>/predictor/predictor.pt)"
+        )
+    names = [c.strip() for c in (args.cases or ",".join(mis.CASES)).split(",") if c.strip()]
+    unknown = sorted(set(names) - set(mis.CASES))
+    if unknown:
+        raise SystemExit(f"unknown case(s) {unknown}; expected {list(mis.CASES)}")
+    jobs = [(n, s, str(args.predictor), args.quick) for s in range(args.seeds) for n in names]
+    print(
+        f"bench_gap misspecified: {len(names)} cases x {args.seeds} seeds | "
+        f"{'quick' if args.quick else 'full'} logs | {args.workers} workers | "
+        f"torch {torch.__version__} | {os.cpu_count()} cpus | load avg {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
+    results = []
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for r in pool.map(mis.run_case, jobs):
+            results.append(r)
+            print(
+                f"{r.case:22s} seed {r.seed} top {r.top:22s} selected "
+                f"{','.join(r.selected) or '-':40s} generic {','.join(r.generic) or '-':40s} "
+                f"shrink {r.shrink:6.1f} % diagnosis {r.diag_s:5.1f} s sim {r.sim_s:4.1f} s",
+                flush=True,
+            )
+    text = mis.confusion(results) + "\n"
+    print()
+    print(text)
+    if args.markdown is not None:
+        from napas_gpt.io import atomic_write_text
+
+        atomic_write_text(args.markdown, text)
+    worst = max((r.diag_s for r in results), default=math.nan)
+    median = float(np.median([r.diag_s for r in results])) if results else math.nan
+    print(f"diagnosis time: median {median:.1f} s, slowest {worst:.1f} s")
+    sc = mis.scores(results)
+    print(
+        f"misattribution {sc['misattribution']:.3f}, false alarm {sc['false_alarm']:.3f}, "
+        f"secondary recall {sc['secondary_recall']:.3f}, top-1 {sc['top1']:.3f}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", default=",".join(CASES), help="comma-separated case names")
+    parser.add_argument("--suite", choices=("library", "misspecified"), default="library")
+    parser.add_argument("--predictor", type=Path, default=None, help="exported GP (misspecified)")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per case (misspecified)")
+    parser.add_argument("--workers", type=int, default=2, help="processes (misspecified)")
+    parser.add_argument("--cases", default=None, help="comma-separated case names")
     parser.add_argument("--quick", action="store_true", help="~3 s logs instead of ~10 s")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--drift-time", type=float, default=2.0, help="air-mount sway time [s]")
     parser.add_argument("--markdown", type=Path, default=None, help="write the tables here")
     args = parser.parse_args()
-    names = [c.strip() for c in args.cases.split(",") if c.strip()]
+    if args.suite == "misspecified":
+        main_misspecified(args)
+        return
+    names = [c.strip() for c in (args.cases or ",".join(CASES)).split(",") if c.strip()]
     unknown = sorted(set(names) - set(CASES))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; expected {list(CASES)}")

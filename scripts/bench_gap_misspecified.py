@@ -38,7 +38,7 @@ from napas_gpt.gap.sim_model import static_model_from_predictor
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.twin_plant import plant_from_twin
-from napas_gpt.twin import loop_effects
+from napas_gpt.twin import loop_effects, misspecified_effects
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.plant import AirMountDrift, build_twin
 
@@ -57,30 +57,24 @@ class MisCase:
     notes: str = ""
 
 
-def _plug_ins() -> dict[str, Any]:
+def _plug_ins(seed: int) -> dict[str, Any]:
     """Effect name -> factory of the twin plug-in (the misspecified forms and the library's)."""
-    le = loop_effects
-    out: dict[str, Any] = {
+    le, me = loop_effects, misspecified_effects
+    return {
         "eddy_damping": le.EddyDamping,
         "force_crosstalk": le.ForceCrosstalk,
         "actuator_delay": le.ActuatorDelay,
         "gain_error": le.GainError,
         "sensor_periodic_error": le.SensorPeriodicError,
+        "quadratic_drag": me.QuadraticDrag,
+        "amplifier_lag": me.AmplifierLag,
+        "cross_axis_crosstalk": me.CrossAxisCrosstalk,
+        "sensor_other_period": me.EncoderPeriodicError,
+        "slow_drift": me.SlowForceDrift,
+        "cable_spring": me.PositionDependentForce,
+        "flexible_mode": me.FlexibleMode,
+        "coloured_noise": lambda: me.ColouredSensorNoise(seed=seed),
     }
-    optional = {
-        "quadratic_drag": "QuadraticDrag",
-        "amplifier_lag": "AmplifierLag",
-        "cross_axis_crosstalk": "CrossAxisCrosstalk",
-        "sensor_other_period": "SensorOtherPeriod",
-        "slow_drift": "SlowForceDrift",
-        "cable_spring": "PositionDependentForce",
-        "flexible_mode": "FlexibleMode",
-        "coloured_noise": "ColouredSensorNoise",
-    }
-    for name, cls in optional.items():
-        if hasattr(le, cls):
-            out[name] = getattr(le, cls)
-    return out
 
 
 #: The background of every case (on top of the real GP and the mass error).
@@ -139,9 +133,8 @@ def _logs(
     from bench_gap import trajectories  # the suites share the two trajectories
 
     case = CASES[name]
-    factories = _plug_ins()
     wanted = BACKGROUND + case.effects
-    missing = [e for e in wanted if e not in factories]
+    missing: list[str] = []
     twin = build_twin(twin_config())
     twin.drift = AirMountDrift(correlation_time=2.0)
     twin.mass = twin.mass * (1.0 + MASS_ERROR)
@@ -150,7 +143,8 @@ def _logs(
     controller = design_controller()
     logs = []
     for i, traj in enumerate(trajectories(quick)):
-        effects = [factories[e]() for e in wanted if e in factories]
+        factories = _plug_ins(seed * 100 + 10 + i)
+        effects = [factories[e]() for e in wanted]
         plant = plant_from_twin(twin, effects=effects)
         result = simulate(traj, controller, plant, feedforward=predictor, seed=seed * 100 + 10 + i)
         log = result.to_log()

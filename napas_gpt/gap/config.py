@@ -140,7 +140,7 @@ class SignificanceSection:
     ``gap_excess_min``: a gap is present if its excess energy is at least this share of
     the noise (and z sigma); ``max_effects``: most terms selected (named and generic);
     ``min_axis_share``: a named effect is named on an axis where it explains at least this
-    share of the axis' gap (and significantly).
+    share of what the earlier terms left of the axis' gap (and significantly).
     """
 
     z_critical: float = 5.0
@@ -148,7 +148,7 @@ class SignificanceSection:
     min_explained: float = 0.5
     gap_excess_min: float = 0.05
     max_effects: int = 8
-    min_axis_share: float = 0.1
+    min_axis_share: float = 0.2
 
 
 @dataclass

@@ -299,6 +299,8 @@ class Ranking:
     stats_t: PartStats
     gap_energy: float
     sigma_h: float
+    #: The nuisance model (:func:`nuisance_model`), in its order of selection.
+    nuisance: list[Candidate] = field(default_factory=list)
 
 
 def rank_candidates(
@@ -376,7 +378,7 @@ def rank_candidates(
     alone_ok = {
         s[0].name: bool(s[5] > z_crit and s[4] > 0 and s[0].name not in bounded) for s in singles
     }
-    return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h)
+    return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h, generic)
 
 
 # --------------------------------------------------------------------------------------
@@ -413,15 +415,21 @@ def forward_select(
     # No omnibus "is anything left" test here: a candidate's own z-test is far more
     # powerful than the excess-energy test, and it guards against chance fits itself.
     rejected: set[str] = set()
+    nl_now = dict(single_nl)
     while len(out.candidates) < int(sig.max_effects):
         trials: dict[bool, tuple] = {}
+        retry = _research_nonlinear(candidates, out, nl_now, ranking, train, cache)
         for c in candidates:
             # (3) a candidate must also explain held-out gap on its own (a named effect:
             # beyond the generic terms): one that only mops up the misfit of an imperfectly
-            # modelled effect (negative alone) is not a second effect.
-            if c in out.candidates or c.name in rejected or not ranking.alone_ok[c.name]:
+            # modelled effect (negative alone) is not a second effect. A candidate whose
+            # nonlinear parameter could not be fitted alone (a delay hidden by a larger
+            # effect) is searched again beyond the selected terms and may enter then.
+            if c in out.candidates or c.name in rejected:
                 continue
-            model = CandidateSet(out.candidates + [c], out.nonlinear + [single_nl[c.name]])
+            if not (ranking.alone_ok[c.name] or c.name in retry):
+                continue
+            model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
             th, _ = fit_t.solve(model.blocks(train, cache))
             ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
             key = c.kind == GENERIC_KIND
@@ -429,7 +437,35 @@ def forward_select(
                 trials[key] = (c, ssr, th, model)
         if not trials:
             break
-        best, beat = _must_beat(trials, heldout, cache, z_crit)
+        best, beat = _versus_nuisance(
+            trials, out, ranking.nuisance, single_nl, train, heldout, cache, z_crit
+        )
+        if best is None:
+            # The nuisance model explains significantly more than the best named effect:
+            # it enters as a block, and named effects are then judged beyond it.
+            for c in ranking.nuisance:
+                if c not in out.candidates:
+                    out.candidates.append(c)
+                    out.nonlinear.append(single_nl[c.name])
+            model = CandidateSet(out.candidates, out.nonlinear)
+            th, _ = fit_t.solve(model.blocks(train, cache))
+            pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+            out.steps.append(
+                {
+                    "candidate": "+".join(c.name for c in ranking.nuisance),
+                    "heldout_gain": current_ssr - ssr,
+                    "z_score": float(
+                        _z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
+                    ),
+                    "fraction_of_remaining": math.nan,
+                    "nuisance": True,
+                    "accepted": True,
+                    **beat,
+                }
+            )
+            current_pred, current_ssr = pred, ssr
+            continue
         c, ssr, th, model = best
         pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
         gain = current_ssr - ssr
@@ -452,25 +488,74 @@ def forward_select(
             rejected.add(c.name)
             continue
         out.candidates.append(c)
-        out.nonlinear.append(single_nl[c.name])
+        out.nonlinear.append(nl_now[c.name])
         current_pred, current_ssr = pred, ssr
     return out
 
 
-def _must_beat(
-    trials: dict[bool, tuple], heldout: PartData, cache: dict, z_crit: float
-) -> tuple[tuple, dict[str, Any]]:
-    """The step's term: the best named effect only if it beats the best generic term
-    significantly, ``(SSR_g - SSR_n) / (2 sqrt(var((p_n - p_g) . n))) > z`` (the
-    selection statistic of their difference); else the generic term."""
+def _research_nonlinear(
+    candidates: Sequence[Candidate],
+    selection: Selection,
+    nl_now: dict[str, dict[str, float]],
+    ranking: Ranking,
+    train: PartData,
+    cache: dict,
+) -> set[str]:
+    """Candidates whose nonlinear parameters failed alone (on a bound, or not significant
+    alone), searched again with the selected terms fitted beside them; returns those that
+    now end inside their range (``nl_now`` updated)."""
+    if not selection.candidates:
+        return set()
+    bounded = {r.effect for r in ranking.rows if r.on_bound}
+    others = CandidateSet(selection.candidates, selection.nonlinear).blocks(train, cache)
+    out = set()
+    for c in candidates:
+        if c in selection.candidates or not c.nonlinear_bounds():
+            continue
+        if ranking.alone_ok[c.name] and c.name not in bounded:
+            continue
+        nl = search_nonlinear(c, None, others, train, cache)
+        if not nonlinear_on_bound(c, nl):
+            nl_now[c.name] = nl
+            out.add(c.name)
+    return out
+
+
+def _versus_nuisance(
+    trials: dict[bool, tuple],
+    selection: Selection,
+    nuisance: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    cache: dict,
+    z_crit: float,
+) -> tuple[tuple | None, dict[str, Any]]:
+    """The step's term, or None for "the nuisance model first".
+
+    A named effect must beat the generic terms: the best named effect is taken unless the
+    remaining nuisance model, fitted jointly, explains significantly more,
+    ``(SSR_named - SSR_nuisance) / (2 sqrt(var((p_nuisance - p_named) . n))) > z``. A
+    named effect that explains as much with fewer parameters (a tilt against the
+    static-map polynomial) is preferred; one that explains only a part of what the
+    generic terms do (a gain error standing in for a mass error) is not.
+    """
     named, generic = trials.get(False), trials.get(True)
-    if named is None or generic is None:
-        return (named or generic), {}  # type: ignore[return-value]
-    p_n = predict_blocks(named[3].blocks(heldout, cache), named[2], heldout.n)
-    p_g = predict_blocks(generic[3].blocks(heldout, cache), generic[2], heldout.n)
-    z = _z_score(generic[1] - named[1], noise_product_var(p_n - p_g, heldout))
-    info = {"versus_generic": generic[0].name, "z_versus_generic": float(z)}
-    return (named if z > z_crit else generic), info
+    left = [c for c in nuisance if c not in selection.candidates]
+    if named is None:
+        return (None if left else generic), {}
+    if not left:
+        return named, {}
+    model = CandidateSet(
+        selection.candidates + left, selection.nonlinear + [single_nl[c.name] for c in left]
+    )
+    th, _ = LinearFit(train).solve(model.blocks(train, cache))
+    p_nuis = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+    ssr_nuis = LinearFit(heldout).evaluate(model.blocks(heldout, cache), th)
+    p_named = predict_blocks(named[3].blocks(heldout, cache), named[2], heldout.n)
+    z = _z_score(named[1] - ssr_nuis, noise_product_var(p_nuis - p_named, heldout))
+    info = {"versus_nuisance": [c.name for c in left], "z_nuisance_better": float(z)}
+    return (None if z > z_crit else named), info
 
 
 # --------------------------------------------------------------------------------------

@@ -13,7 +13,10 @@ role in the selection:
 * the axis' gap above the noise floor is
   ``E_a = max(SS_a - N_a, \sum_k g_{k,a}, z \sigma_{E,a})``;
 * a named effect is *named on axis a* if ``z_{k,a} > z_critical`` and
-  ``g_{k,a} >= min_axis_share E_a``; a generic term likewise gives a *generic finding*;
+  ``g_{k,a} >= min_axis_share L_{k,a}``, with ``L_{k,a} = max(SSR_{k-1,a} - N_a,
+  z \sigma_{E,a})`` what the earlier terms left of the axis' gap (a second effect next
+  to a large first one is judged against what is left, as in the selection); a generic
+  term likewise gives a *generic finding*;
 * the verdict of axis ``a``: ``effect`` if an effect is named on it and all selected
   terms together explain at least ``min_explained`` of ``E_a``; else ``unexplained`` if a
   gap is present on it (or a term is significant on it); else ``none``.
@@ -170,11 +173,14 @@ def axis_verdicts(
         [stats.excess(), gains.sum(axis=0), z_critical * stats.noise_std, np.full(6, 1e-300)]
     )
     per_axis: dict[str, AxisVerdict] = {}
+    # What was left on each axis before each term: the axis' gap minus the earlier terms.
+    before = stats.ss[None, :] - np.vstack([np.zeros(6), np.cumsum(contrib.gain, axis=0)[:-1]])
+    left = np.maximum(before - stats.noise[None, :], z_critical * stats.noise_std[None, :])
     for a, axis in enumerate(AXIS_NAMES):
         significant = [
             i
             for i in range(len(contrib.names))
-            if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * energy[a]
+            if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
         ]
         effects = [contrib.names[i] for i in significant if contrib.kinds[i] != GENERIC_KIND]
         generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
