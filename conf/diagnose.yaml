@@ -6,6 +6,7 @@ defaults:
   - _self_
 real: ???          # the measured log (.npz / .mat, napas_gpt.data.log format)
 heldout: null      # a second log (another trajectory) to rank on; null: hold out part of `real`
+log_mapping: null  # a lab's own log format: conf/data/log_mapping/<name>.yaml (or a path); null: canonical
 sim:               # shorthand overrides of gap.sim (other keys: gap.sim.<key>=...)
   predictor: null  # exported GP predictor file: the sim's learned static model
 hydra:

@@ -4,6 +4,7 @@ python scripts/diagnose.py real=real.npz                       # held-out: last 
 python scripts/diagnose.py real=a.npz heldout=b.npz sim.predictor=predictor.pt
 python scripts/diagnose.py real=a.npz gap.sim.controller_mismatch=use_log gap.sim.fs=null
 python scripts/diagnose.py real=a.npz +gap.candidates.my_effect._target_=mylab.MyCandidate
+python scripts/diagnose.py real=run42.mat log_mapping=simulink_example   # a lab's own log
 
 Writes gap_report.json, gap_report.md and the figures into the Hydra run directory.
 """
@@ -37,10 +38,11 @@ register_all()  # the structured configs conf/ extends, before Hydra composes
 @exit_on_user_error
 def main(cfg: DictConfig) -> None:
     out = HydraConfig.get().runtime.output_dir
-    real = load_log(_path(OmegaConf.select(cfg, "real", default=None), "real"))
+    mapping = cfg.get("log_mapping")  # a lab's own files: conf/data/log_mapping/<name>.yaml
+    real = load_log(_path(OmegaConf.select(cfg, "real", default=None), "real"), mapping)
     heldout = None
     if cfg.get("heldout") is not None:
-        heldout = load_log(_path(cfg.heldout, "heldout"))
+        heldout = load_log(_path(cfg.heldout, "heldout"), mapping)
     # Top-level `sim.<key>` is a shorthand for gap.sim.<key>; null keeps gap.sim's value.
     shorthand = {k: v for k, v in (cfg.get("sim") or {}).items() if v is not None}
     gap_cfg = OmegaConf.merge(cfg.gap, {"sim": shorthand})

@@ -2,6 +2,7 @@
 
 python scripts/train.py -m kernel=rbf,linear_rbf,linear_rbf_periodic
 python scripts/train.py data.path=my_grid.mat kernel=linear_rbf_periodic train.device=cuda
+python scripts/train.py data.path=lab_grid.mat data.mapping=lab_example   # a lab's own file
 """
 
 import hydra
@@ -9,6 +10,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from napas_gpt.config import register_all
+from napas_gpt.data.lab import mapped_dataset
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.export.training_run import train_and_export
 from napas_gpt.twin.source import dataset_from_config
@@ -20,7 +22,8 @@ register_all()
 @exit_on_user_error
 def main(cfg: DictConfig) -> float:
     out = HydraConfig.get().runtime.output_dir
-    metrics = train_and_export(cfg, out, dataset_from_config(cfg))
+    dataset = mapped_dataset(cfg.data) or dataset_from_config(cfg)
+    metrics = train_and_export(cfg, out, dataset)
     print(
         f"{metrics['kernel']} ({metrics['model']}): BFR {metrics['bfr_val']:.2f} % on the held-out repetition"
     )

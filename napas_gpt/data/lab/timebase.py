@@ -1,0 +1,73 @@
+"""One time base for every signal of a log: checks, the sample rate, and interpolation.
+
+A time vector must be finite and strictly increasing, and may not skip more than
+``max_gap`` sample periods (the median step): either is an error naming the signal and the
+index (0-based, and MATLAB's 1-based). Signals on another time vector (another dSPACE raster,
+a decimated To Workspace block) are linearly interpolated onto the base, and a base that is
+not uniformly sampled is replaced by a uniform one; both with a warning, never silently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from napas_gpt.errors import NapasError
+
+__all__ = ["check_time", "median_rate", "is_uniform", "same_time", "uniform_base", "interpolate"]
+
+
+def check_time(t: np.ndarray, where: str, max_gap: float) -> None:
+    """Raise a one-line :class:`NapasError` unless ``t`` is a usable time vector."""
+    if t.ndim != 1 or len(t) < 2:
+        raise NapasError(f"{where}: a time vector needs >= 2 samples, got shape {t.shape}")
+    bad = np.nonzero(~np.isfinite(t))[0]
+    if len(bad):
+        i = int(bad[0])
+        raise NapasError(f"{where}: time is {t[i]} at index {i} (MATLAB index {i + 1})")
+    dt = np.diff(t)
+    back = np.nonzero(dt <= 0)[0]
+    if len(back):
+        i = int(back[0])
+        raise NapasError(
+            f"{where}: time is not increasing at index {i + 1} (MATLAB index {i + 2}): "
+            f"t = {t[i]:.9g} s then {t[i + 1]:.9g} s (non-monotonic time)"
+        )
+    step = float(np.median(dt))
+    gaps = np.nonzero(dt > max_gap * step)[0]
+    if len(gaps):
+        i = int(gaps[0])
+        raise NapasError(
+            f"{where}: time jumps by {dt[i]:.6g} s ({dt[i] / step:.1f} sample periods) after "
+            f"index {i} (MATLAB index {i + 1}), t = {t[i]:.9g} s; gaps over {max_gap:g} "
+            f"samples are not interpolated (split the log, or raise max_gap_samples)"
+        )
+
+
+def median_rate(t: np.ndarray) -> float:
+    """1 / the median step, to 9 significant digits (so 1/0.0005 is 2000, not 2000.0000000002)."""
+    fs = 1.0 / float(np.median(np.diff(t)))
+    return float(f"{fs:.9g}")
+
+
+def is_uniform(t: np.ndarray, fs: float) -> bool:
+    """Uniform at ``fs`` to the tolerance :class:`~napas_gpt.data.log.ClosedLoopLog` checks."""
+    return bool(np.all(np.abs(np.diff(t) - 1.0 / fs) <= 1e-6 / fs + 1e-9))
+
+
+def same_time(a: np.ndarray, b: np.ndarray, fs: float) -> bool:
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= 1e-6 / fs + 1e-12))
+
+
+def uniform_base(t0: float, t1: float, fs: float) -> np.ndarray:
+    """``t0 + k / fs`` for every k that stays within ``[t0, t1]`` (to 1e-6 of a sample)."""
+    n = int(np.floor((t1 - t0) * fs + 1e-6)) + 1
+    return t0 + np.arange(n) / fs
+
+
+def interpolate(values: np.ndarray, t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
+    """Linear interpolation of each column of ``values`` (samples at ``t_from``) at ``t_to``
+    (inside ``t_from``'s span). NaN samples (dropouts) stay NaN next to their neighbours."""
+    out = np.empty((len(t_to), values.shape[1]))
+    for j in range(values.shape[1]):
+        out[:, j] = np.interp(t_to, t_from, values[:, j])
+    return out
