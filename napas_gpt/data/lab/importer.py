@@ -108,7 +108,7 @@ class ImportReport:
             ("defaulted", self.defaulted),
             ("notes", self.notes),
         ):
-            lines.append(f"{title}: {'none' if not items else ''}")
+            lines.append(f"{title}:{'' if items else ' none'}")
             lines.extend(f"  - {item}" for item in items)
         return "\n".join(lines)
 
@@ -121,7 +121,15 @@ class _Part:
     values: np.ndarray
     time: np.ndarray | None
     layout: str
+    name: str = ""
     on_base: bool = False
+
+    @property
+    def label(self) -> str:
+        """``'source'``, with the signal's own name when the source is a pattern or alias."""
+        return repr(self.source) + (
+            f" ({self.name})" if self.name and self.name != self.source else ""
+        )
 
 
 # ------------------------------------------------------------------------ columns
@@ -214,7 +222,7 @@ def _parts(
             time = _own_time(src, spec.time, where, t_factor)
         elif time is not None and t_factor is not None:
             time = time * t_factor
-        parts.append(_Part(name, values, time, sig.layout))
+        parts.append(_Part(name, values, time, sig.layout, sig.name))
     return parts
 
 
@@ -373,7 +381,7 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
             arrays[key] = np.full((len(base), spec_key.width), _default(report, key, spec, why))
             report.sources[key] = f"default {spec.default:g}"
             continue
-        columns = []
+        columns, moved = [], []
         for p in ps:
             if same_time(p.time, base, fs):
                 columns.append(p.values)
@@ -381,13 +389,16 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
                 columns.append(p.values[keep])
             else:
                 columns.append(interpolate(p.values, p.time, base))
-                if not p.on_base:
-                    report.warn(
-                        report.resampled,
-                        f"{key}: '{p.source}' is on its own time vector ({len(p.time)} samples, "
-                        f"{median_rate(p.time):.9g} Hz); linearly interpolated onto the "
-                        f"{fs:.9g} Hz base",
-                    )
+                if not p.on_base and not same_time(p.time, base_raw, fs):  # else: warned above
+                    moved.append(p)
+        if moved:
+            rates = sorted({(len(p.time), median_rate(p.time)) for p in moved})
+            grids = "; ".join(f"{n} samples, {r:.9g} Hz" for n, r in rates)
+            report.warn(
+                report.resampled,
+                f"{key}: {', '.join(p.label for p in moved)} on its own time vector ({grids}); "
+                f"linearly interpolated onto the {fs:.9g} Hz base",
+            )
         where = f"{path}: signal {', '.join(repr(p.source) for p in ps)} for {key}"
         arrays[key] = _arrange(np.concatenate(columns, axis=1), spec, spec_key, where)
         report.sources[key] = _describe(ps, spec)

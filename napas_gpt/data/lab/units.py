@@ -102,7 +102,7 @@ def column_factors(spec: Any, dims: Sequence[str], where: str) -> list[float]:
         for i, ((dim, factor), name, want) in enumerate(zip(parsed, units, dims)):
             if dim is not None and dim != want:
                 raise NapasError(
-                    f"{where}: unit {name!r} of column {i + 1} is a {dim}, but that column is a {want}"
+                    f"{where}: unit {name!r} of column {i + 1} is {_a(dim)}, but that column is {_a(want)}"
                 )
             factors.append(factor)
         return factors
@@ -116,7 +116,7 @@ def column_factors(spec: Any, dims: Sequence[str], where: str) -> list[float]:
             raise NapasError(f"{where}: two units for the {dim} columns in {units}")
         if dim not in dims:
             raise NapasError(
-                f"{where}: unit {name!r} is a {dim}, but the columns are {_dims_text(dims)}"
+                f"{where}: unit {name!r} is {_a(dim)}, but the columns are {_dims_text(dims)}"
             )
         by_dim[dim] = factor
     missing = [d for d in dict.fromkeys(dims) if d not in by_dim]
@@ -129,6 +129,10 @@ def column_factors(spec: Any, dims: Sequence[str], where: str) -> list[float]:
             f"e.g. unit: [{', '.join(example)}]"
         )
     return [by_dim[d] for d in dims]
+
+
+def _a(dim: str) -> str:
+    return f"an {dim}" if dim[0] in "aeiou" else f"a {dim}"
 
 
 def _dims_text(dims: Sequence[str]) -> str:

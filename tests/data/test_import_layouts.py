@@ -1,0 +1,342 @@
+"""A canonical log / grid written in each lab layout comes back as the same canonical arrays
+(exactly, or to 1e-12 after a unit conversion). The layout builders here are also used by
+the other test_import_* modules."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from napas_gpt.data.dataset import GridDataset, load_dataset, save_dataset
+from napas_gpt.data.lab import read_grid, read_log
+from napas_gpt.data.lab.writers import (
+    dspace_recorder,
+    save_csv,
+    save_mat,
+    simulink_struct,
+    simulink_struct_array,
+)
+from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, load_log, save_log
+
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+Q_ORDER = [1, 0, 2, 5, 4, 3]  # simulink_example's meas_pose columns: y, x, z, rz, ry, rx
+CM = ("x", "y", "z", "chi", "psi", "zeta")
+
+
+def random_log(n: int = 240, fs: float = 2000.0, seed: int = 0, t0: float = 0.0) -> ClosedLoopLog:
+    """A canonical log with values at the stage's scales (cm, mrad, um, N)."""
+    rng = np.random.default_rng(seed)
+
+    def pose(lin: float, ang: float) -> np.ndarray:
+        a = rng.normal(size=(n, 6))
+        a[:, :3] *= lin
+        a[:, 3:] *= ang
+        return a
+
+    f_ff = rng.normal(0, 0.5, (n, 6))
+    f_ff[:, 2] += 92.2
+    meta = {"sample_rate": fs, "controller": {"bandwidth_hz": 9.5, "fs": fs}, "source": "test"}
+    return ClosedLoopLog(
+        t0 + np.arange(n) / fs,
+        pose(0.02, 1e-4),
+        pose(0.02, 1e-4),
+        pose(5e-6, 5e-6),
+        rng.normal(0, 1, (n, 6)),
+        f_ff,
+        meta,
+    )
+
+
+def mm_mrad(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a) * 1e3  # m -> mm and rad -> mrad alike
+
+
+# ------------------------------------------------------------------ lab layouts of a log
+def simulink_tree(log: ClosedLoopLog) -> dict:
+    """conf/data/log_mapping/simulink_example.yaml's model: To Workspace, Structure With Time."""
+    t = log.t
+    return {
+        "ref_pose": simulink_struct(t, mm_mrad(log.ref), "ref", "model/ref"),
+        "meas_pose": simulink_struct(t, mm_mrad(log.q)[:, Q_ORDER], "q", "model/q"),
+        "cm_pose": simulink_struct(t, log.q_cm * 1e6, "cm", "model/cm"),
+        "ctrl_wrench": simulink_struct(t, np.column_stack([log.f_fb, log.f_ff]), "", "model/w"),
+        "meta": json.dumps(log.meta),
+    }
+
+
+def simulink_array_tree(log: ClosedLoopLog) -> dict:
+    """The same model with Save format "Array" (simulink_array_example.yaml) and tout."""
+    return {
+        "tout": log.t[:, None],
+        "ref_pose": mm_mrad(log.ref),
+        "meas_pose": mm_mrad(log.q)[:, Q_ORDER],
+        "cm_pose": log.q_cm * 1e6,
+        "ctrl_wrench": np.column_stack([log.f_fb, log.f_ff]),
+        "meta": json.dumps(log.meta),
+    }
+
+
+def dspace_tree(log: ClosedLoopLog, cm_time: np.ndarray | None = None, cm=None) -> dict:
+    """dspace_example.yaml's ControlDesk recording: one Y per axis, the air-mount estimate on
+    its own raster (by default with the same time stamps)."""
+    cm_time = log.t if cm_time is None else cm_time
+    cm = log.q_cm if cm is None else cm
+    signals = []
+    for j, ax in enumerate(AXES):
+        signals.append((f"Model Root/Setpoint/ref_{ax}", mm_mrad(log.ref[:, j]), "Host 2 kHz"))
+        signals.append((f"Model Root/Sensors/q_{ax}", mm_mrad(log.q[:, j]), "Host 2 kHz"))
+    for j, ax in enumerate(CM):
+        signals.append((f"Model Root/Airmount/cm_{ax}", cm[:, j] * 1e6, "Airmount", "um"))
+    for group, arr in (("Feedback", log.f_fb), ("Feedforward", log.f_ff)):
+        for j, ax in enumerate(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")):
+            signals.append((f"Model Root/Controller/{group}/{ax}", arr[:, j], "Host 2 kHz"))
+    rec = dspace_recorder({"Host 2 kHz": log.t, "Airmount": cm_time}, signals)
+    return {"run42": rec, "meta": json.dumps(log.meta)}
+
+
+def csv_columns(log: ClosedLoopLog) -> dict:
+    """csv_example.yaml's export: time in ms, mm / mrad, one column per axis."""
+    cols = {"time": log.t * 1e3}
+    for prefix, arr, scale in (
+        ("ref", log.ref, 1e3),
+        ("q", log.q, 1e3),
+        ("cm", log.q_cm, 1.0),
+        ("fb", log.f_fb, 1.0),
+        ("ff", log.f_ff, 1.0),
+    ):
+        for j, ax in enumerate(AXES):
+            cols[f"{prefix}_{ax}"] = arr[:, j] * scale
+    return cols
+
+
+def write_layout(log: ClosedLoopLog, layout: str, directory: Path) -> tuple[Path, str]:
+    """``(file, mapping name)`` of ``log`` written in ``layout``."""
+    d = Path(directory)
+    if layout == "flat_npz":
+        return save_log(log, d / "flat.npz"), "canonical"
+    if layout == "flat_mat":
+        return save_log(log, d / "flat.mat"), "canonical"
+    if layout == "simulink":
+        return save_mat(d / "sl.mat", simulink_tree(log)), "simulink_example"
+    if layout == "simulink_v73":
+        return save_mat(d / "sl73.mat", simulink_tree(log), "7.3"), "simulink_example"
+    if layout == "simulink_array":
+        return save_mat(d / "arr.mat", simulink_array_tree(log)), "simulink_array_example"
+    if layout == "dspace":
+        return save_mat(d / "ds.mat", dspace_tree(log)), "dspace_example"
+    if layout == "dspace_v73":
+        return save_mat(d / "ds73.mat", dspace_tree(log), "7.3"), "dspace_example"
+    if layout == "csv":
+        return save_csv(d / "log.csv", csv_columns(log)), "csv_example"
+    raise ValueError(layout)
+
+
+LAYOUTS = (
+    "flat_npz",
+    "flat_mat",
+    "simulink",
+    "simulink_v73",
+    "simulink_array",
+    "dspace",
+    "dspace_v73",
+    "csv",
+)
+
+
+def assert_same_log(got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False) -> None:
+    for key in LOG_CHANNELS:
+        a, b = getattr(got, key), getattr(want, key)
+        assert a.shape == b.shape, key
+        if exact:
+            np.testing.assert_array_equal(a, b, err_msg=key)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=key)
+    assert got.sample_rate == want.sample_rate
+
+
+# ------------------------------------------------------------------ lab layout of a grid
+def random_grid(seed: int = 0) -> GridDataset:
+    rng = np.random.default_rng(seed)
+    n = 60
+    w = np.column_stack(
+        [rng.uniform(0.0, 0.09, (n, 2)), rng.normal(0, 3e-6, (n, 3)), rng.normal(0, 4e-6, (n, 3))]
+    )
+    fz_ff = np.full(n, 92.2)
+    return GridDataset(
+        w, fz_ff - rng.normal(0, 2.8, n), fz_ff, np.repeat([0, 1, 2], n // 3), {"source": "test"}
+    )
+
+
+def lab_grid_tree(ds: GridDataset) -> dict:
+    """grid_mapping/lab_example.yaml's export: pos in mm, cm in um / urad as z, x, y, chi, psi, zeta."""
+    cm = np.column_stack([ds.w[:, 4], ds.w[:, 2], ds.w[:, 3], ds.w[:, 5:]]) * 1e6
+    return {
+        "pos": ds.w[:, :2] * 1e3,
+        "cm": cm,
+        "Fz_cmd": ds.fz[:, None],
+        "Fz_ff": ds.fz_ff[None, :],  # a row vector, as MATLAB users often save
+        "rep": ds.experiment[:, None].astype(float),
+        "meta": json.dumps(ds.meta),
+    }
+
+
+def assert_same_grid(got: GridDataset, want: GridDataset) -> None:
+    for key in ("w", "fz", "fz_ff"):
+        a, b = getattr(got, key), getattr(want, key)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=key)
+    np.testing.assert_array_equal(got.experiment, want.experiment)
+
+
+# ------------------------------------------------------------------ the round trips
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_log_layout_round_trips(tmp_path, layout):
+    log = random_log()
+    path, mapping = write_layout(log, layout, tmp_path)
+    got, report = read_log(path, mapping)
+    exact = layout.startswith("flat")
+    assert_same_log(got, log, exact=exact)
+    assert report.resampled == [] and report.defaulted == []
+    if (
+        layout != "csv"
+    ):  # CSV has no meta variable (a mapping's meta: gives it, see test_import_scripts)
+        assert got.meta["controller"] == log.meta["controller"]
+    assert got.meta["import"]["mapping"].startswith(f"mapping '{mapping}'")
+    assert load_log(path, mapping=mapping).q.tobytes() == got.q.tobytes()
+
+
+def test_readers_and_layouts_are_named(tmp_path):
+    log = random_log()
+    seen = {}
+    for layout in LAYOUTS:
+        path, mapping = write_layout(log, layout, tmp_path)
+        _, report = read_log(path, mapping)
+        seen[layout] = (report.reader, report.layouts)
+    assert seen["flat_npz"] == ("flat .npz", ["array"])
+    assert seen["flat_mat"][0] == "MATLAB v7"
+    assert seen["simulink"] == ("MATLAB v7", ["Simulink Structure With Time"])
+    assert seen["simulink_v73"] == ("MATLAB v7.3 (HDF5)", ["Simulink Structure With Time"])
+    assert seen["simulink_array"] == ("MATLAB v7", ["array"])
+    assert seen["dspace_v73"] == ("MATLAB v7.3 (HDF5)", ["dSPACE ControlDesk recorder"])
+    assert seen["csv"][0].startswith("CSV")
+
+
+def test_canonical_file_without_mapping_is_unchanged(tmp_path):
+    log = random_log()
+    path = save_log(log, tmp_path / "c.npz")
+    plain = load_log(path)
+    mapped = load_log(path, mapping="canonical")
+    assert_same_log(mapped, plain, exact=True)
+    assert "import" not in plain.meta  # the old path: nothing added
+
+
+def test_v73_file_is_matlab_layout(tmp_path):
+    """The test writer's v7.3 file is what MATLAB writes: header, transposed datasets, classes."""
+    import h5py
+
+    log = random_log(n=50)
+    path = save_mat(tmp_path / "a.mat", simulink_tree(log), "7.3")
+    head = path.read_bytes()[:128]
+    assert head.startswith(b"MATLAB 7.3 MAT-file") and head[126:128] == b"IM"
+    with h5py.File(path, "r") as f:
+        assert f.userblock_size == 512
+        values = f["meas_pose/signals/values"]
+        assert values.shape == (6, 50)  # h5py sees MATLAB's 50 x 6 transposed
+        assert values.attrs["MATLAB_class"] == b"double"
+        assert f["meas_pose"].attrs["MATLAB_class"] == b"struct"
+        label = f["meas_pose/signals/label"]
+        assert label.attrs["MATLAB_class"] == b"char" and label.dtype == np.uint16
+        assert "".join(map(chr, label[()].reshape(-1))) == "q"
+
+
+def test_simulink_struct_array_of_signals(tmp_path):
+    """Several signals in one struct array (a Scope's Structure With Time), found by label."""
+    log = random_log()
+    tree = simulink_tree(log)
+    del tree["ctrl_wrench"]
+    tree["scope"] = simulink_struct_array(log.t, [("Ffb", log.f_fb), ("Fff", log.f_ff)])
+    mapping = {
+        **_simulink_mapping(),
+        "f_fb": {"source": "scope.Ffb"},
+        "f_ff": {"source": "Fff"},  # the label alone
+    }
+    for version in ("7", "7.3"):
+        path = save_mat(tmp_path / f"scope{version}.mat", tree, version)
+        got, _ = read_log(path, mapping)
+        assert_same_log(got, log)
+
+
+def _simulink_mapping() -> dict:
+    return {
+        "t": {"source": None},
+        "ref": {"source": "ref_pose", "unit": ["mm", "mrad"]},
+        "q": {
+            "source": "meas_pose",
+            "unit": ["mm", "mrad"],
+            "axes": ["y", "x", "z", "rz", "ry", "rx"],
+        },
+        "q_cm": {"source": "cm_pose", "unit": ["um", "urad"]},
+    }
+
+
+def test_simulink_matrix_signal_time_last(tmp_path):
+    """A Simulink matrix signal (dimensions [6 1]) saves values as 6 x 1 x T."""
+    log = random_log()
+    tree = simulink_tree(log)
+    tree["ref_pose"]["signals"]["values"] = mm_mrad(log.ref).T[:, None, :]
+    tree["ref_pose"]["signals"]["dimensions"] = np.array([[6.0, 1.0]])
+    got, _ = read_log(save_mat(tmp_path / "m.mat", tree), "simulink_example")
+    assert_same_log(got, log)
+
+
+def test_dspace_names_and_rasters(tmp_path):
+    """Full model paths and regular expressions find signals; Y(k).XIndex links a raster."""
+    log = random_log()
+    tree = dspace_tree(log)
+    for y in tree["run42"]["Y"]:
+        y["XIndex"] = np.array([[2.0 if "Airmount" in y["Name"] else 1.0]])
+        y["Raster"] = ""  # no raster names: XIndex decides
+    mapping = {
+        "ref": {
+            "source": [f"Model Root/Setpoint/ref_{a}" for a in AXES],
+            "unit": ["mm", "mrad"],
+        },
+        "q": {"source": [f"re:Sensors/q_{a}$" for a in AXES], "unit": ["mm", "mrad"]},
+        "q_cm": {"source": [f"cm_{a}" for a in CM], "unit": ["um", "urad"]},
+        "f_fb": {"source": [f"run42.Y({k})" for k in range(19, 25)]},
+        "f_ff": {"source": [f"Feedforward/{a}" for a in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")]},
+        "t": {"source": "Host 2 kHz"},  # an X raster by name
+    }
+    got, _ = read_log(save_mat(tmp_path / "d.mat", tree), mapping)
+    assert_same_log(got, log)
+
+
+@pytest.mark.parametrize("version", ["7", "7.3"])
+def test_grid_layout_round_trips(tmp_path, version):
+    ds = random_grid()
+    path = save_mat(tmp_path / f"g{version}.mat", lab_grid_tree(ds), version)
+    got, report = read_grid(path, "lab_example")
+    assert_same_grid(got, ds)
+    assert got.meta["source"] == "test" and report.defaulted == []
+    assert load_dataset(path, mapping="lab_example").sha256() == got.sha256()
+
+
+def test_grid_canonical_and_csv(tmp_path):
+    ds = random_grid()
+    flat = save_dataset(ds, tmp_path / "g.npz")
+    got, _ = read_grid(flat)
+    np.testing.assert_array_equal(got.w, ds.w)
+    assert got.sha256() == ds.sha256()
+    cols = {f"w{j + 1}": ds.w[:, j] for j in range(8)}
+    cols.update({"Fz [N]": ds.fz, "Fz_ff [N]": ds.fz_ff, "rep": ds.experiment})
+    path = save_csv(tmp_path / "g.csv", cols)
+    mapping = {
+        "w": {"source": [f"w{j + 1}" for j in range(8)]},
+        "fz": {"source": "Fz"},  # the header's unit suffix is not part of the name
+        "fz_ff": {"source": "Fz_ff [N]"},
+        "experiment": {"source": "rep"},
+    }
+    got, _ = read_grid(path, mapping)
+    assert got.sha256() == ds.sha256()  # %.17g text is exact
