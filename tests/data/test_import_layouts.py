@@ -26,8 +26,24 @@ Q_ORDER = [1, 0, 2, 5, 4, 3]  # simulink_example's meas_pose columns: y, x, z, r
 CM = ("x", "y", "z", "chi", "psi", "zeta")
 
 
-def random_log(n: int = 240, fs: float = 2000.0, seed: int = 0, t0: float = 0.0) -> ClosedLoopLog:
-    """A canonical log with values at the stage's scales (cm, mrad, um, N)."""
+def _grid(a: np.ndarray, bits: int) -> np.ndarray:
+    return np.round(np.asarray(a) * 2.0**bits) / 2.0**bits
+
+
+def quantized_log(log: ClosedLoopLog) -> ClosedLoopLog:
+    """``log`` on a binary grid fine enough to change nothing (2^-44 m ~ 6e-14 m; q_cm
+    2^-48) on which the mm / mrad / um / urad conversions are exact in floating point: x * 1e3
+    is then exact and (x * 1e3) * 1e-3 rounds back to x. So every layout gives the very same
+    arrays, and the reports can be compared exactly."""
+    out = {k: _grid(getattr(log, k), 44) for k in ("ref", "q", "f_fb", "f_ff")}
+    return ClosedLoopLog(log.t, q_cm=_grid(log.q_cm, 48), meta=dict(log.meta), **out)
+
+
+def random_log(
+    n: int = 240, fs: float = 2000.0, seed: int = 0, t0: float = 0.0, exact: bool = True
+) -> ClosedLoopLog:
+    """A canonical log with values at the stage's scales (cm, mrad, um, N); ``exact``: on
+    the grid of :func:`quantized_log`."""
     rng = np.random.default_rng(seed)
 
     def pose(lin: float, ang: float) -> np.ndarray:
@@ -39,7 +55,7 @@ def random_log(n: int = 240, fs: float = 2000.0, seed: int = 0, t0: float = 0.0)
     f_ff = rng.normal(0, 0.5, (n, 6))
     f_ff[:, 2] += 92.2
     meta = {"sample_rate": fs, "controller": {"bandwidth_hz": 9.5, "fs": fs}, "source": "test"}
-    return ClosedLoopLog(
+    log = ClosedLoopLog(
         t0 + np.arange(n) / fs,
         pose(0.02, 1e-4),
         pose(0.02, 1e-4),
@@ -48,6 +64,7 @@ def random_log(n: int = 240, fs: float = 2000.0, seed: int = 0, t0: float = 0.0)
         f_ff,
         meta,
     )
+    return quantized_log(log) if exact else log
 
 
 def mm_mrad(a: np.ndarray) -> np.ndarray:
@@ -146,11 +163,15 @@ LAYOUTS = (
 )
 
 
-def assert_same_log(got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False) -> None:
+def assert_same_log(
+    got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False, close_t: bool = False
+) -> None:
+    """Equal channels: ``exact`` bit for bit (``close_t``: ``t`` to 1e-12, a ms column), else
+    to 1e-12."""
     for key in LOG_CHANNELS:
         a, b = getattr(got, key), getattr(want, key)
         assert a.shape == b.shape, key
-        if exact:
+        if exact and not (close_t and key == "t"):
             np.testing.assert_array_equal(a, b, err_msg=key)
         else:
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=key)
@@ -165,9 +186,15 @@ def random_grid(seed: int = 0) -> GridDataset:
         [rng.uniform(0.0, 0.09, (n, 2)), rng.normal(0, 3e-6, (n, 3)), rng.normal(0, 4e-6, (n, 3))]
     )
     fz_ff = np.full(n, 92.2)
-    return GridDataset(
-        w, fz_ff - rng.normal(0, 2.8, n), fz_ff, np.repeat([0, 1, 2], n // 3), {"source": "test"}
-    )
+    y = rng.normal(0, 2.8, n)
+    ds = GridDataset(w, fz_ff - y, fz_ff, np.repeat([0, 1, 2], n // 3), {"source": "test"})
+    return quantized_grid(ds)
+
+
+def quantized_grid(ds: GridDataset) -> GridDataset:
+    """``ds`` with ``w`` on the grid of :func:`quantized_log` (exact mm / um / urad)."""
+    w = np.column_stack([_grid(ds.w[:, :2], 44), _grid(ds.w[:, 2:], 48)])
+    return GridDataset(w, ds.fz, ds.fz_ff, ds.experiment, dict(ds.meta), ds.source)
 
 
 def lab_grid_tree(ds: GridDataset) -> dict:
@@ -184,10 +211,8 @@ def lab_grid_tree(ds: GridDataset) -> dict:
 
 
 def assert_same_grid(got: GridDataset, want: GridDataset) -> None:
-    for key in ("w", "fz", "fz_ff"):
-        a, b = getattr(got, key), getattr(want, key)
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=key)
-    np.testing.assert_array_equal(got.experiment, want.experiment)
+    for key in ("w", "fz", "fz_ff", "experiment"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(want, key), err_msg=key)
 
 
 # ------------------------------------------------------------------ the round trips
@@ -196,8 +221,7 @@ def test_log_layout_round_trips(tmp_path, layout):
     log = random_log()
     path, mapping = write_layout(log, layout, tmp_path)
     got, report = read_log(path, mapping)
-    exact = layout.startswith("flat")
-    assert_same_log(got, log, exact=exact)
+    assert_same_log(got, log, exact=True, close_t=layout == "csv")  # CSV: t in ms
     assert report.resampled == [] and report.defaulted == []
     if (
         layout != "csv"
@@ -205,6 +229,15 @@ def test_log_layout_round_trips(tmp_path, layout):
         assert got.meta["controller"] == log.meta["controller"]
     assert got.meta["import"]["mapping"].startswith(f"mapping '{mapping}'")
     assert load_log(path, mapping=mapping).q.tobytes() == got.q.tobytes()
+
+
+@pytest.mark.parametrize("layout", ["simulink", "simulink_v73", "dspace", "csv"])
+def test_unit_conversion_of_any_values_to_1e_12(tmp_path, layout):
+    log = random_log(exact=False)
+    path, mapping = write_layout(log, layout, tmp_path)
+    got, _ = read_log(path, mapping)
+    assert_same_log(got, log)
+    assert not np.array_equal(got.q, log.q)  # mm -> m is not exact in general
 
 
 def test_readers_and_layouts_are_named(tmp_path):

@@ -8,7 +8,7 @@ the one source of the defaults, and the defaults map our own canonical files (ev
 its own name, SI units, canonical order), so ``conf/data/*_mapping/canonical.yaml`` is the bare
 ``defaults: [base_..._mapping, _self_]``. A lab's mapping is a YAML file in the same groups
 (``conf/data/log_mapping/mylab.yaml``) or anywhere (a path); it may extend another mapping of
-its group (``defaults: [mylab, _self_]``).
+its group (``defaults: [mylab, _self_]``: a file next to it, else one in ``conf/data/``).
 """
 
 from __future__ import annotations
@@ -244,11 +244,25 @@ def _file_kind(path: Path, seen: tuple[Path, ...] = ()) -> str | None:
         for kind in KINDS:
             if entry == f"base_{kind}_mapping":
                 return kind
-        parent = path.parent / f"{entry}.yaml"
-        if entry != "_self_" and parent.is_file() and parent not in seen:
+        if entry == "_self_":
+            continue
+        parent = _parent(path, entry, KINDS)
+        if parent is not None and parent not in seen:
             found = _file_kind(parent, (*seen, path))
             if found:
                 return found
+    return None
+
+
+def _parent(path: Path, entry: str, kinds: tuple[str, ...]) -> Path | None:
+    """The mapping a defaults entry names: next to ``path``, else in the conf groups."""
+    here = path.parent / f"{entry}.yaml"
+    if here.is_file():
+        return here
+    for kind in kinds:
+        found = _find(entry, kind)
+        if found is not None:
+            return found
     return None
 
 
@@ -269,11 +283,11 @@ def _compose(path: Path, kind: str, seen: tuple[Path, ...] = ()) -> DictConfig:
         elif entry.startswith("base_") and entry.endswith("_mapping"):
             raise NapasError(f"{path}: extends '{entry}', but it is used as a {kind} mapping")
         else:
-            parent = path.parent / f"{entry}.yaml"
-            if not parent.is_file():
+            parent = _parent(path, entry, (kind,))
+            if parent is None:
                 raise NapasError(
                     f"{path}: defaults entry '{entry}' is neither base_{kind}_mapping nor a "
-                    f"mapping next to it ({parent} does not exist)"
+                    f"{kind} mapping next to it or in conf/data/{kind}_mapping"
                 )
             parts.append(_compose(parent, kind, (*seen, path)))
     if "_self_" not in entries:
