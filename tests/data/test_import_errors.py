@@ -116,7 +116,7 @@ def test_unit_that_cannot_be_used(tmp_path, sl, unit, expect):
     cfg = resolve_mapping("simulink_example", "log").config("log")
     cfg.ref.unit = unit
     msg = _error(save_mat(tmp_path / "a.mat", tree), cfg)
-    assert "signal 'ref_pose' for ref (ref): " in msg and expect in msg
+    assert "signal 'ref_pose' for ref: " in msg and expect in msg
 
 
 def test_non_monotonic_time(tmp_path, sl):

@@ -120,3 +120,18 @@ def test_units():
         column_factors(["mm", "um"], pose, "q")
     with pytest.raises(NapasError, match="unit 's' is a time, but the columns are length"):
         column_factors("s", ["length"], "fz")
+
+
+@pytest.mark.parametrize("name", ["simulink_example", "dspace_example"])
+def test_readme_worked_mappings_are_the_shipped_ones(tmp_path, name):
+    """README "Your own data" shows each example mapping; it must not drift from the file."""
+    readme = (ROOT / "README.md").read_text()
+    head = f"`conf/data/log_mapping/{name}.yaml`:\n```yaml\n"
+    assert head in readme
+    block = readme.split(head, 1)[1].split("```", 1)[0]
+    p = tmp_path / f"{name}_readme.yaml"
+    p.write_text(block)
+    shown = resolve_mapping(str(p), "log").config("log")
+    shipped = resolve_mapping(name, "log").config("log")
+    shown.description = shipped.description
+    assert shown == shipped

@@ -101,7 +101,7 @@ class ImportReport:
                 nan = f" ({col.size - finite.size} NaN)" if finite.size < col.size else ""
                 lines.append(
                     f"  {spec.name if j == 0 else '':<10} {axis if spec.width > 1 else '':<9} "
-                    f"{unit_label(spec.dims[j]):<4} {lo:>13.6g} {hi:>13.6g}  {src}{nan}"
+                    f"{unit_label(spec.dims[j]):<4} {lo:>13.6g} {hi:>13.6g}  {src}{nan}".rstrip()
                 )
         for title, items in (
             ("resampled", self.resampled),
@@ -177,7 +177,7 @@ def _arrange(values: np.ndarray, spec: SignalMapping, key: KeySpec, where: str) 
             raise NapasError(
                 f"{where}: axes {axes} must name each of {names} once (missing {missing})"
             )
-    factors = column_factors(spec.unit, [key.dims[i] for i in order], f"{where} ({key.name})")
+    factors = column_factors(spec.unit, [key.dims[i] for i in order], where)
     scale = float(spec.scale)
     out = np.empty((values.shape[0], key.width))
     for j, (i, sign, factor) in enumerate(zip(order, signs, factors)):
@@ -418,7 +418,10 @@ def _read_grid(src: SourceFile, cfg: Any, report: ImportReport) -> GridDataset:
     parts = {k: _parts(src, k, getattr(cfg, k), None) for k in specs}
     ref_key = next((k for k in ("fz", "fz_ff", "w") if parts[k]), None)
     if ref_key is None:
-        _default(report, "fz", cfg.fz, "no source")
+        raise NapasError(
+            f"{path}: a grid dataset needs fz, fz_ff or w from the file (missing signal; "
+            f"map them with fz.source, fz_ff.source, w.source)"
+        )
     n = parts[ref_key][0].values.shape[0]  # type: ignore[index]
     arrays: dict[str, np.ndarray] = {}
     for key, spec_key in specs.items():
