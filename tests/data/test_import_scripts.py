@@ -135,7 +135,7 @@ def _gap_helpers():
 
 @pytest.fixture(scope="module")
 def closed_loop():
-    """Two short closed-loop logs of the engine (rigid body + noise) and the canonical
+    """Two 3-s closed-loop logs of the engine (rigid body + noise) and the canonical
     diagnosis of the first."""
     from napas_gpt.gap import diagnose
     from napas_gpt.sim.control import design_controller
@@ -144,7 +144,7 @@ def closed_loop():
     controller = design_controller()
     logs = []
     for seed in (1, 2):
-        log = quantized_log(helpers.synthetic_log(controller, seconds=1.5, noise=5e-9, seed=seed))
+        log = quantized_log(helpers.synthetic_log(controller, seconds=3.0, noise=5e-9, seed=seed))
         log.meta["controller"] = {"bandwidth_hz": 9.5, "fs": controller.fs}
         logs.append(log)
     return logs, json_safe(diagnose(logs[0]).to_dict())
