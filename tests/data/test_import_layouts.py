@@ -34,9 +34,10 @@ def quantized_log(log: ClosedLoopLog) -> ClosedLoopLog:
     """``log`` on a binary grid fine enough to change nothing (2^-44 m ~ 6e-14 m; q_cm
     2^-48) on which the mm / mrad / um / urad conversions are exact in floating point: x * 1e3
     is then exact and (x * 1e3) * 1e-3 rounds back to x. So every layout gives the very same
-    arrays, and the reports can be compared exactly."""
+    arrays, and the reports can be compared exactly (also for a CSV's time in ms)."""
     out = {k: _grid(getattr(log, k), 44) for k in ("ref", "q", "f_fb", "f_ff")}
-    return ClosedLoopLog(log.t, q_cm=_grid(log.q_cm, 48), meta=dict(log.meta), **out)
+    t = log.t[0] + np.arange(len(log)) / log.sample_rate  # k / fs: exact through ms and back
+    return ClosedLoopLog(t, q_cm=_grid(log.q_cm, 48), meta=dict(log.meta), **out)
 
 
 def random_log(
@@ -163,15 +164,12 @@ LAYOUTS = (
 )
 
 
-def assert_same_log(
-    got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False, close_t: bool = False
-) -> None:
-    """Equal channels: ``exact`` bit for bit (``close_t``: ``t`` to 1e-12, a ms column), else
-    to 1e-12."""
+def assert_same_log(got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False) -> None:
+    """Equal channels: ``exact`` bit for bit, else to 1e-12."""
     for key in LOG_CHANNELS:
         a, b = getattr(got, key), getattr(want, key)
         assert a.shape == b.shape, key
-        if exact and not (close_t and key == "t"):
+        if exact:
             np.testing.assert_array_equal(a, b, err_msg=key)
         else:
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=key)
@@ -221,7 +219,7 @@ def test_log_layout_round_trips(tmp_path, layout):
     log = random_log()
     path, mapping = write_layout(log, layout, tmp_path)
     got, report = read_log(path, mapping)
-    assert_same_log(got, log, exact=True, close_t=layout == "csv")  # CSV: t in ms
+    assert_same_log(got, log, exact=True)
     assert report.resampled == [] and report.defaulted == []
     if (
         layout != "csv"

@@ -40,21 +40,18 @@ def _run(monkeypatch, script: str, *args: str) -> None:
         assert done.code in (None, 0), f"{script}.py exited {done.code}"
 
 
-def _same(a, b, path: str = "", rel: float = 0.0) -> None:
+def _same(a, b, path: str = "") -> None:
     """Equal JSON values (the logs are on the exact-conversion grid of ``quantized_log``, so
-    every layout's arrays are bit-identical; ``rel``: floats to that relative tolerance),
-    wall-clock timings skipped."""
+    every layout's arrays are bit-identical), wall-clock timings skipped."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and sorted(a) == sorted(b), path
         for k in a:
             if "timing" not in k and "seconds" not in k and "latency" not in k:
-                _same(a[k], b[k], f"{path}.{k}", rel)
+                _same(a[k], b[k], f"{path}.{k}")
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), path
         for i, (x, y) in enumerate(zip(a, b)):
-            _same(x, y, f"{path}[{i}]", rel)
-    elif rel and isinstance(a, float) and isinstance(b, float):
-        assert abs(a - b) <= rel * max(abs(a), abs(b), 1e-300), (path, a, b)
+            _same(x, y, f"{path}[{i}]")
     else:
         assert a == b, (path, a, b)
 
@@ -78,7 +75,7 @@ def test_import_data_script_writes_the_canonical_file(tmp_path, monkeypatch, cap
     assert (
         "resampled: none" in printed and "defaulted: none" in printed and f"wrote {out}" in printed
     )
-    assert_same_log(load_log(out), log, exact=True, close_t=layout == "csv")
+    assert_same_log(load_log(out), log, exact=True)
 
 
 def test_import_data_script_grid_and_summary_ranges(tmp_path, monkeypatch, capsys, data):
@@ -164,7 +161,7 @@ def test_diagnosis_of_each_layout_is_the_canonical_one(tmp_path, closed_loop, la
         )
     got = json_safe(diagnose(load_log(path, mapping=str(mapping))).to_dict())
     got = json.loads(json.dumps(got).replace(str(path), "<memory>"))
-    _same(got, want, rel=1e-12 if layout == "csv" else 0.0)  # CSV: t in ms, exact to 1e-16
+    _same(got, want)
 
 
 def test_diagnose_script_with_log_mapping(tmp_path, monkeypatch, closed_loop):

@@ -181,9 +181,20 @@ def _arrange(values: np.ndarray, spec: SignalMapping, key: KeySpec, where: str) 
     scale = float(spec.scale)
     out = np.empty((values.shape[0], key.width))
     for j, (i, sign, factor) in enumerate(zip(order, signs, factors)):
-        gain = sign * factor * scale
-        out[:, i] = values[:, j] if gain == 1.0 else values[:, j] * gain
+        out[:, i] = to_si(values[:, j], sign * factor * scale)
     return out
+
+
+def to_si(values: np.ndarray, gain: float) -> np.ndarray:
+    """``values * gain``; a gain of 1 / integer (mm, um, ms, ...) divides by the integer,
+    which is exact whenever the SI value is representable ((x * 1e3) / 1e3 == x far more
+    often than (x * 1e3) * 1e-3 == x)."""
+    if gain == 1.0:
+        return values
+    inverse = round(1.0 / gain)
+    if inverse != 0 and abs(1.0 / gain - inverse) <= 1e-9 * abs(inverse):
+        return values / float(inverse)
+    return values * gain
 
 
 def _sources(spec: SignalMapping, where: str) -> list[str] | None:
@@ -221,7 +232,7 @@ def _parts(
         if t_factor is not None and spec.time is not None:
             time = _own_time(src, spec.time, where, t_factor)
         elif time is not None and t_factor is not None:
-            time = time * t_factor
+            time = to_si(time, t_factor)
         parts.append(_Part(name, values, time, sig.layout, sig.name))
     return parts
 
@@ -233,7 +244,7 @@ def _own_time(src: SourceFile, name: str, where: str, t_factor: float) -> np.nda
     values, _ = sig.load(f"{where} (its time '{name}')")
     if values.shape[1] != 1:
         raise NapasError(f"{where}: its time '{name}' has {values.shape[1]} columns, needs 1")
-    return values[:, 0] * t_factor
+    return to_si(values[:, 0], t_factor)
 
 
 def _describe(parts: list[_Part], spec: SignalMapping) -> str:
@@ -294,14 +305,14 @@ def _time_base(
             )
         values, time = sig.load(where)
         if time is not None and cfg.t.columns is None:
-            return time * t_factor, f"'{names[0]}' (its time vector)"
+            return to_si(time, t_factor), f"'{names[0]}' (its time vector)"
         values = _select(values, cfg.t.columns, where)
         if values.shape[1] != 1:
             raise NapasError(
                 f"{where}: a time vector has 1 column, this has {values.shape[1]} "
                 f"(wrong dimensions; pick one with t.columns)"
             )
-        return values[:, 0] * t_factor, f"'{names[0]}'"
+        return to_si(values[:, 0], t_factor), f"'{names[0]}'"
     timed = [p for ps in parts.values() if ps for p in ps if p.time is not None]
     if not timed:
         raise NapasError(
