@@ -42,7 +42,8 @@ from napas_gpt.gap.bootstrap import BlockResampler, energy_interval
 from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, SplitSection, gap_config
 from napas_gpt.gap.detection import axis_limits, detection_limits
-from napas_gpt.gap.equivalent_force import Gap, compute_gap
+from napas_gpt.gap.discrepancy import fit_discrepancy, motion_features
+from napas_gpt.gap.equivalent_force import Gap, compute_gap, force_to_gap_domain
 from napas_gpt.gap.fit import PartData, part_stats
 from napas_gpt.gap.generic_candidates import StaticMapError, finding_rms
 from napas_gpt.gap.localize import (
@@ -234,8 +235,17 @@ def replay_parts(
     test_runs: list[tuple[int, int]] = []
     test_block = float(cfg.split.test_block_s)
     if test_block > 0:
-        held_runs, test_runs = alternate_runs(held_runs, int(round(test_block * fs)), min_seg)
-        split["test"] = f"held-out part in alternating {test_block:g} s blocks: rank / test"
+        rank_runs, test_runs = alternate_runs(held_runs, int(round(test_block * fs)), min_seg)
+        shortest = min(sum(b - a for a, b in r) for r in (rank_runs, test_runs))
+        if shortest >= 4 * min_seg:
+            held_runs = rank_runs
+            split["test"] = f"held-out part in alternating {test_block:g} s blocks: rank / test"
+        else:
+            test_runs = []
+            split["test"] = (
+                "held-out part too short to cut into rank and test parts: the reported "
+                "figures are on the data that ranked the effects"
+            )
     train = PartData("train", real.signals, real.gap.force, train_runs)
     heldout = PartData("heldout", held.signals, held.gap.force, held_runs)
     test = PartData("test", held.signals, held.gap.force, test_runs) if test_runs else heldout
@@ -354,7 +364,8 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
     (on the test part)."""
     held = parts.held
     segments = (parts.test or parts.heldout).segments
-    terms = [f.effect(held.signals) for f in result.selected]
+    # Every accepted term: the named effects were fitted jointly with the generic ones.
+    terms = [f.effect(held.signals) for f in result.accepted]
     gap_after = held.gap
     if terms:
         trace = resimulate(held.log, model, terms, held.signals)
@@ -476,6 +487,39 @@ def _alternatives(result: Attribution) -> list[dict[str, Any]]:
         and r.significant
         and r.explained_heldout_pct >= ALTERNATIVE_SHARE * first.explained_heldout_pct
     ]
+
+
+def _remaining_force(part: PartData, fitted: list[Any]) -> NDArray[np.float64]:
+    """The part's equivalent-force gap minus every accepted term (T x 6) [N, N m]."""
+    sig = part.signals
+    out = np.where(np.isfinite(part.target), part.target, 0.0).copy()
+    for f in fitted:
+        term = f.candidate.basis(sig, f.nonlinear).evaluate(f.theta)
+        out -= np.nan_to_num(force_to_gap_domain(term, f.candidate.enters, sig.masses, sig.ts))
+    return out
+
+
+def discrepancy(parts: Parts, result: Attribution, seed: int = 0) -> dict[str, Any]:
+    """A GP of what stays unexplained on each ``unexplained`` axis, over the motion signals
+    (:mod:`napas_gpt.gap.discrepancy`): fitted on the training part, scored on the test
+    part; ``{axis: {relevance, explained_pct, ...}}``."""
+    assert result.verdicts is not None
+    test = parts.test or parts.heldout
+    out: dict[str, Any] = {}
+    axes = [a for a, v in result.verdicts.per_axis.items() if v.verdict == "unexplained"]
+    if not axes:
+        return out
+    rows = {}
+    for part in (parts.train, test):
+        features, names = motion_features(part.signals)
+        mask = segments_mask(part.kept, len(part.signals))
+        rows[part.name] = (features[mask], _remaining_force(part, result.accepted)[mask])
+    (f_tr, r_tr), (f_te, r_te) = rows[parts.train.name], rows[test.name]
+    for axis in axes:
+        a = AXIS_NAMES.index(axis)
+        fit = fit_discrepancy(f_tr, r_tr[:, a], f_te, r_te[:, a], names, axis=axis, seed=seed)
+        out[axis] = fit.to_dict()
+    return out
 
 
 def _effects_share(verdicts: Any) -> float:
@@ -659,6 +703,9 @@ def diagnose(
     t0 = time.perf_counter()
     after = shrink(parts, result, model, cfg)
     timing["resimulation_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    discrepancy_fits = discrepancy(parts, result, int(cfg.attribution.bootstrap.seed))
+    timing["discrepancy_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
 
     details = _details(parts, result, model, after, cfg)
@@ -672,6 +719,13 @@ def diagnose(
         "level": "90 % (5-95 % percentiles of a moving-block bootstrap of the test part)",
     }
     details["confusion_pairs"] = unc.get("confusion", {}).get("confused", [])
+    details["discrepancy"] = {
+        "relevance": {a: d["relevance"] for a, d in discrepancy_fits.items()},
+        "explained_pct": {a: d["explained_pct"] for a, d in discrepancy_fits.items()},
+        "fits": discrepancy_fits,
+        "model": "gpytorch exact GP, ARD RBF over the motion signals, per unexplained axis; "
+        "fitted on the training part, explained % on the test part",
+    }
     details["signature_correlation"] = unc.get("confusion", {})
     for axis, ci in unc.get("per_axis_explained_ci", {}).items():
         details["per_axis"][axis]["explained_ci"] = ci

@@ -15,9 +15,10 @@ All enter as plant forces and are exogenous (evaluated once along the logged sig
     a slow polynomial in time per axis, :math:`\sum_{k=1}^{d} \theta_k (t / \tau)^k` with
     ``tau = time_scale_s`` (thermal drift of a force constant, a creeping cable slab);
 ``mass_error``
-    :math:`\Delta m_a \ddot r_a` per axis, the reference acceleration times a mass or
-    inertia error [kg, kg m^2] (a payload, a wrong inertia in the feedforward and the
-    decoupling; ``r`` is the reference, which the stage follows to within microns);
+    :math:`-\Delta m_a \ddot r_a` per axis: the inertial force of a mass or inertia
+    error [kg, kg m^2] (a payload: the real stage is :math:`\Delta m` heavier than the
+    feedforward and the decoupling assume; ``r`` is the reference, which the stage follows
+    to within microns);
 ``position``
     :math:`-k_a (q_a - c_a)` on x and y [N/m] (a cable-slab spring, a magnetic stiffness);
 ``static_map``
@@ -164,7 +165,8 @@ class TimeDrift(GenericCandidate):
 
 
 class MassError(GenericCandidate):
-    r"""Mass / inertia error: :math:`\Delta m_a \ddot r_a` [kg, kg m^2] per axis."""
+    r"""Mass / inertia error: :math:`-\Delta m_a \ddot r_a` [kg, kg m^2] per axis
+    (:math:`\Delta m > 0`: the real stage is heavier than the model)."""
 
     name = "mass_error"
     label = "mass error"
@@ -179,7 +181,7 @@ class MassError(GenericCandidate):
         return list(self.axes)
 
     def columns_per_axis(self, signals: Signals) -> list[tuple[int, FloatArray]]:
-        return [(a, signals.ref_acc[:, a]) for a in self.axes]
+        return [(a, -signals.ref_acc[:, a]) for a in self.axes]
 
     def finding(self, axis, theta, signals, force_rms):  # type: ignore[no-untyped-def]
         out = super().finding(axis, theta, signals, force_rms)

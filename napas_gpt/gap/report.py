@@ -175,6 +175,21 @@ def plot_ranking(report: GapReport, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
+def plot_discrepancy(report: GapReport, path: str | Path) -> Path:
+    """Bar chart: relevance of each motion signal in the discrepancy GP, per axis."""
+    fits = report.details["discrepancy"]["fits"]
+    fig, axes = plt.subplots(1, len(fits), figsize=(3.2 * len(fits) + 1.0, 4.0), squeeze=False)
+    for ax, (axis, fit) in zip(axes[0], fits.items()):
+        names = list(fit["relevance"])[::-1]
+        ax.barh(names, [fit["relevance"][n] for n in names], color="C0")
+        ax.set(
+            xlabel="relevance (normalised inverse lengthscale)",
+            title=f"{axis}: {fit['explained_pct']:.0f} % explained",
+        )
+    fig.suptitle("where the unexplained gap lives (discrepancy GP)")
+    return save_figure(fig, path)
+
+
 def _fmt(x: Any, unit: str = "", scale: float = 1.0) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
@@ -197,16 +212,31 @@ def format_parameters(params: dict[str, float], std: dict[str, float]) -> str:
     return ", ".join(out)
 
 
+def _ci(ci: Any) -> str:
+    if not ci or any(v is None or not math.isfinite(v) for v in ci):
+        return ""
+    return f" [{ci[0]:.1f}, {ci[1]:.1f}]"
+
+
 def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
-    """Title, top effect, selection and shrink."""
-    lines: list[str] = []
-    lines += [
+    """Title, top effect, selection and shrink, with how the headline figures relate."""
+    boot = d.get("bootstrap", {})
+    explained = d.get("explained_heldout_pct", 0.0)
+    lines: list[str] = [
         f"**Top effect: `{report.top_effect}`** - {d['decision']}.",
         "",
-        f"- selected: {', '.join(f'`{s}`' for s in report.selected) or 'none'}",
-        f"- held-out gap shrink once added: **{report.shrink_pct:.1f} %** "
-        "(gap above the noise floor, held-out data; shrinks above "
+        f"- named effects (named on some axis): "
+        f"{', '.join(f'`{s}`' for s in report.selected) or 'none'}",
+        f"- the named effects alone explain **{d.get('effects_explained_pct', 0.0):.1f} %** of "
+        f"the test part's gap above the noise floor; with the generic terms "
+        f"**{explained:.1f} %**{_ci(boot.get('explained_ci'))}",
+        f"- re-simulated with every accepted term the test gap shrinks by "
+        f"**{report.shrink_pct:.1f} %**{_ci(boot.get('shrink_ci'))} (rms of the gap above the "
+        "floor: a share E of the gap *energy* explained is a shrink of 100 (1 - sqrt(1 - E)), "
+        f"so 54 % explained is 32 % shrink; shrinks above "
         f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)",
+        "- every figure here is on the *test* part, which played no role in choosing the "
+        "effects; [a, b] are 90 % block-bootstrap intervals",
         f"- axes with a gap above the noise floor: {', '.join(d['gap_present_axes']) or 'none'}",
     ]
     if d.get("alternatives"):
@@ -217,11 +247,102 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
             )
             + " -- these data separate them weakly"
         )
-    if d["partial"]:
+    if d.get("partial_effects"):
         lines.append(
-            "- partially explaining (not asserted): "
-            + ", ".join(f"`{p['effect']}`" for p in d["partial"])
+            "- accepted by the selection but named on no axis (not asserted): "
+            + ", ".join(f"`{p}`" for p in d["partial_effects"])
         )
+    bounded = [r for r in report.ranking if r.get("on_bound")]
+    if bounded:
+        items = []
+        for r in bounded:
+            values = ", ".join(f"{k} = {r['params'].get(k, math.nan):.4g}" for k in r["on_bound"])
+            items.append(f"`{r['effect']}` ({values})")
+        lines.append(
+            "- **not identified** (a nonlinear parameter ended on its search bound; never "
+            "reported as a finding): " + ", ".join(items)
+        )
+    return lines
+
+
+def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """Per-axis verdicts, generic findings, confusion and selection frequency."""
+    lines = ["", "## Per-axis verdicts (test part)", ""]
+    lines += [
+        "| axis | verdict | named effects | generic terms | explained % [90 % CI] | note |",
+        "|---|---|---|---|---|---|",
+    ]
+    for axis, v in d.get("per_axis", {}).items():
+        note = v.get("note", "")
+        limit = v.get("detection_limit")
+        if not note and limit is not None:
+            note = f"library detection limit {limit:.2g}"
+        lines.append(
+            f"| {axis} | {v['verdict']} | {', '.join(v['effects']) or '-'} | "
+            f"{', '.join(v['generic']) or '-'} | {v['explained_pct']:.1f}{_ci(v.get('explained_ci'))}"
+            f" | {note} |"
+        )
+    lines.append(
+        "\nRule: an effect is named on an axis where it explains, significantly, at least "
+        f"{100 * d['significance'].get('min_axis_share', 0.2):.0f} % of what the earlier terms "
+        "left there, and the axis is `effect` when all terms explain at least "
+        f"{100 * d['significance']['min_explained']:.0f} % of its gap; a gap that only the "
+        "generic terms explain stays `unexplained` (module `napas_gpt.gap.verdict`)."
+    )
+    findings = d.get("generic_findings", [])
+    lines += ["", "### Generic findings (not library effects)", ""]
+    lines += [f"- {f['text']} ({f['share_pct']:.0f} % of the axis' gap)" for f in findings] or [
+        "- none"
+    ]
+    boot = d.get("bootstrap", {})
+    freq = {k: v for k, v in boot.get("selection_frequency", {}).items() if v > 0}
+    if freq:
+        lines += ["", f"### Selection frequency over {boot.get('n_resamples', 0)} resamples", ""]
+        lines += [
+            f"- `{k}`: {100 * v:.0f} %" for k, v in sorted(freq.items(), key=lambda kv: -kv[1])
+        ]
+    pairs = d.get("confusion_pairs", [])
+    lines += ["", "### Confounded pairs (whitened signature correlation > 0.9)", ""]
+    lines += [f"- `{p['a']}` ~ `{p['b']}`: {p['correlation']:+.3f}" for p in pairs] or ["- none"]
+    return lines
+
+
+def _md_limits(report: GapReport, d: dict[str, Any]) -> list[str]:
+    """Detection limits and the discrepancy model."""
+    limits = d.get("detection_limits", {})
+    lines = ["", "## Detection limits (rms of the smallest detectable term, test part)", ""]
+    lines += ["| candidate | " + " | ".join(AXIS_NAMES) + " |", "|---|" + "---:|" * 6]
+    for name, per_axis in limits.items():
+        cells = []
+        for axis in AXIS_NAMES:
+            e = per_axis.get(axis)
+            if e is None:
+                cells.append("")
+            elif not e["observable"]:
+                cells.append("unobservable")
+            else:
+                cells.append(f"{e['force_rms_limit']:.2g}")
+        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+    lines.append(
+        "\n(N on x, y, z and N m on rx, ry, rz: a term of this rms has a 50 % chance to pass "
+        "the selection's threshold; *unobservable*: the loop and whitening leave no signature.)"
+    )
+    disc = d.get("discrepancy", {})
+    lines += ["", "## Discrepancy model of what stays unexplained", ""]
+    if not disc.get("fits"):
+        lines.append("- no unexplained axis")
+    for axis, fit in disc.get("fits", {}).items():
+        top = sorted(fit["relevance"].items(), key=lambda kv: -kv[1])[:3]
+        if fit["explained_pct"] < 10.0:
+            lines.append(
+                f"- {axis}: the GP over the motion signals explains {fit['explained_pct']:.1f} % "
+                "of the remaining force on the test part: nothing it can localise"
+            )
+        else:
+            lines.append(
+                f"- {axis}: explains {fit['explained_pct']:.1f} % of the remaining force on the test "
+                "part; depends most on " + ", ".join(f"{k} ({100 * v:.0f} %)" for k, v in top)
+            )
     return lines
 
 
@@ -366,7 +487,16 @@ def markdown(report: GapReport) -> str:
     """The readable report."""
     d = report.to_dict()
     lines = ["# Sim-to-real gap diagnosis", ""]
-    for part in (_md_summary, _md_ranking, _md_before_after, _md_where, _md_data_and_rule):
+    parts = (
+        _md_summary,
+        _md_verdicts,
+        _md_ranking,
+        _md_before_after,
+        _md_limits,
+        _md_where,
+        _md_data_and_rule,
+    )
+    for part in parts:
         lines += part(report, d)
     return "\n".join(lines) + "\n"
 
@@ -385,4 +515,6 @@ def write_report(report: GapReport, out_dir: str | Path) -> dict[str, Path]:
         paths["spectrum"] = plot_spectrum(report, out / "gap_spectrum.png")
         paths["xy_map"] = plot_xy_map(report, out / "gap_xy_map.png")
         paths["ranking"] = plot_ranking(report, out / "gap_ranking.png")
+    if report.details.get("discrepancy", {}).get("fits"):
+        paths["discrepancy"] = plot_discrepancy(report, out / "gap_discrepancy.png")
     return paths

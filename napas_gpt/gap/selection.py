@@ -325,6 +325,7 @@ def rank_candidates(
     th0, ssr0_t = fit_t.solve(base.blocks(train, cache))
     pred0_h = predict_blocks(base.blocks(heldout, cache), th0, heldout.n)
     singles = []
+    plain_ok: dict[str, bool] = {}
     for c in candidates:
         nl = single_nl[c.name]
         is_generic = c.kind == GENERIC_KIND
@@ -341,6 +342,15 @@ def rank_candidates(
         gain = float(ref_axes.sum() - ssr_h_axes.sum())
         z = _z_score(gain, noise_product_var(pred_h - ref_h, heldout))
         if not is_generic:
+            # Also significant on its own (from nothing) qualifies it for the selection,
+            # where it may replace the generic terms it explains with fewer parameters.
+            plain = CandidateSet([c], [nl])
+            th1, _ = fit_t.solve(plain.blocks(train, cache))
+            p1 = predict_blocks(plain.blocks(heldout, cache), th1, heldout.n)
+            gain1 = ss_h - float(np.sum((heldout.y - p1) ** 2))
+            plain_ok[c.name] = bool(
+                gain1 > 0 and _z_score(gain1, noise_product_var(p1, heldout)) > z_crit
+            )
             th = split_theta(th, model.blocks(train, cache))[-1]
             ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
         singles.append((c, nl, th, ssr_t, gain, z, ref_axes - ssr_h_axes, pred_h - ref_h))
@@ -376,7 +386,11 @@ def rank_candidates(
     rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
     bounded = {r.effect for r in rows if r.on_bound}
     alone_ok = {
-        s[0].name: bool(s[5] > z_crit and s[4] > 0 and s[0].name not in bounded) for s in singles
+        s[0].name: bool(
+            ((s[5] > z_crit and s[4] > 0) or plain_ok.get(s[0].name, False))
+            and s[0].name not in bounded
+        )
+        for s in singles
     }
     return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h, generic)
 
