@@ -1,0 +1,81 @@
+"""Block bootstrap: resampling bookkeeping, intervals, selection frequency, confusion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gap_helpers import FS, equivalent_force_noise, noise_part
+
+from napas_gpt.gap.bootstrap import (
+    BlockResampler,
+    confusion_pairs,
+    energy_interval,
+    selection_frequency,
+)
+from napas_gpt.gap.generic_candidates import Offset, TimeDrift
+from napas_gpt.gap.noise import estimate_noise
+
+
+@pytest.fixture(scope="module")
+def parts():
+    n = 8000
+    noise = estimate_noise(
+        equivalent_force_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512
+    )
+    t = np.arange(n) / FS
+    out = []
+    for seed in (11, 12):
+        x = equivalent_force_noise(n, 0.01, 5e-9, seed)
+        x[:, 2] += 0.1 * t / t[-1]  # a drift on z
+        part = noise_part(x, noise)
+        out.append(part)
+    out[1].name = "heldout"
+    return out
+
+
+def test_resampler_blocks_cover_the_rows(parts):
+    rs = BlockResampler.of(parts[0], 0.5)
+    assert rs.block_rows().sum() == parts[0].n and rs.n_blocks == int(np.ceil(parts[0].n / 1000))
+    c = rs.counts(np.random.default_rng(0))
+    assert c.sum() == rs.n_blocks
+    x = np.ones((parts[0].n, 2))
+    assert np.allclose(rs.block_sums(x)[:, 0], rs.block_rows())
+
+
+def test_interval_brackets_the_point_estimate(parts):
+    part = parts[1]
+    floor = part.noise_floor
+    v = floor.whitened_variance(part.whitener.noise)
+    s = floor.whitened_energy_std_per_sample(part.whitener.noise)
+    after = part.y.copy()
+    after[:, 2] = part.y[:, 2] - np.mean(part.y[:, 2])
+    out = energy_interval(BlockResampler.of(part, 0.5), part.y, after, v, s, [2], 5.0, 200, 0)
+    ss, ssr = float(np.sum(part.y[:, 2] ** 2)), float(np.sum(after[:, 2] ** 2))
+    point = 100 * (ss - ssr) / max(ss - v[2] * part.n, ss - ssr)
+    lo, hi = out["explained_ci"]
+    assert lo <= point <= hi and hi - lo < 50
+
+
+def test_a_clear_drift_is_selected_in_every_resample(parts):
+    train, heldout = parts
+    cands = [TimeDrift(degree=1, axes="z"), Offset(axes="x")]
+    nl = {c.name: {} for c in cands}
+    noise_var = float(np.max(heldout.noise_floor.whitened_variance(heldout.whitener.noise)))
+    freq = selection_frequency(
+        cands,
+        nl,
+        {"drift": True, "offset": True},
+        train,
+        heldout,
+        {},
+        z_critical=5.0,
+        min_step_fraction=0.2,
+        max_effects=4,
+        noise_var=noise_var,
+        block_s=0.5,
+        n_resamples=30,
+        seed=0,
+    )
+    assert freq["drift"] == 1.0 and freq["offset"] < 0.2
+    conf = confusion_pairs(cands, nl, ["drift", "offset"], train, heldout, {})
+    assert np.allclose(np.diag(conf["correlation"]), 1.0) and conf["confused"] == []
