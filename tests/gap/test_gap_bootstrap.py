@@ -79,3 +79,55 @@ def test_a_clear_drift_is_selected_in_every_resample(parts):
     assert freq["drift"] == 1.0 and freq["offset"] < 0.2
     conf = confusion_pairs(cands, nl, ["drift", "offset"], train, heldout, {})
     assert np.allclose(np.diag(conf["correlation"]), 1.0) and conf["confused"] == []
+
+
+@pytest.mark.slow
+def test_bootstrap_interval_covers_the_population_share():
+    """90 % CI coverage on a known answer: a gap of an offset (explained by the fitted
+    Offset term) and a 1.7 Hz sine (not explained); the population share is the same fitted
+    term's share on a 5x longer independent realisation. Issue target: >= 80 % of 20 seeds."""
+    from napas_gpt.gap.fit import CandidateSet, LinearFit, predict_blocks
+
+    noise = estimate_noise(
+        equivalent_force_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512
+    )
+    cand = Offset(axes="z")
+    model = CandidateSet([cand], [{}])
+
+    def make(n, seed, name):
+        t = np.arange(n) / FS
+        x = equivalent_force_noise(n, 0.01, 5e-9, seed)
+        x[:, 2] += 0.004 + 0.004 * np.sin(2 * np.pi * 1.7 * t + 0.3)
+        part = noise_part(x, noise)
+        part.name = name
+        return part
+
+    def share(part, theta):
+        pred = predict_blocks(model.blocks(part, {}), theta, part.n)
+        v = part.noise_floor.whitened_variance(part.whitener.noise)[2]
+        ss = float(np.sum(part.y[:, 2] ** 2))
+        ssr = float(np.sum((part.y[:, 2] - pred[:, 2]) ** 2))
+        return 100.0 * (ss - ssr) / max(ss - v * part.n, ss - ssr), pred
+
+    covered = 0
+    for seed in range(20):
+        train = make(8000, 10 + seed, "train")
+        theta, _ = LinearFit(train).solve(model.blocks(train, {}))
+        test = make(8000, 100 + seed, "test")
+        _, pred = share(test, theta)
+        floor = test.noise_floor
+        ci = energy_interval(
+            BlockResampler.of(test, 0.5),
+            test.y,
+            test.y - pred,
+            floor.whitened_variance(test.whitener.noise),
+            floor.whitened_energy_std_per_sample(test.whitener.noise),
+            [2],
+            5.0,
+            200,
+            seed,
+        )["explained_ci"]
+        truth, _ = share(make(40000, 1000 + seed, "population"), theta)
+        covered += ci[0] <= truth <= ci[1]
+    print(f"bootstrap CI coverage: {covered} of 20 seeds")
+    assert covered >= 16, covered
