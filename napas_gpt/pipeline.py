@@ -352,7 +352,7 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     """
     from napas_gpt.data.log import save_log
     from napas_gpt.gap import diagnose, write_report
-    from napas_gpt.gap.report import format_parameters
+    from napas_gpt.gap.report import format_parameters, verdict_markdown
     from napas_gpt.sim.config import TrajectoryConfig
     from napas_gpt.sim.experiment import config_section, simulate_logs
 
@@ -400,7 +400,12 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
             if top_correct and extra
             else ""
         ),
-        f"- held-out gap shrink after adding the selected effect(s): {result.shrink_pct:.1f} %",
+        f"- held-out gap shrink after adding the accepted terms: {result.shrink_pct:.1f} %"
+        + (
+            f" (90 % CI {ci[0]:.1f} - {ci[1]:.1f} %)"
+            if (ci := result.details.get("bootstrap", {}).get("shrink_ci"))
+            else ""
+        ),
     ]
     for axis in present:
         row = per_axis.get(axis)
@@ -443,6 +448,8 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         "\n".join(lines)
         + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"
         + ranking
+        + "\n"
+        + verdict_markdown(result)
         + "\n\nFull diagnosis: [gap/gap_report.md](gap/gap_report.md); logs `gap/log_train.npz`, "
         "`gap/log_heldout.npz` (the closed-loop log format). `python scripts/diagnose.py "
         f"real={(gap_out / 'log_train.npz').resolve()} heldout={(gap_out / 'log_heldout.npz').resolve()} "
@@ -452,6 +459,7 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     for name, caption in (
         ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
         ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
+        ("gap_discrepancy.png", "Discrepancy GP: the motion signals the unexplained gap depends on"),
     ):
         if (gap_out / name).is_file():
             report.figure(gap_out / name, caption)
@@ -462,6 +470,8 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         "top_effect_correct": top_correct,
         "extra_selected": extra,
         "shrink_pct": result.shrink_pct,
+        "per_axis": {a: v["verdict"] for a, v in result.details.get("per_axis", {}).items()},
+        "generic_findings": [f["text"] for f in result.details.get("generic_findings", [])],
         "timing_s": result.details.get("timing_s", {}).get("total_s"),
     }
 

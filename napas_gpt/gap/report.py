@@ -483,6 +483,13 @@ def _md_data_and_rule(report: GapReport, d: dict[str, Any]) -> list[str]:
     return lines
 
 
+def verdict_markdown(report: GapReport) -> str:
+    """The per-axis verdicts, generic findings, intervals, confusion, detection limits and
+    discrepancy model as markdown (what the main job's report shows)."""
+    d = report.to_dict()
+    return "\n".join(_md_verdicts(report, d) + _md_limits(report, d)) + "\n"
+
+
 def markdown(report: GapReport) -> str:
     """The readable report."""
     d = report.to_dict()
