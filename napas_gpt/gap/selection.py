@@ -26,10 +26,21 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
   only mops up the misfit of another effect is not a second effect. Selection stops at
   the first rejected step (or ``max_effects``);
-* outcome: nothing selected and no gap present -> ``none``; nothing selected but a gap,
-  or the selected effects explain less than ``min_explained`` (50 %) of a clearly present
-  held-out gap -> ``unexplained`` (the partial candidates are listed, never asserted);
-  else the first selected effect is ``top_effect``.
+* generic terms (:mod:`napas_gpt.gap.generic_candidates`) compete in the same selection,
+  and a named effect must beat them: the *nuisance model* is the forward selection of the
+  generic terms alone (:func:`nuisance_model`); a named effect is ranked, and qualifies,
+  by what it explains beyond it (or alone); at each step the best named effect is taken
+  unless the remaining nuisance model, fitted jointly, explains significantly more (then
+  the nuisance model enters as one block). So a named effect that explains as much with
+  fewer parameters wins (a tilt against the static-map polynomial), and one that explains
+  only part of what the generic terms do does not (a gain error standing in for a payload).
+  A candidate whose nonlinear parameter failed alone (on a search bound: a delay hidden by
+  a larger effect) is searched again beside the selected terms at each step. A rejected
+  step does not end the selection: the next best term may still pass;
+* outcome: per axis, on the *test* part (:mod:`napas_gpt.gap.verdict`), from which
+  ``top_effect`` and ``selected`` are derived;
+* a nonlinear parameter that ends on its search bound is not identified: that candidate
+  is not selectable and the report flags it.
 
 ``explained_heldout_pct`` = 100 D / E: the share of the held-out gap above the noise floor,
 ``E = max(SS - N, best significant single D, z sigma_E)``, that a candidate fitted on the
@@ -39,7 +50,6 @@ limit the excess estimate is noisier than a good candidate's gain).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,22 +64,21 @@ from napas_gpt.gap.bootstrap import (
     energy_interval,
     selection_frequency,
 )
-from napas_gpt.gap.config import AttributionSection, NoiseSection, SignificanceSection, section
+from napas_gpt.gap.config import AttributionSection, NoiseSection, section
 from napas_gpt.gap.fit import (
-    Block,
     CandidateSet,
     LinearFit,
     PartData,
     PartStats,
     library_residual,
-    noise_product_var,
-    nonlinear_on_bound,
     part_stats,
     predict_blocks,
     search_nonlinear,
     split_theta,
 )
+from napas_gpt.gap.forward import Selection, forward_select
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
+from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candidates
 from napas_gpt.gap.terms import Candidate, FittedCandidate
 from napas_gpt.gap.verdict import GENERIC_KIND, Verdicts, axis_verdicts, contributions
 
@@ -89,38 +98,6 @@ __all__ = [
 
 #: Block length of the block-robust standard errors [s].
 STD_CLUSTER_S = 0.5
-
-
-@dataclass
-class RankRow:
-    """One candidate fitted alone: held-out and training explained shares, parameters."""
-
-    effect: str
-    kind: str
-    explained_heldout_pct: float
-    explained_heldout_total_pct: float
-    explained_train_pct: float
-    z_score: float
-    significant: bool
-    params: dict[str, float]
-    per_axis_explained_pct: dict[str, float]
-    #: Nonlinear parameters that ended on their search bound: not identified, so the
-    #: candidate is not selectable (its fit is the search range, not the data).
-    on_bound: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "effect": self.effect,
-            "kind": self.kind,
-            "explained_heldout_pct": self.explained_heldout_pct,
-            "explained_heldout_total_pct": self.explained_heldout_total_pct,
-            "explained_train_pct": self.explained_train_pct,
-            "z_score": self.z_score,
-            "significant": self.significant,
-            "params": self.params,
-            "per_axis_explained_pct": self.per_axis_explained_pct,
-            "on_bound": list(self.on_bound),
-        }
 
 
 @dataclass
@@ -154,15 +131,6 @@ class Attribution:
     single_nonlinear: dict[str, dict[str, float]] = field(default_factory=dict)
     #: Block-bootstrap intervals, selection frequency, confusion pairs (:mod:`.bootstrap`).
     uncertainty: dict[str, Any] = field(default_factory=dict)
-
-
-def _pct(num: float, den: float) -> float:
-    return float(100.0 * num / den) if den > 0 else 0.0
-
-
-def _z_score(gain: float, var: float) -> float:
-    """Held-out improvement over twice its noise-only std (the statistic of rule (1))."""
-    return gain / (2.0 * math.sqrt(var)) if var > 0 else (math.inf if gain > 0 else 0.0)
 
 
 # --------------------------------------------------------------------------------------
@@ -229,347 +197,6 @@ def estimate_floors(
         test.prepare(noise)
         test.floor = residual_floor(test, "test residual of the library")
     return noise, single_nl
-
-
-def nuisance_model(
-    candidates: Sequence[Candidate],
-    single_nl: dict[str, dict[str, float]],
-    train: PartData,
-    heldout: PartData,
-    sig: SignificanceSection,
-    cache: dict,
-) -> list[Candidate]:
-    """The generic terms a named effect is ranked beyond: a forward selection among the
-    generic terms alone, under the held-out rule (a generic term that does not transfer
-    to the held-out data -- a static-map polynomial extrapolated to another region -- is
-    not part of it, or it would make every named effect look good by repairing it)."""
-    generic = [c for c in candidates if c.kind == GENERIC_KIND]
-    if not generic:
-        return []
-    assert heldout.y is not None
-    z_crit = float(sig.z_critical)
-    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
-    chosen: list[Candidate] = []
-    current_pred = np.zeros_like(heldout.y)
-    current_ssr = float(np.sum(heldout.y**2))
-    while True:
-        best = None
-        for c in generic:
-            if c in chosen:
-                continue
-            model = CandidateSet(chosen + [c], [single_nl[k.name] for k in chosen + [c]])
-            th, _ = fit_t.solve(model.blocks(train, cache))
-            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            if best is None or ssr < best[1]:
-                best = (c, ssr, th, model)
-        if best is None:
-            return chosen
-        c, ssr, th, model = best
-        pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-        z = _z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
-        if not z > z_crit:
-            return chosen
-        chosen.append(c)
-        current_pred, current_ssr = pred, ssr
-
-
-def generic_blocks(
-    candidates: Sequence[Candidate],
-    single_nl: dict[str, dict[str, float]],
-    part: PartData,
-    cache: dict,
-) -> list[Block]:
-    """The generic terms' blocks on ``part`` (the base a named effect is fitted beyond)."""
-    generic = [c for c in candidates if c.kind == GENERIC_KIND]
-    return CandidateSet(generic, [single_nl.get(c.name, {}) for c in generic]).blocks(part, cache)
-
-
-# --------------------------------------------------------------------------------------
-# Stage 2: every candidate alone, ranked on held-out data
-# --------------------------------------------------------------------------------------
-
-
-@dataclass
-class Ranking:
-    """The single fits: ranking rows and the held-out energies they are measured against."""
-
-    rows: list[RankRow]
-    alone_ok: dict[str, bool]
-    stats_h: PartStats
-    stats_t: PartStats
-    gap_energy: float
-    sigma_h: float
-    #: The nuisance model (:func:`nuisance_model`), in its order of selection.
-    nuisance: list[Candidate] = field(default_factory=list)
-
-
-def rank_candidates(
-    candidates: Sequence[Candidate],
-    single_nl: dict[str, dict[str, float]],
-    train: PartData,
-    heldout: PartData,
-    sig: SignificanceSection,
-    cache: dict,
-) -> Ranking:
-    """Fit each candidate on the training part and score it on the held-out part: a
-    generic term alone, a named effect beyond all the generic terms (fitted with them; its
-    gain is what it adds to theirs)."""
-    assert train.y is not None and heldout.y is not None
-    z_crit = float(sig.z_critical)
-    fit_t = LinearFit(train)
-    stats_h, stats_t = part_stats(heldout.y, heldout), part_stats(train.y, train)
-    ss_h, n_h = float(stats_h.ss.sum()), float(stats_h.noise.sum())
-    ss_t = float(np.sum(train.y**2))
-    generic = nuisance_model(candidates, single_nl, train, heldout, sig, cache)
-    base = CandidateSet(generic, [single_nl[c.name] for c in generic])
-    th0, ssr0_t = fit_t.solve(base.blocks(train, cache))
-    pred0_h = predict_blocks(base.blocks(heldout, cache), th0, heldout.n)
-    singles = []
-    plain_ok: dict[str, bool] = {}
-    for c in candidates:
-        nl = single_nl[c.name]
-        is_generic = c.kind == GENERIC_KIND
-        model = (
-            CandidateSet([c], [nl])
-            if is_generic
-            else CandidateSet(generic + [c], base.nonlinear + [nl])
-        )
-        th, ssr_t = fit_t.solve(model.blocks(train, cache))
-        pred_h = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-        ref_h = np.zeros_like(pred_h) if is_generic else pred0_h
-        ref_axes = np.sum((heldout.y - ref_h) ** 2, axis=0)
-        ssr_h_axes = np.sum((heldout.y - pred_h) ** 2, axis=0)
-        gain = float(ref_axes.sum() - ssr_h_axes.sum())
-        z = _z_score(gain, noise_product_var(pred_h - ref_h, heldout))
-        if not is_generic:
-            # Also significant on its own (from nothing) qualifies it for the selection,
-            # where it may replace the generic terms it explains with fewer parameters.
-            plain = CandidateSet([c], [nl])
-            th1, _ = fit_t.solve(plain.blocks(train, cache))
-            p1 = predict_blocks(plain.blocks(heldout, cache), th1, heldout.n)
-            gain1 = ss_h - float(np.sum((heldout.y - p1) ** 2))
-            plain_ok[c.name] = bool(
-                gain1 > 0 and _z_score(gain1, noise_product_var(p1, heldout)) > z_crit
-            )
-            th = split_theta(th, model.blocks(train, cache))[-1]
-            ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
-        singles.append((c, nl, th, ssr_t, gain, z, ref_axes - ssr_h_axes, pred_h - ref_h))
-    # The held-out gap above the floor: the excess energy, but at least what the best
-    # candidate removes (below the omnibus detection limit the excess estimate is noisier
-    # than a good candidate's gain).
-    best_gain = max((s[4] for s in singles if s[5] > z_crit), default=0.0)
-    sigma_h = float(np.sqrt(np.sum(stats_h.noise_std**2)))
-    gap_energy = max(ss_h - n_h, best_gain, z_crit * sigma_h, 1e-300)
-    gap_axes = np.maximum(stats_h.excess(), 0.0)
-    rows = []
-    for c, nl, th, ssr_t, gain, z, gain_axes, pred_h in singles:
-        active = np.any(pred_h != 0, axis=0)
-        per_axis = {}
-        for i, a in enumerate(AXIS_NAMES):
-            if active[i]:
-                den = max(gap_axes[i], gain_axes[i], z_crit * stats_h.noise_std[i], 1e-300)
-                per_axis[a] = _pct(gain_axes[i], den)
-        rows.append(
-            RankRow(
-                effect=c.name,
-                kind=c.kind,
-                explained_heldout_pct=_pct(gain, gap_energy),
-                explained_heldout_total_pct=_pct(gain, ss_h),
-                explained_train_pct=_pct(ss_t - ssr_t, ss_t),
-                z_score=float(z),
-                significant=bool(z > z_crit),
-                params=c.parameters(th, nl),
-                per_axis_explained_pct=per_axis,
-                on_bound=nonlinear_on_bound(c, nl),
-            )
-        )
-    rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
-    bounded = {r.effect for r in rows if r.on_bound}
-    alone_ok = {
-        s[0].name: bool(
-            ((s[5] > z_crit and s[4] > 0) or plain_ok.get(s[0].name, False))
-            and s[0].name not in bounded
-        )
-        for s in singles
-    }
-    return Ranking(rows, alone_ok, stats_h, stats_t, gap_energy, sigma_h, generic)
-
-
-# --------------------------------------------------------------------------------------
-# Stage 3: greedy forward selection on held-out improvement
-# --------------------------------------------------------------------------------------
-
-
-@dataclass
-class Selection:
-    """The accepted candidates (in order), their nonlinear parameters and the steps."""
-
-    candidates: list[Candidate]
-    nonlinear: list[dict[str, float]]
-    steps: list[dict[str, Any]]
-
-
-def forward_select(
-    candidates: Sequence[Candidate],
-    single_nl: dict[str, dict[str, float]],
-    train: PartData,
-    heldout: PartData,
-    ranking: Ranking,
-    sig: SignificanceSection,
-    cache: dict,
-) -> Selection:
-    """Greedy forward selection under rules (1)-(3) of the module docstring."""
-    assert heldout.y is not None
-    z_crit, min_step = float(sig.z_critical), float(sig.min_step_fraction)
-    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
-    n_h = float(ranking.stats_h.noise.sum())
-    out = Selection([], [], [])
-    current_pred = np.zeros_like(heldout.y)
-    current_ssr = float(ranking.stats_h.ss.sum())
-    # No omnibus "is anything left" test here: a candidate's own z-test is far more
-    # powerful than the excess-energy test, and it guards against chance fits itself.
-    rejected: set[str] = set()
-    nl_now = dict(single_nl)
-    while len(out.candidates) < int(sig.max_effects):
-        trials: dict[bool, tuple] = {}
-        retry = _research_nonlinear(candidates, out, nl_now, ranking, train, cache)
-        for c in candidates:
-            # (3) a candidate must also explain held-out gap on its own (a named effect:
-            # beyond the generic terms): one that only mops up the misfit of an imperfectly
-            # modelled effect (negative alone) is not a second effect. A candidate whose
-            # nonlinear parameter could not be fitted alone (a delay hidden by a larger
-            # effect) is searched again beyond the selected terms and may enter then.
-            if c in out.candidates or c.name in rejected:
-                continue
-            if not (ranking.alone_ok[c.name] or c.name in retry):
-                continue
-            model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
-            th, _ = fit_t.solve(model.blocks(train, cache))
-            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            key = c.kind == GENERIC_KIND
-            if key not in trials or ssr < trials[key][1]:
-                trials[key] = (c, ssr, th, model)
-        if not trials:
-            break
-        best, beat = _versus_nuisance(
-            trials, out, ranking.nuisance, single_nl, train, heldout, cache, z_crit
-        )
-        if best is None:
-            # The nuisance model explains significantly more than the best named effect:
-            # it enters as a block, and named effects are then judged beyond it.
-            for c in ranking.nuisance:
-                if c not in out.candidates:
-                    out.candidates.append(c)
-                    out.nonlinear.append(single_nl[c.name])
-            model = CandidateSet(out.candidates, out.nonlinear)
-            th, _ = fit_t.solve(model.blocks(train, cache))
-            pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            out.steps.append(
-                {
-                    "candidate": "+".join(c.name for c in ranking.nuisance),
-                    "heldout_gain": current_ssr - ssr,
-                    "z_score": float(
-                        _z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
-                    ),
-                    "fraction_of_remaining": math.nan,
-                    "nuisance": True,
-                    "accepted": True,
-                    **beat,
-                }
-            )
-            current_pred, current_ssr = pred, ssr
-            continue
-        c, ssr, th, model = best
-        pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-        gain = current_ssr - ssr
-        z = _z_score(gain, noise_product_var(pred - current_pred, heldout))
-        # What is left above the floor cannot be known better than z sigma_E: a step must
-        # explain a share of at least that (a remainder "at the floor" is not free).
-        left = max(current_ssr - n_h, z_crit * ranking.sigma_h)
-        step = {
-            "candidate": c.name,
-            "heldout_gain": gain,
-            "z_score": float(z),
-            "fraction_of_remaining": gain / left if left > 0 else math.inf,
-            **beat,
-        }
-        step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
-        out.steps.append(step)
-        if not step["accepted"]:
-            # Another term may still pass: a small generic term rejected here must not end
-            # the search for a named effect (and the other way round).
-            rejected.add(c.name)
-            continue
-        out.candidates.append(c)
-        out.nonlinear.append(nl_now[c.name])
-        current_pred, current_ssr = pred, ssr
-    return out
-
-
-def _research_nonlinear(
-    candidates: Sequence[Candidate],
-    selection: Selection,
-    nl_now: dict[str, dict[str, float]],
-    ranking: Ranking,
-    train: PartData,
-    cache: dict,
-) -> set[str]:
-    """Candidates whose nonlinear parameters failed alone (on a bound, or not significant
-    alone), searched again with the selected terms fitted beside them; returns those that
-    now end inside their range (``nl_now`` updated)."""
-    if not selection.candidates:
-        return set()
-    bounded = {r.effect for r in ranking.rows if r.on_bound}
-    others = CandidateSet(selection.candidates, selection.nonlinear).blocks(train, cache)
-    out = set()
-    for c in candidates:
-        if c in selection.candidates or not c.nonlinear_bounds():
-            continue
-        if ranking.alone_ok[c.name] and c.name not in bounded:
-            continue
-        nl = search_nonlinear(c, None, others, train, cache)
-        if not nonlinear_on_bound(c, nl):
-            nl_now[c.name] = nl
-            out.add(c.name)
-    return out
-
-
-def _versus_nuisance(
-    trials: dict[bool, tuple],
-    selection: Selection,
-    nuisance: Sequence[Candidate],
-    single_nl: dict[str, dict[str, float]],
-    train: PartData,
-    heldout: PartData,
-    cache: dict,
-    z_crit: float,
-) -> tuple[tuple | None, dict[str, Any]]:
-    """The step's term, or None for "the nuisance model first".
-
-    A named effect must beat the generic terms: the best named effect is taken unless the
-    remaining nuisance model, fitted jointly, explains significantly more,
-    ``(SSR_named - SSR_nuisance) / (2 sqrt(var((p_nuisance - p_named) . n))) > z``. A
-    named effect that explains as much with fewer parameters (a tilt against the
-    static-map polynomial) is preferred; one that explains only a part of what the
-    generic terms do (a gain error standing in for a mass error) is not.
-    """
-    named, generic = trials.get(False), trials.get(True)
-    left = [c for c in nuisance if c not in selection.candidates]
-    if named is None:
-        return (None if left else generic), {}
-    if not left:
-        return named, {}
-    model = CandidateSet(
-        selection.candidates + left, selection.nonlinear + [single_nl[c.name] for c in left]
-    )
-    th, _ = LinearFit(train).solve(model.blocks(train, cache))
-    p_nuis = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-    ssr_nuis = LinearFit(heldout).evaluate(model.blocks(heldout, cache), th)
-    p_named = predict_blocks(named[3].blocks(heldout, cache), named[2], heldout.n)
-    z = _z_score(named[1] - ssr_nuis, noise_product_var(p_nuis - p_named, heldout))
-    info = {"versus_nuisance": [c.name for c in left], "z_nuisance_better": float(z)}
-    return (None if z > z_crit else named), info
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,209 @@
+r"""Greedy forward selection of named effects and generic terms on held-out improvement.
+
+Rules (1)-(3) and the nuisance-model rule of :mod:`napas_gpt.gap.selection`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from napas_gpt.gap.config import SignificanceSection
+from napas_gpt.gap.fit import (
+    CandidateSet,
+    LinearFit,
+    PartData,
+    noise_product_var,
+    nonlinear_on_bound,
+    predict_blocks,
+    search_nonlinear,
+)
+from napas_gpt.gap.ranking import Ranking, z_score
+from napas_gpt.gap.terms import Candidate
+from napas_gpt.gap.verdict import GENERIC_KIND
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["Selection", "forward_select"]
+
+
+# --------------------------------------------------------------------------------------
+# Stage 3: greedy forward selection on held-out improvement
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Selection:
+    """The accepted candidates (in order), their nonlinear parameters and the steps."""
+
+    candidates: list[Candidate]
+    nonlinear: list[dict[str, float]]
+    steps: list[dict[str, Any]]
+
+
+def forward_select(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    ranking: Ranking,
+    sig: SignificanceSection,
+    cache: dict,
+) -> Selection:
+    """Greedy forward selection under rules (1)-(3) of the module docstring."""
+    assert heldout.y is not None
+    z_crit, min_step = float(sig.z_critical), float(sig.min_step_fraction)
+    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
+    n_h = float(ranking.stats_h.noise.sum())
+    out = Selection([], [], [])
+    current_pred = np.zeros_like(heldout.y)
+    current_ssr = float(ranking.stats_h.ss.sum())
+    # No omnibus "is anything left" test here: a candidate's own z-test is far more
+    # powerful than the excess-energy test, and it guards against chance fits itself.
+    rejected: set[str] = set()
+    nl_now = dict(single_nl)
+    while len(out.candidates) < int(sig.max_effects):
+        trials: dict[bool, tuple] = {}
+        retry = _research_nonlinear(candidates, out, nl_now, ranking, train, cache)
+        for c in candidates:
+            # (3) a candidate must also explain held-out gap on its own (a named effect:
+            # beyond the generic terms): one that only mops up the misfit of an imperfectly
+            # modelled effect (negative alone) is not a second effect. A candidate whose
+            # nonlinear parameter could not be fitted alone (a delay hidden by a larger
+            # effect) is searched again beyond the selected terms and may enter then.
+            if c in out.candidates or c.name in rejected:
+                continue
+            if not (ranking.alone_ok[c.name] or c.name in retry):
+                continue
+            model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
+            th, _ = fit_t.solve(model.blocks(train, cache))
+            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+            key = c.kind == GENERIC_KIND
+            if key not in trials or ssr < trials[key][1]:
+                trials[key] = (c, ssr, th, model)
+        if not trials:
+            break
+        best, beat = _versus_nuisance(
+            trials, out, ranking.nuisance, single_nl, train, heldout, cache, z_crit
+        )
+        if best is None:
+            # The nuisance model explains significantly more than the best named effect:
+            # it enters as a block, and named effects are then judged beyond it.
+            for c in ranking.nuisance:
+                if c not in out.candidates:
+                    out.candidates.append(c)
+                    out.nonlinear.append(single_nl[c.name])
+            model = CandidateSet(out.candidates, out.nonlinear)
+            th, _ = fit_t.solve(model.blocks(train, cache))
+            pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+            out.steps.append(
+                {
+                    "candidate": "+".join(c.name for c in ranking.nuisance),
+                    "heldout_gain": current_ssr - ssr,
+                    "z_score": float(
+                        z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
+                    ),
+                    "fraction_of_remaining": math.nan,
+                    "nuisance": True,
+                    "accepted": True,
+                    **beat,
+                }
+            )
+            current_pred, current_ssr = pred, ssr
+            continue
+        c, ssr, th, model = best
+        pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+        gain = current_ssr - ssr
+        z = z_score(gain, noise_product_var(pred - current_pred, heldout))
+        # What is left above the floor cannot be known better than z sigma_E: a step must
+        # explain a share of at least that (a remainder "at the floor" is not free).
+        left = max(current_ssr - n_h, z_crit * ranking.sigma_h)
+        step = {
+            "candidate": c.name,
+            "heldout_gain": gain,
+            "z_score": float(z),
+            "fraction_of_remaining": gain / left if left > 0 else math.inf,
+            **beat,
+        }
+        step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
+        out.steps.append(step)
+        if not step["accepted"]:
+            # Another term may still pass: a small generic term rejected here must not end
+            # the search for a named effect (and the other way round).
+            rejected.add(c.name)
+            continue
+        out.candidates.append(c)
+        out.nonlinear.append(nl_now[c.name])
+        current_pred, current_ssr = pred, ssr
+    return out
+
+
+def _research_nonlinear(
+    candidates: Sequence[Candidate],
+    selection: Selection,
+    nl_now: dict[str, dict[str, float]],
+    ranking: Ranking,
+    train: PartData,
+    cache: dict,
+) -> set[str]:
+    """Candidates whose nonlinear parameters failed alone (on a bound, or not significant
+    alone), searched again with the selected terms fitted beside them; returns those that
+    now end inside their range (``nl_now`` updated)."""
+    if not selection.candidates:
+        return set()
+    bounded = {r.effect for r in ranking.rows if r.on_bound}
+    others = CandidateSet(selection.candidates, selection.nonlinear).blocks(train, cache)
+    out = set()
+    for c in candidates:
+        if c in selection.candidates or not c.nonlinear_bounds():
+            continue
+        if ranking.alone_ok[c.name] and c.name not in bounded:
+            continue
+        nl = search_nonlinear(c, None, others, train, cache)
+        if not nonlinear_on_bound(c, nl):
+            nl_now[c.name] = nl
+            out.add(c.name)
+    return out
+
+
+def _versus_nuisance(
+    trials: dict[bool, tuple],
+    selection: Selection,
+    nuisance: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    train: PartData,
+    heldout: PartData,
+    cache: dict,
+    z_crit: float,
+) -> tuple[tuple | None, dict[str, Any]]:
+    """The step's term, or None for "the nuisance model first".
+
+    A named effect must beat the generic terms: the best named effect is taken unless the
+    remaining nuisance model, fitted jointly, explains significantly more,
+    ``(SSR_named - SSR_nuisance) / (2 sqrt(var((p_nuisance - p_named) . n))) > z``. A
+    named effect that explains as much with fewer parameters (a tilt against the
+    static-map polynomial) is preferred; one that explains only a part of what the
+    generic terms do (a gain error standing in for a mass error) is not.
+    """
+    named, generic = trials.get(False), trials.get(True)
+    left = [c for c in nuisance if c not in selection.candidates]
+    if named is None:
+        return (None if left else generic), {}
+    if not left:
+        return named, {}
+    model = CandidateSet(
+        selection.candidates + left, selection.nonlinear + [single_nl[c.name] for c in left]
+    )
+    th, _ = LinearFit(train).solve(model.blocks(train, cache))
+    p_nuis = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+    ssr_nuis = LinearFit(heldout).evaluate(model.blocks(heldout, cache), th)
+    p_named = predict_blocks(named[3].blocks(heldout, cache), named[2], heldout.n)
+    z = z_score(named[1] - ssr_nuis, noise_product_var(p_nuis - p_named, heldout))
+    info = {"versus_nuisance": [c.name for c in left], "z_nuisance_better": float(z)}
+    return (None if z > z_crit else named), info
