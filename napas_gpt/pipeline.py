@@ -459,7 +459,10 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     for name, caption in (
         ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
         ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
-        ("gap_discrepancy.png", "Discrepancy GP: the motion signals the unexplained gap depends on"),
+        (
+            "gap_discrepancy.png",
+            "Discrepancy GP: the motion signals the unexplained gap depends on",
+        ),
     ):
         if (gap_out / name).is_file():
             report.figure(gap_out / name, caption)

@@ -17,7 +17,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.config import register_all
-from napas_gpt.data.log import load_log
+from napas_gpt.data.lab import load_log
 from napas_gpt.errors import NapasError, exit_on_user_error
 from napas_gpt.gap import diagnose, write_report
 

@@ -238,14 +238,9 @@ def read_named(
     return arrays, parse_meta(arrays.get("meta"), str(path))
 
 
-def load_dataset(path: str | Path, mapping: Any = None) -> GridDataset:
-    """Load and validate a grid dataset from ``.npz`` or ``.mat``; with ``mapping`` (a
-    ``conf/data/grid_mapping`` name, a YAML path or a dict), a lab's own file through it
-    (:func:`napas_gpt.data.lab.read_grid`)."""
-    if mapping is not None:
-        from napas_gpt.data.lab import read_grid
-
-        return read_grid(path, mapping)[0]
+def load_dataset(path: str | Path) -> GridDataset:
+    """Load and validate a grid dataset from ``.npz`` or ``.mat`` (a lab's own file goes
+    through a mapping: :func:`napas_gpt.data.lab.load_dataset`)."""
     arrays, meta = read_named(path, REQUIRED_KEYS, "key", "need")
     return GridDataset(
         w=np.asarray(arrays["w"]),

@@ -99,13 +99,9 @@ def nan_segments(log: ClosedLoopLog) -> list[tuple[int, int]]:
     return mask_to_runs(bad)
 
 
-def load_log(path: str | Path, mapping: Any = None) -> ClosedLoopLog:
-    """Load a canonical log; with ``mapping`` (a ``conf/data/log_mapping`` name, a YAML path or
-    a dict), a lab's own file through it (:func:`napas_gpt.data.lab.read_log`)."""
-    if mapping is not None:
-        from napas_gpt.data.lab import read_log
-
-        return read_log(path, mapping)[0]
+def load_log(path: str | Path) -> ClosedLoopLog:
+    """Load a canonical log (a lab's own file goes through a mapping:
+    :func:`napas_gpt.data.lab.load_log`)."""
     arrays, meta = read_named(path, LOG_CHANNELS, "channel", "a log needs")
     return ClosedLoopLog(
         t=np.asarray(arrays["t"]).reshape(-1),

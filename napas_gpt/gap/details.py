@@ -31,7 +31,6 @@ __all__ = ["discrepancy", "generic_findings", "report_arrays", "report_details"]
 ALTERNATIVE_SHARE = 0.75
 
 
-
 def _nan_report(log: ClosedLoopLog, gap: Gap) -> dict[str, Any]:
     segs = gap.nan_segments
     bad = int(sum(b - a for a, b in segs))

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from napas_gpt.data.dataset import GridDataset, load_dataset, save_dataset
+from napas_gpt.data import lab
+from napas_gpt.data.dataset import GridDataset, save_dataset
 from napas_gpt.data.lab import read_grid, read_log
 from napas_gpt.data.lab.writers import (
     dspace_recorder,
@@ -226,7 +227,7 @@ def test_log_layout_round_trips(tmp_path, layout):
     ):  # CSV has no meta variable (a mapping's meta: gives it, see test_import_scripts)
         assert got.meta["controller"] == log.meta["controller"]
     assert got.meta["import"]["mapping"].startswith(f"mapping '{mapping}'")
-    assert load_log(path, mapping=mapping).q.tobytes() == got.q.tobytes()
+    assert lab.load_log(path, mapping=mapping).q.tobytes() == got.q.tobytes()
 
 
 @pytest.mark.parametrize("layout", ["simulink", "simulink_v73", "dspace", "csv"])
@@ -258,7 +259,7 @@ def test_canonical_file_without_mapping_is_unchanged(tmp_path):
     log = random_log()
     path = save_log(log, tmp_path / "c.npz")
     plain = load_log(path)
-    mapped = load_log(path, mapping="canonical")
+    mapped = lab.load_log(path, mapping="canonical")
     assert_same_log(mapped, plain, exact=True)
     assert "import" not in plain.meta  # the old path: nothing added
 
@@ -351,7 +352,7 @@ def test_grid_layout_round_trips(tmp_path, version):
     got, report = read_grid(path, "lab_example")
     assert_same_grid(got, ds)
     assert got.meta["source"] == "test" and report.defaulted == []
-    assert load_dataset(path, mapping="lab_example").sha256() == got.sha256()
+    assert lab.load_dataset(path, mapping="lab_example").sha256() == got.sha256()
 
 
 def test_grid_canonical_and_csv(tmp_path):

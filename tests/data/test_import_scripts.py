@@ -24,6 +24,7 @@ from test_import_layouts import (
     write_layout,
 )
 
+from napas_gpt.data import lab
 from napas_gpt.data.dataset import load_dataset, save_dataset
 from napas_gpt.data.lab.writers import save_mat
 from napas_gpt.data.log import load_log
@@ -159,7 +160,7 @@ def test_diagnosis_of_each_layout_is_the_canonical_one(tmp_path, closed_loop, la
             "defaults: [csv_example, _self_]\n"
             "meta:\n  controller: {bandwidth_hz: 9.5, fs: 2000.0}\n  source: test\n"
         )
-    got = json_safe(diagnose(load_log(path, mapping=str(mapping))).to_dict())
+    got = json_safe(diagnose(lab.load_log(path, mapping=str(mapping))).to_dict())
     got = json.loads(json.dumps(got).replace(str(path), "<memory>"))
     _same(got, want)
 

@@ -11,8 +11,8 @@ puts everything on one time base and returns the validated canonical object::
     log, report = read_log("run42.mat", "mylab")
     print(report.summary(log))
 
-``napas_gpt.data.log.load_log(path, mapping=...)`` and
-``napas_gpt.data.dataset.load_dataset(path, mapping=...)`` do the same for every tool.
+:func:`load_log` / :func:`load_dataset` (``mapping=None``: the canonical file) are what the
+tools call, so every one of them reads a lab's file the same way.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from napas_gpt.data import dataset as _dataset
+from napas_gpt.data import log as _log
 from napas_gpt.data.lab.importer import (
     ImportReport,
     LabDataWarning,
@@ -45,6 +47,8 @@ __all__ = [
     "LogMappingConfig",
     "SignalMapping",
     "import_file",
+    "load_dataset",
+    "load_log",
     "mapped_dataset",
     "mapping_names",
     "read_grid",
@@ -65,3 +69,18 @@ def mapped_dataset(data: Mapping[str, Any] | None) -> Any:
     if not path:
         raise NapasError(f"data.mapping={mapping} needs data.path=<the lab's grid file>")
     return read_grid(Path(str(path)).expanduser(), str(mapping))[0]
+
+
+def load_log(path: str | Path, mapping: Any = None) -> Any:
+    """A closed-loop log: canonical (``mapping`` None) or a lab's own file through ``mapping``
+    (a ``conf/data/log_mapping`` name, a YAML path or a dict)."""
+    if mapping is None:
+        return _log.load_log(path)
+    return read_log(path, mapping)[0]
+
+
+def load_dataset(path: str | Path, mapping: Any = None) -> Any:
+    """A grid dataset: canonical (``mapping`` None) or a lab's own file through ``mapping``."""
+    if mapping is None:
+        return _dataset.load_dataset(path)
+    return read_grid(path, mapping)[0]
