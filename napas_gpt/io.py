@@ -1,4 +1,4 @@
-"""Atomic artifact writing: nothing a user made is lost to a crash mid-write."""
+"""Atomic artifact writing (nothing a user made is lost to a crash mid-write), JSON, texts."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 
 @contextlib.contextmanager
@@ -68,16 +70,17 @@ def now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def _json_default(obj: Any) -> Any:
-    try:
-        import numpy as np
+def first_line(err: BaseException) -> str:
+    """``"<type>: <first line of the message>"``, at most 300 characters (error texts)."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0].strip() if text else ''}"[:300]
 
-        if isinstance(obj, np.generic):
-            return obj.item()
-        if isinstance(obj, np.ndarray):
-            return obj.tolist()
-    except ImportError:  # pragma: no cover
-        pass
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -52,7 +52,7 @@ from napas_gpt.export.oracle import reference_out_of_domain, reference_predict
 from napas_gpt.export.spec import PredictorSpec, load_spec, save_spec
 from napas_gpt.export.torch_export import load_predictor, save_torch_export, save_torchscript
 from napas_gpt.gp.train import load_checkpoint
-from napas_gpt.io import atomic_write_json, json_safe, now_utc
+from napas_gpt.io import atomic_write_json, first_line, json_safe, now_utc
 
 __all__ = [
     "FORMATS",
@@ -147,10 +147,7 @@ def spec_from_run(
     except NapasError:
         raise
     except Exception as err:  # state dict of another kernel / shape: torch's long message
-        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
-        raise NapasError(
-            f"{model_path}: not a loadable exact model ({type(err).__name__}: {first[:200]})"
-        ) from None
+        raise NapasError(f"{model_path}: not a loadable exact model ({first_line(err)})") from None
     if not isinstance(extra, dict) or "dataset_sha256" not in extra or "config" not in extra:
         raise NapasError(
             f"{model_path}: checkpoint has no training metadata (config, dataset_sha256):"
@@ -255,9 +252,8 @@ def verify_artifact(
     except NapasError:
         raise
     except Exception as err:  # a predictor that loads but fails to run
-        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
         raise NapasError(
-            f"parity check of {path} failed: the predictor raised {type(err).__name__}: {first[:200]}"
+            f"parity check of {path} failed: the predictor raised {first_line(err)}"
         ) from None
     err = max(
         _rel_error(y, y_ref, scale),

@@ -41,7 +41,7 @@ import torch
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.posterior import PosteriorFields
-from napas_gpt.io import atomic_path
+from napas_gpt.io import atomic_path, first_line
 
 KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
 """Supported kernel names."""
@@ -406,7 +406,7 @@ def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile
         bad = zf.testzip()
     except Exception as err:  # truncated data, bad local headers, bad deflate stream
         zf.close()
-        raise NapasError(f"{what} {path} is corrupted ({_first_line(err)})") from None
+        raise NapasError(f"{what} {path} is corrupted ({first_line(err)})") from None
     if bad is not None:
         zf.close()
         raise NapasError(f"{what} {path} is corrupted (CRC mismatch in member {bad})")
@@ -421,14 +421,9 @@ def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, bad pickle, disallowed global ...
         raise NapasError(
-            f"predictor spec file {path} is corrupted or not a spec ({_first_line(err)})"
+            f"predictor spec file {path} is corrupted or not a spec ({first_line(err)})"
         ) from None
     try:
         return PredictorSpec.from_dict(data)
     except NapasError as err:
         raise NapasError(f"{path}: {err}") from None
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0] if text else ''}"[:300]

@@ -17,31 +17,24 @@ float64) to the F_z feedforward in N:
 * ``module.predictive_std(w)`` -- the latent predictive std (only with a variance matrix).
 
 A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
-[...]")`` (TorchScript re-raises it as ``torch.jit.Error`` with the same text; the
-``.pt2`` program fails its shape guard ``w.size()[1] == 8``). TorchScript optimises on
-its first calls: call the module a few times before entering a real-time loop, and call
-it under ``torch.inference_mode()`` (``c10::InferenceMode`` in C++), which skips autograd
-bookkeeping on every op (10-15 % of a single-sample call here). For the lowest latency use
-the C export: one TorchScript call is tens of microseconds here, set by torch's per-op
-dispatch (``docs/benchmarks.md``).
+[...]")`` (TorchScript re-raises it as ``torch.jit.Error``; the ``.pt2`` program fails its
+shape guard ``w.size()[1] == 8``). TorchScript optimises on its first calls: call the
+module a few times before a real-time loop, under ``torch.inference_mode()`` (no autograd bookkeeping per op). One call costs torch's per-op dispatch; for the lowest latency use
+the C export (``docs/benchmarks.md``).
 
 File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
-
-* ``save_torchscript`` -> ``predictor.pt``: ``m = torch.jit.load(path)``; ``m(w)``,
-  ``m.forward_checked(w)``, ``m.predictive_std(w)``.
-* ``save_torch_export`` -> ``predictor.pt2``: ``f = torch.export.load(path).module()``;
-  ``y, ood = f(w)`` (or just ``y = f(w)`` when saved with ``checked=False``).
-
-Both carry ``meta.json`` (kernel, hyperparameters, input order and units,
-standardisation, domain box, clamp, package version, dataset hash, format version);
-``meta["outputs"]`` lists what the callable returns. Use :func:`load_torchscript`,
-:func:`load_torch_export` or :func:`load_predictor` to read them with validation: a
-truncated or corrupted file (zip CRCs are verified first), an incompatible
+``save_torchscript`` -> ``predictor.pt`` (``m = torch.jit.load(path)``; ``m(w)``,
+``m.forward_checked(w)``, ``m.predictive_std(w)``) and ``save_torch_export`` ->
+``predictor.pt2`` (``f = torch.export.load(path).module()``; ``y, ood = f(w)``, or ``y =
+f(w)`` when saved with ``checked=False``). Both carry ``meta.json``
+(:func:`~napas_gpt.export.meta.export_meta`; ``meta["outputs"]`` lists what the callable
+returns). :func:`load_torchscript`, :func:`load_torch_export` and :func:`load_predictor`
+validate on read: a truncated or corrupted file (zip CRCs first), an incompatible
 ``format_version`` or a foreign input layout raises :class:`~napas_gpt.errors.NapasError`.
 Python's pickle never runs on file contents: ``.pt`` files are read by TorchScript's own
-restricted deserialiser, and ``.pt2`` archives whose payloads would be unpickled by
-``torch.export.load`` (pickled weights/constants, non-tensor sample inputs, AOTInductor
-binaries, unknown members) are refused before torch sees them.
+restricted deserialiser, and ``.pt2`` archives whose payloads ``torch.export.load`` would
+unpickle (pickled weights/constants, non-tensor sample inputs, AOTInductor binaries,
+unknown members) are refused before torch sees them.
 """
 
 import io
@@ -66,7 +59,7 @@ from napas_gpt.export.c_export import CPredictor
 from napas_gpt.export.folded import fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
 from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows, load_spec, open_checked_zip
-from napas_gpt.io import atomic_path
+from napas_gpt.io import atomic_path, first_line
 
 DEFAULT_MAX_BATCH = 1 << 20
 """Upper bound of the dynamic batch dimension of the ``.pt2`` export."""
@@ -247,14 +240,11 @@ def _read_meta(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) -> dict[
     name = prefix + "extra/" + _META_NAME
     if name not in zf.namelist():
         raise NapasError(f"{what} {path} has no meta.json (not written by napas_gpt?)")
-    meta = parse_meta(zf.read(name), f"{what} {path}")
-    return meta
+    return parse_meta(zf.read(name), f"{what} {path}")
 
 
-def _first_line(err: BaseException) -> str:
-    lines = [ln.strip() for ln in str(err).strip().splitlines() if ln.strip()]
-    text = lines[0] if lines else ""
-    return f"{type(err).__name__}: {text}"[:300]
+def _meta(spec: PredictorSpec, artifact: str, outputs: list[str], **extra: Any) -> dict[str, Any]:
+    return export_meta(spec, artifact, outputs=outputs, torch_version=torch.__version__, **extra)
 
 
 # ---------------------------------------------------------------------- TorchScript
@@ -293,7 +283,7 @@ def load_torchscript(path: str | os.PathLike[str]) -> tuple[torch.jit.ScriptModu
         with _quiet_torchscript():
             module = torch.jit.load(str(path), map_location="cpu")
     except Exception as err:
-        raise NapasError(f"{what} {path} could not be loaded ({_first_line(err)})") from None
+        raise NapasError(f"{what} {path} could not be loaded ({first_line(err)})") from None
     return module, meta
 
 
@@ -374,7 +364,7 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
             torch.load(io.BytesIO(zf.read(sample)), map_location="cpu", weights_only=True)
         except Exception as err:
             raise NapasError(
-                f"{what} {path} has sample inputs that are not plain tensors ({_first_line(err)})"
+                f"{what} {path} has sample inputs that are not plain tensors ({first_line(err)})"
             ) from None
 
 
@@ -398,13 +388,8 @@ def load_torch_export(path: str | os.PathLike[str]) -> tuple[Callable[..., Any],
         program = torch.export.load(str(path))
         module = program.module()
     except Exception as err:
-        raise NapasError(f"{what} {path} could not be loaded ({_first_line(err)})") from None
+        raise NapasError(f"{what} {path} could not be loaded ({first_line(err)})") from None
     return module, meta
-
-
-# ---------------------------------------------------------------------- meta
-def _meta(spec: PredictorSpec, artifact: str, outputs: list[str], **extra: Any) -> dict[str, Any]:
-    return export_meta(spec, artifact, outputs=outputs, torch_version=torch.__version__, **extra)
 
 
 # ---------------------------------------------------------------------- uniform loader
@@ -441,25 +426,20 @@ class LoadedPredictor:
 
 def _torch_fns(
     fwd: Callable[[Tensor], Any], checked: Callable[[Tensor], Any] | None
-) -> tuple[
-    Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None
-]:
+) -> tuple[Callable[..., Any], Callable[..., Any] | None]:
+    """``fwd`` / ``checked`` (torch) as functions of a numpy batch, under ``no_grad``."""
+
     def predict(w: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             out = fwd(torch.from_numpy(w))
-        if isinstance(out, (tuple, list)):
-            out = out[0]
-        return out.numpy()
-
-    if checked is None:
-        return predict, None
+        return (out[0] if isinstance(out, (tuple, list)) else out).numpy()
 
     def predict_checked(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         with torch.no_grad():
-            y, ood = checked(torch.from_numpy(w))
+            y, ood = checked(torch.from_numpy(w))  # type: ignore[misc]
         return y.numpy(), ood.numpy()
 
-    return predict, predict_checked
+    return predict, None if checked is None else predict_checked
 
 
 def load_predictor(path: str | os.PathLike[str]) -> LoadedPredictor:
@@ -500,6 +480,4 @@ def _is_spec_archive(path: Path) -> bool:
             names = zf.namelist()
     except (zipfile.BadZipFile, OSError, ValueError):
         return False
-    has_pkl = any(n.endswith("/data.pkl") for n in names)
-    has_code = any("/code/" in n for n in names)
-    return has_pkl and not has_code
+    return any(n.endswith("/data.pkl") for n in names) and not any("/code/" in n for n in names)

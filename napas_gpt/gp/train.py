@@ -19,7 +19,7 @@ import torch
 from napas_gpt import __version__
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
-from napas_gpt.io import atomic_path
+from napas_gpt.io import atomic_path, first_line
 from napas_gpt.progress import progress_bar
 
 # 2: RBF lengthscales / outputscale on the log scale (raw values of format 1 differ).
@@ -216,7 +216,7 @@ def load_checkpoint(path: str | Path) -> tuple[DisturbanceGP, dict[str, Any]]:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         raise NapasError(
-            f"{path}: not a readable napas_gpt checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:200]})"
+            f"{path}: not a readable napas_gpt checkpoint ({first_line(err)})"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise NapasError(
