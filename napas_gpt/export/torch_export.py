@@ -18,8 +18,9 @@ float64) to the F_z feedforward in N:
 
 A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
 [...]")`` (TorchScript re-raises it as ``torch.jit.Error``; the ``.pt2`` program fails its
-shape guard ``w.size()[1] == 8``). TorchScript optimises on its first calls: call the
-module a few times before a real-time loop, under ``torch.inference_mode()`` (no autograd bookkeeping per op). One call costs torch's per-op dispatch; for the lowest latency use
+shape guard ``w.size()[1] == 8``). TorchScript optimises on its first calls (and MKL picks
+its kernels, :func:`warm_up_vml`): call the module a few times with one row before a
+real-time loop, under ``torch.inference_mode()`` (no autograd bookkeeping per op). One call costs torch's per-op dispatch; for the lowest latency use
 the C export (``docs/benchmarks.md``).
 
 File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
@@ -65,6 +66,26 @@ DEFAULT_MAX_BATCH = 1 << 20
 """Upper bound of the dynamic batch dimension of the ``.pt2`` export."""
 
 _META_NAME = "meta.json"
+
+
+def warm_up_vml() -> None:
+    """Call float64 ``sin``, ``cos``, ``exp``, ``log`` and ``sqrt`` once, on one element.
+
+    torch runs these ops through MKL VML, each intra-op thread on its chunk, and oneMKL
+    2024.2 (torch's wheels) picks each function's kernel on its first call. Concurrent first
+    calls race: one thread can then run a low-accuracy kernel (~26 correct bits, 1e-8
+    relative) for its chunk of that one call (pytorch/pytorch#188792). Sine features off by
+    1e-8 move the predictor's exponents by as much: a fresh process's first batch was then
+    off by up to 3e-10 of its range, over the 1e-10 parity bound. A one-element call is
+    single-threaded and settles the choice for every later call; this module runs it on
+    import.
+    """
+    x = torch.ones(1, dtype=torch.float64)
+    for op in (torch.sin, torch.cos, torch.exp, torch.log, torch.sqrt):
+        op(x)
+
+
+warm_up_vml()
 
 
 class GPMeanPredictor(nn.Module):

@@ -134,6 +134,17 @@ def test_verify_catches_wrong_artifact(exported: dict[str, Any], tmp_path: Path)
     assert str(damaged) in str(err.value) and "\n" not in str(err.value)
 
 
+def test_verify_catches_one_weight_off_by_1e_6(exported: dict[str, Any], tmp_path: Path) -> None:
+    """The check stays strict: one weight changed by 1e-6 (relative) fails it."""
+    spec = exported["spec"]
+    weights = spec.weights.copy()
+    weights[int(np.argmax(np.abs(weights)))] *= 1.0 + 1e-6
+    off = make_spec("linear_rbf_periodic", m=50, seed=3, weights=weights)
+    for path in (save_spec(off, tmp_path / "spec.pt"), save_torchscript(off, tmp_path / "p.pt")):
+        with pytest.raises(NapasError, match=r"parity check of .* failed: normwise"):
+            verify_artifact(spec, path)
+
+
 @needs_cc
 def test_verify_catches_edited_c_source(exported: dict[str, Any], tmp_path: Path) -> None:
     from napas_gpt.export import compile_c_predictor
