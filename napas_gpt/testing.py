@@ -5,6 +5,7 @@ Nothing in the library imports this module; it may import every stage.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,6 @@ from napas_gpt.gp.train import TrainConfig, train_exact
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def small_twin_split(
@@ -83,14 +82,10 @@ def quick_predictor(
         pitch = float(effect.pitch)
     model.initialize_from_physics(pitch=pitch)
     if adam_steps > 0:
-        torch.manual_seed(seed)
-        optimizer = torch.optim.Adam(model.parameters(), lr=0.05)
-        model.train()
-        for _ in range(adam_steps):
-            optimizer.zero_grad()
-            loss = -model.marginal_log_likelihood()
-            loss.backward()
-            optimizer.step()
+        cfg = TrainConfig(
+            lr=0.05, max_iter=adam_steps, min_iter=adam_steps, seed=seed, warm_start_points=0
+        )
+        train_exact(model, replace(cfg, progress=False))
     model.eval()
     inducing = rng.choice(len(idx), size=min(num_inducing, len(idx)), replace=False)
     sr = SubsetOfRegressors.from_exact(model, model.train_z[torch.as_tensor(inducing)])

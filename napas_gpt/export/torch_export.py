@@ -20,8 +20,9 @@ A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B,
 [...]")`` (TorchScript re-raises it as ``torch.jit.Error``; the ``.pt2`` program fails its
 shape guard ``w.size()[1] == 8``). TorchScript optimises on its first calls (and MKL picks
 its kernels, :func:`warm_up_vml`): call the module a few times with one row before a
-real-time loop, under ``torch.inference_mode()`` (no autograd bookkeeping per op). One call costs torch's per-op dispatch; for the lowest latency use
-the C export (``docs/benchmarks.md``).
+real-time loop, under ``torch.inference_mode()`` (no autograd bookkeeping per op). One
+call costs torch's per-op dispatch; for the lowest latency use the C export
+(``docs/benchmarks.md``).
 
 File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
 ``save_torchscript`` -> ``predictor.pt`` (``m = torch.jit.load(path)``; ``m(w)``,

@@ -212,97 +212,73 @@ def run_validation(
             "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
         )
     with _torch_threads(sim_cfg.threads):
-        return _validate(
-            out,
-            twin,
-            controller,
+        plant = _plant(twin, sim_cfg)
+        variants = ["none"] + (["gp"] if predictor is not None else []) + ["oracle"]
+        spec = {"none": None, "gp": predictor, "oracle": "oracle"}
+        result = simulate(
             trajectory,
-            traj_cfg,
-            ctrl_cfg,
-            sim_cfg,
-            seed,
-            predictor,
-            predictor_path,
-            verbose,
+            controller,
+            plant,
+            feedforward=[spec[v] for v in variants],
+            seed=seed,
+            shared_noise=True,
+            z_reference=traj_cfg.z_reference,
+            options=sim_cfg.loop_options(),
         )
-
-
-def _validate(
-    out: Path,
-    twin: Twin,
-    controller: StageController,
-    trajectory: Trajectory,
-    traj_cfg: TrajectoryConfig,
-    ctrl_cfg: ControlConfig,
-    sim_cfg: SimConfig,
-    seed: int,
-    predictor: Any,
-    predictor_path: str | Path | None,
-    verbose: bool,
-) -> dict[str, Any]:
-    plant = _plant(twin, sim_cfg)
-    variants = ["none"] + (["gp"] if predictor is not None else []) + ["oracle"]
-    spec = {"none": None, "gp": predictor, "oracle": "oracle"}
-    result = simulate(
-        trajectory,
-        controller,
-        plant,
-        feedforward=[spec[v] for v in variants],
-        seed=seed,
-        shared_noise=True,
-        z_reference=traj_cfg.z_reference,
-        options=sim_cfg.loop_options(),
-    )
-    per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
-    metrics: dict[str, Any] = {}
-    for name in ("l2", "linf", "l2cv", "linfcv"):
-        for v in VARIANTS:
-            metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
-    for name in ("l2", "linf", "l2cv", "linfcv"):
-        metrics[f"reduction_{name}_pct"] = _reduction(
-            metrics[f"{name}_none"], metrics[f"{name}_gp"]
+        per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
+        metrics: dict[str, Any] = {}
+        for name in ("l2", "linf", "l2cv", "linfcv"):
+            for v in VARIANTS:
+                metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
+        for name in ("l2", "linf", "l2cv", "linfcv"):
+            metrics[f"reduction_{name}_pct"] = _reduction(
+                metrics[f"{name}_none"], metrics[f"{name}_gp"]
+            )
+            metrics[f"oracle_reduction_{name}_pct"] = _reduction(
+                metrics[f"{name}_none"], metrics[f"{name}_oracle"]
+            )
+        gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
+        metrics["gp_share_of_oracle_pct"] = (
+            100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
         )
-        metrics[f"oracle_reduction_{name}_pct"] = _reduction(
-            metrics[f"{name}_none"], metrics[f"{name}_oracle"]
+        metrics.update(
+            {
+                "units": "m (errors), % (reductions)",
+                "variants": variants,
+                "gp_ran": predictor is not None,
+                "predictor": None if predictor_path is None else str(predictor_path),
+                "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
+                "n_samples": len(trajectory),
+                "n_constant_velocity": int(trajectory.constant_velocity.sum()),
+                "duration_s": trajectory.duration,
+                "trajectory": asdict(traj_cfg),
+                "control": asdict(ctrl_cfg),
+                "simulation": {
+                    k: v for k, v in result.info.items() if isinstance(v, (int, float, str))
+                },
+                "seed": seed,
+                "enabled_loop_effects": [
+                    e.name for e in plant.dynamic_effects + plant.sensor_effects
+                ],
+            }
         )
-    gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
-    metrics["gp_share_of_oracle_pct"] = (
-        100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
-    )
-    metrics.update(
-        {
-            "units": "m (errors), % (reductions)",
-            "variants": variants,
-            "gp_ran": predictor is not None,
-            "predictor": None if predictor_path is None else str(predictor_path),
-            "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
-            "n_samples": len(trajectory),
-            "n_constant_velocity": int(trajectory.constant_velocity.sum()),
-            "duration_s": trajectory.duration,
-            "trajectory": asdict(traj_cfg),
-            "control": asdict(ctrl_cfg),
-            "simulation": {
-                k: v for k, v in result.info.items() if isinstance(v, (int, float, str))
-            },
-            "seed": seed,
-            "enabled_loop_effects": [e.name for e in plant.dynamic_effects + plant.sensor_effects],
-        }
-    )
-    if predictor is None:
-        metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
-    out.mkdir(parents=True, exist_ok=True)
-    for i, v in enumerate(variants):
-        log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
-        save_log(log, out / f"log_{v}.npz")
-    plot_validation(result, trajectory, out / "fig_validation.png")
-    if sim_cfg.speed_sweep:
-        rows = speed_sweep(twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg)
-        atomic_write_json(out / "speed_sweep.json", rows)
-        metrics["speed_sweep"] = rows
-    atomic_write_json(out / "metrics.json", metrics)
-    if verbose:
-        print(validation_table(metrics))
-    return metrics
+        if predictor is None:
+            metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
+        out.mkdir(parents=True, exist_ok=True)
+        for i, v in enumerate(variants):
+            log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
+            save_log(log, out / f"log_{v}.npz")
+        plot_validation(result, trajectory, out / "fig_validation.png")
+        if sim_cfg.speed_sweep:
+            rows = speed_sweep(
+                twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg
+            )
+            atomic_write_json(out / "speed_sweep.json", rows)
+            metrics["speed_sweep"] = rows
+        atomic_write_json(out / "metrics.json", metrics)
+        if verbose:
+            print(validation_table(metrics))
+        return metrics
 
 
 def simulate_logs(

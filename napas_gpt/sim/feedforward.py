@@ -76,26 +76,11 @@ def predictor_function(
     if isinstance(predictor, LoadedPredictor):
         module = predictor.module
         if predictor.kind in ("torchscript", "spec"):
-
-            def mean(w: Tensor) -> Tensor:
-                return module(w)
-
-            def checked(w: Tensor) -> tuple[Tensor, Tensor]:
-                return module.forward_checked(w)
-
-            return mean, checked
+            return module, module.forward_checked
         if predictor.kind == "torch_export":
-            checked = "out_of_domain" in predictor.meta.get("outputs", [])
-
-            def mean_export(w: Tensor) -> Tensor:
-                out = module(w)
-                return out[0] if isinstance(out, (tuple, list)) else out
-
-            def checked_export(w: Tensor) -> tuple[Tensor, Tensor]:
-                y, flags = module(w)
-                return y, flags
-
-            return mean_export, (checked_export if checked else None)
+            if "out_of_domain" not in predictor.meta.get("outputs", []):
+                return module, None
+            return (lambda w: module(w)[0]), module
 
         def mean_numpy(w: Tensor) -> Tensor:
             return torch.from_numpy(predictor.predict(w.detach().cpu().numpy()))

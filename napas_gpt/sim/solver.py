@@ -11,13 +11,8 @@ x and y do not depend on z, so without effects ``F_dist`` is evaluated once, at 
 actual x, y, and z is filtered twice. Each effect contracts like ``|effect gain| * |T|``
 per pass (T the complementary sensitivity, peak ~1.9 at 9.5 Hz); if the passes do not
 contract (e.g. a large gain error or delay), the simulation falls back to the dense
-per-step loop (:func:`simulate` ``method="dense"``), with a warning.
-
-*Initial state.* ``"equilibrium"`` (default): the loop has settled at the first sample's
-inputs, ``x_0 = (I - A)^{-1} B [s_0; d_0]`` (``q = s_0``, ``v = 0``, the integrator holds
-``-d_0 = m g - F_dist - ...`` including the effects' force there), as on a real stage that
-dwelt at the start before logging.
-``"rest"``: plant at ``r_0`` with zero velocity and an empty controller (integrator 0).
+per-step loop (:func:`simulate` ``method="dense"``), with a warning. The initial states
+are described in :mod:`napas_gpt.sim.loop`.
 """
 
 from __future__ import annotations
@@ -59,9 +54,7 @@ def solve_fixed_point(problem: LoopProblem, tol: float, max_iter: int) -> LoopSo
     deltas: list[float] = []
     zeros = torch.zeros_like(q)
     f_eff, g_err = zeros, zeros
-    # F_dist is by far the most expensive term and feeds z only: it is held while the cheap
-    # effects converge and re-evaluated (at the converged x, y) only then; the solution is
-    # accepted when a pass with a fresh F_dist changes no input.
+    # F_dist (expensive, z only) is held while the effects converge (module docstring).
     has_effects = bool(plant.dynamic_effects or plant.sensor_effects)
     f_dist = zeros[..., 0] if has_effects else static(q)
     fresh = static.model is None or not has_effects
@@ -164,11 +157,11 @@ DEFAULT_OPTIONS = LoopOptions()
 def solve(problem: LoopProblem, options: LoopOptions, where: str) -> LoopSolution:
     """The solution by ``options.method``; the dense loop if the fixed point diverges."""
     max_iter = options.max_iter
+    names = [e.name for e in problem.plant.dynamic_effects + problem.plant.sensor_effects]
     solution = None
     if options.method == "fixed_point":
         solution = solve_fixed_point(problem, options.tol, max_iter)
         if solution is None:
-            names = [e.name for e in problem.plant.dynamic_effects + problem.plant.sensor_effects]
             warnings.warn(
                 f"{where}: the fixed-point passes did not contract within {max_iter} passes "
                 f"(effects {names}); falling back to the dense per-step simulation",
@@ -179,7 +172,6 @@ def solve(problem: LoopProblem, options: LoopOptions, where: str) -> LoopSolutio
         solution = solve_dense(problem)
     runaway = (solution.q - problem.setpoint).detach().abs().amax()
     if not bool(torch.isfinite(runaway)) or float(runaway) > 1.0:
-        names = [e.name for e in problem.plant.dynamic_effects + problem.plant.sensor_effects]
         raise NapasError(
             f"{where}: the closed loop diverges (tracking error {float(runaway):.3g} m) with "
             f"effects {names}: the controller is unstable with this plant"

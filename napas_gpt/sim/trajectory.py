@@ -1,8 +1,5 @@
 """Fourth-order (snap-limited) reference trajectories and x-y move sequences.
 
-(One module past 600 lines on purpose: the make4 timing, the exact piecewise polynomials
-and the synchronised x-y moves built from them are one algorithm.)
-
 The point-to-point profile follows Lambrechts, Boerlage and Steinbuch (2005),
 "Trajectory planning and feedforward design for electromechanical motion systems",
 Control Engineering Practice 13(2), and its ``make4.m`` timing algorithm.
@@ -252,13 +249,6 @@ class FourthOrderProfile:
             raise NapasError("FourthOrderProfile.n_samples: profile is continuous-time (ts=0)")
         n1, n2, n3, n4 = self.sample_counts
         return 8 * n1 + 4 * n2 + 2 * n3 + n4
-
-    @property
-    def constant_velocity_interval(self) -> tuple[float, float]:
-        """Start and end time of the constant-velocity phase ``[4t1+2t2+t3, +t4)`` [s]."""
-        t1, t2, t3, t4 = self.durations
-        start = 4.0 * t1 + 2.0 * t2 + t3
-        return start, start + t4
 
     def evaluate(
         self, t: ArrayLike
