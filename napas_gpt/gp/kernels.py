@@ -65,12 +65,10 @@ def _set_hyperparameter(name: str, module: Kernel, value: Tensor) -> None:
 
 
 def _register_prior(kernel: Kernel, name: str, prior: Prior) -> None:
-    """Register ``<name>_prior`` on the constrained hyperparameter ``name``.
-
-    ``partial`` s of module functions (not lambdas) keep the kernel picklable with priors
-    set; gpytorch reads the closures' signatures.
-    """
-    _check_prior(prior)
+    """Register ``<name>_prior`` on the hyperparameter ``name`` (``partial`` s, not lambdas,
+    keep the kernel picklable; gpytorch reads the closures' signatures)."""
+    if not isinstance(prior, Prior):
+        raise TypeError("Expected gpytorch.priors.Prior but got " + type(prior).__name__)
     kernel.register_prior(
         f"{name}_prior",
         prior,
@@ -94,19 +92,11 @@ def _register_positive(
         _register_prior(kernel, name, prior)
 
 
-def _check_prior(prior: Prior | None) -> None:
-    if prior is not None and not isinstance(prior, Prior):
-        raise TypeError("Expected gpytorch.priors.Prior but got " + type(prior).__name__)
-
-
 class _Hyperparameter:
-    """A kernel hyperparameter ``name`` backed by the parameter ``raw_<name>`` (gpytorch's
-    convention): reading gives ``raw_<name>_constraint.transform(raw)``, setting stores the
-    inverse transform of the value cast straight to the raw parameter's dtype (no float32
-    round trip). Without a registered constraint the raw parameter is the value itself.
-    ``periodic``: defined only on an ``RBFPeriodicKernel(periodic=True)`` (else
-    AttributeError, so ``hasattr`` is False).
-    """
+    """Hyperparameter ``name`` stored as ``raw_<name>`` (gpytorch's convention): read
+    ``constraint.transform(raw)``, set the inverse transform of the value cast straight to the
+    raw dtype (no float32 round trip); no constraint: raw is the value. ``periodic``: only on
+    ``RBFPeriodicKernel(periodic=True)`` (else AttributeError, so ``hasattr`` is False)."""
 
     def __init__(self, doc: str, *, periodic: bool = False) -> None:
         self.__doc__ = doc
@@ -155,9 +145,8 @@ class RBFPeriodicKernel(Kernel):
     * :math:`\lambda_{\sin}` is :attr:`periodic_lengthscale` (``... x 1 x 1``), shared,
     * :math:`s_v` is the non-trainable buffer :attr:`input_scale` (``... x 1 x D``, default 1).
 
-    This is exactly the paper's parametrisation, *not* gpytorch's
-    :class:`~gpytorch.kernels.PeriodicKernel` one (which uses
-    :math:`\exp(-2 \sum_v \sin^2(\pi d_v/p)/\lambda)` with a per-dimension period).
+    This is the paper's parametrisation, *not* gpytorch's :class:`~gpytorch.kernels.PeriodicKernel`
+    (:math:`\exp(-2 \sum_v \sin^2(\pi d_v/p)/\lambda)`, a period per dimension).
 
     **Physical units of the period.** The GP model standardises its inputs,
     :math:`z_v = (w_v - \mu_v)/s_v`, before they reach the kernel, but the coil-array period
@@ -171,9 +160,8 @@ class RBFPeriodicKernel(Kernel):
 
     The RBF lengthscales :math:`\lambda_v` stay in standardised units.
 
-    With ``periodic=False`` the sine term and its two parameters are not registered at all
-    (so hyperparameter counts are right) and the kernel is the ARD RBF
-    :math:`\sigma_1^2 \exp(-\sum_v (x_v - x'_v)^2 / 2\lambda_v^2)`.
+    With ``periodic=False`` the sine term and its two parameters are not registered (so the
+    hyperparameter counts are right): the ARD RBF kernel.
 
     **Cost.** No ``D x N x M`` intermediate is formed. With :math:`\mathbf a = \mathbf x/\lambda`
     (centred), the RBF part is the matmul-based squared distance
@@ -186,16 +174,11 @@ class RBFPeriodicKernel(Kernel):
     :math:`O(\epsilon |\mathbf a|^2)` negative; there is no square root, so this only scales
     :math:`k` by :math:`1 + O(10^{-14})` and is not clamped.
 
-    :param ard_num_dims: number of input dimensions ``D`` for separate RBF lengthscales;
-        ``None`` shares one lengthscale (and one input scale) over all dimensions.
+    :param ard_num_dims: ``D`` for separate RBF lengthscales; ``None`` shares one
+        lengthscale (and one input scale) over all dimensions.
     :param periodic: include the periodic (sine) term.
-    :param outputscale_prior: optional prior on :math:`\sigma_1^2`.
-    :param outputscale_constraint: constraint on :math:`\sigma_1^2` (default ``Positive()``).
-    :param period_length_prior: optional prior on :math:`p`.
-    :param period_length_constraint: constraint on :math:`p` (default ``Positive()``).
-    :param periodic_lengthscale_prior: optional prior on :math:`\lambda_{\sin}`.
-    :param periodic_lengthscale_constraint: constraint on :math:`\lambda_{\sin}`
-        (default ``Positive()``).
+    :param \*_prior, \*_constraint: optional prior and constraint (default ``Positive()``)
+        of :math:`\sigma_1^2`, :math:`p` and :math:`\lambda_{\sin}`.
     :param kernel_kwargs: passed to :class:`gpytorch.kernels.Kernel` (``batch_shape``,
         ``active_dims``, ``lengthscale_prior``, ``lengthscale_constraint``).
     """
@@ -223,9 +206,8 @@ class RBFPeriodicKernel(Kernel):
             self, "outputscale", batch_shape, outputscale_constraint, outputscale_prior
         )
 
-        # A buffer, not a parameter: it is a fixed property of the data standardisation. It
-        # carries the batch shape (like the lengthscale) so Kernel.__getitem__/expand_batch,
-        # which index every buffer by the batch index, keep working.
+        # A buffer (fixed by the data standardisation) with the batch shape, so
+        # Kernel.__getitem__/expand_batch, which index every buffer, keep working.
         num_scale_dims = 1 if ard_num_dims is None else ard_num_dims
         self.register_buffer("input_scale", torch.ones(*batch_shape, 1, num_scale_dims))
 
@@ -303,15 +285,8 @@ class RBFPeriodicKernel(Kernel):
             raise NotImplementedError("RBFPeriodicKernel does not support last_dim_is_batch")
         if diag:
             return self._forward_diag(x1, x2)
-
-        # The whole exponent of eq. 9 (log sigma_1^2 included) is ONE matmul of two
-        # N x (3D + 2) feature matrices, so the only N x M work is that matmul and one exp,
-        # forward and backward (autograd then only needs `grad * K` and two skinny matmuls):
-        #   -|a - b|^2 / 2          = a.b - |a|^2/2 - |b|^2/2        (a = x / lambda, centred)
-        #   -sum_v sin^2 / 2 lsin^2 = (F(x).F(x') - D) / (4 lsin^2)  (F = [cos 2t, sin 2t]).
-        # No clamp: rounding can push a squared distance O(eps |a|^2) below zero, which here
-        # only scales k by 1 + O(1e-14) (there is no square root to break).
-        # Centre on the mean of x1: |a|^2 + |b|^2 - 2 a.b loses digits far from the origin.
+        # One matmul of N x (3D + 2) features (class docstring, "Cost"), centred on the mean
+        # of x1: |a|^2 + |b|^2 - 2 a.b loses digits far from the origin.
         shift = x1.mean(-2, keepdim=True)
         a = (x1 - shift).div(self.lengthscale)
         b = (x2 - shift).div(self.lengthscale)
@@ -359,16 +334,13 @@ class OffsetLinearKernel(Kernel):
         = \big((\mathbf x - \mathbf c) \odot \boldsymbol\sigma\big)
           \big((\mathbf x' - \mathbf c) \odot \boldsymbol\sigma\big)^\top
 
-    where :math:`\sigma_v^2` is :attr:`variance` (positive, shape ``... x 1 x num_dims``, backed
-    by ``raw_variance``) and :math:`c_v` is :attr:`offset` (unconstrained real, shape
-    ``... x 1 x num_dims``, backed by ``raw_offset`` with no transform). The model
-    uses it on the x and y inputs (``active_dims=(0, 1)``). With ``num_dims=1`` one variance
-    and one offset are shared by all input dimensions.
+    with :math:`\sigma_v^2` = :attr:`variance` (positive) and :math:`c_v` = :attr:`offset`
+    (unconstrained), both ``... x 1 x num_dims``; ``num_dims=1`` shares them over all input
+    dimensions. The model uses it on x and y (``active_dims=(0, 1)``).
 
     :param num_dims: number of (active) input dimensions with their own variance and offset.
-    :param variance_prior: optional prior on :math:`\sigma_v^2`.
-    :param variance_constraint: constraint on :math:`\sigma_v^2` (default ``Positive()``).
-    :param offset_prior: optional prior on :math:`c_v`.
+    :param variance_prior, variance_constraint, offset_prior: optional prior / constraint
+        (default ``Positive()``) of :math:`\sigma_v^2`, prior of :math:`c_v`.
     :param kernel_kwargs: passed to :class:`gpytorch.kernels.Kernel` (``batch_shape``,
         ``active_dims``).
     """
@@ -443,22 +415,16 @@ def build_kernel(
     linear_dims: Sequence[int] = (0, 1),
     dtype: torch.dtype = torch.float64,
 ) -> Kernel:
-    """Build one of the paper's kernel structures.
+    """Build one of the paper's kernel structures (:data:`KERNEL_NAMES`).
 
-    * ``rbf``: :class:`RBFPeriodicKernel` (ARD over ``num_dims``, ``periodic=False``).
-      Its lengthscales and outputscale are parameterised on the log scale
-      (:func:`log_positive`).
+    * ``rbf``: :class:`RBFPeriodicKernel` (ARD over ``num_dims``, ``periodic=False``),
+      lengthscales and outputscale on the log scale (:func:`log_positive`).
     * ``linear_rbf``: :class:`OffsetLinearKernel` on ``linear_dims`` + ``rbf``.
-    * ``linear_rbf_periodic``: :class:`OffsetLinearKernel` + :class:`RBFPeriodicKernel`
-      (``periodic=True``) -- eq. 9.
+    * ``linear_rbf_periodic``: the same with ``periodic=True`` -- eq. 9.
 
-    With a :class:`~gpytorch.likelihoods.GaussianLikelihood` these have 10, 14 and 16
-    hyperparameters for ``num_dims=8`` and two linear dimensions.
+    With a Gaussian likelihood: 10, 14 and 16 hyperparameters (``num_dims=8``, two linear
+    dimensions). ``dtype``: float64 by default (the whole GP runs in double).
 
-    :param name: one of :data:`KERNEL_NAMES`.
-    :param num_dims: input dimension ``D`` (RBF ARD lengthscales).
-    :param linear_dims: input columns of the linear term.
-    :param dtype: parameter dtype (float64 by default: the whole GP runs in double).
     :raises NapasError: unknown ``name``.
     """
     if name not in KERNEL_NAMES:
@@ -478,11 +444,7 @@ def build_kernel(
 
 
 def count_hyperparameters(model_or_kernel: torch.nn.Module) -> int:
-    """Number of scalar trainable hyperparameters (sum of ``numel`` of the parameters).
-
-    Shared parameters are counted once (``Module.parameters`` de-duplicates); parameters with
-    ``requires_grad=False`` are not counted.
-    """
+    """Number of scalar trainable hyperparameters (shared ones once, frozen ones not)."""
     return sum(p.numel() for p in model_or_kernel.parameters() if p.requires_grad)
 
 

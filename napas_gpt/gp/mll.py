@@ -135,12 +135,8 @@ class _ExactMLL(torch.autograd.Function):
 
 
 def exact_mll(K: Tensor, y: Tensor, noise: Tensor | float | None = None) -> Tensor:
-    r"""Exact Gaussian log marginal likelihood divided by ``N``, with fast gradients.
-
-    .. math::
-
-        \mathcal L(K, \mathbf y) = \frac1N\Big(-\tfrac12 \mathbf y^\top K^{-1}\mathbf y
-            - \tfrac12 \log\det K - \tfrac N2 \log 2\pi\Big)
+    r"""Exact Gaussian log marginal likelihood divided by ``N`` (module docstring), with
+    fast gradients.
 
     :param K: ``N x N`` covariance of ``y``, including the noise on its diagonal unless
         ``noise`` is given; only its lower triangle is read (it must be symmetric). Jitter is
@@ -149,9 +145,7 @@ def exact_mll(K: Tensor, y: Tensor, noise: Tensor | float | None = None) -> Tens
     :param noise: optional noise variance :math:`\sigma_e^2` (one element) to add to the
         diagonal, i.e. ``exact_mll(K, y, noise) == exact_mll(K + noise * I, y)``, but cheaper
         (no ``N x N`` identity forward or backward); differentiable.
-    :returns: scalar tensor; differentiable w.r.t. ``K`` (symmetric gradient
-        :math:`(\alpha\alpha^\top - K^{-1})/2N`), ``y`` (:math:`-\alpha/N`) and ``noise``
-        (the trace of the ``K`` gradient).
+    :returns: scalar tensor, differentiable w.r.t. ``K``, ``y`` and ``noise``.
     :raises NapasError: ``K`` is not positive definite even with jitter.
     """
     if K.dim() != 2 or y.dim() != 1 or K.shape != (y.shape[0], y.shape[0]):

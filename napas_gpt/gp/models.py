@@ -90,14 +90,9 @@ class StandardisedModel:
 
 
 class DisturbanceGP(StandardisedModel, gpytorch.models.ExactGP):
-    """Exact GP F_z^dist(w) with internal input standardisation.
-
-    Args:
-        train_w: N x 8 physical inputs (m, rad).
-        train_y: N targets y = fz_ff - fz (N).
-        kernel: one of ``rbf``, ``linear_rbf``, ``linear_rbf_periodic``.
-        noise_lower_bound: lower bound of the noise variance (N^2).
-    """
+    """Exact GP F_z^dist(w) with internal input standardisation, from ``train_w`` (N x 8,
+    physical: m, rad), ``train_y`` (N targets ``fz_ff - fz`` in N), a kernel name and a
+    lower bound of the noise variance (N^2)."""
 
     def __init__(
         self,

@@ -8,24 +8,16 @@ repetition. The exact model's checkpoint (``model.pt``, or ``exact_model.pt`` ne
 sparse run) is written here; :func:`run_training` returns the metrics and, for a sparse
 model, its posterior mean in plain arrays (:class:`~napas_gpt.gp.posterior.PosteriorMean`),
 which the export stage turns into ``predictor_spec.pt`` before ``metrics.json`` is written
-last. This module never imports the exporters or the twin: the dataset comes in.
+last. This module never imports the exporters or the twin: the dataset comes in. The
+sparse models' options are those of :class:`~napas_gpt.gp.config.ModelConfig`; an SGPR is
+exported as the SR mean with its learned points and hyperparameters (the same mean).
 
 **Selection split.** ``random_best_of`` ranks candidate subsets by their BFR, so it needs
 data that is neither the held-out validation repetition (else the reported BFR would have
-been selected on) nor the training subset (on which every SR fit looks good). The
-training repetitions hold more points than ``data.n_train``; ``model.selection_points`` of
-those left over are drawn at random (seed ``data.seed + 1``) as the selection split. The
-other methods only report their score on it.
-
-**Sparse models.**
-
-* ``sr``: Subset of Regressors on the selected points, hyperparameters of the exact
-  model (``train_hypers: false``, the paper's way) or re-trained on the SR marginal
-  likelihood (``train_hypers: true``, ``sr_iter`` Adam steps at ``sr_lr``).
-* ``sgpr``: SGPR started from the selected points (``selection: sgpr`` starts from
-  ``sgpr_init``) and the exact model's hyperparameters, ``sgpr_iter`` Adam steps at
-  ``lr`` on the collapsed bound; exported as the SR mean with the learned points and
-  hyperparameters (identical to the SGPR posterior mean).
+been selected on) nor the training subset (on which every SR fit looks good): up to
+``model.selection_points`` of the training repetitions' points left over beyond
+``data.n_train``, drawn with seed ``data.seed + 1``. The other methods only report their
+score on it.
 
 **Timings.** ``selection_seconds``: choosing the points; ``fit_seconds``: building the
 sparse predictor from the exact model (selection + any hyperparameter / SGPR training +
@@ -62,13 +54,10 @@ __all__ = ["TrainingRun", "run_training", "selection_split"]
 
 @dataclass
 class TrainingRun:
-    """What :func:`run_training` found.
-
-    ``metrics``: the run's ``metrics.json`` contents (not yet written). For a sparse model
-    also ``posterior`` (the SR mean to export) and ``exact`` (the exact model's mean, for
-    comparison); ``train_w`` / ``train_y`` (training split, physical units) and ``w_val``
-    (validation inputs) in every run; ``model`` the checked model configuration.
-    """
+    """What :func:`run_training` found: ``metrics`` (the ``metrics.json`` contents, not yet
+    written), the checked ``model`` configuration, the training split ``train_w`` /
+    ``train_y`` and validation inputs ``w_val`` (physical units); for a sparse model also
+    ``posterior`` (the SR mean to export) and ``exact`` (the exact mean, for comparison)."""
 
     metrics: dict[str, Any]
     model: ModelConfig

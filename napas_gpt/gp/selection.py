@@ -59,18 +59,11 @@ SELECTION_METHODS: tuple[str, ...] = ("random_best_of", "greedy", "kmeans", "sgp
 
 @dataclass
 class SelectionResult:
-    """Outcome of :func:`select_inducing`.
-
-    Attributes:
-        points: M x 8 inducing points, standardised like ``model.train_z``.
-        method: the method name.
-        seconds: wall time of the selection itself (not of the optional scoring).
-        score: BFR (%) on the selection split of the SR predictor with these points and the
-            exact model's hyperparameters; ``None`` when no selection split was given.
-        indices: (M,) training-point indices (``None`` for ``sgpr``, whose points move).
-        sgpr: the trained :class:`SparseGPR` (method ``sgpr`` only).
-        info: method-specific details (e.g. screened scores).
-    """
+    """Outcome of :func:`select_inducing`: ``points`` (M x 8, standardised like
+    ``model.train_z``), the ``method``, ``seconds`` of the selection itself (not the
+    scoring), ``score`` (:func:`sr_score` on the selection split; None without one),
+    ``indices`` (M,) into the training points (None for ``sgpr``, whose points move), the
+    trained ``sgpr`` (method ``sgpr`` only) and method-specific ``info``."""
 
     points: Tensor
     method: str
@@ -106,21 +99,13 @@ def select_inducing(
 ) -> SelectionResult:
     """Choose M inducing points for ``model`` (a trained :class:`DisturbanceGP`).
 
-    Args:
-        method: one of :data:`SELECTION_METHODS` (see the module docstring).
-        model: supplies training inputs, kernel hyperparameters and noise (not modified).
-        M: number of points, ``1 <= M <= N``.
-        seed: seeds every random choice (greedy is deterministic and ignores it).
-        selection_w, selection_y: the selection split (physical w, B x 8, and targets);
-            required by ``random_best_of``, optional otherwise (then only used for
-            :attr:`SelectionResult.score`). Must not be the validation data.
-        n_candidates: random subsets tried by ``random_best_of``.
-        progress: tqdm progress bars.
-        top_k: ``random_best_of`` re-fits this many best screened subsets stably.
-        batch_size: candidates screened per batched solve.
-        kmeans_iter: maximum Lloyd iterations.
-        sgpr_iter, sgpr_lr, sgpr_init: SGPR Adam iterations, learning rate and the method
-            giving its starting points.
+    ``model`` supplies training inputs, hyperparameters and noise (not modified);
+    ``1 <= M <= N``; ``seed`` seeds every random choice (greedy needs none). The selection
+    split ``selection_w`` (physical, B x 8) / ``selection_y`` -- never the validation data
+    -- is required by ``random_best_of`` (with ``n_candidates`` subsets, screened
+    ``batch_size`` at a time, the ``top_k`` best re-fitted stably) and otherwise only gives
+    :attr:`SelectionResult.score`. ``kmeans_iter``: maximum Lloyd iterations;
+    ``sgpr_iter``, ``sgpr_lr``, ``sgpr_init``: SGPR Adam steps, rate and starting method.
 
     Raises:
         NapasError: unknown method, M out of range, missing/bad selection split.
@@ -214,9 +199,8 @@ _SCREEN_JITTER: tuple[float, ...] = (0.0, 1e-12, 1e-10, 1e-8)
 
 @contextlib.contextmanager
 def _single_thread() -> Iterator[None]:
-    """Run batched small-matrix work on one thread: a batch of 200 x 200 Cholesky
-    factorisations is ~10x slower with 2 threads on a shared 2-core machine (the threads
-    wait on each other), and these matrices are too small to gain from a second one."""
+    """Run batched small-matrix work on one thread: batched 200 x 200 Cholesky
+    factorisations are slower with 2 threads (they wait on each other) and too small to gain."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -115,15 +115,10 @@ def _check_inducing(z: Tensor, n: int) -> Tensor:
 class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
     r"""Subset-of-Regressors GP (see the module docstring for the math).
 
-    Args:
-        kernel: the covariance (a :func:`~napas_gpt.gp.kernels.build_kernel` structure);
-            used as is (copy it first if it must not change, see :meth:`from_exact`).
-        likelihood: Gaussian likelihood carrying the noise variance :math:`s^2`.
-        inducing_z: M x 8 inducing points, standardised.
-        train_z: N x 8 standardised training inputs.
-        train_y_centered: N centred targets.
-        input_mean, input_scale, output_mean: the standardisation (physical units).
-        kernel_name: ``rbf``, ``linear_rbf`` or ``linear_rbf_periodic``.
+    ``kernel`` (a :func:`~napas_gpt.gp.kernels.build_kernel` structure) and ``likelihood``
+    (noise :math:`s^2`) are used as is (:meth:`from_exact` copies them); ``inducing_z``
+    (M x 8), ``train_z`` (N x 8) standardised, ``train_y_centered`` (N); the
+    standardisation and ``kernel_name`` as in :class:`DisturbanceGP`.
 
     Raises:
         NapasError: M < 1, M > N, bad shapes or non-finite hyperparameters.
@@ -200,8 +195,7 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
         A = torch.linalg.solve_triangular(L_z, self.kernel_matrix(z, x), upper=False)
         s2 = self.noise_variance()
         eye = torch.eye(A.shape[0], dtype=A.dtype, device=A.device)
-        # B's eigenvalues are >= s^2 > 0: a plain Cholesky cannot fail here unless the
-        # hyperparameters are absurd, and then cholesky_with_jitter says so.
+        # B's eigenvalues are >= s^2 > 0: only absurd hyperparameters need jitter here.
         L_b, _ = cholesky_with_jitter(A @ A.mT + s2 * eye)
         return L_z, A, L_b, s2
 
@@ -350,12 +344,8 @@ def fit_sr_hyperparameters(
 class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
     """SGPR (Titsias' collapsed bound) via :class:`gpytorch.kernels.InducingPointKernel`.
 
-    Args:
-        train_z: N x 8 standardised training inputs; ``train_y_centered`` (N).
-        base_kernel: the covariance being approximated (used as is).
-        likelihood: Gaussian likelihood (noise).
-        inducing_z: M x 8 initial inducing points (standardised; copied, then learned).
-        input_mean, input_scale, output_mean, kernel_name: as in :class:`DisturbanceGP`.
+    Arguments as for :class:`SubsetOfRegressors`; ``base_kernel`` is the covariance being
+    approximated, ``inducing_z`` the initial points (copied, then learned).
     """
 
     def __init__(
