@@ -355,6 +355,15 @@ def compile_c_predictor(
 # ---------------------------------------------------------------------- ctypes wrapper
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _INT_P = ctypes.POINTER(ctypes.c_int)
+_SIGNATURES: dict[str, tuple[list[Any], Any]] = {
+    "predict": ([_DOUBLE_P], ctypes.c_double),
+    "out_of_domain": ([_DOUBLE_P], ctypes.c_int),
+    "predict_checked": ([_DOUBLE_P, _INT_P], ctypes.c_double),
+    "predict_batch": ([_DOUBLE_P, ctypes.c_long, _DOUBLE_P], None),
+    "predict_checked_batch": ([_DOUBLE_P, ctypes.c_long, _DOUBLE_P, _INT_P], None),
+    "meta_json": ([], ctypes.c_char_p),
+}
+"""Argument and result types of the generated API functions ``<name>_<key>``."""
 
 
 class CPredictor:
@@ -368,55 +377,41 @@ class CPredictor:
         if not self.path.is_file():
             raise NapasError(f"C predictor library {self.path} does not exist")
         try:
-            lib = ctypes.CDLL(str(self.path.resolve()))
-            self._predict = getattr(lib, f"{name}_predict")
-            self._ood = getattr(lib, f"{name}_out_of_domain")
-            self._checked = getattr(lib, f"{name}_predict_checked")
-            self._batch = getattr(lib, f"{name}_predict_batch")
-            self._checked_batch = getattr(lib, f"{name}_predict_checked_batch")
-            meta_fn = getattr(lib, f"{name}_meta_json")
+            self._lib = ctypes.CDLL(str(self.path.resolve()))
+            self._fn = {key: getattr(self._lib, f"{name}_{key}") for key in _SIGNATURES}
         except (OSError, AttributeError) as err:
             raise NapasError(
                 f"C predictor library {self.path} could not be loaded ({err})"
             ) from None
-        self._lib = lib
-        self._predict.argtypes = [_DOUBLE_P]
-        self._predict.restype = ctypes.c_double
-        self._ood.argtypes = [_DOUBLE_P]
-        self._ood.restype = ctypes.c_int
-        self._checked.argtypes = [_DOUBLE_P, _INT_P]
-        self._checked.restype = ctypes.c_double
-        self._batch.argtypes = [_DOUBLE_P, ctypes.c_long, _DOUBLE_P]
-        self._batch.restype = None
-        self._checked_batch.argtypes = [_DOUBLE_P, ctypes.c_long, _DOUBLE_P, _INT_P]
-        self._checked_batch.restype = None
-        meta_fn.argtypes = []
-        meta_fn.restype = ctypes.c_char_p
-        self.meta: dict[str, Any] = parse_meta(meta_fn(), f"C predictor library {self.path}")
+        for key, (args, result) in _SIGNATURES.items():
+            self._fn[key].argtypes, self._fn[key].restype = args, result
+        meta = self._fn["meta_json"]()
+        self.meta: dict[str, Any] = parse_meta(meta, f"C predictor library {self.path}")
 
-    def _one(self, w: Sequence[float] | np.ndarray) -> np.ndarray:
+    def _one(self, w: Sequence[float] | np.ndarray) -> Any:
+        """One input of 8 values as a ``double *``."""
         vals = np.ascontiguousarray(np.asarray(w, dtype=np.float64).ravel())
         if vals.shape != (N_INPUTS,):
             raise NapasError(
                 f"C predictor {self.path} expects {N_INPUTS} inputs, got shape {np.shape(w)}"
             )
-        return vals
+        return vals.ctypes.data_as(_DOUBLE_P)  # the pointer keeps vals alive
 
     def predict(self, w: Sequence[float] | np.ndarray) -> float:
         """Clamped prediction for one input of 8 values."""
-        vals = self._one(w)
-        return float(self._predict(vals.ctypes.data_as(_DOUBLE_P)))
+        return float(self._fn["predict"](self._one(w)))
 
     def out_of_domain(self, w: Sequence[float] | np.ndarray) -> bool:
         """Out-of-domain flag for one input of 8 values."""
-        vals = self._one(w)
-        return bool(self._ood(vals.ctypes.data_as(_DOUBLE_P)))
+        return bool(self._fn["out_of_domain"](self._one(w)))
 
     def predict_batch(self, w: Any) -> np.ndarray:
         """Clamped predictions (B,) for inputs (B, 8) in one C call."""
         arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
-        self._batch(arr.ctypes.data_as(_DOUBLE_P), arr.shape[0], out.ctypes.data_as(_DOUBLE_P))
+        self._fn["predict_batch"](
+            arr.ctypes.data_as(_DOUBLE_P), arr.shape[0], out.ctypes.data_as(_DOUBLE_P)
+        )
         return out
 
     def predict_checked_batch(self, w: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -424,7 +419,7 @@ class CPredictor:
         arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
         ood = np.empty(arr.shape[0], dtype=np.intc)
-        self._checked_batch(
+        self._fn["predict_checked_batch"](
             arr.ctypes.data_as(_DOUBLE_P),
             arr.shape[0],
             out.ctypes.data_as(_DOUBLE_P),

@@ -111,12 +111,8 @@ class ExportResult(dict[str, Path]):
 def spec_from_run(
     run_dir: str | os.PathLike[str], *, clamp_factor: float = CLAMP_FACTOR
 ) -> PredictorSpec:
-    """The spec of a finished ``scripts/train.py`` run dir.
-
-    Needs ``metrics.json`` (written last: without it the training did not finish). Uses
-    ``predictor_spec.pt`` if present (sparse runs), else the exact ``model.pt`` via
-    :func:`spec_from_exact` (its checkpoint must carry the training metadata).
-    """
+    """The spec of a finished ``scripts/train.py`` run dir (module docstring): it needs
+    ``metrics.json``, written last (without it the training did not finish)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise NapasError(f"training run dir {run} does not exist (or is not a folder)")
@@ -313,21 +309,15 @@ def export_all(
 ) -> ExportResult:
     """Write every requested artifact into ``out_dir`` and verify each against the oracle.
 
-    Args:
-        spec_or_path: a :class:`PredictorSpec`, a ``predictor_spec.pt`` file or a
-            training run dir (see :func:`resolve_source`).
-        out_dir: output folder (created). A stale ``export_manifest.json`` is removed
-            first, so a manifest only ever describes a fully verified export.
-        formats: subset of :data:`FORMATS`.
-        compile_c: build ``libnapas_ff.so`` (when a C compiler exists) and verify it.
-        c_flags: extra compiler flags (e.g. ``["-march=native", "-ffp-contract=fast"]``).
-        n_check, rtol, seed: the parity check (see the module docstring).
-        source_kind: ``"spec"`` or ``"run"`` to say what a path is; ``"auto"`` (default):
-            a folder is a training run dir, anything else a spec file.
-        clamp_factor: output bound of a spec built from an exact model (run dirs only).
-
-    Returns:
-        :class:`ExportResult` (key -> path, with ``parity`` and ``unverified``).
+    ``spec_or_path``: a :class:`PredictorSpec`, a ``predictor_spec.pt`` or a training run
+    dir (:func:`resolve_source`; ``source_kind`` ``"spec"`` / ``"run"`` says which a path
+    is, ``"auto"``: a folder is a run dir). A stale ``export_manifest.json`` in ``out_dir``
+    is removed first, so a manifest only ever describes a fully verified export.
+    ``formats``: subset of :data:`FORMATS`; ``compile_c``: build and verify
+    ``libnapas_ff.so`` when a C compiler exists, with extra ``c_flags`` (e.g.
+    ``["-march=native", "-ffp-contract=fast"]``); ``n_check``, ``rtol``, ``seed``: the
+    parity check (module docstring); ``clamp_factor``: output bound of a spec built from an
+    exact model. Returns an :class:`ExportResult`.
 
     Raises:
         NapasError: bad source, bad format list, untrained model, a compiler error, or

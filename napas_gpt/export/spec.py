@@ -75,14 +75,6 @@ _FLOAT_FIELDS: tuple[str, ...] = (
 )
 
 
-def _has_linear(kernel: str) -> bool:
-    return kernel in ("linear_rbf", "linear_rbf_periodic")
-
-
-def _has_periodic(kernel: str) -> bool:
-    return kernel == "linear_rbf_periodic"
-
-
 def as_array(value: Any, name: str) -> np.ndarray:
     """Convert a tensor / array / list to a float64 numpy array (copy)."""
     if isinstance(value, torch.Tensor):
@@ -103,16 +95,10 @@ def input_rows(w: Any, what: str) -> np.ndarray:
 
 
 def _to_float(value: Any, name: str) -> float:
-    if hasattr(value, "detach"):
-        if value.numel() != 1:
+    if isinstance(value, (torch.Tensor, np.ndarray)):
+        if (value.numel() if isinstance(value, torch.Tensor) else value.size) != 1:
             raise NapasError(
                 f"predictor spec field {name} must be a scalar, got shape {tuple(value.shape)}"
-            )
-        value = value.item()
-    if isinstance(value, np.ndarray):
-        if value.size != 1:
-            raise NapasError(
-                f"predictor spec field {name} must be a scalar, got shape {value.shape}"
             )
         value = value.item()
     if isinstance(value, bool):
@@ -210,12 +196,12 @@ class PredictorSpec(PosteriorFields):
     @property
     def has_linear(self) -> bool:
         """Whether the kernel has the linear term on dims (0, 1)."""
-        return _has_linear(self.kernel)
+        return self.kernel in ("linear_rbf", "linear_rbf_periodic")
 
     @property
     def has_periodic(self) -> bool:
         """Whether the kernel has the periodic term."""
-        return _has_periodic(self.kernel)
+        return self.kernel == "linear_rbf_periodic"
 
     @property
     def has_variance(self) -> bool:
