@@ -15,13 +15,19 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.data.dataset import GridDataset, save_dataset
+from napas_gpt.data.log import save_log
 from napas_gpt.data.spatial import force_map, spatial_spectrum
 from napas_gpt.data.statistics import repeat_deviation
+from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.training_run import train_and_export
+from napas_gpt.gap import diagnose, write_report
+from napas_gpt.gap.report import format_parameters
 from napas_gpt.io import atomic_write_json
-from napas_gpt.report.figures import plot_ablation, plot_force_maps, plot_spectrum
+from napas_gpt.report import figures
 from napas_gpt.report.markdown import Report
-from napas_gpt.report.tables import write_tables
+from napas_gpt.report.tables import markdown_table, write_tables
+from napas_gpt.sim.config import TrajectoryConfig
+from napas_gpt.sim.experiment import config_section, run_validation, simulate_logs, validation_table
 from napas_gpt.twin.source import dataset_from_config
 
 ABLATION_COLUMNS = (
@@ -68,7 +74,7 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
         )
     report.section("1. Grid experiment (paper Section 3.1)", "\n".join(lines))
     maps = [force_map(ds, exps[0]), force_map(ds, exps[1] if len(exps) > 1 else exps[0])]
-    plot_force_maps(
+    figures.plot_force_maps(
         maps,
         [f"repetition {exps[0]}", f"repetition {exps[1] if len(exps) > 1 else exps[0]}"],
         out / "fig_force_maps.png",
@@ -79,7 +85,7 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
     )
     spec = spatial_spectrum(maps[0])
     periods = [spatial_spectrum(force_map(ds, e)).dominant_period for e in exps]
-    plot_spectrum(spec, out / "fig_spectrum.png")
+    figures.plot_spectrum(spec, out / "fig_spectrum.png")
     true_pitch = None
     eff = truth.get("effects", {}).get("magnet_pitch_ripple") if truth else None
     if eff and eff.get("enabled"):
@@ -129,13 +135,11 @@ def ablation_section(
     if truth.get("force_noise"):
         val = ds.y[ds.experiment == rows[0]["val_experiment"]]
         true_ceiling = 100.0 * (1.0 - float(truth["force_noise"]) / float(np.std(val)))
-    plot_ablation(
+    figures.plot_ablation(
         rows,
         out / "fig_ablation.png",
         ceiling=true_ceiling if true_ceiling else rows[0]["bfr_ceiling"],
     )
-    from napas_gpt.report.tables import markdown_table
-
     best = max(rows, key=lambda r: r["bfr_val"])
     by_kernel = {r["kernel"]: r for r in rows}
     paper = {"linear_rbf_periodic": 85.77, "linear_rbf": 77.60, "rbf": 77.62}
@@ -174,9 +178,7 @@ def ablation_section(
             "(paper: 8.2 points on the machine)."
         )
     if small_rows:
-        from napas_gpt.report.figures import plot_bfr_vs_training_size
-
-        plot_bfr_vs_training_size(rows + small_rows, out / "fig_ablation_size.png")
+        figures.plot_bfr_vs_training_size(rows + small_rows, out / "fig_ablation_size.png")
         sizes = sorted({r["n_train"] for r in small_rows} | {r["n_train"] for r in rows})
         table = {
             k: {r["n_train"]: r["bfr_val"] for r in rows + small_rows if r["kernel"] == k}
@@ -238,9 +240,6 @@ def sparse_section(
     report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path
 ) -> dict[str, Any]:
     """Paper Section 4's real-time approximation: SR on M points, four ways to choose them."""
-    from napas_gpt.report.figures import plot_bfr_vs_inducing
-    from napas_gpt.report.tables import markdown_table
-
     rows = []
     method_sizes = cfg.sparse.get("method_sizes") or {}
     for method in cfg.sparse.methods:
@@ -261,7 +260,7 @@ def sparse_section(
             run_dir = out / "sparse" / f"{method}_M{m}"
             rows.append(train_and_export(run_cfg, run_dir, dataset_from_config(run_cfg)))
     write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
-    plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
+    figures.plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
     chosen = [
         r
         for r in rows
@@ -292,8 +291,6 @@ def sparse_section(
 
 
 def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]:
-    from napas_gpt.export.pipeline import export_all
-
     result = export_all(spec_path, out / "predictor")
     lines = [f"- `{Path(p).name}`" for k, p in result.items() if isinstance(p, (str, Path))]
     parity = getattr(result, "parity", {})
@@ -317,8 +314,6 @@ def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]
 def simulation_section(
     report: Report, cfg: DictConfig, predictor: Path, out: Path
 ) -> dict[str, Any]:
-    from napas_gpt.sim.experiment import run_validation, validation_table
-
     metrics = run_validation(cfg, out / "sim", predictor, verbose=False)
     text = validation_table(metrics)
     text += (
@@ -350,12 +345,6 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
     The sim is the nominal loop with the same exported predictor as its learned static
     model, so the static part of the gap is only the GP's own residual.
     """
-    from napas_gpt.data.log import save_log
-    from napas_gpt.gap import diagnose, write_report
-    from napas_gpt.gap.report import format_parameters
-    from napas_gpt.sim.config import TrajectoryConfig
-    from napas_gpt.sim.experiment import config_section, simulate_logs
-
     demo = cfg.gap_demo
     withheld = [str(n) for n in demo.withheld]
     trajectories = {

@@ -258,11 +258,17 @@ def _archive_prefix(zf: zipfile.ZipFile, path: Path, what: str) -> str:
     return tops.pop() + "/"
 
 
-def _read_meta(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) -> dict[str, Any]:
+def _read_meta(
+    zf: zipfile.ZipFile, prefix: str, path: Path, what: str, artifact: str
+) -> dict[str, Any]:
+    """The archive's checked ``meta.json``, which must describe an ``artifact``."""
     name = prefix + "extra/" + _META_NAME
     if name not in zf.namelist():
         raise NapasError(f"{what} {path} has no meta.json (not written by napas_gpt?)")
-    return parse_meta(zf.read(name), f"{what} {path}")
+    meta = parse_meta(zf.read(name), f"{what} {path}")
+    if meta.get("artifact") != artifact:
+        raise NapasError(f"{what} {path} holds a {meta.get('artifact')!r} artifact, not {artifact}")
+    return meta
 
 
 def _meta(spec: PredictorSpec, artifact: str, outputs: list[str], **extra: Any) -> dict[str, Any]:
@@ -296,11 +302,7 @@ def load_torchscript(path: str | os.PathLike[str]) -> tuple[torch.jit.ScriptModu
         names = set(zf.namelist())
         if not any(n.startswith(prefix + "code/") for n in names):
             raise NapasError(f"{what} {path} is not a TorchScript archive (no code/)")
-        meta = _read_meta(zf, prefix, path, what)
-    if meta.get("artifact") != "torchscript":
-        raise NapasError(
-            f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torchscript"
-        )
+        meta = _read_meta(zf, prefix, path, what, "torchscript")
     try:
         with _quiet_torchscript():
             module = torch.jit.load(str(path), map_location="cpu")
@@ -401,11 +403,7 @@ def load_torch_export(path: str | os.PathLike[str]) -> tuple[Callable[..., Any],
     with open_checked_zip(path, what) as zf:
         prefix = _archive_prefix(zf, path, what)
         _check_pt2_archive(zf, prefix, path, what)
-        meta = _read_meta(zf, prefix, path, what)
-    if meta.get("artifact") != "torch_export":
-        raise NapasError(
-            f"{what} {path} holds a {meta.get('artifact')!r} artifact, not torch_export"
-        )
+        meta = _read_meta(zf, prefix, path, what, "torch_export")
     try:
         program = torch.export.load(str(path))
         module = program.module()

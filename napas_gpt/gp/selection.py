@@ -209,53 +209,6 @@ def _single_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def _screen(
-    flat: Tensor,
-    n: int,
-    Ky: Tensor,
-    K_xs: Tensor,
-    ys: Tensor,
-    denom: float,
-    cand: Tensor,
-    scores: Tensor,
-    scale: float,
-    M: int,
-    batch_size: int,
-    progress: bool,
-) -> None:
-    """Screen every candidate subset by its SR BFR on the selection split (into scores)."""
-    n_candidates = cand.shape[0]
-    bar = progress_bar(
-        range(0, n_candidates, batch_size), desc=f"random_best_of M={M}", enabled=progress
-    )
-    for start in bar:
-        idx = cand[start : start + batch_size]
-        # take() on linear indices is ~2x faster than 2-D advanced indexing.
-        G = flat.take(idx[:, :, None] * n + idx[:, None, :])
-        b = Ky[idx].unsqueeze(-1)
-        w = torch.empty_like(b)
-        todo = torch.ones(idx.shape[0], dtype=torch.bool)
-        eye = torch.eye(M, dtype=DTYPE)
-        # A failed factorisation (a candidate with near-duplicate points) gets a little
-        # relative jitter; the final choice is re-fitted stably anyway.
-        for jitter in _SCREEN_JITTER:
-            L, info = torch.linalg.cholesky_ex(G[todo] + jitter * scale * eye)
-            ok = info == 0
-            sub = torch.nonzero(todo).squeeze(-1)
-            if bool(ok.any()):
-                w[sub[ok]] = torch.cholesky_solve(b[todo][ok], L[ok])
-            todo[sub[ok]] = False
-            if not bool(todo.any()):
-                break
-        pred = torch.einsum("bms,bm->bs", K_xs[idx], w.squeeze(-1))
-        resid = (ys - pred).norm(dim=-1)
-        sc = 100.0 * (1.0 - resid / denom)
-        sc[todo] = -torch.inf
-        sc[~torch.isfinite(sc)] = -torch.inf
-        scores[start : start + idx.shape[0]] = sc
-    bar.close()
-
-
 def _random_best_of(
     model: DisturbanceGP,
     M: int,
@@ -288,8 +241,36 @@ def _random_best_of(
     cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
     scores = torch.full((n_candidates,), -torch.inf, dtype=DTYPE)
     scale = float(normal.diagonal().mean())
-    with _single_thread():
-        _screen(flat, n, Ky, K_xs, ys, denom, cand, scores, scale, M, batch_size, progress)
+    with _single_thread():  # screen every candidate by its SR BFR on the selection split
+        bar = progress_bar(
+            range(0, n_candidates, batch_size), desc=f"random_best_of M={M}", enabled=progress
+        )
+        for start in bar:
+            idx = cand[start : start + batch_size]
+            # take() on linear indices is ~2x faster than 2-D advanced indexing.
+            G = flat.take(idx[:, :, None] * n + idx[:, None, :])
+            b = Ky[idx].unsqueeze(-1)
+            w = torch.empty_like(b)
+            todo = torch.ones(idx.shape[0], dtype=torch.bool)
+            eye = torch.eye(M, dtype=DTYPE)
+            # A failed factorisation (a candidate with near-duplicate points) gets a little
+            # relative jitter; the final choice is re-fitted stably anyway.
+            for jitter in _SCREEN_JITTER:
+                L, info = torch.linalg.cholesky_ex(G[todo] + jitter * scale * eye)
+                ok = info == 0
+                sub = torch.nonzero(todo).squeeze(-1)
+                if bool(ok.any()):
+                    w[sub[ok]] = torch.cholesky_solve(b[todo][ok], L[ok])
+                todo[sub[ok]] = False
+                if not bool(todo.any()):
+                    break
+            pred = torch.einsum("bms,bm->bs", K_xs[idx], w.squeeze(-1))
+            resid = (ys - pred).norm(dim=-1)
+            sc = 100.0 * (1.0 - resid / denom)
+            sc[todo] = -torch.inf
+            sc[~torch.isfinite(sc)] = -torch.inf
+            scores[start : start + idx.shape[0]] = sc
+        bar.close()
     if not bool(torch.isfinite(scores).any()):
         raise NapasError(
             "random_best_of: no candidate subset gave a solvable SR system; check the "

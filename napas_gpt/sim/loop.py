@@ -176,27 +176,21 @@ def simulate(
     """Simulate the 6-DOF closed loop (module docstring) for a batch of experiments.
 
     Args:
-        reference: an x-y :class:`Trajectory` (z at ``z_reference``, rotations 0) or a
+        reference: an x-y :class:`Trajectory` (z at ``z_reference`` [m], rotations 0) or a
             6-DOF :class:`Reference` ((T x 6) or (B x T x 6)).
         controller: :func:`~napas_gpt.sim.control.design_controller` result; refused
             (NapasError with its margins) if unstable with the plant's true masses.
-        plant: the "real" stage: a :class:`Twin` (its static effects, drift, sensors,
-            dynamic/sensor effects) or a :class:`RigidBodyPlant`.
-        feedforward: augmentation on top of the rigid-body feedforward: None, ``"oracle"``,
-            a predictor file / loaded predictor / callable ``w -> F_hat``; or one per batch
-            element (a sequence).
-        seed: seeds noise, air-mount offsets and motion (per experiment streams).
+        plant: the "real" stage, a :class:`Twin` or a :class:`RigidBodyPlant` (which
+            brings its own noise levels; ``noise`` switches a Twin's on or off).
+        feedforward: on top of the rigid-body one (``rigid_body``: ``m a_ref + m g`` with
+            the design masses): None, ``"oracle"``, a predictor file / loaded predictor /
+            callable ``w -> F_hat``; or a sequence, one per batch element.
+        seed, shared_noise: seed of the per-experiment noise and air-mount streams; with
+            ``shared_noise`` every element sees the same (to compare feedforwards).
         batch: number of experiments B (default: from the reference / feedforward list).
-        noise: interferometer and pose-estimate noise on (a Twin plant only; a
-            RigidBodyPlant brings its own noise levels).
-        shared_noise: every batch element sees the same noise and air-mount motion (for
-            comparing feedforwards on one realisation).
-        rigid_body: add ``m a_ref + m g`` (design masses) to the feedforward.
         pose_offset: (6,) or (B x 6) air-mount offsets instead of random ones [m, rad].
         force_disturbance: extra exogenous wrench broadcastable to (B, T, 6) [N, N m].
-        z_reference: z level of a Trajectory reference [m].
-        options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`:
-            initial state, method, tolerance, passes, block length).
+        options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`).
 
     Returns:
         :class:`SimResult` (torch tensors; ``to_log(meta, index)`` gives a log).
