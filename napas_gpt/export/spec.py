@@ -18,10 +18,7 @@ The periodic term (all 8 inputs, physical period ``p`` in metres) exists only fo
     prediction(w) = output_mean + sum_m weights_m k(z(w), Z_m)
 
 This module holds the spec, its validation and its file format (:func:`save_spec`,
-:func:`load_spec`). :mod:`napas_gpt.export.oracle` evaluates it literally (the parity
-oracle of every exported format), :mod:`napas_gpt.export.folded` precomputes the fast
-form the exporters share, and :mod:`napas_gpt.export.meta` builds and checks the
-``meta.json`` stored in every exported file.
+:func:`load_spec`); :mod:`napas_gpt.export.oracle` evaluates it literally.
 """
 
 from __future__ import annotations

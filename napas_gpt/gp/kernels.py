@@ -136,43 +136,32 @@ class RBFPeriodicKernel(Kernel):
             - \sum_{v=1}^{D} \frac{\sin^2\big(\pi (x_v - x'_v)\, s_v / p\big)}{2 \lambda_{\sin}^2}
         \Big)
 
-    where
-
-    * :math:`\sigma_1^2` is :attr:`outputscale` (shape ``batch_shape``),
-    * :math:`\lambda_v` is :attr:`lengthscale` (``... x 1 x D`` with ARD, else ``... x 1 x 1``),
-    * :math:`p` is :attr:`period_length` (``... x 1 x 1``), **one** period shared by all
-      dimensions,
-    * :math:`\lambda_{\sin}` is :attr:`periodic_lengthscale` (``... x 1 x 1``), shared,
-    * :math:`s_v` is the non-trainable buffer :attr:`input_scale` (``... x 1 x D``, default 1).
+    with :math:`\sigma_1^2` = :attr:`outputscale` (``batch_shape``), :math:`\lambda_v` =
+    :attr:`lengthscale` (``... x 1 x D`` with ARD, else ``... x 1 x 1``), **one** shared
+    period :math:`p` = :attr:`period_length` and :math:`\lambda_{\sin}` =
+    :attr:`periodic_lengthscale` (``... x 1 x 1``), and the fixed buffer :math:`s_v` =
+    :attr:`input_scale` (``... x 1 x D``, default 1).
 
     This is the paper's parametrisation, *not* gpytorch's :class:`~gpytorch.kernels.PeriodicKernel`
     (:math:`\exp(-2 \sum_v \sin^2(\pi d_v/p)/\lambda)`, a period per dimension).
 
-    **Physical units of the period.** The GP model standardises its inputs,
-    :math:`z_v = (w_v - \mu_v)/s_v`, before they reach the kernel, but the coil-array period
-    :math:`p` is a length in metres acting on the physical inputs :math:`w`. Setting
-    :attr:`input_scale` to :math:`s` (via :meth:`set_input_scale`) makes the sine term act on
-    physical differences, since :math:`z_v - z'_v = (w_v - w'_v)/s_v`:
-
-    .. math::
-
-        \sin^2\big(\pi (z_v - z'_v)\, s_v / p\big) = \sin^2\big(\pi (w_v - w'_v) / p\big).
-
-    The RBF lengthscales :math:`\lambda_v` stay in standardised units.
+    **Physical units of the period.** The kernel sees standardised inputs
+    :math:`z_v = (w_v - \mu_v)/s_v`, but the coil-array period :math:`p` is in metres: with
+    :attr:`input_scale` = :math:`s` (:meth:`set_input_scale`) the sine term is
+    :math:`\sin^2(\pi (z_v - z'_v) s_v / p) = \sin^2(\pi (w_v - w'_v) / p)`. The RBF
+    lengthscales stay in standardised units.
 
     With ``periodic=False`` the sine term and its two parameters are not registered (so the
     hyperparameter counts are right): the ARD RBF kernel.
 
-    **Cost.** No ``D x N x M`` intermediate is formed. With :math:`\mathbf a = \mathbf x/\lambda`
-    (centred), the RBF part is the matmul-based squared distance
-    :math:`|\mathbf a|^2 + |\mathbf b|^2 - 2\mathbf a\cdot\mathbf b`, and the periodic part uses
-    :math:`\sum_v \sin^2(\theta_v - \theta'_v) = \tfrac12\big(D - F(\mathbf x) F(\mathbf x')^\top\big)`
-    with :math:`F = [\cos 2\theta, \sin 2\theta]` (``N x 2D``), :math:`\theta_v = \pi x_v s_v / p`.
-    Both, and :math:`\log\sigma_1^2`, are folded into one matmul of ``N x (3D + 2)`` feature
-    matrices, so a full evaluation is one matmul plus one ``exp`` over ``N x M`` (and the
-    backward one product plus two skinny matmuls). Rounding may make a squared distance
-    :math:`O(\epsilon |\mathbf a|^2)` negative; there is no square root, so this only scales
-    :math:`k` by :math:`1 + O(10^{-14})` and is not clamped.
+    **Cost.** No ``D x N x M`` intermediate: with :math:`\mathbf a = \mathbf x/\lambda`
+    (centred) the RBF part is :math:`|\mathbf a|^2 + |\mathbf b|^2 - 2\mathbf a\cdot\mathbf b`,
+    the periodic part :math:`\sum_v \sin^2(\theta_v - \theta'_v) = \tfrac12\big(D - F(\mathbf x)
+    F(\mathbf x')^\top\big)`, :math:`F = [\cos 2\theta, \sin 2\theta]`, :math:`\theta_v = \pi x_v
+    s_v / p`; both and :math:`\log\sigma_1^2` fold into one matmul of ``N x (3D + 2)``
+    features, then one ``exp`` (backward: one product, two skinny matmuls). A squared distance
+    rounded :math:`O(\epsilon |\mathbf a|^2)` below zero only scales :math:`k` by
+    :math:`1 + O(10^{-14})` (no square root), so it is not clamped.
 
     :param ard_num_dims: ``D`` for separate RBF lengthscales; ``None`` shares one
         lengthscale (and one input scale) over all dimensions.

@@ -9,11 +9,9 @@ Both the exact GP (inducing points = all N training inputs, weights
     m(w) = \bar y + \sum_m \mathrm{weights}_m\, k(z(w), Z_m), \qquad
     z(w) = (w - \mathrm{input\_mean}) / \mathrm{input\_scale},
 
-with the kernel of paper eq. 9 in standardised coordinates (RBF lengthscales
-:math:`\lambda_v`, outputscale :math:`\sigma_1^2`, optional periodic term with the period
-``period`` in metres and ``periodic_lengthscale``, optional linear term on
-``linear_dims``). :class:`PosteriorMean` holds exactly those numbers, no gpytorch objects,
-so the export stage can build its predictor spec without reaching back into the models.
+with the kernel of paper eq. 9 in standardised coordinates. :class:`PosteriorMean` holds
+exactly those numbers, no gpytorch objects, so the export stage never reaches back into
+the models.
 """
 
 from __future__ import annotations

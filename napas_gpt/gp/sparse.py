@@ -43,14 +43,12 @@ SR's predictive variance is *overconfident*: it goes to 0 (not to the prior vari
 from the inducing points, so :meth:`SubsetOfRegressors.predict` warns when asked for it and
 the exported spec leaves it out unless explicitly requested.
 
-**SGPR** (Titsias 2009) through :class:`gpytorch.kernels.InducingPointKernel`: with
-``ExactMarginalLogLikelihood`` in training mode it optimises the collapsed variational
-bound :math:`\log N(\mathbf y\mid 0, Q_{XX} + s^2 I) - \operatorname{tr}(K_{XX} - Q_{XX})/2s^2`
-over the hyperparameters *and* the inducing locations. Its posterior mean is the SR/DTC
-mean above with the learned ``Z`` and hyperparameters, which is how it is exported
-(:meth:`SparseGPR.to_subset_of_regressors`). gpytorch's default eval-mode prediction adds a
-diagonal (FITC-like) correction to the training covariance, which changes the mean
-slightly; :meth:`SparseGPR.predict_mean` switches it off so it returns the Titsias mean.
+**SGPR** (Titsias 2009, :class:`gpytorch.kernels.InducingPointKernel`) maximises the
+collapsed bound :math:`\log N(\mathbf y\mid 0, Q_{XX} + s^2 I) - \operatorname{tr}(K_{XX} -
+Q_{XX})/2s^2` over the hyperparameters *and* ``Z``; its posterior mean is the SR/DTC mean
+above, which is how it is exported (:meth:`SparseGPR.to_subset_of_regressors`).
+:meth:`SparseGPR.predict_mean` turns off gpytorch's eval-mode diagonal (FITC-like)
+correction, which would change the mean slightly.
 """
 
 from __future__ import annotations

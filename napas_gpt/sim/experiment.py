@@ -179,20 +179,14 @@ def run_validation(
 ) -> dict[str, Any]:
     """Run none / gp / oracle on the twin, write metrics, logs and the Fig. 5 analogue.
 
-    Args:
-        cfg: config with ``twin`` (required), optional ``trajectory``, ``control``,
-            ``sim`` and ``seed`` (see ``conf/simulate.yaml``).
-        out_dir: output folder: ``metrics.json``, ``log_none.npz``, ``log_gp.npz``,
-            ``log_oracle.npz``, ``fig_validation.png`` (+ ``speed_sweep.json`` if
-            ``sim.speed_sweep`` lists speeds).
-        predictor_path: exported predictor (``.pt`` / ``.pt2`` / spec); None runs only
-            none and oracle (and says so).
+    ``cfg`` needs ``twin`` and may set ``trajectory``, ``control``, ``sim`` and ``seed``
+    (``conf/simulate.yaml``). ``out_dir`` receives ``metrics.json``, ``log_<variant>.npz``,
+    ``fig_validation.png`` (and ``speed_sweep.json`` if ``sim.speed_sweep`` lists speeds).
+    Without ``predictor_path`` (``.pt`` / ``.pt2`` / spec) only none and oracle run.
 
-    Returns:
-        The metrics (also in ``metrics.json``): ``l2_*``, ``linf_*``, ``l2cv_*``,
-        ``linfcv_*`` for ``* in none, gp, oracle`` [m] (gp ones None without a
-        predictor), ``reduction_l2_pct``, ``oracle_reduction_l2_pct``,
-        ``gp_share_of_oracle_pct``, the other reductions, trajectory and run info.
+    Returns the metrics: ``l2_*``, ``linf_*``, ``l2cv_*``, ``linfcv_*`` for ``* in none,
+    gp, oracle`` [m] (gp ones None without a predictor), the reductions [%] (e.g.
+    ``reduction_l2_pct``, ``gp_share_of_oracle_pct``), trajectory and run info.
     """
     out = Path(out_dir)
     if cfg is None or cfg.get("twin") is None:

@@ -9,14 +9,8 @@ Signal flow per sample ``k`` and axis ``i`` (see :mod:`napas_gpt.sim.plant` for 
     F      = u_cmd + f(state) + e_z (F_dist(w_true) - m g) + f_exo     applied wrench
     q, v   <- exact ZOH double integrator of F
 
-Feedforward
------------
-``u_ff = m a_ref + e_z m g`` (rigid body, design masses of the controller) plus the learned
-augmentation on z: ``-F_dist_hat(w_ff)`` from an exported predictor *file* with
-``w_ff = [x_ref, y_ref, q_cm_meas]`` (paper Section 4: the reference replaces the measured
-x, y; the pose is the eddy-current estimate), or the ``oracle`` ``-F_dist(w_oracle)`` with
-the twin's true disturbance at the reference and the true pose (the best a static
-feedforward can do).
+Feedforward: ``u_ff = m a_ref + e_z m g`` (rigid body, the controller's design masses)
+plus, on z, the learned ``-F_dist_hat`` or the oracle (:mod:`~napas_gpt.sim.feedforward`).
 
 How it is computed
 ------------------

@@ -263,11 +263,7 @@ class FourthOrderProfile:
         half = 0.5 * total
         mirrored = times > half
         tau = np.where(mirrored, total - times, times)
-        # A boundary hit from the mirrored side belongs to the later segment of the
-        # full profile, i.e. to the earlier segment of the first half.
-        index_first = np.searchsorted(self._segment_starts, tau, side="right") - 1
-        index_mirror = np.searchsorted(self._segment_starts, tau, side="left") - 1
-        index = np.clip(np.where(mirrored, index_mirror, index_first), 0, 7)
+        index = _half_index(self._segment_starts, tau, mirrored)
         return self._from_first_half(times, tau, index, mirrored)
 
     def sample(self) -> tuple[FloatArray, ...]:
@@ -291,9 +287,7 @@ class FourthOrderProfile:
         mirrored = 2 * k > n_total
         k_tau = np.where(mirrored, n_total - k, k)
         half_starts = 2 * np.concatenate(([0], np.cumsum(durations_samples[:7])))
-        index_first = np.searchsorted(half_starts, 2 * k_tau, side="right") - 1
-        index_mirror = np.searchsorted(half_starts, 2 * k_tau, side="left") - 1
-        index = np.clip(np.where(mirrored, index_mirror, index_first), 0, 7)
+        index = _half_index(half_starts, 2 * k_tau, mirrored)
         times = k * self.ts
         tau = k_tau * self.ts
         pos, vel, acc, jerk, snap = self._from_first_half(times, tau, index, mirrored)
@@ -329,6 +323,14 @@ class FourthOrderProfile:
         vel, acc, jerk, snap = (np.where(rest, 0.0, x) for x in (vel, acc, jerk, snap))
         # +0.0 turns the -0.0 of a mirrored zero into +0.0.
         return tuple(direction * x + 0.0 for x in (pos, vel, acc, jerk, snap))  # type: ignore[return-value]
+
+
+def _half_index(starts: np.ndarray, tau: np.ndarray, mirrored: np.ndarray) -> NDArray[np.intp]:
+    """First-half segment (0..7) of each ``tau``; a boundary hit from the mirrored side
+    belongs to the later segment of the full profile, i.e. the earlier one of the first half."""
+    first = np.searchsorted(starts, tau, side="right") - 1
+    mirror = np.searchsorted(starts, tau, side="left") - 1
+    return np.clip(np.where(mirrored, mirror, first), 0, 7)
 
 
 def _first_half_states(
@@ -572,22 +574,14 @@ def xy_path(
     """Sampled x-y reference through ``waypoints`` with synchronised straight moves.
 
     Each move ``w_i -> w_{i+1}`` is a :func:`fourth_order_profile` of length
-    ``L_i = ||w_{i+1} - w_i||`` with the bounds applied to the path coordinate, mapped
-    onto x and y by the unit direction ``u_i``: ``pos = w_i + u_i s(t)``, so both axes
-    start and stop together and per-axis values are ``|u_i,x|`` and ``|u_i,y|`` times
-    the path values.
+    ``L_i = ||w_{i+1} - w_i||`` (the bounds ``vmax .. dmax`` > 0 apply to the path
+    coordinate), mapped onto the plane as ``pos = w_i + u_i s(t)`` with the unit direction
+    ``u_i``, so both axes start and stop together.
 
     Timeline: ``lead_in`` standstill, move 0, ``dwell``, move 1, ..., move K-2,
-    ``lead_out`` standstill, then one final rest sample. Standstill durations are
-    rounded up to whole samples. A zero-length move (repeated waypoint) takes no time.
-
-    Args:
-        waypoints: (K x 2) points [m], K >= 2, all inside ``stage_range``.
-        vmax, amax, jmax, dmax: path bounds (> 0) [m/s, m/s^2, m/s^3, m/s^4].
-        ts: sampling time (> 0) [s].
-        dwell: standstill between consecutive moves [s].
-        lead_in, lead_out: standstill before the first and after the last move [s].
-        stage_range: ``((xmin, xmax), (ymin, ymax))`` admissible positions [m].
+    ``lead_out`` standstill, then one final rest sample (standstills rounded up to whole
+    samples of ``ts`` > 0; a zero-length move takes no time). ``waypoints``: (K x 2) [m],
+    K >= 2, all inside ``stage_range`` ``((xmin, xmax), (ymin, ymax))``.
 
     Raises:
         NapasError: malformed or out-of-range waypoints, non-positive bounds or ts,
@@ -652,11 +646,8 @@ def xy_path(
     n_samples = cursor + n_lead_out + 1
 
     t = np.arange(n_samples) * ts
-    pos = np.empty((n_samples, 2))
-    vel = np.zeros((n_samples, 2))
-    acc = np.zeros((n_samples, 2))
-    jerk = np.zeros((n_samples, 2))
-    snap = np.zeros((n_samples, 2))
+    signals = {k: np.zeros((n_samples, 2)) for k in ("pos", "vel", "acc", "jerk", "snap")}
+    pos = signals["pos"]
     segment = np.full(n_samples, -1, dtype=np.int64)
     constant_velocity = np.zeros(n_samples, dtype=bool)
     phase = np.full(n_samples, int(Phase.STANDSTILL), dtype=np.int8)
@@ -674,11 +665,8 @@ def xy_path(
         # Drop the profile's final rest sample: it belongs to the following block.
         window = slice(seg.start_sample, seg.start_sample + n)
         point = seg._to_plane(t[window], s[:n], ds[:n], dds[:n], ddds[:n], dddds[:n])
-        pos[window] = point.pos
-        vel[window] = point.vel
-        acc[window] = point.acc
-        jerk[window] = point.jerk
-        snap[window] = point.snap
+        for key, values in signals.items():
+            values[window] = getattr(point, key)
         segment[window] = seg.index
         cruising = profile_segment[:n] == CONSTANT_VELOCITY_SEGMENT
         constant_velocity[window] = cruising
@@ -686,11 +674,7 @@ def xy_path(
 
     return Trajectory(
         t=t,
-        pos=pos,
-        vel=vel,
-        acc=acc,
-        jerk=jerk,
-        snap=snap,
+        **signals,
         segment=segment,
         constant_velocity=constant_velocity,
         phase=phase,
