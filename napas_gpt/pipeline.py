@@ -73,12 +73,9 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
             f"- twin force measurement noise (ground truth, not used by any tool): {truth.get('force_noise')} N"
         )
     report.section("1. Grid experiment (paper Section 3.1)", "\n".join(lines))
-    maps = [force_map(ds, exps[0]), force_map(ds, exps[1] if len(exps) > 1 else exps[0])]
-    figures.plot_force_maps(
-        maps,
-        [f"repetition {exps[0]}", f"repetition {exps[1] if len(exps) > 1 else exps[0]}"],
-        out / "fig_force_maps.png",
-    )
+    pair = exps[:2] if len(exps) > 1 else exps[:1] * 2
+    maps = [force_map(ds, e) for e in pair]
+    figures.plot_force_maps(maps, [f"repetition {e}" for e in pair], out / "fig_force_maps.png")
     report.figure(
         out / "fig_force_maps.png",
         "Fig. 3 analogue: two repetitions of the settled z disturbance on the grid",

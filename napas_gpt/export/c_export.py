@@ -12,10 +12,8 @@ constant as a ``static const double`` array printed with ``%.17g`` (round-trip e
     void   napas_ff_predict_checked_batch(const double *w, long n, double *out, int *ood);
     const char *napas_ff_meta_json(void);                /* the meta.json, as text    */
 
-``w`` is in the canonical input order (see the header comment), SI units. The output is
-clamped to ``+-NAPAS_FF_CLAMP``; a non-finite input gives 0 and is out of domain. "Out of
-domain" means outside the training box, non-finite, or (with a variance matrix) latent
-predictive std above the exported threshold -- the same rule as the torch predictors.
+``w`` in the canonical input order (see the header comment), SI units; output and
+out-of-domain rule as for the torch predictors (:mod:`napas_gpt.export.torch_export`).
 
 Speed: the exponent of every inducing point is ``b_m + g(w) . G_m - |u|^2 / 2`` with the
 24 features ``g`` computed once, ``G`` stored feature-major so the inner loop runs over
@@ -26,13 +24,12 @@ over inducing points vectorises (at ``-O3``; at ``-O2`` the ``exp`` loop stays s
 Exponents below ``log(sigma1^2) - 40`` give 0: those terms are below
 ``4e-18 sigma1^2 |weight|``, far under double rounding of the sum.
 
-:func:`compile_c_predictor` builds a shared library with the system compiler
-(``cc -O3 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
-For the machine it runs on, ``extra_flags=["-march=native", "-ffp-contract=fast"]`` (FMA)
-is faster (vectorised FMA); the default build is portable. Built with ``-fopenmp`` as well, the
-two batch functions spread their rows over the OpenMP threads (``OMP_NUM_THREADS``; from
-512 rows on), each row bitwise equal to the single-sample call. Loading a shared library runs native
-code: load only libraries you built yourself.
+:func:`compile_c_predictor` builds a shared library with the system compiler and
+:class:`CPredictor` calls it via ctypes. The default build is portable;
+``extra_flags=["-march=native", "-ffp-contract=fast"]`` is faster on the build machine
+(vectorised FMA). With ``-fopenmp`` the batch functions spread rows from 512 on over the
+OpenMP threads, each row bitwise equal to the single-sample call. Loading a shared
+library runs native code: load only libraries you built yourself.
 """
 
 from __future__ import annotations
@@ -323,13 +320,8 @@ def compile_c_predictor(
     compiler: str | None = None,
     extra_flags: Sequence[str] = (),
 ) -> Path:
-    """Build a shared library: ``cc -O3 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``.
-
-    The library is written atomically. ``extra_flags`` (e.g. ``["-march=native",
-    "-ffp-contract=fast"]`` for the build machine's vector units and FMA) are passed
-    through after the defaults. Compiler failures raise NapasError with the first
-    compiler message.
-    """
+    """Build a shared library: ``cc -O3 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``,
+    written atomically; a compiler failure raises NapasError with its first message."""
     c_path = Path(c_path)
     if not c_path.is_file():
         raise NapasError(f"C predictor source {c_path} does not exist")

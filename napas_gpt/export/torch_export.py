@@ -9,11 +9,10 @@ float64) to the F_z feedforward in N:
 
 * ``y = module(w)`` -- shape ``(B,)``, clamped to ``[-clamp, clamp]``; a row with a
   non-finite input gives ``y = 0`` (a NaN never reaches the actuator).
-* ``y, ood = module.forward_checked(w)`` -- the same ``y`` plus a bool ``(B,)`` flag that
-  is true where the input is outside the training-domain box ``[domain_low, domain_high]``,
-  non-finite, or (when the spec exported a ``variance_matrix``) where the latent
-  predictive std exceeds ``std_threshold``. A real-time loop should apply ``y`` and treat
-  ``ood`` as "do not trust the model here" (e.g. fade the feedforward out, log, alarm).
+* ``y, ood = module.forward_checked(w)`` -- the same ``y`` and a bool ``(B,)`` flag: the
+  input is outside the training-domain box ``[domain_low, domain_high]``, non-finite, or
+  (with an exported ``variance_matrix``) its latent predictive std exceeds
+  ``std_threshold``. Apply ``y``; treat ``ood`` as "do not trust the model here".
 * ``module.predictive_std(w)`` -- the latent predictive std (only with a variance matrix).
 
 A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
