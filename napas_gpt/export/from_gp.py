@@ -21,6 +21,7 @@ from napas_gpt.errors import NapasError
 from napas_gpt.export.spec import LINEAR_DIMS, PredictorSpec
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.posterior import PosteriorFields, PosteriorMean
+from napas_gpt.gp.sparse import check_finite_params
 from napas_gpt.io import json_safe, now_utc
 
 __all__ = ["check_spec_trained", "spec_from_exact", "spec_from_posterior"]
@@ -91,9 +92,7 @@ def check_spec_trained(spec: PredictorSpec, source: str = "predictor spec") -> N
 
 
 def _check_exact_model(model: DisturbanceGP, source: str) -> None:
-    for name, p in model.named_parameters():
-        if not bool(torch.isfinite(p).all()):
-            raise NapasError(f"{source}: hyperparameter {name} is not finite (NaN/Inf)")
+    check_finite_params(model, source)
     params = [p for p in model.parameters() if p.requires_grad]
     if params and all(bool((p == 0).all()) for p in params):
         raise NapasError(

@@ -229,14 +229,9 @@ class PredictorSpec(PosteriorFields):
         m = self.inducing.shape[0]
         if m == 0:
             raise NapasError("predictor spec has no inducing points (inducing has M=0 rows)")
-        shapes: dict[str, tuple[int, ...]] = {
-            "input_mean": (N_INPUTS,),
-            "input_scale": (N_INPUTS,),
-            "weights": (m,),
-            "rbf_lengthscale": (N_INPUTS,),
-            "domain_low": (N_INPUTS,),
-            "domain_high": (N_INPUTS,),
-        }
+        per_input = ("input_mean", "input_scale", "rbf_lengthscale", "domain_low", "domain_high")
+        shapes: dict[str, tuple[int, ...]] = {name: (N_INPUTS,) for name in per_input}
+        shapes["weights"] = (m,)
         linear, periodic = self.has_linear, self.has_periodic
         optional = {
             "linear_variance": (linear, (len(LINEAR_DIMS),)),

@@ -1,17 +1,13 @@
 """A training run with its deployable spec: what ``scripts/train.py`` and the main job run.
 
 :func:`train_and_export` calls the GP runner (:func:`napas_gpt.gp.runner.run_training`),
-and for a sparse model (``model=sr`` / ``model=sgpr``) builds its
-:class:`~napas_gpt.export.spec.PredictorSpec` -- out-of-domain box = training inputs'
-min / max widened by ``model.domain_margin`` RBF lengthscales, ``|output|`` bound =
-``model.clamp_factor * max |y_train|`` -- writes ``predictor_spec.pt``, and times the
-exported eager predictor (:class:`~napas_gpt.export.torch_export.GPMeanPredictor`, the
-module every torch artifact is made of) against the same closed form on the exact GP's
-N points. ``metrics.json`` is written last: a run dir with it is complete
-(:func:`~napas_gpt.export.pipeline.spec_from_run` relies on that).
-
-Latencies: medians over repeated eager calls under ``no_grad``, one sample (us) and a
-10k-row batch (ms), on validation inputs (tiled up to the batch size).
+and for a sparse model builds its :class:`~napas_gpt.export.spec.PredictorSpec`
+(out-of-domain box = training min / max widened by ``model.domain_margin`` RBF
+lengthscales, ``|output|`` bound = ``model.clamp_factor * max |y_train|``), writes
+``predictor_spec.pt`` and times the eager :class:`~napas_gpt.export.torch_export.GPMeanPredictor`
+against the same form on the exact GP's N points (:func:`measure_latency`).
+``metrics.json`` is written last: a run dir with it is complete (``spec_from_run`` relies
+on that).
 """
 
 from __future__ import annotations

@@ -19,10 +19,9 @@ With :math:`K = L L^\top` and :math:`\boldsymbol\alpha = K^{-1}\mathbf y` the gr
 
 (and :math:`\partial \mathcal L/\partial \sigma_e^2 = \mathrm{tr}\,\partial \mathcal L/\partial K`
 when the noise is passed separately). :func:`exact_mll` implements these in a custom
-:class:`torch.autograd.Function`:
-differentiating *through* ``torch.linalg.cholesky`` costs several triangular solves and
-Phi-products of ``N x N`` matrices, whereas :math:`K^{-1}` from ``torch.cholesky_inverse``
-is a single LAPACK ``potri``, several times cheaper (figures in ``docs/benchmarks.md``).
+:class:`torch.autograd.Function`: differentiating *through* ``torch.linalg.cholesky`` costs
+several ``N x N`` triangular solves and products, :math:`K^{-1}` from
+``torch.cholesky_inverse`` one LAPACK ``potri`` (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations

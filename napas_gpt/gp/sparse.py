@@ -76,6 +76,7 @@ from napas_gpt.progress import progress_bar
 __all__ = [
     "SparseGPR",
     "SubsetOfRegressors",
+    "check_finite_params",
     "check_num_inducing",
     "fit_sgpr",
     "fit_sr_hyperparameters",
@@ -94,7 +95,8 @@ def check_num_inducing(m: int, n: int) -> int:
     return m
 
 
-def _check_finite_params(module: torch.nn.Module, what: str) -> None:
+def check_finite_params(module: torch.nn.Module, what: str) -> None:
+    """NapasError naming ``what`` and the parameter if a hyperparameter is NaN or Inf."""
     for name, p in module.named_parameters():
         if not bool(torch.isfinite(p).all()):
             raise NapasError(f"{what}: hyperparameter {name} is not finite ({p.detach().tolist()})")
@@ -156,7 +158,7 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
         self.register_buffer("train_y_centered", train_y_centered.clone())
         self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self._warned_std = False
-        _check_finite_params(self, "SR model")
+        check_finite_params(self, "SR model")
 
     # -- construction --------------------------------------------------------------------
     @classmethod
@@ -187,7 +189,7 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
     # -- the factorisation everything uses -----------------------------------------------
     def _factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """``(L_Z, A, L_B, s^2)`` of the module docstring (differentiable)."""
-        _check_finite_params(self, "SR model")
+        check_finite_params(self, "SR model")
         z, x = self.inducing_z, self.train_z
         L_z, _ = cholesky_with_jitter(self.kernel_matrix(z))
         A = torch.linalg.solve_triangular(L_z, self.kernel_matrix(z, x), upper=False)
@@ -370,7 +372,7 @@ class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
         self.rbf, self.linear = kernel_parts(base_kernel)
         self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self.to(DTYPE)
-        _check_finite_params(self, "SGPR model")
+        check_finite_params(self, "SGPR model")
 
     @classmethod
     def from_exact(cls, model: DisturbanceGP, inducing_z: Tensor) -> SparseGPR:

@@ -1,12 +1,8 @@
 r"""Re-simulating a logged experiment (the machine's or the twin's) on a nominal plant.
 
-This takes a :class:`~napas_gpt.data.log.ClosedLoopLog` (the machine's or the
-twin's), its reference, pose estimate (as the true pose of the model) and logged
-feedforward, and simulates a *nominal* plant (:meth:`RigidBodyPlant.nominal`: rigid body,
-optionally the learned ``F_dist_hat`` as a plant term, candidate effects) without noise.
-Both methods are torch end to end, so ``result.error`` is differentiable w.r.t. effect
-parameters made trainable with :meth:`~napas_gpt.effects.LoopEffect.trainable`
-(``"fixed_point"`` differentiates the unrolled passes; ``"dense"`` the per-step loop).
+Both solver methods are torch end to end, so ``result.error`` is differentiable w.r.t.
+effect parameters made trainable with :meth:`~napas_gpt.effects.LoopEffect.trainable`
+(``"fixed_point"`` through the unrolled passes, ``"dense"`` through the per-step loop).
 
 This module does not import the twin: the gap diagnosis replays real logs through it.
 """
@@ -46,13 +42,13 @@ def replay(
     extra_effects: Sequence[DynamicEffect | SensorEffect] = (),
     options: LoopOptions = DEFAULT_OPTIONS,
 ) -> SimResult:
-    """Re-simulate a logged experiment on a nominal model (module docstring).
+    """Re-simulate ``log`` on a nominal model, without noise.
 
     The log's reference, its pose estimate ``q_cm`` (used as the model's true pose) and,
-    with ``feedforward="logged"``, its feedforward wrench are the exogenous inputs; the
-    model adds no noise. ``"rigid_body"`` recomputes ``m a_ref + m g`` from the logged
-    reference (second difference); a predictor (file / loaded / callable) adds the
-    learned z feedforward on top of that. ``plant_model`` is typically
+    with ``feedforward="logged"``, its feedforward wrench are the exogenous inputs.
+    ``"rigid_body"`` recomputes ``m a_ref + m g`` from the logged reference (second
+    difference); a predictor (file / loaded / callable) adds the learned z feedforward on
+    top of that. ``plant_model`` is typically
     :meth:`RigidBodyPlant.nominal` (``static_model=`` the learned ``F_dist_hat`` as a plant
     term); ``extra_effects`` are candidate effects added to it. Compare ``result.error``
     with ``log.error``; with trainable effect parameters the comparison is differentiable.
