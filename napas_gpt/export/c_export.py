@@ -12,10 +12,8 @@ constant as a ``static const double`` array printed with ``%.17g`` (round-trip e
     void   napas_ff_predict_checked_batch(const double *w, long n, double *out, int *ood);
     const char *napas_ff_meta_json(void);                /* the meta.json, as text    */
 
-``w`` is in the canonical input order (see the header comment), SI units. The output is
-clamped to ``+-NAPAS_FF_CLAMP``; a non-finite input gives 0 and is out of domain. "Out of
-domain" means outside the training box, non-finite, or (with a variance matrix) latent
-predictive std above the exported threshold -- the same rule as the torch predictors.
+``w`` in the canonical input order (see the header comment), SI units; output and
+out-of-domain rule as for the torch predictors (:mod:`napas_gpt.export.torch_export`).
 
 Speed: the exponent of every inducing point is ``b_m + g(w) . G_m - |u|^2 / 2`` with the
 24 features ``g`` computed once, ``G`` stored feature-major so the inner loop runs over
@@ -26,13 +24,12 @@ over inducing points vectorises (at ``-O3``; at ``-O2`` the ``exp`` loop stays s
 Exponents below ``log(sigma1^2) - 40`` give 0: those terms are below
 ``4e-18 sigma1^2 |weight|``, far under double rounding of the sum.
 
-:func:`compile_c_predictor` builds a shared library with the system compiler
-(``cc -O3 -std=c99 -shared -fPIC ... -lm``) and :class:`CPredictor` calls it via ctypes.
-For the machine it runs on, ``extra_flags=["-march=native", "-ffp-contract=fast"]`` (FMA)
-is faster (vectorised FMA); the default build is portable. Built with ``-fopenmp`` as well, the
-two batch functions spread their rows over the OpenMP threads (``OMP_NUM_THREADS``; from
-512 rows on), each row bitwise equal to the single-sample call. Loading a shared library runs native
-code: load only libraries you built yourself.
+:func:`compile_c_predictor` builds a shared library with the system compiler and
+:class:`CPredictor` calls it via ctypes. The default build is portable;
+``extra_flags=["-march=native", "-ffp-contract=fast"]`` is faster on the build machine
+(vectorised FMA). With ``-fopenmp`` the batch functions spread rows from 512 on over the
+OpenMP threads, each row bitwise equal to the single-sample call. Loading a shared
+library runs native code: load only libraries you built yourself.
 """
 
 from __future__ import annotations
@@ -323,13 +320,8 @@ def compile_c_predictor(
     compiler: str | None = None,
     extra_flags: Sequence[str] = (),
 ) -> Path:
-    """Build a shared library: ``cc -O3 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``.
-
-    The library is written atomically. ``extra_flags`` (e.g. ``["-march=native",
-    "-ffp-contract=fast"]`` for the build machine's vector units and FMA) are passed
-    through after the defaults. Compiler failures raise NapasError with the first
-    compiler message.
-    """
+    """Build a shared library: ``cc -O3 -std=c99 -shared -fPIC [extra] -o out_lib c_path -lm``,
+    written atomically; a compiler failure raises NapasError with its first message."""
     c_path = Path(c_path)
     if not c_path.is_file():
         raise NapasError(f"C predictor source {c_path} does not exist")
@@ -355,6 +347,15 @@ def compile_c_predictor(
 # ---------------------------------------------------------------------- ctypes wrapper
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _INT_P = ctypes.POINTER(ctypes.c_int)
+_SIGNATURES: dict[str, tuple[list[Any], Any]] = {
+    "predict": ([_DOUBLE_P], ctypes.c_double),
+    "out_of_domain": ([_DOUBLE_P], ctypes.c_int),
+    "predict_checked": ([_DOUBLE_P, _INT_P], ctypes.c_double),
+    "predict_batch": ([_DOUBLE_P, ctypes.c_long, _DOUBLE_P], None),
+    "predict_checked_batch": ([_DOUBLE_P, ctypes.c_long, _DOUBLE_P, _INT_P], None),
+    "meta_json": ([], ctypes.c_char_p),
+}
+"""Argument and result types of the generated API functions ``<name>_<key>``."""
 
 
 class CPredictor:
@@ -368,55 +369,41 @@ class CPredictor:
         if not self.path.is_file():
             raise NapasError(f"C predictor library {self.path} does not exist")
         try:
-            lib = ctypes.CDLL(str(self.path.resolve()))
-            self._predict = getattr(lib, f"{name}_predict")
-            self._ood = getattr(lib, f"{name}_out_of_domain")
-            self._checked = getattr(lib, f"{name}_predict_checked")
-            self._batch = getattr(lib, f"{name}_predict_batch")
-            self._checked_batch = getattr(lib, f"{name}_predict_checked_batch")
-            meta_fn = getattr(lib, f"{name}_meta_json")
+            self._lib = ctypes.CDLL(str(self.path.resolve()))
+            self._fn = {key: getattr(self._lib, f"{name}_{key}") for key in _SIGNATURES}
         except (OSError, AttributeError) as err:
             raise NapasError(
                 f"C predictor library {self.path} could not be loaded ({err})"
             ) from None
-        self._lib = lib
-        self._predict.argtypes = [_DOUBLE_P]
-        self._predict.restype = ctypes.c_double
-        self._ood.argtypes = [_DOUBLE_P]
-        self._ood.restype = ctypes.c_int
-        self._checked.argtypes = [_DOUBLE_P, _INT_P]
-        self._checked.restype = ctypes.c_double
-        self._batch.argtypes = [_DOUBLE_P, ctypes.c_long, _DOUBLE_P]
-        self._batch.restype = None
-        self._checked_batch.argtypes = [_DOUBLE_P, ctypes.c_long, _DOUBLE_P, _INT_P]
-        self._checked_batch.restype = None
-        meta_fn.argtypes = []
-        meta_fn.restype = ctypes.c_char_p
-        self.meta: dict[str, Any] = parse_meta(meta_fn(), f"C predictor library {self.path}")
+        for key, (args, result) in _SIGNATURES.items():
+            self._fn[key].argtypes, self._fn[key].restype = args, result
+        meta = self._fn["meta_json"]()
+        self.meta: dict[str, Any] = parse_meta(meta, f"C predictor library {self.path}")
 
-    def _one(self, w: Sequence[float] | np.ndarray) -> np.ndarray:
+    def _one(self, w: Sequence[float] | np.ndarray) -> Any:
+        """One input of 8 values as a ``double *``."""
         vals = np.ascontiguousarray(np.asarray(w, dtype=np.float64).ravel())
         if vals.shape != (N_INPUTS,):
             raise NapasError(
                 f"C predictor {self.path} expects {N_INPUTS} inputs, got shape {np.shape(w)}"
             )
-        return vals
+        return vals.ctypes.data_as(_DOUBLE_P)  # the pointer keeps vals alive
 
     def predict(self, w: Sequence[float] | np.ndarray) -> float:
         """Clamped prediction for one input of 8 values."""
-        vals = self._one(w)
-        return float(self._predict(vals.ctypes.data_as(_DOUBLE_P)))
+        return float(self._fn["predict"](self._one(w)))
 
     def out_of_domain(self, w: Sequence[float] | np.ndarray) -> bool:
         """Out-of-domain flag for one input of 8 values."""
-        vals = self._one(w)
-        return bool(self._ood(vals.ctypes.data_as(_DOUBLE_P)))
+        return bool(self._fn["out_of_domain"](self._one(w)))
 
     def predict_batch(self, w: Any) -> np.ndarray:
         """Clamped predictions (B,) for inputs (B, 8) in one C call."""
         arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
-        self._batch(arr.ctypes.data_as(_DOUBLE_P), arr.shape[0], out.ctypes.data_as(_DOUBLE_P))
+        self._fn["predict_batch"](
+            arr.ctypes.data_as(_DOUBLE_P), arr.shape[0], out.ctypes.data_as(_DOUBLE_P)
+        )
         return out
 
     def predict_checked_batch(self, w: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -424,7 +411,7 @@ class CPredictor:
         arr = input_rows(w, f"C predictor {self.path}")
         out = np.empty(arr.shape[0], dtype=np.float64)
         ood = np.empty(arr.shape[0], dtype=np.intc)
-        self._checked_batch(
+        self._fn["predict_checked_batch"](
             arr.ctypes.data_as(_DOUBLE_P),
             arr.shape[0],
             out.ctypes.data_as(_DOUBLE_P),

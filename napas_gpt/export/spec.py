@@ -18,10 +18,7 @@ The periodic term (all 8 inputs, physical period ``p`` in metres) exists only fo
     prediction(w) = output_mean + sum_m weights_m k(z(w), Z_m)
 
 This module holds the spec, its validation and its file format (:func:`save_spec`,
-:func:`load_spec`). :mod:`napas_gpt.export.oracle` evaluates it literally (the parity
-oracle of every exported format), :mod:`napas_gpt.export.folded` precomputes the fast
-form the exporters share, and :mod:`napas_gpt.export.meta` builds and checks the
-``meta.json`` stored in every exported file.
+:func:`load_spec`); :mod:`napas_gpt.export.oracle` evaluates it literally.
 """
 
 from __future__ import annotations
@@ -41,7 +38,7 @@ import torch
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.posterior import PosteriorFields
-from napas_gpt.io import atomic_path
+from napas_gpt.io import atomic_path, first_line
 
 KERNELS: tuple[str, ...] = ("rbf", "linear_rbf", "linear_rbf_periodic")
 """Supported kernel names."""
@@ -75,14 +72,6 @@ _FLOAT_FIELDS: tuple[str, ...] = (
 )
 
 
-def _has_linear(kernel: str) -> bool:
-    return kernel in ("linear_rbf", "linear_rbf_periodic")
-
-
-def _has_periodic(kernel: str) -> bool:
-    return kernel == "linear_rbf_periodic"
-
-
 def as_array(value: Any, name: str) -> np.ndarray:
     """Convert a tensor / array / list to a float64 numpy array (copy)."""
     if isinstance(value, torch.Tensor):
@@ -103,16 +92,10 @@ def input_rows(w: Any, what: str) -> np.ndarray:
 
 
 def _to_float(value: Any, name: str) -> float:
-    if hasattr(value, "detach"):
-        if value.numel() != 1:
+    if isinstance(value, (torch.Tensor, np.ndarray)):
+        if (value.numel() if isinstance(value, torch.Tensor) else value.size) != 1:
             raise NapasError(
                 f"predictor spec field {name} must be a scalar, got shape {tuple(value.shape)}"
-            )
-        value = value.item()
-    if isinstance(value, np.ndarray):
-        if value.size != 1:
-            raise NapasError(
-                f"predictor spec field {name} must be a scalar, got shape {value.shape}"
             )
         value = value.item()
     if isinstance(value, bool):
@@ -210,12 +193,12 @@ class PredictorSpec(PosteriorFields):
     @property
     def has_linear(self) -> bool:
         """Whether the kernel has the linear term on dims (0, 1)."""
-        return _has_linear(self.kernel)
+        return self.kernel in ("linear_rbf", "linear_rbf_periodic")
 
     @property
     def has_periodic(self) -> bool:
         """Whether the kernel has the periodic term."""
-        return _has_periodic(self.kernel)
+        return self.kernel == "linear_rbf_periodic"
 
     @property
     def has_variance(self) -> bool:
@@ -246,14 +229,9 @@ class PredictorSpec(PosteriorFields):
         m = self.inducing.shape[0]
         if m == 0:
             raise NapasError("predictor spec has no inducing points (inducing has M=0 rows)")
-        shapes: dict[str, tuple[int, ...]] = {
-            "input_mean": (N_INPUTS,),
-            "input_scale": (N_INPUTS,),
-            "weights": (m,),
-            "rbf_lengthscale": (N_INPUTS,),
-            "domain_low": (N_INPUTS,),
-            "domain_high": (N_INPUTS,),
-        }
+        per_input = ("input_mean", "input_scale", "rbf_lengthscale", "domain_low", "domain_high")
+        shapes: dict[str, tuple[int, ...]] = {name: (N_INPUTS,) for name in per_input}
+        shapes["weights"] = (m,)
         linear, periodic = self.has_linear, self.has_periodic
         optional = {
             "linear_variance": (linear, (len(LINEAR_DIMS),)),
@@ -406,7 +384,7 @@ def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile
         bad = zf.testzip()
     except Exception as err:  # truncated data, bad local headers, bad deflate stream
         zf.close()
-        raise NapasError(f"{what} {path} is corrupted ({_first_line(err)})") from None
+        raise NapasError(f"{what} {path} is corrupted ({first_line(err)})") from None
     if bad is not None:
         zf.close()
         raise NapasError(f"{what} {path} is corrupted (CRC mismatch in member {bad})")
@@ -421,14 +399,9 @@ def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, bad pickle, disallowed global ...
         raise NapasError(
-            f"predictor spec file {path} is corrupted or not a spec ({_first_line(err)})"
+            f"predictor spec file {path} is corrupted or not a spec ({first_line(err)})"
         ) from None
     try:
         return PredictorSpec.from_dict(data)
     except NapasError as err:
         raise NapasError(f"{path}: {err}") from None
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0] if text else ''}"[:300]

@@ -19,10 +19,9 @@ With :math:`K = L L^\top` and :math:`\boldsymbol\alpha = K^{-1}\mathbf y` the gr
 
 (and :math:`\partial \mathcal L/\partial \sigma_e^2 = \mathrm{tr}\,\partial \mathcal L/\partial K`
 when the noise is passed separately). :func:`exact_mll` implements these in a custom
-:class:`torch.autograd.Function`:
-differentiating *through* ``torch.linalg.cholesky`` costs several triangular solves and
-Phi-products of ``N x N`` matrices, whereas :math:`K^{-1}` from ``torch.cholesky_inverse``
-is a single LAPACK ``potri``, several times cheaper (figures in ``docs/benchmarks.md``).
+:class:`torch.autograd.Function`: differentiating *through* ``torch.linalg.cholesky`` costs
+several ``N x N`` triangular solves and products, :math:`K^{-1}` from
+``torch.cholesky_inverse`` one LAPACK ``potri`` (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -135,12 +134,8 @@ class _ExactMLL(torch.autograd.Function):
 
 
 def exact_mll(K: Tensor, y: Tensor, noise: Tensor | float | None = None) -> Tensor:
-    r"""Exact Gaussian log marginal likelihood divided by ``N``, with fast gradients.
-
-    .. math::
-
-        \mathcal L(K, \mathbf y) = \frac1N\Big(-\tfrac12 \mathbf y^\top K^{-1}\mathbf y
-            - \tfrac12 \log\det K - \tfrac N2 \log 2\pi\Big)
+    r"""Exact Gaussian log marginal likelihood divided by ``N`` (module docstring), with
+    fast gradients.
 
     :param K: ``N x N`` covariance of ``y``, including the noise on its diagonal unless
         ``noise`` is given; only its lower triangle is read (it must be symmetric). Jitter is
@@ -149,9 +144,7 @@ def exact_mll(K: Tensor, y: Tensor, noise: Tensor | float | None = None) -> Tens
     :param noise: optional noise variance :math:`\sigma_e^2` (one element) to add to the
         diagonal, i.e. ``exact_mll(K, y, noise) == exact_mll(K + noise * I, y)``, but cheaper
         (no ``N x N`` identity forward or backward); differentiable.
-    :returns: scalar tensor; differentiable w.r.t. ``K`` (symmetric gradient
-        :math:`(\alpha\alpha^\top - K^{-1})/2N`), ``y`` (:math:`-\alpha/N`) and ``noise``
-        (the trace of the ``K`` gradient).
+    :returns: scalar tensor, differentiable w.r.t. ``K``, ``y`` and ``noise``.
     :raises NapasError: ``K`` is not positive definite even with jitter.
     """
     if K.dim() != 2 or y.dim() != 1 or K.shape != (y.shape[0], y.shape[0]):

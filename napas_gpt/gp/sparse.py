@@ -43,14 +43,12 @@ SR's predictive variance is *overconfident*: it goes to 0 (not to the prior vari
 from the inducing points, so :meth:`SubsetOfRegressors.predict` warns when asked for it and
 the exported spec leaves it out unless explicitly requested.
 
-**SGPR** (Titsias 2009) through :class:`gpytorch.kernels.InducingPointKernel`: with
-``ExactMarginalLogLikelihood`` in training mode it optimises the collapsed variational
-bound :math:`\log N(\mathbf y\mid 0, Q_{XX} + s^2 I) - \operatorname{tr}(K_{XX} - Q_{XX})/2s^2`
-over the hyperparameters *and* the inducing locations. Its posterior mean is the SR/DTC
-mean above with the learned ``Z`` and hyperparameters, which is how it is exported
-(:meth:`SparseGPR.to_subset_of_regressors`). gpytorch's default eval-mode prediction adds a
-diagonal (FITC-like) correction to the training covariance, which changes the mean
-slightly; :meth:`SparseGPR.predict_mean` switches it off so it returns the Titsias mean.
+**SGPR** (Titsias 2009, :class:`gpytorch.kernels.InducingPointKernel`) maximises the
+collapsed bound :math:`\log N(\mathbf y\mid 0, Q_{XX} + s^2 I) - \operatorname{tr}(K_{XX} -
+Q_{XX})/2s^2` over the hyperparameters *and* ``Z``; its posterior mean is the SR/DTC mean
+above, which is how it is exported (:meth:`SparseGPR.to_subset_of_regressors`).
+:meth:`SparseGPR.predict_mean` turns off gpytorch's eval-mode diagonal (FITC-like)
+correction, which would change the mean slightly.
 """
 
 from __future__ import annotations
@@ -78,6 +76,7 @@ from napas_gpt.progress import progress_bar
 __all__ = [
     "SparseGPR",
     "SubsetOfRegressors",
+    "check_finite_params",
     "check_num_inducing",
     "fit_sgpr",
     "fit_sr_hyperparameters",
@@ -96,7 +95,8 @@ def check_num_inducing(m: int, n: int) -> int:
     return m
 
 
-def _check_finite_params(module: torch.nn.Module, what: str) -> None:
+def check_finite_params(module: torch.nn.Module, what: str) -> None:
+    """NapasError naming ``what`` and the parameter if a hyperparameter is NaN or Inf."""
     for name, p in module.named_parameters():
         if not bool(torch.isfinite(p).all()):
             raise NapasError(f"{what}: hyperparameter {name} is not finite ({p.detach().tolist()})")
@@ -115,15 +115,10 @@ def _check_inducing(z: Tensor, n: int) -> Tensor:
 class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
     r"""Subset-of-Regressors GP (see the module docstring for the math).
 
-    Args:
-        kernel: the covariance (a :func:`~napas_gpt.gp.kernels.build_kernel` structure);
-            used as is (copy it first if it must not change, see :meth:`from_exact`).
-        likelihood: Gaussian likelihood carrying the noise variance :math:`s^2`.
-        inducing_z: M x 8 inducing points, standardised.
-        train_z: N x 8 standardised training inputs.
-        train_y_centered: N centred targets.
-        input_mean, input_scale, output_mean: the standardisation (physical units).
-        kernel_name: ``rbf``, ``linear_rbf`` or ``linear_rbf_periodic``.
+    ``kernel`` (a :func:`~napas_gpt.gp.kernels.build_kernel` structure) and ``likelihood``
+    (noise :math:`s^2`) are used as is (:meth:`from_exact` copies them); ``inducing_z``
+    (M x 8), ``train_z`` (N x 8) standardised, ``train_y_centered`` (N); the
+    standardisation and ``kernel_name`` as in :class:`DisturbanceGP`.
 
     Raises:
         NapasError: M < 1, M > N, bad shapes or non-finite hyperparameters.
@@ -163,7 +158,7 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
         self.register_buffer("train_y_centered", train_y_centered.clone())
         self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self._warned_std = False
-        _check_finite_params(self, "SR model")
+        check_finite_params(self, "SR model")
 
     # -- construction --------------------------------------------------------------------
     @classmethod
@@ -194,14 +189,13 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
     # -- the factorisation everything uses -----------------------------------------------
     def _factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """``(L_Z, A, L_B, s^2)`` of the module docstring (differentiable)."""
-        _check_finite_params(self, "SR model")
+        check_finite_params(self, "SR model")
         z, x = self.inducing_z, self.train_z
         L_z, _ = cholesky_with_jitter(self.kernel_matrix(z))
         A = torch.linalg.solve_triangular(L_z, self.kernel_matrix(z, x), upper=False)
         s2 = self.noise_variance()
         eye = torch.eye(A.shape[0], dtype=A.dtype, device=A.device)
-        # B's eigenvalues are >= s^2 > 0: a plain Cholesky cannot fail here unless the
-        # hyperparameters are absurd, and then cholesky_with_jitter says so.
+        # B's eigenvalues are >= s^2 > 0: only absurd hyperparameters need jitter here.
         L_b, _ = cholesky_with_jitter(A @ A.mT + s2 * eye)
         return L_z, A, L_b, s2
 
@@ -350,12 +344,8 @@ def fit_sr_hyperparameters(
 class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
     """SGPR (Titsias' collapsed bound) via :class:`gpytorch.kernels.InducingPointKernel`.
 
-    Args:
-        train_z: N x 8 standardised training inputs; ``train_y_centered`` (N).
-        base_kernel: the covariance being approximated (used as is).
-        likelihood: Gaussian likelihood (noise).
-        inducing_z: M x 8 initial inducing points (standardised; copied, then learned).
-        input_mean, input_scale, output_mean, kernel_name: as in :class:`DisturbanceGP`.
+    Arguments as for :class:`SubsetOfRegressors`; ``base_kernel`` is the covariance being
+    approximated, ``inducing_z`` the initial points (copied, then learned).
     """
 
     def __init__(
@@ -382,7 +372,7 @@ class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
         self.rbf, self.linear = kernel_parts(base_kernel)
         self._register_standardisation(input_mean, input_scale, output_mean, kernel_name)
         self.to(DTYPE)
-        _check_finite_params(self, "SGPR model")
+        check_finite_params(self, "SGPR model")
 
     @classmethod
     def from_exact(cls, model: DisturbanceGP, inducing_z: Tensor) -> SparseGPR:

@@ -9,14 +9,8 @@ Signal flow per sample ``k`` and axis ``i`` (see :mod:`napas_gpt.sim.plant` for 
     F      = u_cmd + f(state) + e_z (F_dist(w_true) - m g) + f_exo     applied wrench
     q, v   <- exact ZOH double integrator of F
 
-Feedforward
------------
-``u_ff = m a_ref + e_z m g`` (rigid body, design masses of the controller) plus the learned
-augmentation on z: ``-F_dist_hat(w_ff)`` from an exported predictor *file* with
-``w_ff = [x_ref, y_ref, q_cm_meas]`` (paper Section 4: the reference replaces the measured
-x, y; the pose is the eddy-current estimate), or the ``oracle`` ``-F_dist(w_oracle)`` with
-the twin's true disturbance at the reference and the true pose (the best a static
-feedforward can do).
+Feedforward: ``u_ff = m a_ref + e_z m g`` (rigid body, the controller's design masses)
+plus, on z, the learned ``-F_dist_hat`` or the oracle (:mod:`~napas_gpt.sim.feedforward`).
 
 How it is computed
 ------------------
@@ -176,27 +170,21 @@ def simulate(
     """Simulate the 6-DOF closed loop (module docstring) for a batch of experiments.
 
     Args:
-        reference: an x-y :class:`Trajectory` (z at ``z_reference``, rotations 0) or a
+        reference: an x-y :class:`Trajectory` (z at ``z_reference`` [m], rotations 0) or a
             6-DOF :class:`Reference` ((T x 6) or (B x T x 6)).
         controller: :func:`~napas_gpt.sim.control.design_controller` result; refused
             (NapasError with its margins) if unstable with the plant's true masses.
-        plant: the "real" stage: a :class:`Twin` (its static effects, drift, sensors,
-            dynamic/sensor effects) or a :class:`RigidBodyPlant`.
-        feedforward: augmentation on top of the rigid-body feedforward: None, ``"oracle"``,
-            a predictor file / loaded predictor / callable ``w -> F_hat``; or one per batch
-            element (a sequence).
-        seed: seeds noise, air-mount offsets and motion (per experiment streams).
+        plant: the "real" stage, a :class:`Twin` or a :class:`RigidBodyPlant` (which
+            brings its own noise levels; ``noise`` switches a Twin's on or off).
+        feedforward: on top of the rigid-body one (``rigid_body``: ``m a_ref + m g`` with
+            the design masses): None, ``"oracle"``, a predictor file / loaded predictor /
+            callable ``w -> F_hat``; or a sequence, one per batch element.
+        seed, shared_noise: seed of the per-experiment noise and air-mount streams; with
+            ``shared_noise`` every element sees the same (to compare feedforwards).
         batch: number of experiments B (default: from the reference / feedforward list).
-        noise: interferometer and pose-estimate noise on (a Twin plant only; a
-            RigidBodyPlant brings its own noise levels).
-        shared_noise: every batch element sees the same noise and air-mount motion (for
-            comparing feedforwards on one realisation).
-        rigid_body: add ``m a_ref + m g`` (design masses) to the feedforward.
         pose_offset: (6,) or (B x 6) air-mount offsets instead of random ones [m, rad].
         force_disturbance: extra exogenous wrench broadcastable to (B, T, 6) [N, N m].
-        z_reference: z level of a Trajectory reference [m].
-        options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`:
-            initial state, method, tolerance, passes, block length).
+        options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`).
 
     Returns:
         :class:`SimResult` (torch tensors; ``to_log(meta, index)`` gives a log).
