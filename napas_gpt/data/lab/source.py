@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from napas_gpt.data.dataset import read_arrays
 from napas_gpt.data.lab.tree import ObjectNode, is_numeric, materialize, shape_of
 from napas_gpt.errors import NapasError
 
@@ -305,19 +306,12 @@ def _raster(xs: list[Any], y: dict[str, Any]) -> Any:
 
 
 def _read_npz(path: Path) -> dict[str, Any]:
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            out: dict[str, Any] = {}
-            for k in f.files:
-                v = f[k]
-                out[k] = str(v.item()) if v.dtype.kind in "US" and v.ndim == 0 else v
-            return out
-    except ValueError as err:
-        raise NapasError(
-            f"{path}: file holds pickled objects, refused for safety ({err})"
-        ) from None
-    except Exception as err:
-        raise NapasError(f"{path}: cannot read .npz file ({type(err).__name__}: {err})") from None
+    """A flat ``.npz`` (:func:`napas_gpt.data.dataset.read_arrays`, nothing unpickled), its
+    0-d string arrays as ``str``."""
+    return {
+        k: str(v.item()) if v.dtype.kind in "US" and v.ndim == 0 else v
+        for k, v in read_arrays(path).items()
+    }
 
 
 def open_source(path: str | Path) -> SourceFile:
