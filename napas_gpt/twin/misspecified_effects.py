@@ -6,7 +6,8 @@ crosstalk ``k F_cmd`` into z, a pure delay, a gain error, an interferometer peri
 at 316.4 nm (2 harmonics). These plug-ins give a "real" machine effects of *another* form,
 for a misspecified benchmark, each physically motivated and of a realistic (or, where
 said, detectability-driven) size; they plug in like :mod:`napas_gpt.twin.loop_effects`
-(interface and causality rules in :mod:`napas_gpt.effects`)::
+(interface and causality rules in :mod:`napas_gpt.effects`). One concept, the benchmark's
+family of misspecified effects, kept in one file although it passes 600 lines::
 
     plant = plant_from_twin(twin, effects=[AmplifierLag(), FlexibleMode()])
     result = simulate(traj, design_controller(), plant, seed=0)
