@@ -3,6 +3,7 @@ GP on one, and the CLI configs composed from ``conf/``."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import pytest
@@ -72,3 +73,11 @@ def compose_config():
             return compose(config_name=name, overrides=overrides or [])
 
     return _compose
+
+
+@pytest.fixture(scope="module")
+def light_twin(twin):
+    """The twin without its expensive random-field effect (the dense loop calls F_dist per step)."""
+    light = copy.deepcopy(twin)
+    light.effects["magnet_inconsistency"].enabled = False
+    return light

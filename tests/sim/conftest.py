@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
 
@@ -35,11 +33,3 @@ def short_move():
     return xy_path(
         [[0.03, 0.02], [0.03, 0.04]], 0.02, 0.2, 5.0, 200.0, TS, lead_in=0.2, lead_out=0.5
     )
-
-
-@pytest.fixture(scope="module")
-def light_twin(twin):
-    """The twin without its expensive random-field effect (the dense loop calls F_dist per step)."""
-    light = copy.deepcopy(twin)
-    light.effects["magnet_inconsistency"].enabled = False
-    return light

@@ -4,7 +4,6 @@ errors; and the mass-error recipe (no plug-in: the twin's mass differs from the 
 
 from __future__ import annotations
 
-import copy
 import math
 import warnings
 
@@ -72,10 +71,8 @@ def move():
 
 
 @pytest.fixture(scope="module")
-def light(twin):
-    light = copy.deepcopy(twin)
-    light.effects["magnet_inconsistency"].enabled = False
-    return light
+def light(light_twin):
+    return light_twin
 
 
 def _run(light, controller, move, effects=(), noise=False, seed=0, **kw):
