@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -34,10 +35,11 @@ from napas_gpt.export import (
     write_c_predictor,
 )
 
-#: case -> (kernel, M, seed, with a variance matrix, C name); GOLDEN_SHA256: file -> sha256.
-#: The digests are of the files the f-string generator that preceded the template files
-#: wrote; the templates must reproduce them byte for byte (a change of the generated C is
-#: then a deliberate one).
+#: case -> (kernel, M, seed, with a variance matrix, C name); GOLDEN_SHA256: file -> sha256
+#: of the generated text with every floating-point literal rounded to 10 significant digits
+#: (:func:`_canonical`). The numbers come through BLAS and vectorised math, whose last bits
+#: differ between CPUs (another MKL code path); the text around them must not change at all
+#: (a change of the generated C is then a deliberate one).
 GOLDEN_CASES: dict[str, tuple[str, int, int, bool, str]] = {
     "rbf_m11": ("rbf", 11, 0, False, "napas_ff"),
     "linear_rbf_m16_var": ("linear_rbf", 16, 1, True, "napas_ff"),
@@ -45,14 +47,14 @@ GOLDEN_CASES: dict[str, tuple[str, int, int, bool, str]] = {
     "periodic_m13_var": ("linear_rbf_periodic", 13, 3, True, "my_ff"),
 }
 GOLDEN_SHA256 = {
-    "rbf_m11.h": "d17b4b9652722e7f3a98faf1e7e247315595eaf9e73788c8bc6252a662a389ff",
-    "rbf_m11.c": "bd5d2067973942f2e5d660ee8c115d21e682dc3010ea8d8b9085ab54bcb456e6",
-    "linear_rbf_m16_var.h": "2b6652773912fc38be46e6a189e79b3d9b80d9b02164c93ce6366fd415f9a158",
-    "linear_rbf_m16_var.c": "4d498d5935b443f5e5cc8d5e32b3fc8a3278dbc7b9a0b80b0278b6e2eb818246",
-    "periodic_m11.h": "c0cd83ce1369696f1fb85314e4bebd3161f5a51154dce4f00894e3d61ce12903",
-    "periodic_m11.c": "88416e14dfbda28b7d25e184db7570d287e5e445d0d75f972e0d8a6d5c1ba423",
-    "periodic_m13_var.h": "07fa7d1afb46d18729a9ab6d8839092d90642c9d34ce06a39f83ccf80b4a58e0",
-    "periodic_m13_var.c": "08304381e4eac59cf8eb0e5f768e9509f9641b6b8e04e6587b0e2a905dffa75e",
+    "rbf_m11.h": "1a483d012c677c869bb4a78988572e2216cc0ebdd3fe1d04fe85b05adea3a389",
+    "rbf_m11.c": "fc7da4e112c92a802bf980a9a795bb4d2d6541581b895a8b88476d1618229611",
+    "linear_rbf_m16_var.h": "07eb1da996c74aa4df44693e4bcdd8cc34c0a348ccbf28ead23134e7e6137185",
+    "linear_rbf_m16_var.c": "0291761a13fe2f87676316d2ef3b16c6d1ad72a674943231440548c8dc5ffb05",
+    "periodic_m11.h": "971b8bf6fae5808fdb1204bb7ff5fea28775e0788ec0d66cd6678479277cb0d6",
+    "periodic_m11.c": "d8a7f5d8de9021a72890d10157365ec71b4cbd26317d767ae488ab0ae6bdef54",
+    "periodic_m13_var.h": "5af5c2f37a5a748e1965a2151dae5f3a4191c0f7d4fae4f559c4fc8aa69fa81e",
+    "periodic_m13_var.c": "c89e27ce64dd8ce314b5fbf50d2c4178b3b852f3314a21d475bef935c46a928c",
 }
 
 
@@ -67,7 +69,23 @@ def test_generated_c_is_byte_identical_to_the_golden_files(
     spec = make_spec(kernel, m=m, seed=seed, variance=variance)
     for path in write_c_predictor(spec, tmp_path, name=name):
         digest = GOLDEN_SHA256[f"{case}{path.suffix}"]
-        assert hashlib.sha256(path.read_bytes()).hexdigest() == digest, f"{path.name} changed"
+        text = _canonical(path.read_text())
+        assert hashlib.sha256(text.encode()).hexdigest() == digest, f"{path.name} changed"
+
+
+_FLOAT = re.compile(r"(?<![\w.])[-+]?\d+\.\d*(?:[eE][-+]?\d+)?")
+
+
+def _canonical(text: str) -> str:
+    """``text`` with every float literal printed as ``%.9e`` (10 significant digits)."""
+    return _FLOAT.sub(lambda m: f"{float(m.group(0)):.9e}", text)
+
+
+def test_canonical_text_keeps_the_structure() -> None:
+    """Rounding the literals keeps every other character (a changed template still shows)."""
+    assert _canonical("x = 1.2345678901234567e-01f; n = 16;") == "x = 1.234567890e-01f; n = 16;"
+    assert _canonical("a[3] = -0.5;") == "a[3] = -5.000000000e-01;"
+    assert _canonical("v1.2") == "v1.2"
 
 
 # ---------------------------------------------------------------------- parity
