@@ -12,6 +12,13 @@ constant as a ``static const double`` array printed with ``%.17g`` (round-trip e
     void   napas_ff_predict_checked_batch(const double *w, long n, double *out, int *ood);
     const char *napas_ff_meta_json(void);                /* the meta.json, as text    */
 
+With an exported compensation (:mod:`napas_gpt.export.compensation`) the header adds
+(``NAPAS_FF_HAS_COMPENSATION``, template ``compensation.h.in``)::
+
+    int  napas_ff_compensation(const double ref[24], double out[6]);  /* 1: out of domain */
+    int  napas_ff_compensation_out_of_domain(const double ref[24]);
+    void napas_ff_compensation_batch(const double *ref, long n, double *out, int *ood);
+
 ``w`` in the canonical input order (see the header comment), SI units; output and
 out-of-domain rule as for the torch predictors (:mod:`napas_gpt.export.torch_export`).
 
@@ -50,6 +57,7 @@ import numpy as np
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
+from napas_gpt.export.compensation import N_AXES, N_REF, reference_rows
 from napas_gpt.export.folded import FoldedPredictor, fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
 from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows
@@ -180,6 +188,44 @@ def _gen_header(spec: PredictorSpec, meta: dict[str, Any], name: str) -> str:
         has_variance=1 if spec.has_variance else 0,
         names=", ".join(f'"{n}"' for n in INPUT_NAMES),
         units=", ".join(f'"{u}"' for u in INPUT_UNITS),
+        compensation_api=_compensation_api(spec, name),
+    )
+
+
+def _compensation_api(spec: PredictorSpec, name: str) -> str:
+    """The header's compensation declarations (``templates/compensation.h.in``), or ""."""
+    if spec.compensation is None:
+        return ""
+    return _template("compensation.h.in").substitute(
+        name=name, UP=name.upper(), n_ref=N_REF, n_terms=len(spec.compensation.terms)
+    )
+
+
+def _compensation_source(spec: PredictorSpec, name: str) -> str:
+    """The compensation functions (``templates/compensation.c.in``) with this spec's table.
+
+    C has no empty arrays: a spec without terms gets one slot with coefficient 0.
+    """
+    comp = spec.compensation
+    if comp is None:
+        return ""
+    axis, coef, factors = comp.factor_table()
+    if len(coef) == 0:
+        axis, coef = np.zeros(1, dtype=np.int64), np.zeros(1)
+        factors = np.full((1, factors.shape[1]), N_REF, dtype=np.int64)
+    rows = ",\n    ".join("{ " + ", ".join(str(int(i)) for i in row) + " }" for row in factors)
+    return _template("compensation.c.in").substitute(
+        name=name,
+        n_ref=N_REF,
+        n_slots=len(coef),
+        n_factors=factors.shape[1],
+        axis=", ".join(str(int(a)) for a in axis),
+        coef=_array(coef),
+        factor=rows,
+        low=_array(comp.ref_low),
+        high=_array(comp.ref_high),
+        used=", ".join(str(int(u)) for u in comp.used),
+        clamp=_array(comp.clamp, per_line=6),
     )
 
 
@@ -279,6 +325,7 @@ def _gen_source(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], n
             name=name, ood_body=ood_body, variance_check=variance_check
         )
     )
+    parts.append(_compensation_source(spec, name))
     return "".join(parts)
 
 
@@ -356,6 +403,10 @@ _SIGNATURES: dict[str, tuple[list[Any], Any]] = {
     "meta_json": ([], ctypes.c_char_p),
 }
 """Argument and result types of the generated API functions ``<name>_<key>``."""
+_COMPENSATION_SIGNATURES: dict[str, tuple[list[Any], Any]] = {
+    "compensation_batch": ([_DOUBLE_P, ctypes.c_long, _DOUBLE_P, _INT_P], None),
+}
+"""The compensation functions, bound when ``meta.json`` says ``has_compensation``."""
 
 
 class CPredictor:
@@ -379,6 +430,17 @@ class CPredictor:
             self._fn[key].argtypes, self._fn[key].restype = args, result
         meta = self._fn["meta_json"]()
         self.meta: dict[str, Any] = parse_meta(meta, f"C predictor library {self.path}")
+        self.has_compensation = bool(self.meta.get("has_compensation", False))
+        if self.has_compensation:
+            for key, (args, result) in _COMPENSATION_SIGNATURES.items():
+                try:
+                    self._fn[key] = getattr(self._lib, f"{name}_{key}")
+                except AttributeError as err:
+                    raise NapasError(
+                        f"C predictor library {self.path} says has_compensation but lacks"
+                        f" {name}_{key} ({err})"
+                    ) from None
+                self._fn[key].argtypes, self._fn[key].restype = args, result
 
     def _one(self, w: Sequence[float] | np.ndarray) -> Any:
         """One input of 8 values as a ``double *``."""
@@ -412,6 +474,21 @@ class CPredictor:
         out = np.empty(arr.shape[0], dtype=np.float64)
         ood = np.empty(arr.shape[0], dtype=np.intc)
         self._fn["predict_checked_batch"](
+            arr.ctypes.data_as(_DOUBLE_P),
+            arr.shape[0],
+            out.ctypes.data_as(_DOUBLE_P),
+            ood.ctypes.data_as(_INT_P),
+        )
+        return out, ood.astype(bool)
+
+    def compensation_checked_batch(self, ref: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_comp (B, 6), out_of_domain (B,))`` for reference signals (B, 24), one C call."""
+        if not self.has_compensation:
+            raise NapasError(f"C predictor {self.path} was exported without a compensation")
+        arr = reference_rows(ref, f"C predictor {self.path}")
+        out = np.empty((arr.shape[0], N_AXES), dtype=np.float64)
+        ood = np.empty(arr.shape[0], dtype=np.intc)
+        self._fn["compensation_batch"](
             arr.ctypes.data_as(_DOUBLE_P),
             arr.shape[0],
             out.ctypes.data_as(_DOUBLE_P),

@@ -2,7 +2,9 @@
 
 Every artifact (TorchScript, torch.export, C, a spec run in torch) carries it: kernel,
 hyperparameters, input order and units, standardisation, domain box, clamp, versions and
-the dataset hash. Loaders accept only ``format_version`` :data:`META_FORMAT_VERSION` and
+the dataset hash; with a compensation, ``has_compensation: true`` and the exported compensation spec
+(:mod:`napas_gpt.export.compensation`: terms, reference box, clamp, the effects left out).
+Loaders accept only ``format_version`` :data:`META_FORMAT_VERSION` and
 the canonical input layout (:data:`~napas_gpt.data.dataset.INPUT_NAMES`).
 """
 
@@ -51,6 +53,9 @@ def export_meta(spec: PredictorSpec, fmt: str, **extra: Any) -> dict[str, Any]:
         "model": str(md.get("model", "unknown")),
         "metadata": json.loads(json.dumps(md)),
     }
+    if spec.compensation is not None:  # absent: a GP-only artifact, byte-identical to before
+        meta["has_compensation"] = True
+        meta["compensation"] = spec.compensation.to_dict()
     meta.update(extra)
     return meta
 

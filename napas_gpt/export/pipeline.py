@@ -18,6 +18,14 @@ A failure raises :class:`~napas_gpt.errors.NapasError` naming the file and the e
 no manifest is written. The C sources can only be checked through a compiled library; if
 none was built (``compile_c=False`` or no compiler) the manifest marks them unverified.
 
+A spec with a compensation (:mod:`napas_gpt.export.compensation`) is checked the same
+way in every artifact: ``compensation_checked`` on ``n_check`` reference rows drawn
+uniformly from the reference box widened by :data:`COMPENSATION_WIDEN` on each side (so
+both in- and out-of-domain rows occur), plus 4 single rows, against the literal torch
+evaluator :func:`~napas_gpt.export.compensation.reference_compensation`: the same normwise
+bound on the wrench, and every out-of-domain flag equal. An artifact that has a
+compensation the spec lacks (or the reverse) fails.
+
 Sources (:func:`resolve_source`): a spec file, a :class:`PredictorSpec`, or a training run
 dir (``scripts/train.py``): its ``predictor_spec.pt`` (``model=sr`` / ``model=sgpr``), else
 its exact ``model.pt``, turned into a spec by
@@ -47,10 +55,16 @@ from napas_gpt import __version__
 from napas_gpt.data.statistics import CLAMP_FACTOR
 from napas_gpt.errors import NapasError
 from napas_gpt.export.c_export import compile_c_predictor, find_c_compiler, write_c_predictor
+from napas_gpt.export.compensation import CompensationSpec, reference_compensation
 from napas_gpt.export.from_gp import check_spec_trained, spec_from_exact
 from napas_gpt.export.oracle import reference_out_of_domain, reference_predict
 from napas_gpt.export.spec import PredictorSpec, load_spec, save_spec
-from napas_gpt.export.torch_export import load_predictor, save_torch_export, save_torchscript
+from napas_gpt.export.torch_export import (
+    LoadedPredictor,
+    load_predictor,
+    save_torch_export,
+    save_torchscript,
+)
 from napas_gpt.gp.train import load_checkpoint
 from napas_gpt.io import atomic_write_json, first_line, json_safe, now_utc
 
@@ -71,6 +85,8 @@ FORMATS: tuple[str, ...] = ("torchscript", "torch_export", "c")
 
 PARITY_RTOL = 1e-10
 """Normwise relative parity bound against :func:`reference_predict`."""
+COMPENSATION_WIDEN = 0.25
+"""Compensation parity rows: the reference box widened by this fraction of its width."""
 
 N_CHECK = 10_000
 MANIFEST_NAME = "export_manifest.json"
@@ -196,6 +212,55 @@ def parity_inputs(spec: PredictorSpec, n: int = N_CHECK, *, seed: int = 0) -> np
     return spec.domain_low + u * (spec.domain_high - spec.domain_low)
 
 
+def compensation_parity_inputs(comp: CompensationSpec, n: int, *, seed: int = 0) -> np.ndarray:
+    """``n`` reference rows (n, 24) uniform in the widened reference box (seeded)."""
+    rng = np.random.default_rng([int(seed), 24])
+    width = comp.ref_high - comp.ref_low
+    low = comp.ref_low - COMPENSATION_WIDEN * width
+    return low + rng.random((int(n), comp.ref_low.shape[0])) * (1 + 2 * COMPENSATION_WIDEN) * width
+
+
+def _verify_compensation(
+    spec: PredictorSpec, loaded: LoadedPredictor, path: Path, n: int, rtol: float, seed: int
+) -> dict[str, Any]:
+    """The compensation part of :func:`verify_artifact` (module docstring); {} without one."""
+    comp = spec.compensation
+    if comp is None:
+        if loaded.has_compensation:
+            raise NapasError(f"parity check of {path} failed: it has a compensation the spec lacks")
+        return {}
+    if not loaded.has_compensation:
+        raise NapasError(f"parity check of {path} failed: the spec's compensation is missing")
+    ref = compensation_parity_inputs(comp, n, seed=seed)
+    u_ref, ood_ref = (x.numpy() for x in reference_compensation(comp, ref))
+    try:
+        u, ood = loaded.compensation_checked(ref)
+        singles = np.concatenate([loaded.compensation_checked(ref[i : i + 1])[0] for i in range(4)])
+    except NapasError:
+        raise
+    except Exception as err:
+        raise NapasError(
+            f"parity check of {path} failed: its compensation raised {first_line(err)}"
+        ) from None
+    scale = float(np.max(np.abs(u_ref))) or 1.0
+    err = max(_rel_error(u, u_ref, scale), _rel_error(singles, u_ref[:4], scale))
+    if not err <= rtol:
+        raise NapasError(
+            f"parity check of {path} failed: compensation normwise relative error {err:.3e}"
+            f" > {rtol:g} (max |u_ref| = {scale:.6g})"
+        )
+    mismatches = int(np.sum(np.asarray(ood, dtype=bool) != ood_ref))
+    if mismatches:
+        raise NapasError(
+            f"parity check of {path} failed: {mismatches} of {n} compensation out-of-domain"
+            " flags differ from the reference evaluator"
+        )
+    return {
+        "compensation_parity_rel_error": err,
+        "compensation_ood_fraction": float(np.mean(ood_ref)),
+    }
+
+
 def _rel_error(y: np.ndarray, y_ref: np.ndarray, scale: float) -> float:
     y = np.asarray(y, dtype=np.float64)
     if y.shape != y_ref.shape:
@@ -219,7 +284,8 @@ def verify_artifact(
     the clamped oracle on ``w`` (default: :func:`parity_inputs`). Returns
     ``{"parity_rel_error", "ood_mismatches", "n_check"}``; raises NapasError naming the
     file if the error exceeds ``rtol`` (or, for a spec without a variance matrix, if any
-    out-of-domain flag differs from the oracle's).
+    out-of-domain flag differs from the oracle's). With a compensation (module docstring)
+    it adds ``compensation_parity_rel_error`` and ``compensation_ood_fraction``.
     """
     path = Path(path)
     if w is None:
@@ -268,7 +334,8 @@ def verify_artifact(
             f"parity check of {path} failed: {mismatches} of {len(w)} out-of-domain flags"
             " differ from the oracle"
         )
-    return {"parity_rel_error": err, "ood_mismatches": mismatches, "n_check": int(len(w))}
+    comp = _verify_compensation(spec, loaded, path, max(len(w), 4), rtol, seed)
+    return {"parity_rel_error": err, "ood_mismatches": mismatches, "n_check": int(len(w)), **comp}
 
 
 # ---------------------------------------------------------------------- export
@@ -403,6 +470,11 @@ def export_all(
             "dataset_sha256": spec.metadata.get("dataset_sha256", "unknown"),
             "clamp": spec.clamp,
             "has_variance": spec.has_variance,
+            "has_compensation": spec.has_compensation,
+            "compensation_terms": (
+                [t.label() for t in spec.compensation.terms] if spec.compensation else []
+            ),
+            "not_compensable": spec.compensation.not_compensable if spec.compensation else [],
         },
         "formats": list(fmts),
         "c_flags": list(c_flags),

@@ -37,6 +37,7 @@ import torch
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
+from napas_gpt.export.compensation import CompensationSpec
 from napas_gpt.gp.posterior import PosteriorFields
 from napas_gpt.io import atomic_path, first_line
 
@@ -161,6 +162,8 @@ class PredictorSpec(PosteriorFields):
         input_names, input_units: must equal :data:`INPUT_NAMES` / :data:`INPUT_UNITS`.
         metadata: JSON-able dict (``package_version``, ``dataset_sha256``, ``model``,
             ``hyperparameters``, ``created``, ...).
+        compensation: optional :class:`~napas_gpt.export.compensation.CompensationSpec`
+            (or its dict) exported next to the GP; None: a GP-only predictor, as before.
     """
 
     domain_low: np.ndarray
@@ -170,8 +173,16 @@ class PredictorSpec(PosteriorFields):
     input_names: list[str] = field(default_factory=lambda: list(INPUT_NAMES))
     input_units: list[str] = field(default_factory=lambda: list(INPUT_UNITS))
     metadata: dict[str, Any] = field(default_factory=dict)
+    compensation: CompensationSpec | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.compensation, dict):
+            self.compensation = CompensationSpec.from_dict(self.compensation)
+        if self.compensation is not None and not isinstance(self.compensation, CompensationSpec):
+            raise NapasError(
+                "predictor spec field compensation must be a CompensationSpec, a dict or None,"
+                f" got {type(self.compensation).__name__}"
+            )
         for name in _ARRAY_FIELDS:
             value = getattr(self, name)
             if value is not None:
@@ -199,6 +210,11 @@ class PredictorSpec(PosteriorFields):
     def has_periodic(self) -> bool:
         """Whether the kernel has the periodic term."""
         return self.kernel == "linear_rbf_periodic"
+
+    @property
+    def has_compensation(self) -> bool:
+        """Whether a compensation feedforward is exported next to the GP."""
+        return self.compensation is not None
 
     @property
     def has_variance(self) -> bool:
@@ -309,6 +325,8 @@ class PredictorSpec(PosteriorFields):
         for name in _FLOAT_FIELDS:
             value = getattr(self, name)
             out[name] = None if value is None else float(value)
+        if self.compensation is not None:  # absent key: readable by older napas_gpt
+            out["compensation"] = self.compensation.to_dict()
         return out
 
     @classmethod

@@ -14,6 +14,10 @@ float64) to the F_z feedforward in N:
   (with an exported ``variance_matrix``) its latent predictive std exceeds
   ``std_threshold``. Apply ``y``; treat ``ood`` as "do not trust the model here".
 * ``module.predictive_std(w)`` -- the latent predictive std (only with a variance matrix).
+* With an exported compensation (:mod:`napas_gpt.export.compensation`):
+  ``u, ood = module.compensation_checked(ref)`` and ``u = module.compensation(ref)`` map
+  the reference signals ``ref`` (B, 24) to the wrench (B, 6) to add to the feedforward;
+  in the ``.pt2`` archive the same function is a second program, ``"compensation"``.
 
 A wrong input width raises ``RuntimeError("predictor expects inputs of shape (B, 8), got
 [...]")`` (TorchScript re-raises it as ``torch.jit.Error``; the ``.pt2`` program fails its
@@ -27,7 +31,8 @@ File formats (both load with plain ``torch``, without napas_gpt or gpytorch):
 ``save_torchscript`` -> ``predictor.pt`` (``m = torch.jit.load(path)``; ``m(w)``,
 ``m.forward_checked(w)``, ``m.predictive_std(w)``) and ``save_torch_export`` ->
 ``predictor.pt2`` (``f = torch.export.load(path).module()``; ``y, ood = f(w)``, or ``y =
-f(w)`` when saved with ``checked=False``). Both carry ``meta.json``
+f(w)`` when saved with ``checked=False``; the compensation program with
+:func:`load_torch_export_compensation`). Both carry ``meta.json``
 (:func:`~napas_gpt.export.meta.export_meta`; ``meta["outputs"]`` lists what the callable
 returns). :func:`load_torchscript`, :func:`load_torch_export` and :func:`load_predictor`
 validate on read: a truncated or corrupted file (zip CRCs first), an incompatible
@@ -54,9 +59,11 @@ from typing import Any, Final
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.export.pt2_archive._package import load_pt2, package_pt2  # torch.export.save's own
 
 from napas_gpt.errors import NapasError
 from napas_gpt.export.c_export import CPredictor
+from napas_gpt.export.compensation import CompensationModule, reference_rows
 from napas_gpt.export.folded import fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
 from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows, load_spec, open_checked_zip
@@ -224,6 +231,43 @@ class GPMeanPredictor(nn.Module):
         return torch.sqrt(torch.clamp(self._variance(w, k), min=0.0))
 
 
+class GPCompensationPredictor(GPMeanPredictor):
+    """:class:`GPMeanPredictor` plus the exported compensation (spec.compensation).
+
+    ``compensation(ref)`` -> ``u_comp`` (B, 6) and ``compensation_checked(ref)`` ->
+    ``(u_comp, out_of_domain)`` for the reference signals ``ref`` (B, 24)
+    (:class:`~napas_gpt.export.compensation.CompensationModule`).
+    """
+
+    def __init__(self, spec: PredictorSpec) -> None:
+        super().__init__(spec)
+        if spec.compensation is None:
+            raise NapasError("GPCompensationPredictor needs a spec with a compensation")
+        self.comp = CompensationModule(spec.compensation)
+
+    @torch.jit.export
+    def compensation(self, ref: Tensor) -> Tensor:
+        """Clamped compensation wrench (B, 6) [N, N m]; non-finite rows give 0."""
+        return self.comp.values(ref)
+
+    @torch.jit.export
+    def compensation_checked(self, ref: Tensor) -> tuple[Tensor, Tensor]:
+        """``(u_comp (B, 6), out_of_domain (B,))`` (the reference-box rule)."""
+        return self.comp(ref)
+
+
+def predictor_module(spec: PredictorSpec) -> GPMeanPredictor:
+    """The eager predictor of ``spec``: with its compensation methods when it has one."""
+    if spec.compensation is not None:
+        return GPCompensationPredictor(spec).eval()
+    return GPMeanPredictor(spec).eval()
+
+
+COMPENSATION_PROGRAM = "compensation"
+"""Name of the compensation program inside a ``.pt2`` archive (the GP is ``"model"``)."""
+COMPENSATION_OUTPUTS = ["compensation", "compensation_out_of_domain"]
+
+
 class _CheckedForward(nn.Module):
     """``forward = predictor.forward_checked`` (torch.export exports ``forward`` only)."""
 
@@ -271,13 +315,15 @@ def _read_meta(
 
 
 def _meta(spec: PredictorSpec, artifact: str, outputs: list[str], **extra: Any) -> dict[str, Any]:
+    if spec.compensation is not None:
+        extra["compensation_outputs"] = COMPENSATION_OUTPUTS
     return export_meta(spec, artifact, outputs=outputs, torch_version=torch.__version__, **extra)
 
 
 # ---------------------------------------------------------------------- TorchScript
 def save_torchscript(spec: PredictorSpec, path: str | os.PathLike[str]) -> Path:
     """Script :class:`GPMeanPredictor` and write it (atomically) with ``meta.json``."""
-    module = GPMeanPredictor(spec).eval()
+    module = predictor_module(spec)
     meta = _meta(spec, "torchscript", ["y"], checked_method="forward_checked")
     buf = io.BytesIO()  # in memory: the archive folder is "archive/", not the temp name
     with _quiet_torchscript():
@@ -321,7 +367,10 @@ def save_torch_export(
     """Export with ``torch.export`` (dynamic batch ``1..max_batch``) and save atomically.
 
     With ``checked`` (default) the program returns ``(y, out_of_domain)`` like
-    :meth:`GPMeanPredictor.forward_checked`; otherwise just ``y``.
+    :meth:`GPMeanPredictor.forward_checked`; otherwise just ``y``. A spec with a
+    compensation adds the program ``"compensation"``: ``ref (B, 24) -> (u_comp (B, 6),
+    out_of_domain (B,))``, in the same archive (torch's own multi-program ``.pt2``
+    layout; ``torch.export.load`` still returns the GP program).
     """
     if max_batch < 2:
         raise NapasError(f"save_torch_export max_batch must be >= 2, got {max_batch}")
@@ -336,8 +385,16 @@ def save_torch_export(
     batch = torch.export.Dim("batch", min=1, max=max_batch)
     with torch.no_grad():
         program = torch.export.export(module, (example,), dynamic_shapes={"w": {0: batch}})
+    programs = {"model": program}
+    if spec.compensation is not None:
+        comp = spec.compensation
+        ref = torch.tensor(np.stack([(comp.ref_low + comp.ref_high) / 2] * 2))
+        with torch.no_grad():
+            programs[COMPENSATION_PROGRAM] = torch.export.export(
+                CompensationModule(comp).eval(), (ref,), dynamic_shapes={"ref": {0: batch}}
+            )
     buf = io.BytesIO()
-    torch.export.save(program, buf, extra_files={_META_NAME: json.dumps(meta)})
+    package_pt2(buf, exported_programs=programs, extra_files={_META_NAME: json.dumps(meta)})
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.getvalue())
     return Path(path)
@@ -345,9 +402,9 @@ def save_torch_export(
 
 _SAFE_MEMBER = re.compile(
     r"^(archive_format|archive_version|byteorder|\.data/version|\.data/serialization_id"
-    r"|models/model\.json|data/sample_inputs/model\.pt"
-    r"|data/weights/(model_weights_config\.json|weight_\d+)"
-    r"|data/constants/(model_constants_config\.json|tensor_\d+)"
+    r"|models/(model|compensation)\.json|data/sample_inputs/(model|compensation)\.pt"
+    r"|data/weights/((model|compensation)_weights_config\.json|weight_\d+)"
+    r"|data/constants/((model|compensation)_constants_config\.json|tensor_\d+)"
     r"|extra/meta\.json)$"
 )
 
@@ -362,10 +419,11 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
     for r in rel:
         if not _SAFE_MEMBER.match(r):
             raise NapasError(f"{what} {path} has an unexpected member {r!r}; refusing to load it")
-    for cfg in (
-        "data/weights/model_weights_config.json",
-        "data/constants/model_constants_config.json",
-    ):
+    programs = ["model"] + (
+        ["compensation"] if prefix + "models/compensation.json" in names else []
+    )
+    configs = [f"data/{d}/{p}_{d}_config.json" for p in programs for d in ("weights", "constants")]
+    for cfg in configs:
         if prefix + cfg not in names:
             raise NapasError(f"{what} {path} lacks {cfg}")
         try:
@@ -381,8 +439,9 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
                 raise NapasError(
                     f"{what} {path} stores {fqn!r} as a pickle; refusing to unpickle it"
                 )
-    sample = prefix + "data/sample_inputs/model.pt"
-    if sample in names:
+    for sample in (prefix + f"data/sample_inputs/{p}.pt" for p in programs):
+        if sample not in names:
+            continue
         try:
             torch.load(io.BytesIO(zf.read(sample)), map_location="cpu", weights_only=True)
         except Exception as err:
@@ -391,24 +450,41 @@ def _check_pt2_archive(zf: zipfile.ZipFile, prefix: str, path: Path, what: str) 
             ) from None
 
 
+def _load_pt2(path: Path, program: str) -> tuple[Callable[..., Any] | None, dict[str, Any]]:
+    """The checked archive's program ``program`` (None if absent) and its ``meta.json``."""
+    what = "torch.export predictor"
+    with open_checked_zip(path, what) as zf:
+        prefix = _archive_prefix(zf, path, what)
+        _check_pt2_archive(zf, prefix, path, what)
+        meta = _read_meta(zf, prefix, path, what, "torch_export")
+        present = prefix + f"models/{program}.json" in zf.namelist()
+    if not present:
+        return None, meta
+    try:
+        if program == "model":
+            return torch.export.load(str(path)).module(), meta
+        return load_pt2(str(path)).exported_programs[program].module(), meta
+    except Exception as err:
+        raise NapasError(f"{what} {path} could not be loaded ({first_line(err)})") from None
+
+
 def load_torch_export(path: str | os.PathLike[str]) -> tuple[Callable[..., Any], dict[str, Any]]:
     """Load a ``.pt2`` written by :func:`save_torch_export`; return ``(callable, meta)``.
 
     ``callable(w)`` returns what ``meta["outputs"]`` lists: ``(y, out_of_domain)`` by
     default. The archive is checked first (CRC, members, no pickled payloads, meta.json).
     """
-    path = Path(path)
-    what = "torch.export predictor"
-    with open_checked_zip(path, what) as zf:
-        prefix = _archive_prefix(zf, path, what)
-        _check_pt2_archive(zf, prefix, path, what)
-        meta = _read_meta(zf, prefix, path, what, "torch_export")
-    try:
-        program = torch.export.load(str(path))
-        module = program.module()
-    except Exception as err:
-        raise NapasError(f"{what} {path} could not be loaded ({first_line(err)})") from None
+    module, meta = _load_pt2(Path(path), "model")
+    if module is None:
+        raise NapasError(f"torch.export predictor {path} has no GP program (models/model.json)")
     return module, meta
+
+
+def load_torch_export_compensation(path: str | os.PathLike[str]) -> Callable[..., Any] | None:
+    """The ``"compensation"`` program of a ``.pt2`` (``ref (B, 24) -> (u_comp, ood)``), or
+    None for a predictor exported without compensation; checked as :func:`load_torch_export`."""
+    module, _ = _load_pt2(Path(path), COMPENSATION_PROGRAM)
+    return module
 
 
 # ---------------------------------------------------------------------- uniform loader
@@ -417,7 +493,9 @@ class LoadedPredictor:
     """A predictor loaded by :func:`load_predictor`, whatever its format.
 
     ``predict(W)`` -> clamped ``y`` (B,) and ``predict_checked(W)`` -> ``(y, ood)`` take
-    array-likes of shape (B, 8) and return numpy arrays.
+    array-likes of shape (B, 8) and return numpy arrays; with an exported compensation
+    (``has_compensation``), ``compensation_checked(R)`` -> ``(u_comp (B, 6), ood (B,))``
+    for reference signals (B, 24).
     """
 
     kind: str  # "torchscript" | "torch_export" | "spec" | "c"
@@ -426,6 +504,18 @@ class LoadedPredictor:
     module: Any
     _predict: Callable[[np.ndarray], np.ndarray]
     _checked: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None
+    _compensation: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+
+    @property
+    def has_compensation(self) -> bool:
+        """Whether the artifact carries the compensation feedforward."""
+        return self._compensation is not None
+
+    def compensation_checked(self, ref: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_comp (B, 6), out_of_domain (B,))`` for reference signals (B, 24)."""
+        if self._compensation is None:
+            raise NapasError(f"predictor {self.path} was exported without a compensation")
+        return self._compensation(reference_rows(ref, f"predictor {self.path}"))
 
     def _inputs(self, w: Any) -> np.ndarray:
         return input_rows(w, f"predictor {self.path}")
@@ -461,6 +551,19 @@ def _torch_fns(
     return predict, None if checked is None else predict_checked
 
 
+def _torch_compensation(fn: Callable[[Tensor], Any] | None) -> Callable[..., Any] | None:
+    """A torch ``ref -> (u, ood)`` as a function of a numpy batch, under ``no_grad``."""
+    if fn is None:
+        return None
+
+    def compensation(ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            u, ood = fn(torch.from_numpy(ref))
+        return u.numpy(), ood.numpy()
+
+    return compensation
+
+
 def load_predictor(path: str | os.PathLike[str]) -> LoadedPredictor:
     """Load any napas_gpt predictor artifact, dispatching on the suffix.
 
@@ -477,19 +580,27 @@ def load_predictor(path: str | os.PathLike[str]) -> LoadedPredictor:
         fn, meta = load_torch_export(path)
         checked = fn if "out_of_domain" in meta.get("outputs", []) else None
         p, c = _torch_fns(fn, checked)
-        return LoadedPredictor("torch_export", path, meta, fn, p, c)
+        comp = load_torch_export_compensation(path) if meta.get("has_compensation") else None
+        return LoadedPredictor("torch_export", path, meta, fn, p, c, _torch_compensation(comp))
     if suffix in (".so", ".dylib", ".dll"):
         cp = CPredictor(path)
-        return LoadedPredictor("c", path, cp.meta, cp, cp.predict_batch, cp.predict_checked_batch)
+        cc = cp.compensation_checked_batch if cp.has_compensation else None
+        return LoadedPredictor(
+            "c", path, cp.meta, cp, cp.predict_batch, cp.predict_checked_batch, cc
+        )
     open_checked_zip(path, "predictor file").close()
     if _is_spec_archive(path):
         spec = load_spec(path)
-        module = GPMeanPredictor(spec).eval()
+        module = predictor_module(spec)
         p, c = _torch_fns(module, module.forward_checked)
-        return LoadedPredictor("spec", path, export_meta(spec, "spec"), module, p, c)
+        comp = _torch_compensation(getattr(module, "compensation_checked", None))
+        return LoadedPredictor("spec", path, export_meta(spec, "spec"), module, p, c, comp)
     module, meta = load_torchscript(path)
     p, c = _torch_fns(module, module.forward_checked)
-    return LoadedPredictor("torchscript", path, meta, module, p, c)
+    comp = _torch_compensation(
+        module.compensation_checked if meta.get("has_compensation") else None
+    )
+    return LoadedPredictor("torchscript", path, meta, module, p, c, comp)
 
 
 def _is_spec_archive(path: Path) -> bool:
