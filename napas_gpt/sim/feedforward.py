@@ -5,6 +5,13 @@ replaces the measured x, y; the pose is the eddy-current estimate). Since the GP
 ``fz_ff - fz``, its prediction is the disturbance itself (gravity excluded), and the
 feedforward adds minus the prediction. The ``oracle`` uses the twin's true disturbance at
 the reference and the true pose: the best a static feedforward can do.
+
+Compensation (:mod:`napas_gpt.export.compensation`): an exported predictor may carry a
+compensation feedforward, a wrench (T, 6) from the 24 reference signals (pose, velocity,
+acceleration, jerk); :func:`feedforward_compensation` evaluates it for the whole
+trajectory in one call of the artifact's own function and the loop adds it to the
+feedforward wrench. By default (``"auto"``) a predictor artifact's compensation is flown
+with it; another source (an artifact, a spec, a callable) can be given instead.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -21,16 +29,20 @@ from napas_gpt.data.dataset import INPUT_NAMES
 from napas_gpt.effects import DTYPE
 from napas_gpt.errors import NapasError
 from napas_gpt.export import LoadedPredictor, load_predictor
+from napas_gpt.export.compensation import CompensationSpec, reference_compensation
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
 
 __all__ = [
     "FeedforwardSpec",
+    "compensation_function",
     "evaluate_static",
+    "feedforward_compensation",
     "feedforward_label",
     "feedforward_z",
     "gp_inputs",
     "load_feedforward_predictor",
     "predictor_function",
+    "preload_predictors",
 ]
 
 # Rows per call of a static disturbance model: large enough to amortise the per-call cost
@@ -173,3 +185,110 @@ def feedforward_z(
     if not bool(torch.isfinite(f_hat).all()):
         raise NapasError(f"{where}: the feedforward predictor returned non-finite values")
     return -f_hat, info
+
+
+# ---------------------------------------------------------------------- compensation
+CompensationFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def preload_predictors(specs: list[FeedforwardSpec]) -> list[FeedforwardSpec]:
+    """``specs`` with every predictor file path loaded once (the same path: one load), so
+    the GP and its compensation come from one :class:`~napas_gpt.export.LoadedPredictor`."""
+    loaded: dict[str, LoadedPredictor] = {}
+    out = []
+    for spec in specs:
+        if isinstance(spec, (str, os.PathLike)) and not (
+            isinstance(spec, str) and spec == "oracle"
+        ):
+            key = str(spec)
+            if key not in loaded:
+                loaded[key] = load_feedforward_predictor(spec)
+            spec = loaded[key]
+        out.append(spec)
+    return out
+
+
+def compensation_function(source: Any, where: str) -> CompensationFunction | None:
+    """``ref (T, 24) -> (u_comp (T, 6), out_of_domain (T,))`` numpy, from ``source``:
+    None; a predictor artifact (path or loaded) exported with a compensation (its own
+    function); a :class:`~napas_gpt.export.compensation.CompensationSpec` (the literal
+    evaluator); or such a callable."""
+    if source is None:
+        return None
+    if isinstance(source, (str, os.PathLike)):
+        source = load_feedforward_predictor(source)
+    if isinstance(source, LoadedPredictor):
+        if not source.has_compensation:
+            raise NapasError(
+                f"{where}: predictor {source.path} was exported without a compensation"
+            )
+        return source.compensation_checked
+    if isinstance(source, CompensationSpec):
+        spec = source
+
+        def literal(ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            u, ood = reference_compensation(spec, ref)
+            return u.numpy(), ood.numpy()
+
+        return literal
+    if callable(source):
+        return source
+    raise NapasError(
+        f"{where}: compensation must be None, 'auto', a predictor file or loaded predictor,"
+        f" a CompensationSpec or a callable, got {type(source).__name__}"
+    )
+
+
+def _auto_source(spec: FeedforwardSpec) -> Any:
+    """The compensation an element's feedforward artifact carries ("auto"), or None."""
+    if isinstance(spec, LoadedPredictor) and spec.has_compensation:
+        return spec
+    return None
+
+
+def feedforward_compensation(
+    compensation: Any, specs: list[FeedforwardSpec], signals: np.ndarray, where: str
+) -> tuple[Tensor | None, list[dict[str, Any]]]:
+    """The compensation wrench (B, T, 6) of every batch element (None if no element has
+    one) and each element's description.
+
+    ``compensation``: ``"auto"`` (each element's predictor artifact's own, if it has
+    one), None, one source for all elements or a sequence of sources
+    (:func:`compensation_function`); ``signals`` (B, T, 24) the reference signals.
+    """
+    n_batch = len(specs)
+    if isinstance(compensation, str) and compensation == "auto":
+        sources = [_auto_source(s) for s in specs]
+    elif isinstance(compensation, (list, tuple)):
+        if len(compensation) not in (1, n_batch):
+            raise NapasError(
+                f"{where}: {len(compensation)} compensation sources for a batch of {n_batch}"
+            )
+        sources = list(compensation) * (n_batch if len(compensation) == 1 else 1)
+    else:
+        sources = [compensation] * n_batch
+    if all(s is None for s in sources):
+        return None, [{} for _ in specs]
+    cache: dict[int, CompensationFunction | None] = {}
+    rows, infos = [], []
+    for b, source in enumerate(sources):
+        if id(source) not in cache:
+            cache[id(source)] = compensation_function(source, where)
+        fn = cache[id(source)]
+        if fn is None:
+            rows.append(np.zeros(signals.shape[1:-1] + (6,)))
+            infos.append({})
+            continue
+        u, ood = fn(np.ascontiguousarray(signals[b]))
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != signals.shape[1:-1] + (6,) or not np.isfinite(u).all():
+            raise NapasError(f"{where}: the compensation returned a bad or non-finite wrench")
+        rows.append(u)
+        label = getattr(source, "path", None) or type(source).__name__
+        infos.append(
+            {
+                "source": str(label),
+                "out_of_domain_fraction": float(np.mean(np.asarray(ood, dtype=bool))),
+            }
+        )
+    return torch.as_tensor(np.stack(rows), dtype=DTYPE), infos

@@ -10,7 +10,9 @@ Signal flow per sample ``k`` and axis ``i`` (see :mod:`napas_gpt.sim.plant` for 
     q, v   <- exact ZOH double integrator of F
 
 Feedforward: ``u_ff = m a_ref + e_z m g`` (rigid body, the controller's design masses)
-plus, on z, the learned ``-F_dist_hat`` or the oracle (:mod:`~napas_gpt.sim.feedforward`).
+plus, on z, the learned ``-F_dist_hat`` or the oracle (:mod:`~napas_gpt.sim.feedforward`),
+plus the exported compensation wrench of the reference signals, if any
+(:func:`~napas_gpt.sim.feedforward.feedforward_compensation`).
 
 How it is computed
 ------------------
@@ -45,7 +47,13 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.effects import DTYPE
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import StageController, controller_meta
-from napas_gpt.sim.feedforward import FeedforwardSpec, feedforward_label, feedforward_z
+from napas_gpt.sim.feedforward import (
+    FeedforwardSpec,
+    feedforward_compensation,
+    feedforward_label,
+    feedforward_z,
+    preload_predictors,
+)
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
 from napas_gpt.sim.problem import LoopProblem, gravity_wrench, rigid_body_feedforward
@@ -166,6 +174,7 @@ def simulate(
     force_disturbance: Any = None,
     z_reference: float = 0.0,
     options: LoopOptions = DEFAULT_OPTIONS,
+    compensation: Any = "auto",
 ) -> SimResult:
     """Simulate the 6-DOF closed loop (module docstring) for a batch of experiments.
 
@@ -184,6 +193,9 @@ def simulate(
         batch: number of experiments B (default: from the reference / feedforward list).
         pose_offset: (6,) or (B x 6) air-mount offsets instead of random ones [m, rad].
         force_disturbance: extra exogenous wrench broadcastable to (B, T, 6) [N, N m].
+        compensation: the compensation feedforward added to ``u_ff``: ``"auto"`` (a
+            predictor artifact's own, when exported with one), None, or a source / one per
+            element (:func:`~napas_gpt.sim.feedforward.feedforward_compensation`).
         options: how the loop is solved (:class:`~napas_gpt.sim.solver.LoopOptions`).
 
     Returns:
@@ -226,6 +238,7 @@ def simulate(
         specs = [feedforward] * n_batch
     elif len(specs) == 1:
         specs = specs * n_batch
+    specs = preload_predictors(specs)
 
     exogenous = _exogenous(
         ref,
@@ -258,6 +271,13 @@ def simulate(
         ff_z.append(f_z)
         ff_info.append(info)
     u_ff = u_ff.index_add(-1, torch.tensor([Z]), torch.stack(ff_z).unsqueeze(-1))
+    signals = np.broadcast_to(ref.signals(), (n_batch, len(ref), 4 * N_AXES))
+    u_comp, comp_info = feedforward_compensation(compensation, specs, signals, where)
+    if u_comp is not None:
+        u_ff = u_ff + u_comp
+        for i, c in zip(ff_info, comp_info):
+            if c:
+                i["compensation"] = c
     problem = LoopProblem(
         loop=loop,
         plant=plant_model,
@@ -281,6 +301,9 @@ def simulate(
     )
     if ood:
         info["gp_out_of_domain_fraction"] = max(ood)
+    comp_ood = [c["out_of_domain_fraction"] for c in comp_info if c]
+    if comp_ood:
+        info["compensation_out_of_domain_fraction"] = max(comp_ood)
     return SimResult(
         t=ref.t.copy(),
         ref=exogenous.ref,

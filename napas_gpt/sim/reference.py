@@ -29,6 +29,8 @@ class Reference:
         ts: sampling time [s].
         constant_velocity: (T,) bool, constant-velocity phase of the x-y moves.
         phase: (T,) int8 :class:`~napas_gpt.sim.trajectory.Phase` code.
+        jerk: the third derivative, like ``acc``; None: the central difference of ``acc``
+            (:meth:`signals`).
     """
 
     t: NDArray[np.float64]
@@ -38,6 +40,7 @@ class Reference:
     ts: float
     constant_velocity: NDArray[np.bool_]
     phase: NDArray[np.int8]
+    jerk: NDArray[np.float64] | None = None
 
     @classmethod
     def from_trajectory(
@@ -51,7 +54,9 @@ class Reference:
         pos = np.zeros((n, N_AXES))
         vel = np.zeros((n, N_AXES))
         acc = np.zeros((n, N_AXES))
+        jerk = np.zeros((n, N_AXES))
         pos[:, :2], vel[:, :2], acc[:, :2] = trajectory.pos, trajectory.vel, trajectory.acc
+        jerk[:, :2] = trajectory.jerk
         pos[:, 2] = float(z)
         pos[:, 3:] = np.asarray(rotations, dtype=np.float64)
         return cls(
@@ -62,6 +67,7 @@ class Reference:
             ts=float(trajectory.ts),
             constant_velocity=trajectory.constant_velocity.copy(),
             phase=trajectory.phase.copy(),
+            jerk=jerk,
         )
 
     @classmethod
@@ -82,7 +88,15 @@ class Reference:
             ts=float(ts),
             constant_velocity=np.zeros(n, dtype=bool),
             phase=np.full(n, int(Phase.STANDSTILL), dtype=np.int8),
+            jerk=np.zeros_like(pos),
         )
+
+    def signals(self) -> NDArray[np.float64]:
+        """The 24 reference signals ``[pos, vel, acc, jerk]`` (..., T, 24) in the order of
+        :data:`~napas_gpt.export.compensation.REF_SIGNALS` (the compensation's input)."""
+        jerk = self.jerk if self.jerk is not None else np.gradient(self.acc, self.ts, axis=-2)
+        parts = np.broadcast_arrays(self.pos, self.vel, self.acc, jerk)
+        return np.concatenate(parts, axis=-1)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -98,8 +112,10 @@ class Reference:
             raise NapasError(f"{where}: reference needs >= 2 samples, got {n}")
         if not (math.isfinite(self.ts) and self.ts > 0.0):
             raise NapasError(f"{where}: reference ts must be > 0 s, got {self.ts}")
-        for name in ("pos", "vel", "acc"):
+        for name in ("pos", "vel", "acc", "jerk"):
             a = getattr(self, name)
+            if a is None:
+                continue
             if a.ndim not in (2, 3) or a.shape[-2:] != (n, N_AXES):
                 raise NapasError(
                     f"{where}: reference {name} must be (T x 6) or (B x T x 6) with T={n}, "
