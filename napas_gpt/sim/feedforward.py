@@ -252,14 +252,12 @@ def feedforward_compensation(
     """The compensation wrench (B, T, 6) of every batch element (None if no element has
     one) and each element's description.
 
-    ``compensation``: ``"auto"`` (each element's predictor artifact's own, if it has
-    one), None, one source for all elements or a sequence of sources
-    (:func:`compensation_function`); ``signals`` (B, T, 24) the reference signals.
+    ``compensation``: one source for all elements or a sequence of sources, one per
+    element: ``"auto"`` (the element's predictor artifact's own, if it has one), None,
+    or a :func:`compensation_function` source; ``signals`` (B, T, 24) the reference.
     """
     n_batch = len(specs)
-    if isinstance(compensation, str) and compensation == "auto":
-        sources = [_auto_source(s) for s in specs]
-    elif isinstance(compensation, (list, tuple)):
+    if isinstance(compensation, (list, tuple)):
         if len(compensation) not in (1, n_batch):
             raise NapasError(
                 f"{where}: {len(compensation)} compensation sources for a batch of {n_batch}"
@@ -267,6 +265,10 @@ def feedforward_compensation(
         sources = list(compensation) * (n_batch if len(compensation) == 1 else 1)
     else:
         sources = [compensation] * n_batch
+    sources = [
+        _auto_source(spec) if isinstance(src, str) and src == "auto" else src
+        for src, spec in zip(sources, specs)
+    ]
     if all(s is None for s in sources):
         return None, [{} for _ in specs]
     cache: dict[int, CompensationFunction | None] = {}
@@ -279,7 +281,7 @@ def feedforward_compensation(
             rows.append(np.zeros(signals.shape[1:-1] + (6,)))
             infos.append({})
             continue
-        u, ood = fn(np.ascontiguousarray(signals[b]))
+        u, ood = fn(np.array(signals[b], dtype=np.float64))  # a writable copy
         u = np.asarray(u, dtype=np.float64)
         if u.shape != signals.shape[1:-1] + (6,) or not np.isfinite(u).all():
             raise NapasError(f"{where}: the compensation returned a bad or non-finite wrench")

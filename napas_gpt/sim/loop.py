@@ -222,6 +222,8 @@ def simulate(
         )
     specs = list(feedforward) if isinstance(feedforward, (list, tuple)) else None
     sizes = {len(specs)} if specs is not None else set()
+    if isinstance(compensation, (list, tuple)):
+        sizes.add(len(compensation))
     if ref.pos.ndim == 3:
         sizes.add(ref.pos.shape[0])
     if batch is not None:
@@ -231,7 +233,8 @@ def simulate(
     sizes.discard(1)
     if len(sizes) > 1:
         raise NapasError(
-            f"{where}: batch sizes disagree (reference / feedforward / batch): {sizes}"
+            f"{where}: batch sizes disagree (reference / feedforward / compensation / batch):"
+            f" {sizes}"
         )
     n_batch = sizes.pop() if sizes else 1
     if specs is None:

@@ -1,0 +1,163 @@
+"""The compensation feedforward spec, its evaluators and its export next to the GP."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from spec_helpers import make_spec, needs_cc
+
+from napas_gpt.errors import NapasError
+from napas_gpt.export import load_predictor, load_spec
+from napas_gpt.export.compensation import (
+    REF_SIGNALS,
+    CompensationModule,
+    CompensationSpec,
+    CompensationTerm,
+    reference_compensation,
+)
+from napas_gpt.export.pipeline import compensation_parity_inputs, export_all, verify_artifact
+
+V_X, A_Y, J_Z = REF_SIGNALS.index("vel_x"), REF_SIGNALS.index("acc_y"), REF_SIGNALS.index("jerk_z")
+
+
+def make_comp(terms=None, **kw) -> CompensationSpec:
+    rng = np.random.default_rng(3)
+    low, high = -rng.uniform(0.1, 1.0, 24), rng.uniform(0.1, 1.0, 24)
+    if terms is None:
+        terms = [
+            CompensationTerm("z", -0.188, {"acc_x": 1}, "force_crosstalk"),
+            CompensationTerm("z", -10.0, {"vel_x": 2}, "eddy_damping"),
+            CompensationTerm("x", 20.0, {"vel_x": 1}, "eddy_damping"),
+            CompensationTerm("z", -0.9, {}, "gain_error"),
+            CompensationTerm("rx", 0.3, {"jerk_y": 1, "pos_z": 2}, "test"),
+        ]
+    args = dict(
+        terms=terms,
+        ref_low=low,
+        ref_high=high,
+        clamp=[5.0, 5.0, 5.0, 1.0, 1.0, 1.0],
+        not_compensable=[{"effect": "sensor_periodic_error", "reason": "a sensor error"}],
+        metadata={"source": "test"},
+    )
+    args.update(kw)
+    return CompensationSpec(**args)
+
+
+@pytest.mark.parametrize(
+    "term, message",
+    [
+        (CompensationTerm("q", 1.0, {"vel_x": 1}, "e"), "axis 'q'"),
+        (CompensationTerm("z", 1.0, {"speed_x": 1}, "e"), "signal 'speed_x'"),
+        (CompensationTerm("z", 1.0, {"vel_x": 0}, "e"), "power of vel_x"),
+        (CompensationTerm("z", 1.0, {"vel_x": 1.5}, "e"), "power of vel_x"),
+        (CompensationTerm("z", float("nan"), {"vel_x": 1}, "e"), "not finite"),
+        (CompensationTerm("z", 1.0, {"vel_x": 3, "vel_y": 2}, "e"), "total degree 5"),
+        ({"axis": "z", "coefficient": 1.0, "power": 2}, "unknown fields"),
+    ],
+)
+def test_bad_terms_are_named_in_one_line(term, message):
+    with pytest.raises(NapasError, match=message) as info:
+        make_comp(terms=[CompensationTerm("x", 1.0, {"vel_x": 1}, "ok"), term])
+    assert "compensation term 1" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_bad_box_and_clamp():
+    low = np.zeros(24)
+    with pytest.raises(NapasError, match="ref_low > ref_high for vel_x"):
+        make_comp(ref_low=low + np.eye(24)[V_X], ref_high=low)
+    with pytest.raises(NapasError, match="clamp must be > 0"):
+        make_comp(clamp=[1, 1, 0, 1, 1, 1])
+    with pytest.raises(NapasError, match="shape"):
+        make_comp(ref_low=np.zeros(23))
+
+
+def test_reference_evaluator_values_clamp_and_domain():
+    comp = make_comp()
+    ref = np.zeros((4, 24))
+    ref[0, V_X] = 0.1
+    ref[1, REF_SIGNALS.index("acc_x")] = 100.0  # far out of the box: clamped, flagged
+    ref[2, A_Y] = 50.0  # out of the box on an unused signal: not flagged
+    ref[3, J_Z] = np.nan
+    u, ood = reference_compensation(comp, ref)
+    expected = np.zeros((4, 6))
+    expected[0, 0], expected[0, 2] = 2.0, -0.1 - 0.9
+    expected[1, 2] = -5.0
+    expected[2, 2] = -0.9
+    np.testing.assert_allclose(u.numpy(), expected, rtol=1e-15, atol=1e-15)
+    assert ood.tolist() == [False, True, False, True]
+
+
+def test_fast_module_matches_and_round_trips():
+    comp = make_comp()
+    ref = compensation_parity_inputs(comp, 2000, seed=1)
+    u_ref, ood_ref = reference_compensation(comp, ref)
+    u, ood = CompensationModule(comp)(torch.from_numpy(ref))
+    assert torch.max(torch.abs(u - u_ref)) <= 1e-13 * torch.max(torch.abs(u_ref))
+    assert torch.equal(ood, ood_ref) and 0.05 < float(ood.double().mean()) < 0.95
+    back = CompensationSpec.from_dict(json.loads(json.dumps(comp.to_dict())))
+    assert back.to_dict() == comp.to_dict()
+    with pytest.raises(NapasError, match="format_version"):
+        CompensationSpec.from_dict({**comp.to_dict(), "format_version": 9})
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> tuple[object, dict]:
+    spec = dataclasses.replace(make_spec("linear_rbf_periodic", m=24), compensation=make_comp())
+    out = tmp_path_factory.mktemp("comp_export")
+    return spec, export_all(spec, out, n_check=2000)
+
+
+def test_every_artifact_carries_the_compensation(exported):
+    spec, result = exported
+    artifacts = result.manifest["artifacts"]
+    keys = [k for k in ("spec", "torchscript", "torch_export", "c_library") if k in result]
+    assert len(keys) >= 3
+    for key in keys:
+        assert artifacts[key]["compensation_parity_rel_error"] <= 1e-10, key
+        loaded = load_predictor(result[key])
+        assert loaded.has_compensation
+        assert loaded.meta["compensation"]["terms"] == spec.compensation.to_dict()["terms"]
+        assert (
+            loaded.meta["compensation"]["not_compensable"][0]["effect"] == "sensor_periodic_error"
+        )
+    assert result.manifest["spec"]["has_compensation"]
+    assert load_spec(result["spec"]).compensation.to_dict() == spec.compensation.to_dict()
+    header = Path(result["c_header"]).read_text()
+    assert "int napas_ff_compensation(const double ref[24], double out[6]);" in header
+    assert "#define NAPAS_FF_HAS_COMPENSATION 1" in header
+
+
+def test_parity_check_catches_a_wrong_compensation(exported):
+    spec, result = exported
+    terms = list(spec.compensation.terms)
+    terms[0] = dataclasses.replace(terms[0], coefficient=terms[0].coefficient * (1 + 1e-6))
+    other = dataclasses.replace(spec, compensation=make_comp(terms=terms))
+    with pytest.raises(NapasError, match="compensation normwise relative error"):
+        verify_artifact(other, result["torchscript"], n_check=500)
+    gp_only = dataclasses.replace(spec, compensation=None)
+    with pytest.raises(NapasError, match="has a compensation the spec lacks"):
+        verify_artifact(gp_only, result["torch_export"], n_check=500)
+
+
+def test_gp_only_artifacts_load_as_before(tmp_path):
+    spec = make_spec("rbf", m=12)
+    result = export_all(spec, tmp_path, formats=["torchscript", "torch_export"], n_check=500)
+    for key in ("spec", "torchscript", "torch_export"):
+        loaded = load_predictor(result[key])
+        assert not loaded.has_compensation and "has_compensation" not in loaded.meta
+        with pytest.raises(NapasError, match="exported without a compensation"):
+            loaded.compensation_checked(np.zeros((1, 24)))
+    assert "compensation" not in torch.load(result["spec"], weights_only=True)
+
+
+@needs_cc
+def test_c_compensation_without_terms_gives_zero(tmp_path):
+    spec = dataclasses.replace(make_spec("rbf", m=9), compensation=make_comp(terms=[]))
+    result = export_all(spec, tmp_path, formats=["c"], n_check=200)
+    u, ood = load_predictor(result["c_library"]).compensation_checked(np.full((3, 24), 7.0))
+    assert np.all(u == 0.0) and not ood.any()  # no term uses a signal: never out of domain
