@@ -11,6 +11,10 @@ spec this package writes, all loadable without napas_gpt or gpytorch:
 * C99 ``napas_ff.h`` / ``napas_ff.c`` (:func:`write_c_predictor`, :func:`compile_c_predictor`,
   :class:`CPredictor`).
 
+A spec may carry a compensation feedforward (:class:`CompensationSpec`: wrench terms that
+are monomials of the 24 reference signals, :mod:`napas_gpt.export.compensation`), exported
+in every format next to the GP (``compensation_checked`` / ``napas_ff_compensation``).
+
 Every predictor returns the clamped F_z feedforward and reports out-of-domain inputs; see
 :mod:`napas_gpt.export.torch_export` for the real-time API. :func:`reference_predict` is
 the literal numpy oracle used for parity tests.
@@ -21,6 +25,12 @@ from napas_gpt.export.c_export import (
     compile_c_predictor,
     find_c_compiler,
     write_c_predictor,
+)
+from napas_gpt.export.compensation import (
+    REF_SIGNALS,
+    CompensationSpec,
+    CompensationTerm,
+    reference_compensation,
 )
 from napas_gpt.export.folded import FoldedPredictor, fold_constants
 from napas_gpt.export.meta import META_FORMAT_VERSION, check_meta, export_meta
@@ -44,7 +54,10 @@ from napas_gpt.export.torch_export import (
 __all__ = [
     "KERNELS",
     "META_FORMAT_VERSION",
+    "REF_SIGNALS",
     "CPredictor",
+    "CompensationSpec",
+    "CompensationTerm",
     "FoldedPredictor",
     "GPMeanPredictor",
     "LoadedPredictor",
@@ -58,6 +71,7 @@ __all__ = [
     "load_spec",
     "load_torch_export",
     "load_torchscript",
+    "reference_compensation",
     "reference_kernel",
     "reference_out_of_domain",
     "reference_predict",
