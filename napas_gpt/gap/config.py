@@ -140,7 +140,9 @@ class SignificanceSection:
     ``gap_excess_min``: a gap is present if its excess energy is at least this share of
     the noise (and z sigma); ``max_effects``: most terms selected (named and generic);
     ``min_axis_share``: a named effect is named on an axis where it explains at least this
-    share of what the earlier terms left of the axis' gap (and significantly).
+    share of what the earlier terms left of the axis' gap (and significantly): small, since
+    a learned map's residual that no term models stays in what is left, and an effect
+    significant on the test part beside it is still an effect.
     """
 
     z_critical: float = 5.0
@@ -148,7 +150,7 @@ class SignificanceSection:
     min_explained: float = 0.5
     gap_excess_min: float = 0.05
     max_effects: int = 8
-    min_axis_share: float = 0.2
+    min_axis_share: float = 0.05
 
 
 @dataclass
@@ -162,10 +164,22 @@ class BootstrapSection:
 
 
 @dataclass
+class LocalMapSection:
+    """Stage 2 (:mod:`napas_gpt.gap.local_map`): loop effects searched beyond the learned
+    map's error refitted on each log, on ``axes``, with a cubic B-spline x-y basis of
+    ``knot_spacing_m`` [m]; ``enabled: false`` switches it off."""
+
+    enabled: bool = True
+    axes: list[str] = field(default_factory=lambda: ["z"])
+    knot_spacing_m: float = 0.02
+
+
+@dataclass
 class AttributionSection:
     noise: NoiseSection = field(default_factory=NoiseSection)
     significance: SignificanceSection = field(default_factory=SignificanceSection)
     bootstrap: BootstrapSection = field(default_factory=BootstrapSection)
+    local_map: LocalMapSection = field(default_factory=LocalMapSection)
 
 
 @dataclass

@@ -14,6 +14,7 @@ from napas_gpt.gap.discrepancy import fit_discrepancy, motion_features
 from napas_gpt.gap.equivalent_force import Gap, force_to_gap_domain
 from napas_gpt.gap.fit import PartData
 from napas_gpt.gap.generic_candidates import finding_rms
+from napas_gpt.gap.local_map import LOCAL_MAP_NAME
 from napas_gpt.gap.localize import (
     PHASE_NAMES,
 )
@@ -119,6 +120,9 @@ def generic_findings(result: Attribution, signals: Signals) -> list[dict[str, An
     for axis, v in result.verdicts.per_axis.items():
         a = AXIS_NAMES.index(axis)
         for name in v.generic:
+            if name == LOCAL_MAP_NAME:
+                out.append(_local_map_finding(axis, result, v.shares_pct.get(name, 0.0)))
+                continue
             f = fitted[name]
             cand = f.candidate
             force = cand.basis(signals, f.nonlinear).evaluate(f.theta)[:, a]
@@ -127,6 +131,22 @@ def generic_findings(result: Attribution, signals: Signals) -> list[dict[str, An
             finding["share_pct"] = v.shares_pct.get(name, 0.0)
             out.append(finding)
     return out
+
+
+def _local_map_finding(axis: str, result: Attribution, share: float) -> dict[str, Any]:
+    """The per-log map term's finding (stage 2, :mod:`napas_gpt.gap.local_map`)."""
+    info = result.local_map.get(axis, {})
+    rms = float(info.get("force_rms", float("nan")))
+    unit = "N" if AXIS_NAMES.index(axis) < 3 else "N m"
+    return {
+        "term": LOCAL_MAP_NAME,
+        "axis": axis,
+        "text": f"learned static map error on {axis}, {rms:.3g} {unit} rms along the test "
+        "log (fitted per log: it does not transfer between the paths)",
+        "force_rms": rms,
+        "share_pct": share,
+        "columns": info.get("columns"),
+    }
 
 
 def report_details(
@@ -152,6 +172,9 @@ def report_details(
         # identified by these logs.
         "selected_params_std": {f.name: f.parameter_std() for f in result.selected},
         "selection_steps": result.steps,
+        # Stage 2's per-log map term on each axis (napas_gpt.gap.local_map): its rms along
+        # the test log [N] (mean removed) and its number of columns.
+        "local_map": result.local_map,
         "gap_present_axes": result.gap_present_axes,
         "significance": {
             **result.settings,

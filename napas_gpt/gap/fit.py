@@ -73,6 +73,9 @@ class PartData:
     y: FloatArray | None = None  # whitened target (n, 6)
     floor: NoiseModel | None = None  # this part's own noise floor (default: the weights')
     _gram: dict = field(default_factory=dict, repr=False)
+    #: Per axis, an orthonormal (n, r) basis every block is projected off (the per-log
+    #: map of :mod:`napas_gpt.gap.local_map`); None: no projection.
+    projector: dict[int, FloatArray] | None = None
 
     @property
     def noise_floor(self) -> NoiseModel:
@@ -113,6 +116,11 @@ class PartData:
             if offset is not None and np.any(offset[:, a] != 0.0):
                 mapped = _gap_domain_zero_head(offset[:, a : a + 1], enters, masses[a], ts)
                 off[a] = np.ascontiguousarray(self.whitener.axis(mapped, a)[:, 0])
+        for a, q in (self.projector or {}).items():
+            if a in free:
+                free[a] = np.ascontiguousarray(free[a] - q @ (q.T @ free[a]))
+            if a in off:
+                off[a] = np.ascontiguousarray(off[a] - q @ (q.T @ off[a]))
         return Block(free, off, p)
 
 

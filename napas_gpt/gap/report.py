@@ -284,10 +284,13 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
         )
     lines.append(
         "\nRule: an effect is named on an axis where it explains, significantly, at least "
-        f"{100 * d['significance'].get('min_axis_share', 0.2):.0f} % of what the earlier terms "
+        f"{100 * d['significance']['min_axis_share']:.0f} % of what the earlier terms "
         "left there, and the axis is `effect` when all terms explain at least "
         f"{100 * d['significance']['min_explained']:.0f} % of its gap; a gap that only the "
-        "generic terms explain stays `unexplained` (module `napas_gpt.gap.verdict`)."
+        "generic terms explain stays `unexplained` (module `napas_gpt.gap.verdict`). "
+        "The loop effects are also searched beyond the learned map's error refitted on each "
+        "log (`static_map_per_log`, module `napas_gpt.gap.local_map`): that term's share is "
+        "in-sample, it names no effect."
     )
     findings = d.get("generic_findings", [])
     lines += ["", "### Generic findings (not library effects)", ""]

@@ -37,6 +37,11 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   A candidate whose nonlinear parameter failed alone (on a search bound: a delay hidden by
   a larger effect) is searched again beside the selected terms at each step. A rejected
   step does not end the selection: the next best term may still pass;
+* stage 2 (:mod:`napas_gpt.gap.local_map`): on the remainder of the selection, with the
+  learned map's error along each log and the generic terms refitted on each part (they
+  do not transfer between paths), the loop effects not yet selected are ranked and
+  selected again under the same rules (a commutation crosstalk of a few % of the map's
+  residual is found there);
 * outcome: per axis, on the *test* part (:mod:`napas_gpt.gap.verdict`), from which
   ``top_effect`` and ``selected`` are derived;
 * a nonlinear parameter that ends on its search bound is not identified: that candidate
@@ -58,6 +63,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.effects import parse_axis
 from napas_gpt.gap.bootstrap import (
     BlockResampler,
     confusion_pairs,
@@ -77,6 +83,7 @@ from napas_gpt.gap.fit import (
     split_theta,
 )
 from napas_gpt.gap.forward import Selection, forward_select
+from napas_gpt.gap.local_map import LocalMap, beyond_local_map
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candidates
 from napas_gpt.gap.terms import Candidate, FittedCandidate
@@ -131,6 +138,8 @@ class Attribution:
     single_nonlinear: dict[str, dict[str, float]] = field(default_factory=dict)
     #: Block-bootstrap intervals, selection frequency, confusion pairs (:mod:`.bootstrap`).
     uncertainty: dict[str, Any] = field(default_factory=dict)
+    #: Per axis, the per-log map term of stage 2 (:mod:`.local_map`): force_rms [N], columns.
+    local_map: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------
@@ -267,6 +276,10 @@ def attribute(
     z_crit, excess_min = float(sig.z_critical), float(sig.gap_excess_min)
     stats_test = part_stats(test.y, test)
     contrib = contributions(fitted, train, test, cache)
+    stage2 = _stage2(candidates, single_nl, fitted, contrib, (train, heldout, test), cfg, cache)
+    if stage2 is not None:
+        contrib = stage2.contributions
+        fitted = fitted + stage2.fitted
     verdicts = axis_verdicts(
         contrib,
         stats_test,
@@ -280,13 +293,18 @@ def attribute(
     partial = [by_name[n] for n in verdicts.partial]
     # The re-simulation adds the named effects and the generic terms: what the sim would
     # have to gain to match the machine (the generic part is reported, not asserted).
-    final_res = test.y - np.asarray(
-        predict_blocks(
-            CandidateSet([f.candidate for f in fitted], [f.nonlinear for f in fitted]).blocks(
-                test, cache
-            ),
-            np.concatenate([f.theta for f in fitted]) if fitted else np.zeros(0),
-            test.n,
+    final_res = (
+        stage2.test_residual
+        if stage2 is not None
+        else test.y
+        - np.asarray(
+            predict_blocks(
+                CandidateSet([f.candidate for f in fitted], [f.nonlinear for f in fitted]).blocks(
+                    test, cache
+                ),
+                np.concatenate([f.theta for f in fitted]) if fitted else np.zeros(0),
+                test.n,
+            )
         )
     )
     uncertainty = _uncertainty(
@@ -310,7 +328,7 @@ def attribute(
         selected=selected,
         partial=partial,
         ranking=ranking.rows,
-        steps=selection.steps,
+        steps=selection.steps + ([] if stage2 is None else stage2.steps),
         noise=noise,
         heldout_noise=test.noise_floor,
         heldout_stats=stats_test,
@@ -326,6 +344,11 @@ def attribute(
             "min_step_fraction": float(sig.min_step_fraction),
             "min_explained": float(sig.min_explained),
             "min_axis_share": float(sig.min_axis_share),
+            "local_map": {
+                "enabled": bool(cfg.local_map.enabled),
+                "axes": list(cfg.local_map.axes),
+                "knot_spacing_m": float(cfg.local_map.knot_spacing_m),
+            },
             "gap_excess_min": excess_min,
             "max_effects": int(sig.max_effects),
             "noise_band_hz": list(noise.band_hz),
@@ -337,6 +360,47 @@ def attribute(
         test_noise=test.noise_floor,
         single_nonlinear=single_nl,
         uncertainty=uncertainty,
+        local_map={} if stage2 is None else stage2.findings,
+    )
+
+
+def _stage2(
+    candidates: Sequence[Candidate],
+    single_nl: dict[str, dict[str, float]],
+    fitted: list[FittedCandidate],
+    contrib: Any,
+    parts: tuple[PartData, PartData, PartData],
+    cfg: AttributionSection,
+    cache: dict,
+) -> LocalMap | None:
+    """Loop effects beyond the per-log map (:mod:`napas_gpt.gap.local_map`), or None."""
+    lm, sig = cfg.local_map, cfg.significance
+    if not lm.enabled or not lm.axes:
+        return None
+    axes = [parse_axis(a, "gap.attribution.local_map.axes") for a in lm.axes]
+
+    def select(
+        loop: Sequence[Candidate],
+        nl: dict[str, dict[str, float]],
+        train: PartData,
+        heldout: PartData,
+        cache: dict,
+    ) -> tuple[list[FittedCandidate], list[dict[str, Any]]]:
+        ranking = rank_candidates(loop, nl, train, heldout, sig, cache)
+        chosen = forward_select(loop, nl, train, heldout, ranking, sig, cache)
+        out, _ = final_fit(chosen, train, heldout, cache)
+        return out, [{**s, "stage": "beyond per-log map"} for s in chosen.steps]
+
+    return beyond_local_map(
+        candidates,
+        single_nl,
+        fitted,
+        contrib,
+        parts,
+        select,
+        cache,
+        axes=axes,
+        knot_spacing=float(lm.knot_spacing_m),
     )
 
 
