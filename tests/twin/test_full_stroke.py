@@ -1,0 +1,54 @@
+"""The full-stroke grid (``grid=full_stroke``, issue 13) and the twin's static fields on it;
+the paper grid stays the one the main job uses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from napas_gpt.twin.config import twin_config
+from napas_gpt.twin.grid import GridSpec
+from napas_gpt.twin.plant import build_twin
+
+
+def test_full_stroke_grid_has_the_issue_s_size(compose_config):
+    cfg = compose_config("generate", ["grid=full_stroke"])
+    spec = GridSpec(**cfg.grid)
+    xy = spec.points()
+    assert len(xy) == 101 * 101
+    assert len(xy) * spec.repetitions == 61206
+    assert (spec.x_max - spec.x_min, spec.y_max - spec.y_min) == pytest.approx((0.2, 0.2))
+    assert np.allclose(np.diff(np.unique(xy[:, 0])), 0.002)
+    # Only the stroke differs from the paper grid: same pitch, repetitions, dwell.
+    assert (spec.step, spec.repetitions, spec.dwell) == (0.002, 6, 1.5)
+
+
+def test_paper_grid_is_unchanged(compose_config):
+    spec = GridSpec(**compose_config("generate").grid)
+    assert spec == GridSpec()
+    xy = spec.points()
+    assert len(xy) == 46 * 46 and spec.repetitions == 6
+    assert xy[0].tolist() == [0.01, 0.01] and xy[-1].tolist() == pytest.approx([0.01, 0.1])
+
+
+def test_static_fields_are_sensible_over_the_full_stroke():
+    """Each static effect is finite over 0.01..0.21 m and keeps the size it has on the
+    paper's stroke (the stationary fields), or grows linearly with the distance from the
+    centre (the tilt trend), not beyond what the tilt explains."""
+    twin = build_twin(twin_config())
+    g = torch.linspace(0.01, 0.21, 41, dtype=torch.float64)
+    x, y = torch.meshgrid(g, g, indexing="ij")
+    w = torch.zeros(x.numel(), 8, dtype=torch.float64)
+    w[:, 0], w[:, 1] = x.reshape(-1), y.reshape(-1)
+    inside = (w[:, 0] <= 0.1) & (w[:, 1] <= 0.1)
+    for name, effect in twin.static_effects.items():
+        f = effect.force(w)
+        assert bool(torch.isfinite(f).all()), name
+        if name == "tilt_trend":
+            k, (cx, cy) = effect.gap_stiffness, effect.center
+            bound = k * (abs(effect.psi0) * (0.21 - cx) + abs(effect.chi0) * (0.21 - cy))
+            assert float(f.abs().max()) <= bound * (1 + 1e-12)
+        elif float(f[inside].std()) > 0:
+            ratio = float(f[~inside].std() / f[inside].std())
+            assert 0.7 < ratio < 1.4, (name, ratio)
