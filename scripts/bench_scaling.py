@@ -22,6 +22,11 @@ It counts every page the step touched (torch's CPU allocator, LAPACK workspace),
 tensors; glibc returns blocks above its mmap threshold (<= 32 MiB) to the system on free,
 so the large N x N buffers of an earlier point do not hide a later one's.
 
+**On a GPU** (``--device cuda``) the time waits for the device (``torch.cuda.synchronize``)
+and the memory is ``torch.cuda.max_memory_allocated`` above the allocation before the step
+(tensors only; the caching allocator's reserve and the CUDA context are not counted); the
+available memory is the device's free memory.
+
 **Stops.** A series stops at the first N whose step is predicted (from the last two points'
 log-log slope) to take longer than ``--cap-s`` or the time left of ``--budget-s``, or to need
 more memory than the machine has available; that N is printed as "stops at" with the reason,
@@ -59,6 +64,7 @@ from napas_gpt.twin.plant import build_twin
 
 PITCH = 0.027  # m, the twin's magnet pitch (MagnetPitchRipple's default)
 TEN_MINUTES = 600.0
+CPU = torch.device("cpu")
 
 
 # -- measurement ------------------------------------------------------------------------
@@ -72,8 +78,10 @@ def _status_kib(key: str) -> int | None:
     return None
 
 
-def available_gib() -> float:
-    """``MemAvailable`` of ``/proc/meminfo`` in GiB (inf where there is none)."""
+def available_gib(device: torch.device = CPU) -> float:
+    """Free device memory, or ``MemAvailable`` of ``/proc/meminfo``, in GiB (inf: unknown)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0] / 2**30
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemAvailable:"):
@@ -83,9 +91,11 @@ def available_gib() -> float:
     return math.inf
 
 
-def measure(step: Callable[[], None]) -> tuple[float, float | None]:
-    """(median wall seconds, peak resident GiB above the start) of ``step``."""
+def measure(step: Callable[[], None], device: torch.device = CPU) -> tuple[float, float | None]:
+    """(median wall seconds, peak GiB above the start) of ``step`` (module docstring)."""
     gc.collect()
+    if device.type == "cuda":
+        return _measure_cuda(step, device)
     before = _status_kib("VmRSS")
     try:
         Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
@@ -102,6 +112,21 @@ def measure(step: Callable[[], None]) -> tuple[float, float | None]:
     return statistics.median(times), mem
 
 
+def _measure_cuda(step: Callable[[], None], device: torch.device) -> tuple[float, float]:
+    torch.cuda.synchronize(device)
+    torch.cuda.empty_cache()
+    before = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    times: list[float] = []
+    while len(times) < 3 and sum(times) < 3.0:
+        t0 = time.perf_counter()
+        step()
+        torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - t0)
+    peak = torch.cuda.max_memory_allocated(device)
+    return statistics.median(times), max(peak - before, 0) / 2**30
+
+
 # -- the steps --------------------------------------------------------------------------
 def twin_points(n_max: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Inputs (physical, N x 8) and targets of a full-stroke twin grid with enough
@@ -114,11 +139,11 @@ def twin_points(n_max: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return ds.w[order], ds.y[order]
 
 
-def _exact_model(w: np.ndarray, y: np.ndarray) -> DisturbanceGP:
+def _exact_model(w: np.ndarray, y: np.ndarray, device: torch.device) -> DisturbanceGP:
     model = DisturbanceGP(w, y)
     model.initialize_from_physics(pitch=PITCH)
     model.train()
-    return model
+    return model.to(device)
 
 
 def _stepper(params: list[torch.Tensor], loss_fn: Callable[[], torch.Tensor]) -> Callable[[], None]:
@@ -130,16 +155,18 @@ def _stepper(params: list[torch.Tensor], loss_fn: Callable[[], torch.Tensor]) ->
     return step
 
 
-def make_step(series: str, w: np.ndarray, y: np.ndarray, m: int) -> Callable[[], None]:
-    """The forward + backward of ``series`` on these N points."""
-    model = _exact_model(w, y)
+def make_step(
+    series: str, w: np.ndarray, y: np.ndarray, m: int, device: torch.device
+) -> Callable[[], None]:
+    """The forward + backward of ``series`` on these N points, on ``device``."""
+    model = _exact_model(w, y, device)
     if series == "exact ours":
         return _stepper(list(model.parameters()), lambda: -model.marginal_log_likelihood())
     if series == "exact stock":
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
         z, t = model.train_z, model.train_targets
         return _stepper(list(model.parameters()), lambda: -mll(model(z), t))
-    idx = torch.randperm(len(y), generator=torch.Generator().manual_seed(0))[:m]
+    idx = torch.randperm(len(y), generator=torch.Generator().manual_seed(0))[:m].to(device)
     if series == "sgpr":
         sgpr = SparseGPR.from_exact(model, model.train_z[idx])
         sgpr.train()
@@ -200,7 +227,7 @@ def run_point(
     t_pred = series.predict(n, series.seconds, 3.0 if exact else 1.0)
     m_pred = series.predict(n, series.gib, 2.0 if exact else 1.0)
     left = deadline - time.perf_counter()
-    avail = available_gib()
+    avail = available_gib(args.device)
     if t_pred is not None and t_pred > min(args.cap_s, left):
         why = "cap" if args.cap_s <= left else "time left"
         series.stop = f"N={n}: predicted {t_pred:.0f} s > {why} {min(args.cap_s, left):.0f} s"
@@ -209,8 +236,8 @@ def run_point(
     if series.stop is not None:
         return False
     try:
-        step = make_step(series.name, data[0][:n], data[1][:n], args.m)
-        seconds, gib = measure(step)
+        step = make_step(series.name, data[0][:n], data[1][:n], args.m, args.device)
+        seconds, gib = measure(step, args.device)
     except (RuntimeError, MemoryError) as err:
         series.stop = f"N={n}: {type(err).__name__}: {str(err).splitlines()[0][:120]}"
         return False
@@ -226,12 +253,12 @@ def run_point(
 
 
 # -- output -----------------------------------------------------------------------------
-def report(all_series: list[Series]) -> None:
+def report(all_series: list[Series], device: torch.device) -> None:
     print("\n| series | N | step (s) | peak memory (GiB) |\n|---|---|---|---|")
     for s in all_series:
         for n, t, g in zip(s.n, s.seconds, s.gib):
             print(f"| {s.name} | {n} | {t:.3f} | {'n/a' if g is None else f'{g:.3f}'} |")
-    avail = available_gib()
+    avail = available_gib(device)
     print("\n| series | slope time | slope memory | stops at | N at 10 min | N at memory |")
     print("|---|---|---|---|---|---|")
     for s in all_series:
@@ -249,7 +276,7 @@ def _num(x: float | None, fmt: str) -> str:
     return "> 1e7" if x > 1e7 else format(x, fmt)
 
 
-def figure(all_series: list[Series], path: Path) -> None:
+def figure(all_series: list[Series], path: Path, device: torch.device) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -264,10 +291,10 @@ def figure(all_series: list[Series], path: Path) -> None:
         if mem:
             ax_m.loglog(*zip(*mem), "o-", label=s.name)
     ax_t.axhline(TEN_MINUTES, color="grey", ls=":", label="10 min")
-    ax_m.axhline(available_gib(), color="grey", ls=":", label="available")
+    ax_m.axhline(available_gib(device), color="grey", ls=":", label="available")
     for ax, label in (
         (ax_t, "one step, forward + backward (s)"),
-        (ax_m, "peak RSS of the step (GiB)"),
+        (ax_m, f"peak memory of the step on {device.type} (GiB)"),
     ):
         ax.set_xlabel("training points N")
         ax.set_ylabel(label)
@@ -278,6 +305,14 @@ def figure(all_series: list[Series], path: Path) -> None:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     print(f"figure: {path}")
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("error: --device cuda but CUDA is not available")
+        return torch.cuda.get_device_name(device)
+    return "cpu"
 
 
 def _ints(text: str) -> list[int]:
@@ -295,6 +330,7 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=780.0, help="all steps together")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--device", type=torch.device, default=CPU)
     parser.add_argument("--figure", type=Path, default=Path("docs/figures/bench_scaling.png"))
     args = parser.parse_args()
     if args.threads is not None:
@@ -304,14 +340,16 @@ def main() -> None:
     print(
         f"bench_scaling: float64 | torch {torch.__version__} gpytorch {gpytorch.__version__} | "
         f"{torch.get_num_threads()} threads | {platform.machine()} | "
-        f"load avg {os.getloadavg()[0]:.2f} | {available_gib():.1f} GiB available | M={args.m}"
+        f"load avg {os.getloadavg()[0]:.2f} | {available_gib(args.device):.1f} GiB available | "
+        f"M={args.m} | {_device_name(args.device)}"
     )
     start = time.perf_counter()
     # The exact series may use 65 % of the budget; the sparse ones keep the rest.
     exact_deadline, deadline = start + 0.65 * args.budget_s, start + args.budget_s
     data = twin_points(max(args.exact_n + args.sparse_n), args.seed)
     for name in ("exact ours", "exact stock", "sgpr", "sr ours"):  # warm-up (lazy init)
-        measure(make_step(name, data[0][:300], data[1][:300], min(args.m, 100)))
+        step = make_step(name, data[0][:300], data[1][:300], min(args.m, 100), args.device)
+        measure(step, args.device)
     exact = [Series("exact ours", args.exact_n), Series("exact stock", args.exact_n)]
     sparse = [Series("sgpr", args.sparse_n), Series("sr ours", args.sparse_n)]
     for n in args.exact_n:
@@ -322,8 +360,8 @@ def main() -> None:
         if not any([run_point(s, n, data, args, deadline) for s in sparse]):
             break
     all_series = exact + sparse
-    report(all_series)
-    figure(all_series, args.figure)
+    report(all_series, args.device)
+    figure(all_series, args.figure, args.device)
     print(f"load avg at end: {os.getloadavg()[0]:.2f}")
     both = sorted(set(exact[0].n) & set(exact[1].n))
     if not both:

@@ -42,6 +42,10 @@ class ModelConfig:
     Adam steps at ``sr_lr`` on the SR evidence) | ``sgpr`` (Titsias' bound, ``sgpr_iter``
     Adam steps at ``lr``, started from ``sgpr_init`` points for ``selection: sgpr``).
     ``n_candidates`` / ``top_k``: random subsets tried / re-fitted by ``random_best_of``.
+    ``sparse_points``: training points of the sparse model (SGPR bound, SR weights), the
+    exact model's ``data.n_train`` points and more of the training repetitions (outside the
+    selection split), at most all of them; None: the exact model's points. A sparse model
+    costs O(N M^2), so it can use every point of a map the exact GP can only subsample.
     ``exact_checkpoint``: ``model.pt`` of an exact run on the same data and split (None:
     train it here). ``selection_points``: size of the selection split (leftover training
     repetition points). ``seed``: None takes ``data.seed``. ``clamp_factor``: exported
@@ -64,6 +68,7 @@ class ModelConfig:
     sgpr_init: str = "kmeans"
     exact_checkpoint: str | None = None
     selection_points: int = 1000
+    sparse_points: int | None = None
     seed: int | None = None
     clamp_factor: float = CLAMP_FACTOR
     domain_margin: float = DOMAIN_MARGIN_LENGTHSCALES

@@ -48,7 +48,8 @@ def _factor_ok(L: Tensor, info: Tensor) -> bool:
     # LAPACK can return info == 0 for NaN/inf input, so also check the factor. The diagonal
     # suffices: L[i, i] = sqrt(K[i, i] - sum_k L[i, k]^2) turns any non-finite entry of row i
     # into NaN, and it costs N instead of N^2 work.
-    return not bool(info.any()) and bool(torch.isfinite(L.diagonal(dim1=-2, dim2=-1)).all())
+    # One host read (one device sync on a GPU) for both checks.
+    return bool((info == 0).all() & torch.isfinite(L.diagonal(dim1=-2, dim2=-1)).all())
 
 
 def cholesky_with_jitter(K: Tensor) -> tuple[Tensor, float]:

@@ -27,6 +27,7 @@ sparse run (``null`` when loaded).
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,9 +48,9 @@ from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.posterior import PosteriorMean
 from napas_gpt.gp.selection import select_inducing
 from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, fit_sgpr, fit_sr_hyperparameters
-from napas_gpt.gp.train import TrainResult, load_checkpoint, train_exact
+from napas_gpt.gp.train import TrainResult, load_checkpoint, resolve_device, train_exact
 
-__all__ = ["TrainingRun", "run_training", "selection_split"]
+__all__ = ["TrainingRun", "run_training", "selection_split", "sparse_points"]
 
 
 @dataclass
@@ -203,6 +204,32 @@ def _sparse_model(
     return sr, None, history, nll
 
 
+def sparse_points(
+    ds: GridDataset, split: Split, n_points: int, exclude: np.ndarray, *, seed: int
+) -> np.ndarray:
+    """``split.train`` and up to ``n_points - len(split.train)`` more training-repetition
+    points outside ``exclude`` (the selection split), drawn with ``seed``; sorted."""
+    if n_points < 1:
+        raise NapasError(f"model.sparse_points must be >= 1, got {n_points}")
+    pool = np.nonzero(np.isin(ds.experiment, split.train_experiments))[0]
+    pool = np.setdiff1d(np.setdiff1d(pool, split.train), exclude)
+    extra = max(0, min(int(n_points) - len(split.train), len(pool)))
+    rng = np.random.default_rng(seed)
+    return np.sort(np.concatenate([split.train, rng.choice(pool, size=extra, replace=False)]))
+
+
+def _sparse_base(
+    exact: DisturbanceGP, ds: GridDataset, idx: np.ndarray | None, device: torch.device
+) -> DisturbanceGP:
+    """The exact model's hyperparameters and standardisation on the sparse model's points
+    ``idx`` (None: its own), on ``device``; ``exact`` itself is not changed."""
+    base = exact if idx is None else copy.deepcopy(exact)
+    if idx is not None:
+        y = torch.as_tensor(ds.y[idx], dtype=exact.output_mean.dtype) - exact.output_mean
+        base.set_train_data(base.standardize(ds.w[idx]), y, strict=False)
+    return base.to(device)
+
+
 def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig) -> TrainingRun:
     split = _split(cfg, ds)
     sel_idx = selection_split(ds, split, int(mc.selection_points), seed=int(cfg.data.seed) + 1)
@@ -229,11 +256,17 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
         exact.eval()
     progress = bool(cfg.train.get("progress", True))
     M, method = int(mc.num_inducing), str(mc.selection)
+    sp_idx = None
+    if mc.sparse_points is not None:
+        sp_idx = sparse_points(
+            ds, split, int(mc.sparse_points), sel_idx, seed=int(cfg.data.seed) + 2
+        )
+    base = _sparse_base(exact, ds, sp_idx, resolve_device(train_config(cfg).device))
 
     t_fit = time.perf_counter()
     sel = select_inducing(
         method,
-        exact,
+        base,
         M,
         seed=int(mc.seed),
         selection_w=sel_w,
@@ -245,9 +278,10 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
         sgpr_lr=float(mc.lr),
         sgpr_init=str(mc.sgpr_init),
     )
-    sr, sgpr, sparse_history, nll = _sparse_model(mc, exact, sel, progress)
+    sr, sgpr, sparse_history, nll = _sparse_model(mc, base, sel, progress)
     posterior = sr.posterior_mean()
     fit_seconds = time.perf_counter() - t_fit
+    companion = _companion_metrics(mc, base, sel, ds.w[split.val], ds.y[split.val])
 
     w_val, y_val = ds.w[split.val], ds.y[split.val]
     pred = sr.predict(w_val)
@@ -257,6 +291,7 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
         **_common_metrics(cfg, ds, split, y_val, pred),
         "model": mc.name,
         "n_selection_split": int(len(sel_idx)),
+        "n_train_sparse": int(base.train_z.shape[0]),
         # Kernel + noise hyperparameters (as for the exact model); SGPR also learns the
         # inducing locations, counted separately.
         "n_hyper": count_hyperparameters(sr),
@@ -278,7 +313,27 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
         "sparse_loss_history": sparse_history,
         "hyperparameters": posterior.hyperparameters,
         "hyperparameters_exact": exact.hyperparameters(),
+        **companion,
     }
+    if sp_idx is not None:  # the exported domain box and clamp cover every point used
+        train_w, train_y = ds.w[sp_idx], ds.y[sp_idx]
     return TrainingRun(
         metrics, mc, train_w, train_y, w_val, posterior=posterior, exact=exact.posterior_mean()
     )
+
+
+def _companion_metrics(
+    mc: ModelConfig, base: DisturbanceGP, sel: Any, w_val: np.ndarray, y_val: np.ndarray
+) -> dict[str, Any]:
+    """With SGPR-optimised points, the held-out BFR of the other predictor on them, for one
+    price: ``bfr_sgpr`` (SGPR's own mean) in an SR run, ``bfr_sr_exact_hypers`` (SR with
+    the exact model's hyperparameters) in an SGPR run, and the seconds it took."""
+    if sel.sgpr is None:
+        return {}
+    t0 = time.perf_counter()
+    if mc.name == "sr":
+        key, other = "bfr_sgpr", sel.sgpr.to_subset_of_regressors()
+    else:
+        key, other = "bfr_sr_exact_hypers", SubsetOfRegressors.from_exact(base, sel.points)
+    bfr = best_fit_ratio(y_val, other.predict(w_val))
+    return {key: bfr, f"{key}_seconds": time.perf_counter() - t0}

@@ -322,8 +322,8 @@ def _pivoted_cholesky(model: DisturbanceGP, M: int) -> np.ndarray:
     K = model.kernel_matrix(x) if n <= _DENSE_GREEDY_MAX_N else None
     d = model.covar_module(x, diag=True).to_dense().clone()
     d0 = float(d.max())
-    L = torch.zeros(M, n, dtype=DTYPE)
-    chosen = torch.zeros(n, dtype=torch.bool)
+    L = torch.zeros(M, n, dtype=DTYPE, device=x.device)
+    chosen = torch.zeros(n, dtype=torch.bool, device=x.device)
     piv: list[int] = []
     for m in range(M):
         i = int(torch.argmax(torch.where(chosen, -torch.inf, d)))
@@ -373,7 +373,7 @@ def _kmeans_snap(model: DisturbanceGP, M: int, seed: int, iters: int) -> np.ndar
     # steals the natural representative of another.
     dist = torch.cdist(C, u)
     order = dist.min(1).values.argsort()
-    used = torch.zeros(n, dtype=torch.bool)
+    used = torch.zeros(n, dtype=torch.bool, device=u.device)
     out = np.empty(M, dtype=np.int64)
     for c in order.tolist():
         j = int(torch.where(used, torch.inf, dist[c]).argmin())

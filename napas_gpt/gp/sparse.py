@@ -96,8 +96,14 @@ def check_num_inducing(m: int, n: int) -> int:
 
 
 def check_finite_params(module: torch.nn.Module, what: str) -> None:
-    """NapasError naming ``what`` and the parameter if a hyperparameter is NaN or Inf."""
-    for name, p in module.named_parameters():
+    """NapasError naming ``what`` and the parameter if a hyperparameter is NaN or Inf.
+
+    One host read for all parameters (a single device sync on a GPU, where this runs
+    every training step); the per-parameter search only once something is wrong."""
+    named = list(module.named_parameters())
+    if not named or bool(torch.stack([torch.isfinite(p).all() for _, p in named]).all()):
+        return
+    for name, p in named:
         if not bool(torch.isfinite(p).all()):
             raise NapasError(f"{what}: hyperparameter {name} is not finite ({p.detach().tolist()})")
 
@@ -434,7 +440,7 @@ class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
         """gpytorch's eval-mode SGPR posterior mean at physical ``w`` (B x 8), in N
         (diagonal correction off: the Titsias/DTC mean, which the SR export reproduces)."""
         self.eval()
-        z = (torch.as_tensor(w, dtype=DTYPE) - self.input_mean) / self.input_scale
+        z = self.standardize(w)
         with (
             gpytorch.settings.sgpr_diagonal_correction(False),
             gpytorch.settings.fast_pred_var(False),

@@ -111,3 +111,38 @@ def test_exact_run_checkpoints_and_reports(tmp_path, data):
     assert m["model"] == "exact" and m["num_inducing"] is None and run.posterior is None
     assert m["iterations"] == 15 and m["n_val"] == len(split.val)
     assert 0 < m["bfr_val"] <= 100 and m["pitch_fft_m"] > 0
+
+
+def test_sparse_points_train_the_sparse_model_on_more_than_the_exact_subsample(tmp_path, data):
+    ds, split = data
+    pool = int(np.isin(ds.experiment, split.train_experiments).sum())
+    cfg = run_cfg(
+        num_inducing=20,
+        selection="sgpr",
+        sgpr_iter=3,
+        sparse_points=10**6,
+        selection_points=0,
+    )
+    run = run_training(cfg, tmp_path / "run", ds)
+    m = run.metrics
+    assert m["n_train"] == N_TRAIN and m["n_train_sparse"] == pool
+    assert run.train_w.shape == (pool, 8)  # the exported box covers every point used
+    # The SR run on SGPR points also reports SGPR's own held-out BFR.
+    assert np.isfinite(m["bfr_sgpr"]) and np.isfinite(m["bfr_val"])
+    assert m["bfr_sgpr_seconds"] >= 0
+
+
+def test_sparse_points_keep_the_exact_subsample_and_the_selection_split_apart(data):
+    from napas_gpt.gp.runner import selection_split, sparse_points
+
+    ds, split = data
+    sel = selection_split(ds, split, 50, seed=1)
+    idx = sparse_points(ds, split, 230, sel, seed=2)
+    assert len(idx) == 230 and set(split.train) <= set(idx)
+    pool = np.isin(ds.experiment, split.train_experiments).sum() - len(sel)
+    assert len(sparse_points(ds, split, 10**6, sel, seed=2)) == pool
+    assert not set(sel) & set(idx)
+    assert not np.isin(ds.experiment[idx], [split.val_experiment]).any()
+    assert np.array_equal(sparse_points(ds, split, 10, sel, seed=2), split.train)
+    with pytest.raises(NapasError, match="sparse_points"):
+        sparse_points(ds, split, 0, sel, seed=2)
