@@ -4,6 +4,11 @@ Convergence: stop when the loss (negative log marginal likelihood per point) imp
 less than ``tol`` over the last ``window`` iterations, or at ``max_iter``. Seeds, a progress
 bar, safe checkpoints (state dict + config, ``torch.load(weights_only=True)``), and a NaN
 loss stops training with a clear error while the last good checkpoint stays on disk.
+
+On a GPU (``device=cuda``) the model, its data and the last good state stay on the device;
+each iteration reads one scalar to the host, the loss the stop rule and the NaN check need
+(plus one for the Cholesky's success flag); only a checkpoint (every ``checkpoint_every``
+iterations) copies the state dict to the host.
 """
 
 from __future__ import annotations
