@@ -1,6 +1,6 @@
 """Train on the twin's full-stroke map (conf/full_stroke.yaml): exact GP on a subsample,
-SGPR on every point, SR on the SGPR points (the deployable predictor); print their
-held-out BFR and wall times.
+SGPR on every point (exported), SR with the exact hyperparameters on the SGPR points;
+print their held-out BFR and wall times.
 
 python scripts/full_stroke.py
 python scripts/full_stroke.py data.path=my_full_map.npz train.device=cuda
@@ -25,21 +25,31 @@ def main(cfg: DictConfig) -> float:
     out = HydraConfig.get().runtime.output_dir
     dataset = mapped_dataset(cfg.data) or dataset_from_config(cfg)
     m = train_and_export(cfg, out, dataset)
-    sel = m["selection_seconds"]
+    sel, n_sp, M = m["selection_seconds"], m["n_train_sparse"], m["num_inducing"]
+    sgpr_run = m["model"] == "sgpr"
+    bfr_sgpr = m["bfr_val"] if sgpr_run else m.get("bfr_sgpr")
+    bfr_sr = m.get("bfr_sr_exact_hypers") if sgpr_run else m["bfr_val"]
+    sr_s = m.get("bfr_sr_exact_hypers_seconds") if sgpr_run else m["fit_seconds"] - sel
     print(f"{len(dataset)} points; held-out repetition {m['val_experiment']} ({m['n_val']} points)")
     print("| model | training points | held-out BFR (%) | fit (s) |\n|---|---|---|---|")
     print(
-        f"| exact (subsample) | {m['n_train']} | {m['bfr_exact']:.2f} | {m['exact_fit_seconds']:.0f} |"
+        f"| exact (subsample) | {m['n_train']} | {_f(m['bfr_exact'])} | {_s(m['exact_fit_seconds'])} |"
     )
+    print(f"| SGPR M={M}{' (exported)' * sgpr_run} | {n_sp} | {_f(bfr_sgpr)} | {_s(sel)} |")
     print(
-        f"| SGPR M={m['num_inducing']} | {m['n_train_sparse']} | {m['bfr_sgpr']:.2f} | {sel:.0f} |"
-    )
-    print(
-        f"| SR M={m['num_inducing']} on the SGPR points | {m['n_train_sparse']} | "
-        f"{m['bfr_val']:.2f} | {m['fit_seconds'] - sel:.0f} (after SGPR) |"
+        f"| SR M={M}, exact hyperparameters, SGPR points{' (exported)' * (not sgpr_run)} | "
+        f"{n_sp} | {_f(bfr_sr)} | {_s(sr_s)} after SGPR |"
     )
     print(f"wrote {out}")
     return m["bfr_val"]
+
+
+def _f(bfr: float | None) -> str:
+    return "n/a" if bfr is None else f"{bfr:.2f}"
+
+
+def _s(seconds: float | None) -> str:
+    return "loaded" if seconds is None else f"{seconds:.0f}"
 
 
 if __name__ == "__main__":

@@ -55,13 +55,13 @@ def test_static_fields_are_sensible_over_the_full_stroke():
 
 
 def test_full_stroke_run_config(compose_config):
-    """``scripts/full_stroke.py``'s config: train.yaml on the full-stroke grid, SR on SGPR
-    points over every training-repetition point."""
+    """``scripts/full_stroke.py``'s config: train.yaml on the full-stroke grid, SGPR on
+    every training-repetition point."""
     from napas_gpt.gp.config import model_config
 
     cfg = compose_config("full_stroke")
     assert GridSpec(**cfg.grid) == GridSpec(**compose_config("generate", ["grid=full_stroke"]).grid)
     mc = model_config(cfg)
-    assert (mc.name, mc.selection, mc.num_inducing, mc.selection_points) == ("sr", "sgpr", 500, 0)
+    assert (mc.name, mc.selection, mc.num_inducing, mc.selection_points) == ("sgpr", "sgpr", 500, 0)
     assert mc.sparse_points >= 61206
     assert cfg.data.n_train == compose_config("train").data.n_train
