@@ -337,11 +337,12 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", category=gpytorch.utils.warnings.GPInputWarning)
     torch.manual_seed(args.seed)
+    device_name = _device_name(args.device)  # refuses an absent device before anything
     print(
         f"bench_scaling: float64 | torch {torch.__version__} gpytorch {gpytorch.__version__} | "
         f"{torch.get_num_threads()} threads | {platform.machine()} | "
         f"load avg {os.getloadavg()[0]:.2f} | {available_gib(args.device):.1f} GiB available | "
-        f"M={args.m} | {_device_name(args.device)}"
+        f"M={args.m} | {device_name}"
     )
     start = time.perf_counter()
     # The exact series may use 65 % of the budget; the sparse ones keep the rest.
