@@ -70,6 +70,10 @@ LOCAL_MAP_NAME = "static_map_per_log"
 LOOP_KINDS = ("dynamic",)
 #: A basis column whose whitened norm is below this share of the largest is not touched.
 MIN_COLUMN_SHARE = 1e-3
+#: A loop candidate whose columns keep less than this share of their whitened energy after
+#: the projection (mean over its columns) is confounded with the per-log nuisance: a gain
+#: error of the z command (m g plus a little) is an offset, and is not searched beyond it.
+MIN_SURVIVING_SHARE = 0.25
 
 
 def _spline_design(x: FloatArray, lo: float, hi: float, h: float) -> FloatArray:
@@ -198,6 +202,28 @@ class LocalMap:
     test_residual: FloatArray
 
 
+def surviving_share(
+    cand: Candidate, nonlinear: dict[str, float], part: PartData, projected: PartData, cache: dict
+) -> float:
+    """Mean over ``cand``'s columns (and its fixed part) of the whitened energy left after
+    the projection."""
+    key = (part.name, cand.name, tuple(sorted(nonlinear.items())))
+    if key not in cache:
+        cache[key] = candidate_block(cand, nonlinear, part)
+    before = cache[key]
+    after = CandidateSet([cand], [dict(nonlinear)]).blocks(projected, cache)[0]
+    e0 = np.zeros(before.p + 1)
+    e1 = np.zeros(before.p + 1)
+    for a, m in before.free.items():
+        e0[:-1] += np.sum(m**2, axis=0)
+        e1[:-1] += np.sum(after.free[a] ** 2, axis=0)
+    for a, v in before.offset.items():
+        e0[-1] += float(v @ v)
+        e1[-1] += float(after.offset[a] @ after.offset[a])
+    used = e0 > 0
+    return float(np.mean(e1[used] / e0[used])) if np.any(used) else 0.0
+
+
 def _map_contribution(
     before: FloatArray, fitted: dict[int, FloatArray], columns: dict[int, int], var: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
@@ -244,8 +270,24 @@ def beyond_local_map(
             columns = {a: p.projector[a].shape[1] for a in p.projector}
             test_before = residual
     tr, he, te = projected
-    loop = [c for c in candidates if c.kind in LOOP_KINDS and c.name not in contrib1.names]
-    fitted2, steps = select(loop, single_nl, tr, he, cache) if loop else ([], [])
+    loop, skipped = [], []
+    for c in candidates:
+        if c.kind not in LOOP_KINDS or c.name in contrib1.names:
+            continue
+        share = surviving_share(c, single_nl.get(c.name, {}), train, tr, cache)
+        (loop if share >= MIN_SURVIVING_SHARE else skipped).append((c, share))
+    fitted2, steps = select([c for c, _ in loop], single_nl, tr, he, cache) if loop else ([], [])
+    steps = [
+        {
+            "candidate": c.name,
+            "stage": "beyond per-log map",
+            "accepted": False,
+            "surviving_share": share,
+            "reason": "confounded with the per-log map and offset (its signature is mostly "
+            "removed by them)",
+        }
+        for c, share in skipped
+    ] + steps
     var = test.noise_floor.whitened_variance(test.whitener.noise) if test.whitener else np.ones(6)
     map_gain, map_z = _map_contribution(test_before, fitted_map, columns, np.asarray(var))
     contrib2 = contributions(fitted2, tr, te, cache)
