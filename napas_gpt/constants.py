@@ -14,6 +14,8 @@ __all__ = [
     "NAPAS_INERTIAS",
     "NAPAS_MASS",
     "NAPAS_MASSES",
+    "PAPER_TABLE1_BFR",
+    "PAPER_VALIDATION",
     "VALIDATION_BANDWIDTH_HZ",
 ]
 
@@ -31,3 +33,20 @@ GRAVITY = 9.81
 CONTROL_RATE_HZ = 2000.0
 #: Crossover of the paper's low-bandwidth validation controller [Hz].
 VALIDATION_BANDWIDTH_HZ = 9.5
+
+#: Paper Table 1: held-out BFR [%] per kernel on the machine's grid.
+PAPER_TABLE1_BFR: dict[str, float] = {
+    "rbf": 77.62,
+    "linear_rbf": 77.60,
+    "linear_rbf_periodic": 85.77,
+}
+#: Paper Tables 2-3, under the validation ``metrics.json`` keys: the uncompensated z error
+#: [m] (whole trajectory, and l2 at constant velocity) and the GP feedforward's reductions [%].
+PAPER_VALIDATION: dict[str, float] = {
+    "l2_none": 6.4e-6,
+    "linf_none": 21.9e-6,
+    "l2cv_none": 10.2e-6,
+    "reduction_l2_pct": 47.03,
+    "reduction_linf_pct": 54.47,
+    "reduction_l2cv_pct": 57.06,
+}

@@ -47,9 +47,9 @@ from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.posterior import PosteriorMean
 from napas_gpt.gp.selection import select_inducing
 from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, fit_sgpr, fit_sr_hyperparameters
-from napas_gpt.gp.train import TrainResult, load_checkpoint, train_exact
+from napas_gpt.gp.train import INIT_METHODS, TrainResult, load_checkpoint, train_exact
 
-__all__ = ["TrainingRun", "run_training", "selection_split"]
+__all__ = ["TrainingRun", "initialize_model", "run_training", "selection_split"]
 
 
 @dataclass
@@ -88,17 +88,32 @@ def _split(cfg: DictConfig, ds: GridDataset) -> Split:
     )
 
 
+def initialize_model(model: DisturbanceGP, init: str, train_ds: GridDataset) -> float | None:
+    """Start ``model`` as ``train.init`` says; returns the FFT pitch [m] (None: no FFT).
+
+    ``physics``: period and lengthscales from the spatial FFT of ``train_ds`` (the training
+    repetitions); ``default``: the parameters as constructed (gpytorch's defaults).
+    """
+    if init not in INIT_METHODS:
+        raise NapasError(f"train.init={init!r}; valid: {', '.join(INIT_METHODS)}")
+    if init == "default":
+        return None
+    pitch = estimate_pitch(train_ds)
+    model.initialize_from_physics(pitch=pitch)
+    return pitch
+
+
 def _train_here(
     cfg: DictConfig, ds: GridDataset, split: Split, path: Path
-) -> tuple[DisturbanceGP, TrainResult, float]:
-    """Physics-initialised exact model trained on ``split.train``; checkpoint at ``path``.
-    Returns (model on the CPU, training result, FFT pitch estimate in m)."""
+) -> tuple[DisturbanceGP, TrainResult, float | None]:
+    """Exact model started as ``train.init`` says, trained on ``split.train``; checkpoint at
+    ``path``. Returns (model on the CPU, training result, FFT pitch estimate in m or None)."""
+    tc = train_config(cfg)
     train_ds = ds.subset(np.isin(ds.experiment, split.train_experiments))
-    pitch = estimate_pitch(train_ds)
     model = DisturbanceGP(ds.w[split.train], ds.y[split.train], str(cfg.kernel.name))
-    model.initialize_from_physics(pitch=pitch)
+    pitch = initialize_model(model, tc.init, train_ds)
     extra = {"config": OmegaConf.to_container(cfg, resolve=True), "dataset_sha256": ds.sha256()}
-    result = train_exact(model, train_config(cfg), checkpoint_path=path, extra=extra)
+    result = train_exact(model, tc, checkpoint_path=path, extra=extra)
     model.cpu()
     return model, result, pitch
 
@@ -170,6 +185,7 @@ def _run_exact(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig)
         "warm_start_iterations": result.warm_start_iterations,
         "converged": result.converged,
         "pitch_fft_m": pitch,
+        "init": train_config(cfg).init,
         "hyperparameters": model.hyperparameters(),
         "num_inducing": None,
         "selection": None,

@@ -22,6 +22,9 @@ from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.io import atomic_path, first_line
 from napas_gpt.progress import progress_bar
 
+#: Initialisations of the hyperparameters before Adam (``train.init``).
+INIT_METHODS: tuple[str, ...] = ("physics", "default")
+
 # 2: RBF lengthscales / outputscale on the log scale (raw values of format 1 differ).
 CHECKPOINT_FORMAT = 2
 
@@ -33,6 +36,11 @@ class TrainConfig:
 
     ``lr``: Adam step size; at most ``max_iter`` iterations, at least ``min_iter``; converged when the NLL/N improved by less than ``tol``
     over ``window`` iterations. ``checkpoint_every``: iterations between checkpoints.
+    ``init``: where Adam starts, one of :data:`INIT_METHODS`: ``physics`` (the spatial-FFT
+    pitch as the period, x-y lengthscales on the pitch scale, see
+    :meth:`~napas_gpt.gp.models.DisturbanceGP.initialize_from_physics`; the likelihood is
+    multimodal, so this picks the physical optimum) or ``default`` (gpytorch's raw
+    parameters at 0, no FFT: the ablation's check of what an uninformed start finds).
     """
 
     lr: float = 0.05
@@ -55,6 +63,7 @@ class TrainConfig:
     #: stage starts a fresh Adam: carried moments were measured to slow the next stage
     #: (the second moments of the early, large gradients keep the steps small).
     warm_start_max_iter: int = 200
+    init: str = "physics"
 
 
 @dataclass

@@ -51,7 +51,9 @@ __all__ = [
     "build_trajectory",
     "config_section",
     "effect_z_error_change",
+    "error_norms",
     "plot_validation",
+    "reduction_pct",
     "run_validation",
     "simulate_logs",
     "speed_sweep",
@@ -146,8 +148,14 @@ def z_error_metrics(result: SimResult, index: int = 0) -> dict[str, float]:
     ``l2 = sqrt(sum e_k^2 / N)``, ``linf = max |e_k|`` over the whole trajectory, and the
     same over the constant-velocity samples (``l2cv``, ``linfcv``; None without any) [m].
     """
-    error = result.error[index, :, 2].detach().cpu().numpy()
-    cv = result.constant_velocity
+    return error_norms(result.error[index, :, 2].detach().cpu().numpy(), result.constant_velocity)
+
+
+def error_norms(error: np.ndarray, constant_velocity: np.ndarray) -> dict[str, float]:
+    """:func:`z_error_metrics` of a plain error signal ``error`` (T,) [m] and the (T,) bool
+    constant-velocity mask."""
+    error = np.asarray(error, dtype=np.float64)
+    cv = np.asarray(constant_velocity, dtype=bool)
     out = {
         "l2": float(np.sqrt(np.mean(error**2))),
         "linf": float(np.max(np.abs(error))),
@@ -160,7 +168,8 @@ def z_error_metrics(result: SimResult, index: int = 0) -> dict[str, float]:
     return out
 
 
-def _reduction(before: float | None, after: float | None) -> float | None:
+def reduction_pct(before: float | None, after: float | None) -> float | None:
+    """``100 (1 - after / before)`` [%]; None if either is missing or ``before`` <= 0."""
     if after is None or before is None or not before > 0:
         return None
     return 100.0 * (1.0 - after / before)
@@ -225,10 +234,10 @@ def run_validation(
             for v in VARIANTS:
                 metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
         for name in ("l2", "linf", "l2cv", "linfcv"):
-            metrics[f"reduction_{name}_pct"] = _reduction(
+            metrics[f"reduction_{name}_pct"] = reduction_pct(
                 metrics[f"{name}_none"], metrics[f"{name}_gp"]
             )
-            metrics[f"oracle_reduction_{name}_pct"] = _reduction(
+            metrics[f"oracle_reduction_{name}_pct"] = reduction_pct(
                 metrics[f"{name}_none"], metrics[f"{name}_oracle"]
             )
         gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
