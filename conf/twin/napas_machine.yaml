@@ -12,6 +12,7 @@
 #   | reduction_l2_pct | 47.0 % | 93.2 % | +-10 points | no |
 #   | reduction_linf_pct | 54.5 % | 91.8 % | +-10 points | no |
 #   | reduction_l2cv_pct | 57.1 % | 93.4 % | +-10 points | no |
+# MISSED: reduction_l2_pct, reduction_linf_pct, reduction_l2cv_pct; at the edge of the plausible range: force_crosstalk, eddy_damping, sensor_periodic_error (the bands are out of reach of these effects)
 # Use: python scripts/simulate.py twin=napas_machine trajectory=paper_machine predictor=...
 defaults:
   - base_napas

@@ -320,7 +320,19 @@ def preset_yaml(
         f"# Written by: {command} (do not edit by hand; re-run it).",
         "# Achieved at calibration (paper | twin | band | within):",
     ]
-    lines += [f"#   {row}" for row in calibration_table(achieved).splitlines()[2:]]
+    rows = calibration_table(achieved).splitlines()[2:]
+    lines += [f"#   {row}" for row in rows]
+    missed = [row.split("|")[1].strip() for row in rows if row.endswith("| no |")]
+    if missed and achieved:
+        edge = [
+            e.name
+            for e in effects
+            if e.bounds is not None and float(scales.get(e.name, 1.0)) in e.bounds
+        ]
+        lines.append(
+            f"# MISSED: {', '.join(missed)}; at the edge of the plausible range: "
+            f"{', '.join(edge) or 'none'} (the bands are out of reach of these effects)"
+        )
     lines += [
         "# Use: python scripts/simulate.py twin=napas_machine trajectory=paper_machine predictor=...",
         "defaults:",
