@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -14,7 +15,7 @@ import torch
 from napas_gpt.data.dataset import GridDataset, Split, paper_split
 from napas_gpt.data.spatial import estimate_pitch
 from napas_gpt.data.statistics import training_domain
-from napas_gpt.export import save_torch_export, save_torchscript
+from napas_gpt.export import PredictorSpec, save_torch_export, save_torchscript
 from napas_gpt.export.from_gp import spec_from_posterior
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.sparse import SubsetOfRegressors
@@ -101,3 +102,23 @@ def quick_predictor(
     if path.suffix == ".pt2":
         return save_torch_export(spec, path)
     return save_torchscript(spec, path)
+
+
+def carrier_spec(compensation: Any = None) -> PredictorSpec:
+    """A one-point GP spec (prediction 0 N) that only carries ``compensation`` into an
+    export (a compensation is under test, not the GP)."""
+    return PredictorSpec(
+        kernel="rbf",
+        input_mean=np.zeros(8),
+        input_scale=np.ones(8),
+        output_mean=0.0,
+        inducing=np.zeros((1, 8)),
+        weights=np.zeros(1),
+        outputscale=1.0,
+        rbf_lengthscale=np.ones(8),
+        domain_low=np.full(8, -1.0),
+        domain_high=np.full(8, 1.0),
+        clamp=1.0,
+        compensation=compensation,
+        metadata={"model": "placeholder (compensation carrier)"},
+    )

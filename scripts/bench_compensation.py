@@ -22,7 +22,6 @@ the oracle compensation, the reductions and the ratio diagnosed / oracle.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib.util
 import sys
 import tempfile
@@ -33,7 +32,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from napas_gpt.export import PredictorSpec
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.gap import diagnose
 from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
@@ -42,6 +40,7 @@ from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.testing import carrier_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,24 +53,6 @@ def load_bench_gap() -> Any:
     sys.modules["bench_gap"] = module
     spec.loader.exec_module(module)
     return module
-
-
-def carrier_spec() -> PredictorSpec:
-    """A one-point GP spec (prediction 0 N) that carries the compensation in the export."""
-    return PredictorSpec(
-        kernel="rbf",
-        input_mean=np.zeros(8),
-        input_scale=np.ones(8),
-        output_mean=0.0,
-        inducing=np.zeros((1, 8)),
-        weights=np.zeros(1),
-        outputscale=1.0,
-        rbf_lengthscale=np.ones(8),
-        domain_low=np.full(8, -1.0),
-        domain_high=np.full(8, 1.0),
-        clamp=1.0,
-        metadata={"model": "placeholder (compensation carrier)"},
-    )
 
 
 def z_rms_um(result: Any) -> list[float]:
@@ -94,7 +75,7 @@ def run_case(bench: Any, name: str, quick: bool, artifact: str, out: Path) -> di
     oracle = oracle_compensation(plant, controller.masses, signals)
     paths = {}
     for label, comp in (("diagnosed", diagnosed), ("oracle", oracle)):
-        spec = dataclasses.replace(carrier_spec(), compensation=comp)
+        spec = carrier_spec(comp)
         result = export_all(spec, out / label)
         paths[label] = result[artifact]
     train_traj, _ = bench.trajectories(quick)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
 from napas_gpt.constants import NAPAS_MASSES
-from napas_gpt.export import PredictorSpec
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.gap import diagnose
 from napas_gpt.gap.compensation import (
@@ -21,6 +19,7 @@ from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.testing import carrier_spec
 
 M = NAPAS_MASSES
 
@@ -52,23 +51,6 @@ def test_fitted_parameters_map_to_cancelling_terms():
     assert effect_compensation("magnet_pitch_ripple", {}, M) == ([], STATIC_REASON)
 
 
-def _carrier(comp) -> PredictorSpec:
-    return PredictorSpec(
-        kernel="rbf",
-        input_mean=np.zeros(8),
-        input_scale=np.ones(8),
-        output_mean=0.0,
-        inducing=np.zeros((1, 8)),
-        weights=np.zeros(1),
-        outputscale=1.0,
-        rbf_lengthscale=np.ones(8),
-        domain_low=np.full(8, -1.0),
-        domain_high=np.full(8, 1.0),
-        clamp=1.0,
-        compensation=comp,
-    )
-
-
 def test_diagnosed_crosstalk_compensation_reaches_the_oracle(bench, quick_case, tmp_path):
     """Fly, diagnose, compensate, export, fly again: the z error shrinks as with the truth."""
     case = quick_case("force_crosstalk")
@@ -82,7 +64,7 @@ def test_diagnosed_crosstalk_compensation_reaches_the_oracle(bench, quick_case, 
     oracle = oracle_compensation(plant, controller.masses, signals)
     paths = []
     for name, comp in (("diagnosed", diagnosed), ("oracle", oracle)):
-        out = export_all(_carrier(comp), tmp_path / name, formats=["torchscript"], n_check=500)
+        out = export_all(carrier_spec(comp), tmp_path / name, formats=["torchscript"], n_check=500)
         paths.append(str(out["torchscript"]))
     train_traj, _ = bench.trajectories(True)
     runs = simulate(

@@ -10,7 +10,6 @@ import torch
 
 from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.errors import NapasError
-from napas_gpt.export import PredictorSpec
 from napas_gpt.export.compensation import REF_SIGNALS, reference_compensation
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.sim.compensation import (
@@ -23,6 +22,7 @@ from napas_gpt.sim.compensation import (
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.testing import carrier_spec
 from napas_gpt.twin.loop_effects import EddyDamping, ForceCrosstalk, SensorPeriodicError
 
 M = NAPAS_MASSES
@@ -58,23 +58,6 @@ def test_reference_signals_carry_the_exact_jerk(short_move):
     np.testing.assert_allclose(no_jerk.signals()[:, 18:], sig[:, 18:], atol=0.05 * 5.0)
 
 
-def _carrier(comp=None) -> PredictorSpec:
-    return PredictorSpec(
-        kernel="rbf",
-        input_mean=np.zeros(8),
-        input_scale=np.ones(8),
-        output_mean=0.0,
-        inducing=np.zeros((1, 8)),
-        weights=np.zeros(1),
-        outputscale=1.0,
-        rbf_lengthscale=np.ones(8),
-        domain_low=np.full(8, -1.0),
-        domain_high=np.full(8, 1.0),
-        clamp=1.0,
-        compensation=comp,
-    )
-
-
 def _z_rms(result):
     return (result.ref[..., 2] - result.q[..., 2]).pow(2).mean(-1).sqrt()
 
@@ -88,7 +71,7 @@ def test_oracle_compensation_removes_the_crosstalk_and_lift(
         plant, controller.masses, Reference.from_trajectory(short_move).signals()
     )
     assert [e["effect"] for e in comp.not_compensable] == ["sensor_periodic_error"]
-    result = export_all(_carrier(comp), tmp_path, formats=["torchscript"], n_check=200)
+    result = export_all(carrier_spec(comp), tmp_path, formats=["torchscript"], n_check=200)
     runs = simulate(
         short_move,
         controller,
@@ -110,7 +93,7 @@ def test_oracle_compensation_removes_the_crosstalk_and_lift(
 
 def test_no_compensation_is_bit_identical(light_twin, controller, short_move, tmp_path):
     plant = plant_from_twin(light_twin, effects=[ForceCrosstalk()])
-    gp_only = export_all(_carrier(), tmp_path, formats=["torchscript"], n_check=200)
+    gp_only = export_all(carrier_spec(), tmp_path, formats=["torchscript"], n_check=200)
     path = gp_only["torchscript"]
     auto = simulate(short_move, controller, plant, feedforward=path, seed=5)
     off = simulate(short_move, controller, plant, feedforward=path, seed=5, compensation=None)
