@@ -6,6 +6,7 @@ twin grid experiment -> dataset file -> spatial FFT -> kernel ablation (paper Ta
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from pathlib import Path
@@ -19,15 +20,23 @@ from napas_gpt.data.log import save_log
 from napas_gpt.data.spatial import force_map, spatial_spectrum
 from napas_gpt.data.statistics import repeat_deviation
 from napas_gpt.export.pipeline import export_all
+from napas_gpt.export.spec import load_spec
 from napas_gpt.export.training_run import train_and_export
 from napas_gpt.gap import diagnose, write_report
+from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
 from napas_gpt.gap.report import format_parameters, verdict_markdown
 from napas_gpt.io import atomic_write_json
 from napas_gpt.report import figures
 from napas_gpt.report.markdown import Report
 from napas_gpt.report.tables import markdown_table, write_tables
 from napas_gpt.sim.config import TrajectoryConfig
-from napas_gpt.sim.experiment import config_section, run_validation, simulate_logs, validation_table
+from napas_gpt.sim.experiment import (
+    config_section,
+    fly_compensated,
+    run_validation,
+    simulate_logs,
+    validation_table,
+)
 from napas_gpt.twin.source import dataset_from_config
 
 ABLATION_COLUMNS = (
@@ -333,7 +342,55 @@ def simulation_section(
     return metrics
 
 
-def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> dict[str, Any]:
+def close_the_loop(
+    cfg: DictConfig,
+    result: Any,
+    log: Any,
+    trajectory: TrajectoryConfig,
+    predictor: Path,
+    spec_path: Path,
+    out: Path,
+    withheld: list[str],
+    seed: int,
+) -> tuple[list[str], dict[str, Any]]:
+    """The diagnosed effects as an exported compensation next to the GP, flown again on the
+    "real" twin: report lines and the metrics (:func:`~napas_gpt.sim.experiment.fly_compensated`)."""
+    comp = compensation_from_report(result, log_reference_signals(log))
+    spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
+    exported = export_all(spec, out / "compensated", formats=["torchscript"])
+    metrics = fly_compensated(
+        cfg, trajectory, predictor, exported["torchscript"], loop_effects=withheld, seed=seed
+    )
+    metrics["terms"] = [t.label() for t in comp.terms]
+    metrics["not_compensable"] = comp.not_compensable
+    atomic_write_json(out / "compensation_metrics.json", metrics)
+
+    def um(v: str) -> str:
+        return f"{1e6 * metrics[f'l2_{v}']:.3g} um"
+
+    def red(v: str) -> str:
+        return f"{metrics[f'reduction_l2_{v}_pct']:.1f} %"
+
+    lines = [
+        f"- closing the loop: the diagnosed effects as an exported compensation "
+        f"(`gap/compensated/predictor.pt`: {len(comp.terms)} terms"
+        + (
+            f"; not compensable by feedforward: "
+            f"{', '.join(n['effect'] + ' (' + n['reason'] + ')' for n in comp.not_compensable)}"
+            if comp.not_compensable
+            else ""
+        )
+        + '), flown again on the training trajectory of the "real" twin. z error '
+        f"l2/sqrt(N): none {um('none')}; GP alone {um('gp')} ({red('gp')}); GP + compensation "
+        f"{um('comp')} ({red('comp')}); oracle (the true static map and every true loop effect "
+        f"compensated) {um('oracle')} ({red('oracle')})",
+    ]
+    return lines, metrics
+
+
+def gap_section(
+    report: Report, cfg: DictConfig, predictor: Path, out: Path, spec_path: Path | None = None
+) -> dict[str, Any]:
     """One sim-to-real gap diagnosis: the twin gets an effect the grid data could not show.
 
     The "real" machine is the twin with ``gap_demo.withheld`` (loop effects, e.g. eddy
@@ -414,6 +471,20 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
             "nothing else there but the small z part of the withheld effect), which only a better GP "
             "removes."
         )
+    closed: dict[str, Any] = {}
+    if spec_path is not None and (result.selected or result.details.get("partial")):
+        more, closed = close_the_loop(
+            cfg,
+            result,
+            logs["train"],
+            trajectories["train"],
+            predictor,
+            spec_path,
+            gap_out,
+            withheld,
+            int(demo.seed),
+        )
+        lines += more
     stds = result.details.get("selected_params_std", {})
     for name, params in fit.items():
         lines.append(
@@ -462,6 +533,7 @@ def gap_section(report: Report, cfg: DictConfig, predictor: Path, out: Path) -> 
         "per_axis": {a: v["verdict"] for a, v in result.details.get("per_axis", {}).items()},
         "generic_findings": [f["text"] for f in result.details.get("generic_findings", [])],
         "timing_s": result.details.get("timing_s", {}).get("total_s"),
+        "compensation": closed,
     }
 
 
@@ -481,7 +553,13 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     summary["simulation"] = simulation_section(
         report, cfg, Path(exported["paths"]["torchscript"]), out
     )
-    summary["gap"] = gap_section(report, cfg, Path(exported["paths"]["torchscript"]), out)
+    summary["gap"] = gap_section(
+        report,
+        cfg,
+        Path(exported["paths"]["torchscript"]),
+        out,
+        Path(sparse["deploy_dir"]) / "predictor_spec.pt",
+    )
     summary["total_seconds"] = time.perf_counter() - t0
     report.section(
         "Run",

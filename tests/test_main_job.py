@@ -97,3 +97,18 @@ def test_sections_use_the_previous_sections_files(run):
     assert (out / "gap" / "log_train.npz").is_file() and (out / "gap" / "log_heldout.npz").is_file()
     diag = json.loads((out / "gap" / "gap_report.json").read_text())
     assert diag["top_effect"] == gap["top_effect"] and diag["selected"] == gap["selected"]
+
+
+def test_the_diagnosed_effects_are_compensated_and_flown_again(run):
+    """Section 7 closes the loop: the diagnosis' effects exported as a compensation next to
+    the GP and flown again (GP alone | GP + compensation | oracle)."""
+    out, summary = run
+    gap = summary["gap"]
+    if not (gap["selected"] or gap["compensation"]):
+        pytest.skip("the shrunk run named no effect to compensate")
+    comp = json.loads((out / "gap" / "compensation_metrics.json").read_text())
+    assert (out / "gap" / "compensated" / "predictor.pt").is_file()
+    for v in ("none", "gp", "comp", "oracle"):
+        assert comp[f"l2_{v}"] > 0
+    assert comp["terms"], "a named eddy damping must give compensation terms"
+    assert "GP + compensation" in (out / "report.md").read_text()

@@ -36,11 +36,13 @@ from omegaconf import DictConfig, OmegaConf
 from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_write_json
+from napas_gpt.sim.compensation import oracle_compensation
 from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
 from napas_gpt.sim.control import StageController, design_controller
 from napas_gpt.sim.feedforward import load_feedforward_predictor
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
@@ -50,7 +52,9 @@ __all__ = [
     "build_controller",
     "build_trajectory",
     "config_section",
+    "COMPENSATED_VARIANTS",
     "effect_z_error_change",
+    "fly_compensated",
     "error_norms",
     "plot_validation",
     "reduction_pct",
@@ -302,23 +306,7 @@ def simulate_logs(
     Raises:
         NapasError: an unknown effect name, bad trajectory bounds, an unstable design.
     """
-    if cfg is None or cfg.get("twin") is None:
-        raise NapasError("simulate_logs: the config has no 'twin' section")
-    twin_cfg = OmegaConf.create(
-        OmegaConf.to_container(cfg["twin"], resolve=True)
-        if isinstance(cfg["twin"], DictConfig)
-        else dict(cfg["twin"])
-    )
-    for name in loop_effects:
-        if name not in twin_cfg.get("effects", {}):
-            known = sorted(twin_cfg.get("effects", {}))
-            raise NapasError(f"simulate_logs: twin.effects has no '{name}'; known: {known}")
-        twin_cfg.effects[name].enabled = True
-    ctrl_cfg = config_section(cfg, "control", ControlConfig)
-    sim_cfg = config_section(cfg, "sim", SimConfig)
-    twin = build_twin(twin_cfg)
-    controller = build_controller(ctrl_cfg)
-    plant = _plant(twin, sim_cfg)
+    controller, plant, sim_cfg = _real_plant(cfg, loop_effects, "simulate_logs")
     predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
     logs: dict[str, ClosedLoopLog] = {}
     with _torch_threads(sim_cfg.threads):
@@ -328,6 +316,80 @@ def simulate_logs(
             logs[name] = result.to_log(meta)
             logs[name].source = f"<twin log '{name}'>"
     return logs
+
+
+def _real_plant(
+    cfg: Mapping[str, Any], loop_effects: Sequence[str], where: str
+) -> tuple[StageController, RigidBodyPlant, SimConfig]:
+    """The controller, the "real" plant (``cfg.twin`` with ``loop_effects`` switched on)
+    and the sim settings of ``cfg``."""
+    if cfg is None or cfg.get("twin") is None:
+        raise NapasError(f"{where}: the config has no 'twin' section")
+    twin_cfg = OmegaConf.create(
+        OmegaConf.to_container(cfg["twin"], resolve=True)
+        if isinstance(cfg["twin"], DictConfig)
+        else dict(cfg["twin"])
+    )
+    for name in loop_effects:
+        if name not in twin_cfg.get("effects", {}):
+            known = sorted(twin_cfg.get("effects", {}))
+            raise NapasError(f"{where}: twin.effects has no '{name}'; known: {known}")
+        twin_cfg.effects[name].enabled = True
+    ctrl_cfg = config_section(cfg, "control", ControlConfig)
+    sim_cfg = config_section(cfg, "sim", SimConfig)
+    controller = build_controller(ctrl_cfg)
+    return controller, _plant(build_twin(twin_cfg), sim_cfg), sim_cfg
+
+
+#: The runs of :func:`fly_compensated`, in batch order.
+COMPENSATED_VARIANTS = ("none", "gp", "comp", "oracle")
+
+
+def fly_compensated(
+    cfg: Mapping[str, Any],
+    trajectory: TrajectoryConfig,
+    predictor_path: str | Path,
+    compensated_path: str | Path,
+    *,
+    loop_effects: Sequence[str] = (),
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The z error with no feedforward, the GP alone, the GP plus its exported compensation
+    (``compensated_path``: an artifact with a compensation function) and the oracle that
+    knows every effect (the true static disturbance plus the compensation of the true loop
+    effects, :func:`~napas_gpt.sim.compensation.oracle_compensation`), on the "real" twin
+    (``cfg.twin`` with ``loop_effects`` on), shared noise.
+
+    Returns ``l2_<v>``, ``linf_<v>``, ``l2cv_<v>`` [m] for ``v`` in
+    :data:`COMPENSATED_VARIANTS` and ``reduction_l2_<v>_pct`` [%] against ``none``.
+    """
+    controller, plant, sim_cfg = _real_plant(cfg, loop_effects, "fly_compensated")
+    traj = build_trajectory(trajectory, controller.fs)
+    oracle = oracle_compensation(
+        plant, controller.masses, Reference.from_trajectory(traj).signals()
+    )
+    gp = load_feedforward_predictor(predictor_path)
+    comp = load_feedforward_predictor(compensated_path)
+    with _torch_threads(sim_cfg.threads):
+        result = simulate(
+            traj,
+            controller,
+            plant,
+            feedforward=[None, gp, comp, "oracle"],
+            compensation=[None, None, "auto", oracle],
+            seed=seed,
+            shared_noise=True,
+            z_reference=trajectory.z_reference,
+            options=sim_cfg.loop_options(),
+        )
+    out: dict[str, Any] = {"oracle_terms": [t.label() for t in oracle.terms]}
+    for i, v in enumerate(COMPENSATED_VARIANTS):
+        norms = z_error_metrics(result, i)
+        for k in ("l2", "linf", "l2cv"):
+            out[f"{k}_{v}"] = norms.get(k)
+    for v in COMPENSATED_VARIANTS[1:]:
+        out[f"reduction_l2_{v}_pct"] = reduction_pct(out["l2_none"], out[f"l2_{v}"])
+    return out
 
 
 def validation_table(metrics: Mapping[str, Any]) -> str:
