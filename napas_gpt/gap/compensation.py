@@ -25,6 +25,7 @@ is taken from the diagnosed log's reference (its central-difference derivatives,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -153,11 +154,30 @@ def compensation_from_fitted(
     return _spec(effects, masses, reference_signals, meta)
 
 
+#: A fitted parameter within this many standard errors of zero is not identified by the
+#: logs (the report marks it so): it is compensated as 0, not with a sign the data cannot tell.
+MIN_T_RATIO = 2.0
+
+
+def identified_parameters(
+    params: Mapping[str, float], stds: Mapping[str, float]
+) -> dict[str, float]:
+    """``params`` with every value below :data:`MIN_T_RATIO` standard errors set to 0 (a
+    parameter without a standard error, such as a searched delay, is kept)."""
+    out = {}
+    for key, value in params.items():
+        std = stds.get(key)
+        keep = std is None or (math.isfinite(float(std)) and abs(value) >= MIN_T_RATIO * std)
+        out[key] = float(value) if keep else 0.0
+    return out
+
+
 def compensation_from_report(
     report: GapReport, reference_signals: Any, *, masses: Sequence[float] | None = None
 ) -> CompensationSpec:
     """The compensation of a :func:`~napas_gpt.gap.core.diagnose` report's named effects
-    (selected and partial, with their fitted parameters).
+    (selected and partial, with their fitted parameters; a selected effect's parameters
+    that the logs do not identify, :func:`identified_parameters`, are compensated as 0).
 
     ``masses`` default to the report's sim controller masses (the feedforward's); the
     report does not record an actuator delay's axes, so it is applied on all axes (the
@@ -171,7 +191,11 @@ def compensation_from_report(
             raise NapasError(
                 "compensation_from_report: the report has no sim controller masses"
             ) from None
-    named = list(details.get("selected_params", {}).items())
+    stds = details.get("selected_params_std", {})
+    named = [
+        (name, identified_parameters(params, stds.get(name, {})))
+        for name, params in details.get("selected_params", {}).items()
+    ]
     named += [(p["effect"], p["params"]) for p in details.get("partial", [])]
     effects = [(name, name, params, AXIS_NAMES) for name, params in named]
     meta = {"source": "gap diagnosis report", "top_effect": report.top_effect}

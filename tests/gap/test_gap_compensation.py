@@ -85,3 +85,13 @@ def test_diagnosed_crosstalk_compensation_reaches_the_oracle(bench, quick_case, 
     assert torch.isfinite(runs.f_ff).all()
     k = [t.coefficient / -M[0] for t in diagnosed.terms if t.monomial == {"acc_x": 1}]
     assert k and k[0] == pytest.approx(0.02, rel=0.05)
+
+
+def test_unidentified_parameters_are_not_compensated():
+    from napas_gpt.gap.compensation import identified_parameters
+
+    params = {"damping_x": 20.0, "damping_z": 49.6, "lift_z": -11.6, "delay": 1e-3}
+    stds = {"damping_x": 0.002, "damping_z": 116.0, "lift_z": 7.83, "gone": float("inf")}
+    out = identified_parameters(params, stds)
+    assert out == {"damping_x": 20.0, "damping_z": 0.0, "lift_z": 0.0, "delay": 1e-3}
+    assert identified_parameters({"k": 1.0}, {"k": float("inf")}) == {"k": 0.0}
