@@ -383,7 +383,9 @@ def close_the_loop(
         + '), flown again on the training trajectory of the "real" twin. z error '
         f"l2/sqrt(N): none {um('none')}; GP alone {um('gp')} ({red('gp')}); GP + compensation "
         f"{um('comp')} ({red('comp')}); oracle (the true static map and every true loop effect "
-        f"compensated) {um('oracle')} ({red('oracle')})",
+        f"compensated) {um('oracle')} ({red('oracle')}). In-plane error l2/sqrt(N) x / y: "
+        f"GP alone {1e6 * metrics['l2_x_gp']:.3g} / {1e6 * metrics['l2_y_gp']:.3g} um, GP + "
+        f"compensation {1e6 * metrics['l2_x_comp']:.3g} / {1e6 * metrics['l2_y_comp']:.3g} um",
     ]
     return lines, metrics
 

@@ -109,6 +109,6 @@ def test_the_diagnosed_effects_are_compensated_and_flown_again(run):
     comp = json.loads((out / "gap" / "compensation_metrics.json").read_text())
     assert (out / "gap" / "compensated" / "predictor.pt").is_file()
     for v in ("none", "gp", "comp", "oracle"):
-        assert comp[f"l2_{v}"] > 0
+        assert comp[f"l2_{v}"] > 0 and comp[f"l2_x_{v}"] >= 0
     assert comp["terms"], "a named eddy damping must give compensation terms"
     assert "GP + compensation" in (out / "report.md").read_text()

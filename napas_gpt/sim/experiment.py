@@ -360,8 +360,9 @@ def fly_compensated(
     effects, :func:`~napas_gpt.sim.compensation.oracle_compensation`), on the "real" twin
     (``cfg.twin`` with ``loop_effects`` on), shared noise.
 
-    Returns ``l2_<v>``, ``linf_<v>``, ``l2cv_<v>`` [m] for ``v`` in
-    :data:`COMPENSATED_VARIANTS` and ``reduction_l2_<v>_pct`` [%] against ``none``.
+    Returns ``l2_<v>``, ``linf_<v>``, ``l2cv_<v>`` (z) and ``l2_x_<v>``, ``l2_y_<v>`` [m]
+    for ``v`` in :data:`COMPENSATED_VARIANTS` and ``reduction_l2_<v>_pct`` [%] (z) against
+    ``none``.
     """
     controller, plant, sim_cfg = _real_plant(cfg, loop_effects, "fly_compensated")
     traj = build_trajectory(trajectory, controller.fs)
@@ -387,6 +388,9 @@ def fly_compensated(
         norms = z_error_metrics(result, i)
         for k in ("l2", "linf", "l2cv"):
             out[f"{k}_{v}"] = norms.get(k)
+        for a, axis in ((0, "x"), (1, "y")):  # what an in-plane compensation acts on first
+            err = result.error[i, :, a].detach().cpu().numpy()
+            out[f"l2_{axis}_{v}"] = float(np.sqrt(np.mean(err**2)))
     for v in COMPENSATED_VARIANTS[1:]:
         out[f"reduction_l2_{v}_pct"] = reduction_pct(out["l2_none"], out[f"l2_{v}"])
     return out
