@@ -252,7 +252,8 @@ def main_misspecified(args: argparse.Namespace) -> None:
     unknown = sorted(set(names) - set(mis.CASES))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; expected {list(mis.CASES)}")
-    jobs = [(n, s, str(args.predictor), args.quick) for s in range(args.seeds) for n in names]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(n, s, str(args.predictor), args.quick) for s in seeds for n in names]
     print(
         f"bench_gap misspecified: {len(names)} cases x {args.seeds} seeds | "
         f"{'quick' if args.quick else 'full'} logs | {args.workers} workers | "
@@ -291,6 +292,7 @@ def main() -> None:
     parser.add_argument("--suite", choices=("library", "misspecified"), default="library")
     parser.add_argument("--predictor", type=Path, default=None, help="exported GP (misspecified)")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per case (misspecified)")
+    parser.add_argument("--first-seed", type=int, default=0, help="first seed (misspecified)")
     parser.add_argument("--workers", type=int, default=2, help="processes (misspecified)")
     parser.add_argument("--cases", default=None, help="comma-separated case names")
     parser.add_argument("--quick", action="store_true", help="~3 s logs instead of ~10 s")

@@ -1,5 +1,9 @@
 """Torch predictors: an eager ``nn.Module``, TorchScript (``.pt``) and torch.export (``.pt2``).
 
+One concept, the torch artifacts of one spec (the GP and its optional compensation travel in
+the same file, so they share the writer, the loader and the checks); past 600 lines because
+the ``.pt2`` archive holds the compensation as a second program.
+
 Real-time API
 -------------
 Every exported predictor maps a batch ``w`` of shape ``(B, 8)`` (inputs in the canonical
