@@ -52,7 +52,6 @@ from napas_gpt.gap.fit import (
     CandidateSet,
     PartData,
     candidate_block,
-    part_stats,
     predict_blocks,
 )
 from napas_gpt.gap.signals import Signals
@@ -62,7 +61,15 @@ from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["LOCAL_MAP_NAME", "LocalMap", "local_map_columns", "project_part"]
+__all__ = [
+    "LOCAL_MAP_NAME",
+    "LocalMap",
+    "beyond_local_map",
+    "local_map_columns",
+    "map_force_rms",
+    "project_part",
+    "surviving_share",
+]
 
 #: The name of the per-log map term in contributions, verdicts and findings.
 LOCAL_MAP_NAME = "static_map_per_log"
@@ -310,10 +317,3 @@ def beyond_local_map(
         for a in fitted_map
     }
     return LocalMap(fitted2, merged, findings, steps, test_residual)
-
-
-def gap_left(part: PartData, axes: Sequence[int], z_critical: float, excess_min: float) -> bool:
-    """Whether ``part``'s whitened rows still show a gap on any of ``axes``."""
-    assert part.y is not None
-    present = part_stats(part.y, part).present(z_critical, excess_min)
-    return bool(any(present[a] for a in axes))
