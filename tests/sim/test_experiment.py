@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
+from sim_helpers import SHORT
 
 from napas_gpt.data.log import load_log
 from napas_gpt.errors import NapasError
@@ -25,15 +26,6 @@ from napas_gpt.testing import quick_predictor
 from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[2]
-
-#: A shortened validation path (+y then the diagonal) at 10 mm/s: ~2.6 k samples of motion.
-SHORT = {
-    "vmax": 0.01,
-    "waypoints": [[0.015, 0.015], [0.015, 0.035], [0.035, 0.015]],
-    "dwell": 0.3,
-    "lead_in": 0.2,
-    "lead_out": 0.3,
-}
 
 
 @pytest.fixture(scope="module")
