@@ -1,11 +1,12 @@
 # The main job: the whole pipeline on the twin, report.md in the run directory.
 defaults:
-  - twin: napas
+  - twin: napas                          # the grid experiment and section 7's gap demo
+  - twin@validation.twin: napas_machine  # section 6: the paper's machine (loop effects on)
   - grid: paper
   - data: grid
   - model: exact
   - train: adam
-  - trajectory: paper
+  - trajectory: paper_machine            # section 6: the paper's duty cycle (197 s)
   - control: default
   - sim: default
   - gap: default
@@ -16,6 +17,7 @@ kernel:
 ablation:
   kernels: [rbf, linear_rbf, linear_rbf_periodic]
   data_sizes: [300, 1000]    # the kernels again on fewer training points (data efficiency)
+  init_default_sizes: [1000] # and from gpytorch's default start (train.init=default) at these N
 
 hydra:
   run:
@@ -31,6 +33,11 @@ sparse:
     name: sr
   deploy:            # the predictor exported and flown in the closed loop
     selection: sgpr
+    num_inducing: 200
+validation:          # section 6 (paper Tables 2-3): the deployed GP and the class the paper flew
+  paper_predictor:   # paper Section 4: Linear + RBF, SR on the best of 1000 random 200-point subsets
+    kernel: linear_rbf
+    selection: random_best_of
     num_inducing: 200
 gap_demo:            # section 7: one sim-to-real gap diagnosis (napas_gpt.gap) on twin logs
   withheld: [eddy_damping]   # twin.effects switched on in the "real" plant only (loop effects)

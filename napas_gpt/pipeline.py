@@ -1,7 +1,11 @@
 """The main job (``scripts/reproduce.py``): the paper's pipeline end to end on the twin.
 
-twin grid experiment -> dataset file -> spatial FFT -> kernel ablation (paper Table 1)
--> report.md with tables and figures in the run directory.
+twin grid experiment -> dataset file -> spatial FFT -> kernel ablation (paper Table 1, from
+the physics and from gpytorch's default start) -> SR predictors (paper Section 4) -> export
+-> closed-loop validation on the machine preset ``validation.twin`` (paper Tables 2-3: the
+deployed GP and the predictor class the paper flew, ``validation.paper_predictor``) -> a
+sim-to-real gap diagnosis on the twin, its effects compensated and flown again ->
+report.md with tables and figures in the run directory.
 """
 
 from __future__ import annotations
@@ -13,22 +17,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.constants import PAPER_TABLE1_BFR
 from napas_gpt.data.dataset import GridDataset, save_dataset
 from napas_gpt.data.log import save_log
 from napas_gpt.data.spatial import force_map, spatial_spectrum
 from napas_gpt.data.statistics import repeat_deviation
+from napas_gpt.errors import NapasError
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.spec import load_spec
 from napas_gpt.export.training_run import train_and_export
 from napas_gpt.gap import diagnose, write_report
 from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
 from napas_gpt.gap.report import format_parameters, verdict_markdown
+from napas_gpt.gp.ablation import init_ablation, init_ablation_table
 from napas_gpt.io import atomic_write_json
 from napas_gpt.report import figures
 from napas_gpt.report.markdown import Report
 from napas_gpt.report.tables import markdown_table, write_tables
+from napas_gpt.sim.calibration import paper_comparison_table
 from napas_gpt.sim.config import TrajectoryConfig
 from napas_gpt.sim.experiment import (
     config_section,
@@ -148,8 +157,7 @@ def ablation_section(
     )
     best = max(rows, key=lambda r: r["bfr_val"])
     by_kernel = {r["kernel"]: r for r in rows}
-    paper = {"linear_rbf_periodic": 85.77, "linear_rbf": 77.60, "rbf": 77.62}
-    table_rows = [{**r, "paper_bfr": paper.get(r["kernel"])} for r in rows]
+    table_rows = [{**r, "paper_bfr": PAPER_TABLE1_BFR.get(r["kernel"])} for r in rows]
     text = markdown_table(
         table_rows,
         (
@@ -221,6 +229,7 @@ def ablation_section(
         "The linear term adds little because the tilt trend is small and an RBF also fits a linear "
         "trend over the stroke (as the paper observes)."
     )
+    text += _init_sensitivity(cfg, data_path, out, rows + small_rows)
     report.section("3. Kernel ablation (paper Table 1)", text)
     report.figure(out / "fig_ablation.png", "Held-out BFR per kernel (dashed: noise ceiling)")
     if small_rows:
@@ -228,6 +237,50 @@ def ablation_section(
             out / "fig_ablation_size.png", "Held-out BFR per kernel against training-set size"
         )
     return rows
+
+
+def _init_sensitivity(
+    cfg: DictConfig, data_path: Path, out: Path, physics_rows: list[dict[str, Any]]
+) -> str:
+    """Report text: the ablation again from gpytorch's default start (``train.init=default``:
+    no FFT period, no physics lengthscales) at each ``ablation.init_default_sizes`` N, beside
+    the physics start and paper Table 1, and which start's table is closer to the paper
+    (rms BFR difference over the kernels, and the periodic kernel's lead over the RBF)."""
+    text = ""
+    for n_train in cfg.ablation.get("init_default_sizes") or []:
+        run_cfg = OmegaConf.merge(cfg, {"data": {"path": str(data_path), "n_train": int(n_train)}})
+        existing = [{**r, "init": "physics"} for r in physics_rows if r["n_train"] == int(n_train)]
+        rows = init_ablation(
+            run_cfg,
+            dataset_from_config(run_cfg),
+            out / "ablation" / f"n_train={n_train}",
+            list(cfg.ablation.kernels),
+            existing=existing,
+        )
+        text += (
+            f"\n\nSensitivity to the start (paper Table 1 beside both, N={n_train}, exact "
+            f"models, {int(cfg.train.max_iter)} Adam steps at most):\n\n"
+            + init_ablation_table(rows)
+        )
+        score = {}
+        for init in dict.fromkeys(r["init"] for r in rows):
+            bfr = {r["kernel"]: r["bfr_val"] for r in rows if r["init"] == init}
+            common = [k for k in bfr if k in PAPER_TABLE1_BFR]
+            rms = float(np.sqrt(np.mean([(bfr[k] - PAPER_TABLE1_BFR[k]) ** 2 for k in common])))
+            lead = bfr.get("linear_rbf_periodic", np.nan) - bfr.get("rbf", np.nan)
+            score[init] = rms
+            text += (
+                f"\n- init={init}: rms difference to Table 1 {rms:.1f} points; periodic kernel "
+                f"{lead:+.1f} points over the RBF (paper "
+                f"{PAPER_TABLE1_BFR['linear_rbf_periodic'] - PAPER_TABLE1_BFR['rbf']:+.1f})"
+            )
+        closer = min(score, key=score.get)
+        text += (
+            f"\n\nCloser to the paper's Table 1 at N={n_train}: **init={closer}** (by the rms "
+            "difference). The default start has no pitch information: where it stops unconverged "
+            "or its period drifts away from the 27 mm pitch, the periodic term adds nothing."
+        )
+    return text
 
 
 SPARSE_COLUMNS = (
@@ -242,6 +295,54 @@ SPARSE_COLUMNS = (
 )
 
 
+def _sr_run(
+    cfg: DictConfig,
+    data_path: Path,
+    run_dir: Path,
+    exact_run: Path,
+    selection: str,
+    num_inducing: int,
+    kernel: str | None = None,
+) -> dict[str, Any]:
+    """One SR predictor on ``num_inducing`` points chosen by ``selection``, with the
+    hyperparameters of the exact run in ``exact_run``: its metrics row (spec in ``run_dir``)."""
+    run_cfg = _with_overrides(
+        cfg,
+        {
+            "kernel": {"name": kernel or cfg.kernel.name},
+            "data": {"path": str(data_path)},
+            "model": {
+                **OmegaConf.to_container(cfg.sparse.model, resolve=True),
+                "num_inducing": int(num_inducing),
+                "selection": str(selection),
+                "exact_checkpoint": str(exact_run / "model.pt"),
+            },
+        },
+    )
+    return train_and_export(run_cfg, run_dir, dataset_from_config(run_cfg))
+
+
+def paper_predictor(cfg: DictConfig, data_path: Path, out: Path) -> dict[str, Any]:
+    """The predictor class the paper flew on the machine (its Section 4: Linear + RBF, SR on
+    the best of 1000 random 200-point subsets, BFR 65.37 %), from the ablation's exact run of
+    that kernel, exported to TorchScript: its metrics row and ``predictor`` path."""
+    spec = cfg.validation.paper_predictor
+    exact_run = out / "ablation" / f"kernel={spec.kernel}"
+    if not (exact_run / "model.pt").is_file():
+        raise NapasError(
+            f"validation.paper_predictor.kernel={spec.kernel}: the kernel ablation has no exact "
+            f"run of it; add it to ablation.kernels {list(cfg.ablation.kernels)}"
+        )
+    run_dir = out / "sparse" / f"paper_{spec.kernel}_{spec.selection}_M{spec.num_inducing}"
+    row = _sr_run(
+        cfg, data_path, run_dir, exact_run, spec.selection, spec.num_inducing, spec.kernel
+    )
+    exported = export_all(
+        run_dir / "predictor_spec.pt", out / "predictor_paper", formats=["torchscript"]
+    )
+    return {"row": row, "predictor": str(exported["torchscript"])}
+
+
 def sparse_section(
     report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path
 ) -> dict[str, Any]:
@@ -250,21 +351,9 @@ def sparse_section(
     method_sizes = cfg.sparse.get("method_sizes") or {}
     for method in cfg.sparse.methods:
         for m in method_sizes.get(method, cfg.sparse.sizes):
-            run_cfg = _with_overrides(
-                cfg,
-                {
-                    "kernel": {"name": cfg.kernel.name},
-                    "data": {"path": str(data_path)},
-                    "model": {
-                        **OmegaConf.to_container(cfg.sparse.model, resolve=True),
-                        "num_inducing": int(m),
-                        "selection": str(method),
-                        "exact_checkpoint": str(exact_run / "model.pt"),
-                    },
-                },
+            rows.append(
+                _sr_run(cfg, data_path, out / "sparse" / f"{method}_M{m}", exact_run, method, m)
             )
-            run_dir = out / "sparse" / f"{method}_M{m}"
-            rows.append(train_and_export(run_cfg, run_dir, dataset_from_config(run_cfg)))
     write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
     figures.plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
     chosen = [
@@ -317,22 +406,75 @@ def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]
     }
 
 
+def _hydra_choice(group: str) -> str | None:
+    """The config Hydra chose for ``group`` (e.g. the twin preset), None outside a Hydra run."""
+    if not HydraConfig.initialized():
+        return None
+    return HydraConfig.get().runtime.choices.get(group)
+
+
+def _paper_keys(metrics: dict[str, Any], variant: str) -> dict[str, Any]:
+    """The :data:`~napas_gpt.constants.PAPER_VALIDATION` metrics of one flown variant."""
+    suffix = "" if variant == "gp" else f"_{variant}"
+    out = {k: metrics[k] for k in ("l2_none", "linf_none", "l2cv_none")}
+    for k in ("l2", "linf", "l2cv"):
+        out[f"reduction_{k}_pct"] = metrics[f"reduction_{k}{suffix}_pct"]
+    return out
+
+
 def simulation_section(
-    report: Report, cfg: DictConfig, predictor: Path, out: Path
+    report: Report,
+    cfg: DictConfig,
+    predictor: Path,
+    out: Path,
+    paper: dict[str, Any],
+    deployed_bfr: float,
 ) -> dict[str, Any]:
-    metrics = run_validation(cfg, out / "sim", predictor, verbose=False)
+    """Paper Tables 2-3 on the machine preset (``validation.twin``, the loop effects on): the
+    deployed GP and the predictor class the paper flew, in one batch with shared noise."""
+    vcfg = cfg.copy()
+    OmegaConf.set_struct(vcfg, False)
+    vcfg.twin = cfg.validation.twin
+    metrics = run_validation(
+        vcfg,
+        out / "sim",
+        predictor,
+        extra_predictors={"gp_paper": paper["predictor"]},
+        twin_name=_hydra_choice("twin@validation.twin"),
+        verbose=False,
+    )
+    row = paper["row"]
     text = validation_table(metrics)
     text += (
-        f"\n\nGP feedforward (exported `{predictor.name}`, loaded from file): l2/sqrt(N) reduction "
-        f"{metrics['reduction_l2_pct']:.1f} % (paper 47 %, target >= 47 %); the oracle (true static disturbance) "
-        f"reaches {metrics['oracle_reduction_l2_pct']:.1f} %, so the GP achieves "
-        f"{100 * metrics['reduction_l2_pct'] / metrics['oracle_reduction_l2_pct']:.0f} % of the achievable reduction (target >= 80 %)."
+        "\n\nThe machine: `twin=napas_machine` (the grid's twin with the loop effects on at "
+        f"plausible, calibrated magnitudes: {', '.join(metrics['enabled_loop_effects'])}; the split "
+        "between them is an assumption about a machine we do not have), on `trajectory="
+        f"paper_machine` (the paper's duty cycle, {metrics['duration_s']:.0f} s). Paper | twin, "
+        "with the deployed GP and with the predictor class the paper flew (its Section 4: "
+        f"{row['kernel']}, SR on the best of 1000 random {row['num_inducing']}-point subsets, "
+        f"BFR {row['bfr_val']:.2f} % here, 65.37 % on the machine):\n\n"
+        + paper_comparison_table(
+            {
+                f"twin, deployed GP (BFR {deployed_bfr:.1f} %)": _paper_keys(metrics, "gp"),
+                f"twin, paper's class (BFR {row['bfr_val']:.1f} %)": _paper_keys(
+                    metrics, "gp_paper"
+                ),
+            }
+        )
+        + "\n\nThe deployed GP removes "
+        f"{metrics['reduction_l2_pct']:.1f} % of the z error l2/sqrt(N) "
+        f"({metrics['gp_share_of_oracle_pct']:.0f} % of the oracle's "
+        f"{metrics['oracle_reduction_l2_pct']:.1f} %), the paper's predictor class "
+        f"{metrics['reduction_l2_gp_paper_pct']:.1f} % (paper 47 %). On this twin the answer to "
+        '"why 47 % and not 93 %" is the flown predictor\'s map error: the loop effects, at '
+        "plausible sizes and the paper's 2.3 mm/s, change the z error by tens of nm "
+        "(`docs/benchmarks.md`, the machine preset)."
     )
     ood = metrics.get("gp_out_of_domain_fraction")
     if ood is not None:
         text += (
-            f" The predictor flagged {100 * ood:.1f} % of the samples out of its training domain "
-            "(this run has its own air-mount offset)."
+            f" The predictors flagged at most {100 * ood:.1f} % of the samples out of their "
+            "training domain (this run has its own air-mount offset)."
         )
     report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
     report.figure(
@@ -552,8 +694,15 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     summary["sparse"] = sparse["rows"]
     exported = export_section(report, Path(sparse["deploy_dir"]) / "predictor_spec.pt", out)
     summary["export"] = exported
+    paper = paper_predictor(cfg, data_path, out)
+    summary["paper_predictor"] = paper["row"]
     summary["simulation"] = simulation_section(
-        report, cfg, Path(exported["paths"]["torchscript"]), out
+        report,
+        cfg,
+        Path(exported["paths"]["torchscript"]),
+        out,
+        paper,
+        sparse["deploy"]["bfr_val"],
     )
     summary["gap"] = gap_section(
         report,

@@ -10,6 +10,7 @@ run folder (``out_dir``); the logic is :func:`napas_gpt.sim.experiment.run_valid
 """
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from napas_gpt.config import register_all
@@ -23,7 +24,12 @@ register_all()
 @exit_on_user_error
 def main(cfg: DictConfig) -> None:
     predictor = cfg.get("predictor")
-    metrics = run_validation(cfg, cfg.out_dir, None if predictor in (None, "") else str(predictor))
+    metrics = run_validation(
+        cfg,
+        cfg.out_dir,
+        None if predictor in (None, "") else str(predictor),
+        twin_name=HydraConfig.get().runtime.choices.get("twin"),
+    )
     print(f"wrote {cfg.out_dir}/metrics.json")
     if metrics["reduction_l2_pct"] is not None:
         print(

@@ -29,6 +29,7 @@ OVERRIDES = [
     "train.progress=false",
     "ablation.kernels=[rbf,linear_rbf_periodic]",
     "ablation.data_sizes=[80]",
+    "ablation.init_default_sizes=[80]",
     "sparse.methods=[random_best_of]",
     "sparse.sizes=[20]",
     "sparse.method_sizes={}",
@@ -36,6 +37,8 @@ OVERRIDES = [
     "+sparse.model.selection_points=30",
     "sparse.deploy.selection=random_best_of",
     "sparse.deploy.num_inducing=20",
+    "validation.paper_predictor.kernel=rbf",
+    "validation.paper_predictor.num_inducing=20",
     "trajectory.vmax=0.01",
     "trajectory.waypoints=[[0.02,0.02],[0.02,0.04]]",
     "trajectory.dwell=0.2",
@@ -81,6 +84,9 @@ def test_report_has_every_section_and_its_figures(run):
     assert json.loads((out / "summary.json").read_text())["total_seconds"] > 0
     assert [r["kernel"] for r in summary["ablation"]] == ["rbf", "linear_rbf_periodic"]
     assert "BFR % at N=80" in report and (out / "fig_ablation_size.png").is_file()
+    # The ablation again from gpytorch's default start, beside the physics one and the paper.
+    assert "BFR % (init=physics) | BFR % (init=default) | paper Table 1" in report
+    assert "Closer to the paper's Table 1 at N=80: **init=" in report
 
 
 def test_sections_use_the_previous_sections_files(run):
@@ -91,6 +97,13 @@ def test_sections_use_the_previous_sections_files(run):
     assert predictor.is_file() and predictor.parent == out / "predictor"
     assert summary["simulation"]["predictor"] == str(predictor)
     assert summary["simulation"]["gp_ran"] is True
+    # Section 6 flies the paper's predictor class beside the deployed GP, on the machine preset.
+    sim = summary["simulation"]
+    assert sim["extra_predictors"]["gp_paper"].startswith(str(out / "predictor_paper"))
+    assert sim["reduction_l2_gp_paper_pct"] is not None and sim["l2_gp_paper"] > 0
+    assert set(sim["enabled_loop_effects"]) >= {"force_crosstalk", "eddy_damping"}
+    assert (out / "sim" / "log_gp_paper.npz").is_file()
+    assert "paper's class" in (out / "report.md").read_text()
     gap = summary["gap"]
     assert gap["expected"] == "eddy_damping"
     assert (out / "gap" / "gap_report.json").is_file()

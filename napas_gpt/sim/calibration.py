@@ -67,6 +67,8 @@ __all__ = [
     "calibrate",
     "calibration_loss",
     "calibration_table",
+    "paper_comparison_table",
+    "within_band",
     "fit_scales",
     "load_preset",
     "machine_twin_config",
@@ -284,20 +286,53 @@ def fit_scales(
     return {name: float(v) for name, v in zip(basis.names, x)}
 
 
+def within_band(key: str, value: float | None) -> bool:
+    """Whether ``value`` of the metric ``key`` lies in its paper band (:data:`BANDS`)."""
+    if value is None:
+        return False
+    target, band = PAPER_VALIDATION[key], BANDS[key]
+    if key.startswith("reduction"):
+        return abs(value - target) <= band + 1e-9
+    return abs(value / target - 1.0) <= band + 1e-9
+
+
+def _shown(key: str, value: float | None, digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.1f} %" if key.startswith("reduction") else f"{1e6 * value:.{digits}f} um"
+
+
+def _band_text(key: str) -> str:
+    band = BANDS[key]
+    return f"+-{band:.0f} points" if key.startswith("reduction") else f"+-{100 * band:.0f} %"
+
+
 def calibration_table(achieved: Mapping[str, Any]) -> str:
     """Markdown: paper | twin | band | within it, for the six metrics."""
     rows = ["| metric | paper | twin | band | within |", "|---|---:|---:|---|:-:|"]
     for key, target in PAPER_VALIDATION.items():
-        value, band = achieved.get(key), BANDS[key]
-        if key.startswith("reduction"):
-            shown = (f"{target:.1f} %", "-" if value is None else f"{value:.1f} %")
-            text = f"+-{band:.0f} points"
-            ok = value is not None and abs(value - target) <= band + 1e-9
-        else:
-            shown = (f"{1e6 * target:.1f} um", "-" if value is None else f"{1e6 * value:.2f} um")
-            text = f"+-{100 * band:.0f} %"
-            ok = value is not None and abs(value / target - 1.0) <= band + 1e-9
-        rows.append(f"| {key} | {shown[0]} | {shown[1]} | {text} | {'yes' if ok else 'no'} |")
+        value = achieved.get(key)
+        ok = "yes" if within_band(key, value) else "no"
+        rows.append(
+            f"| {key} | {_shown(key, target, 1)} | {_shown(key, value)} | {_band_text(key)} | {ok} |"
+        )
+    return "\n".join(rows)
+
+
+def paper_comparison_table(runs: Mapping[str, Mapping[str, Any]]) -> str:
+    """Markdown: metric | paper | one column per run (its value, "in" or "out" of the band)
+    | band, for the six metrics; ``runs`` maps a column label to metrics under the
+    :data:`PAPER_VALIDATION` keys."""
+    head = "| metric | paper | " + " | ".join(runs) + " | band |"
+    rows = [head, "|---|---:|" + "---:|" * len(runs) + "---|"]
+    for key, target in PAPER_VALIDATION.items():
+        cells = [
+            f"{_shown(key, m.get(key))} ({'in' if within_band(key, m.get(key)) else 'out'})"
+            for m in runs.values()
+        ]
+        rows.append(
+            f"| {key} | {_shown(key, target, 1)} | " + " | ".join(cells) + f" | {_band_text(key)} |"
+        )
     return "\n".join(rows)
 
 

@@ -188,6 +188,8 @@ def run_validation(
     out_dir: str | Path,
     predictor_path: str | Path | None,
     *,
+    extra_predictors: Mapping[str, str | Path] | None = None,
+    twin_name: str | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Run none / gp / oracle on the twin, write metrics, logs and the Fig. 5 analogue.
@@ -197,9 +199,14 @@ def run_validation(
     ``fig_validation.png`` (and ``speed_sweep.json`` if ``sim.speed_sweep`` lists speeds).
     Without ``predictor_path`` (``.pt`` / ``.pt2`` / spec) only none and oracle run.
 
+    ``extra_predictors`` (variant name -> predictor file) fly beside ``gp`` in the same batch,
+    e.g. another predictor class, with the same noise. ``twin_name`` (the preset flown, e.g.
+    ``napas_machine``) goes into the metrics as ``twin``.
+
     Returns the metrics: ``l2_*``, ``linf_*``, ``l2cv_*``, ``linfcv_*`` for ``* in none,
-    gp, oracle`` [m] (gp ones None without a predictor), the reductions [%] (e.g.
-    ``reduction_l2_pct``, ``gp_share_of_oracle_pct``), trajectory and run info.
+    gp, oracle`` and each extra variant [m] (gp ones None without a predictor), the
+    reductions [%] (``reduction_l2_pct`` for gp, ``reduction_l2_<variant>_pct`` for an extra
+    one; ``gp_share_of_oracle_pct``), trajectory and run info.
     """
     out = Path(out_dir)
     if cfg is None or cfg.get("twin") is None:
@@ -212,6 +219,10 @@ def run_validation(
     controller = build_controller(ctrl_cfg)
     trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
     predictor = None
+    extra = dict(extra_predictors or {})
+    clash = sorted(set(extra) & {*VARIANTS, "comp"})
+    if clash:
+        raise NapasError(f"run_validation: extra_predictors may not be named {clash}")
     if predictor_path is not None:
         predictor = load_feedforward_predictor(predictor_path)
     elif verbose:
@@ -220,8 +231,9 @@ def run_validation(
         )
     with _torch_threads(sim_cfg.threads):
         plant = _plant(twin, sim_cfg)
-        variants = ["none"] + (["gp"] if predictor is not None else []) + ["oracle"]
         spec = {"none": None, "gp": predictor, "oracle": "oracle"}
+        spec.update({v: load_feedforward_predictor(p) for v, p in extra.items()})
+        variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra) + ["oracle"]
         result = simulate(
             trajectory,
             controller,
@@ -232,6 +244,7 @@ def run_validation(
             z_reference=traj_cfg.z_reference,
             options=sim_cfg.loop_options(),
         )
+        result.labels = list(variants)  # two predictors would both be labelled "gp"
         per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
         metrics: dict[str, Any] = {}
         for name in ("l2", "linf", "l2cv", "linfcv"):
@@ -244,6 +257,11 @@ def run_validation(
             metrics[f"oracle_reduction_{name}_pct"] = reduction_pct(
                 metrics[f"{name}_none"], metrics[f"{name}_oracle"]
             )
+            for v in extra:
+                metrics[f"{name}_{v}"] = per_run[v][name]
+                metrics[f"reduction_{name}_{v}_pct"] = reduction_pct(
+                    metrics[f"{name}_none"], metrics[f"{name}_{v}"]
+                )
         gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
         metrics["gp_share_of_oracle_pct"] = (
             100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
@@ -254,6 +272,8 @@ def run_validation(
                 "variants": variants,
                 "gp_ran": predictor is not None,
                 "predictor": None if predictor_path is None else str(predictor_path),
+                "extra_predictors": {v: str(p) for v, p in extra.items()},
+                "twin": twin_name,
                 "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
                 "n_samples": len(trajectory),
                 "n_constant_velocity": int(trajectory.constant_velocity.sum()),
