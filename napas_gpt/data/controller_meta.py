@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -162,20 +162,28 @@ def _read_sos(value: Any, where: str) -> tuple[Matrix, ...]:
     return tuple(out)
 
 
-def _read_tf(value: Any, where: str) -> tuple[tuple[Vector, Vector], ...]:
+def _keyed_axes(
+    value: Any, field: str, keys: set[str], form: str, entry_rule: str, where: str
+) -> Iterator[tuple[str, Mapping[str, Any]]]:
+    """``(key, entry)`` per axis of a ``tf`` / ``ss`` field: one mapping with exactly
+    ``keys`` for all axes, or a list of six (``form`` and ``entry_rule`` word the errors).
+    A generator, so each axis is checked just before the caller reads it."""
     single = isinstance(value, Mapping)
     if not single and not (_is_list(value) and value):
         raise NapasError(
-            f"{where}: meta.controller.tf must be {{'num': [...], 'den': [...]}} or a list of "
-            f"{_N_AXES} of them"
+            f"{where}: meta.controller.{field} must be {form} or a list of {_N_AXES} of them"
         )
+    for axis, entry in _axes(value, field, where, single):
+        key = f"{field} (axis {axis})"
+        if not isinstance(entry, Mapping) or set(map(str, entry)) != keys:
+            raise NapasError(f"{where}: meta.controller.{key} {entry_rule}")
+        yield key, entry
+
+
+def _read_tf(value: Any, where: str) -> tuple[tuple[Vector, Vector], ...]:
+    form = "{'num': [...], 'den': [...]}"
     out = []
-    for axis, entry in _axes(value, "tf", where, single):
-        key = f"tf (axis {axis})"
-        if not isinstance(entry, Mapping) or set(map(str, entry)) != {"num", "den"}:
-            raise NapasError(
-                f"{where}: meta.controller.{key} must be {{'num': [...], 'den': [...]}}"
-            )
+    for key, entry in _keyed_axes(value, "tf", {"num", "den"}, form, f"must be {form}", where):
         num = _vector(entry["num"], f"{key} num", where)
         den = _vector(entry["den"], f"{key} den", where)
         if not num or not den:
@@ -187,19 +195,9 @@ def _read_tf(value: Any, where: str) -> tuple[tuple[Vector, Vector], ...]:
 
 
 def _read_ss(value: Any, where: str) -> tuple[tuple[Matrix, Matrix, Matrix, Matrix], ...]:
-    single = isinstance(value, Mapping)
-    if not single and not (_is_list(value) and value):
-        raise NapasError(
-            f"{where}: meta.controller.ss must be {{'A', 'B', 'C', 'D'}} or a list of "
-            f"{_N_AXES} of them"
-        )
+    keys, rule = {"A", "B", "C", "D"}, "must have exactly the keys A, B, C, D"
     out = []
-    for axis, entry in _axes(value, "ss", where, single):
-        key = f"ss (axis {axis})"
-        if not isinstance(entry, Mapping) or set(map(str, entry)) != {"A", "B", "C", "D"}:
-            raise NapasError(
-                f"{where}: meta.controller.{key} must have exactly the keys A, B, C, D"
-            )
+    for key, entry in _keyed_axes(value, "ss", keys, "{'A', 'B', 'C', 'D'}", rule, where):
         a_raw = entry["A"]
         n = len(a_raw) if _is_list(a_raw) else -1
         if n < 0:
