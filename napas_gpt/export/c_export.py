@@ -471,24 +471,22 @@ class CPredictor:
     def predict_checked_batch(self, w: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(y, out_of_domain)`` for inputs (B, 8) in one C call."""
         arr = input_rows(w, f"C predictor {self.path}")
-        out = np.empty(arr.shape[0], dtype=np.float64)
-        ood = np.empty(arr.shape[0], dtype=np.intc)
-        self._fn["predict_checked_batch"](
-            arr.ctypes.data_as(_DOUBLE_P),
-            arr.shape[0],
-            out.ctypes.data_as(_DOUBLE_P),
-            ood.ctypes.data_as(_INT_P),
-        )
-        return out, ood.astype(bool)
+        return self._checked_batch("predict_checked_batch", arr, (arr.shape[0],))
 
     def compensation_checked_batch(self, ref: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(u_comp (B, 6), out_of_domain (B,))`` for reference signals (B, 24), one C call."""
         if not self.has_compensation:
             raise NapasError(f"C predictor {self.path} was exported without a compensation")
         arr = reference_rows(ref, f"C predictor {self.path}")
-        out = np.empty((arr.shape[0], N_AXES), dtype=np.float64)
+        return self._checked_batch("compensation_batch", arr, (arr.shape[0], N_AXES))
+
+    def _checked_batch(
+        self, key: str, arr: np.ndarray, out_shape: tuple[int, ...]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(out, out_of_domain)`` of a batch entry point ``f(rows, n, out, ood)``."""
+        out = np.empty(out_shape, dtype=np.float64)
         ood = np.empty(arr.shape[0], dtype=np.intc)
-        self._fn["compensation_batch"](
+        self._fn[key](
             arr.ctypes.data_as(_DOUBLE_P),
             arr.shape[0],
             out.ctypes.data_as(_DOUBLE_P),

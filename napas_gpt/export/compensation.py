@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +56,7 @@ __all__ = [
     "CompensationModule",
     "CompensationSpec",
     "CompensationTerm",
+    "check_box",
     "reference_compensation",
     "signal_box",
 ]
@@ -160,6 +162,15 @@ def _vector(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     return arr
 
 
+def check_box(low: np.ndarray, high: np.ndarray, names: Sequence[str], what: str) -> None:
+    """One-line NapasError ``"<what> <name> (<low> > <high>)"`` at the first entry of a box
+    with ``low > high`` (the predictor's domain and the compensation's signal box)."""
+    bad = np.flatnonzero(low > high)
+    if bad.size:
+        i = int(bad[0])
+        raise NapasError(f"{what} {names[i]} ({low[i]} > {high[i]})")
+
+
 @dataclass
 class CompensationSpec:
     """Compensation terms, their reference domain and clamp (module docstring).
@@ -194,13 +205,9 @@ class CompensationSpec:
         for name in ("ref_low", "ref_high", "clamp"):
             if not np.isfinite(getattr(self, name)).all():
                 raise NapasError(f"compensation spec field {name} has a non-finite value")
-        bad = np.flatnonzero(self.ref_low > self.ref_high)
-        if bad.size:
-            s = int(bad[0])
-            raise NapasError(
-                f"compensation spec ref_low > ref_high for {REF_SIGNALS[s]}"
-                f" ({self.ref_low[s]} > {self.ref_high[s]})"
-            )
+        check_box(
+            self.ref_low, self.ref_high, REF_SIGNALS, "compensation spec ref_low > ref_high for"
+        )
         if not (self.clamp > 0).all():
             raise NapasError(f"compensation spec clamp must be > 0 on every axis, got {self.clamp}")
         for i, entry in enumerate(self.not_compensable):

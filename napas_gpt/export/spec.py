@@ -37,7 +37,7 @@ import torch
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
-from napas_gpt.export.compensation import CompensationSpec
+from napas_gpt.export.compensation import CompensationSpec, check_box
 from napas_gpt.gp.posterior import PosteriorFields
 from napas_gpt.io import atomic_path, first_line
 
@@ -296,13 +296,8 @@ class PredictorSpec(PosteriorFields):
             raise NapasError(
                 f"predictor spec field linear_variance must be >= 0, got {self.linear_variance}"
             )
-        bad = np.flatnonzero(self.domain_low > self.domain_high)
-        if bad.size:
-            v = int(bad[0])
-            raise NapasError(
-                f"predictor spec domain_low > domain_high for input {INPUT_NAMES[v]}"
-                f" ({self.domain_low[v]} > {self.domain_high[v]})"
-            )
+        what = "predictor spec domain_low > domain_high for input"
+        check_box(self.domain_low, self.domain_high, INPUT_NAMES, what)
         _check_json_value(self.metadata, "metadata")
 
     # ------------------------------------------------------------------ (de)serialisation
