@@ -7,6 +7,7 @@ import copy
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from napas_gpt.config import register_all
@@ -21,6 +22,16 @@ CONF = ROOT / "conf"
 # The YAML under conf/ selects the packages' structured configs: store them before any
 # test composes a config (as every script does at import).
 register_all()
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """One torch thread for a module of small loop ops: on a shared 2-core machine intra-op
+    threads only add contention (10x slower under load). Restored after the module."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
 from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.trajectory import xy_path
@@ -13,13 +12,8 @@ TS = 1.0 / FS
 
 
 @pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """The loop's torch ops are small: on a shared 2-core machine intra-op threads only add
-    contention (10x slower under load). Restored after the module."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _single_thread(single_thread):
+    """Every simulator test module runs on one torch thread (``tests/conftest.py``)."""
 
 
 @pytest.fixture(scope="module")

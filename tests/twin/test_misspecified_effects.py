@@ -33,6 +33,8 @@ from napas_gpt.twin.misspecified_effects import (
 )
 from napas_gpt.twin.plant import Twin
 
+pytestmark = pytest.mark.usefixtures("single_thread")
+
 FS = 2000.0
 TS = 1.0 / FS
 X, Y, Z = 0, 1, 2
@@ -46,15 +48,6 @@ ALL = (
     FlexibleMode,
     ColouredSensorNoise,
 )
-
-
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """Small torch ops: intra-op threads only add contention on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
