@@ -76,6 +76,7 @@ __all__ = [
     "frequency_grid",
     "loop_analysis",
     "loop_frequency_response",
+    "observer_canonical",
     "process_sensitivity",
     "rigid_body_feedforward",
     "sensitivity",
@@ -84,6 +85,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
+#: A discrete SISO realisation ``(A, B, C, D)``: ``x[k+1] = A x + B e``, ``u = C x + D e``.
+StateSpace = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 
 _RULE_NAMES = ("integrator_ratio", "lead_ratio", "lowpass_ratio", "lowpass_damping")
 
@@ -153,23 +156,29 @@ class AxisController:
         s = 2j * np.pi * np.asarray(freq_hz, dtype=np.float64)
         return np.polyval(self.num_continuous, s) / np.polyval(self.den_continuous, s)
 
-    def state_space(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    def state_space(self) -> StateSpace:
         """Discrete ``(A, B, C, D)`` whose state is the direct-form-II-transposed state.
 
         ``x[k+1] = A x[k] + B e[k]``, ``u[k] = C x[k] + D e[k]``; the state equals
         ``scipy.signal.lfilter``'s ``zi``. Observer canonical form with ``A[i, 0] = -a[i+1]``, ones on the
         superdiagonal, ``B[i] = b[i+1] - a[i+1] b[0]``, ``C = [1, 0, ...]``, ``D = b[0]``.
         """
-        b, a = _padded(self.num, self.den)
-        n = len(a) - 1
-        a_matrix = np.zeros((n, n))
+        return observer_canonical(*_padded(self.num, self.den))
+
+
+def observer_canonical(b: FloatArray, a: FloatArray) -> StateSpace:
+    """Observer canonical (DF2T) ``(A, B, C, D)`` of ``b / a``, equal-length ``z^-1``
+    polynomials with ``a[0] = 1`` (:meth:`AxisController.state_space`); a static gain
+    (length 1) gives the empty realisation with ``D = b[0]``."""
+    n = len(a) - 1
+    a_matrix = np.zeros((n, n))
+    c_matrix = np.zeros((1, n))
+    if n:
         a_matrix[:, 0] = -a[1:]
         a_matrix[:-1, 1:] = np.eye(n - 1)
-        b_matrix = (b[1:] - a[1:] * b[0]).reshape(n, 1)
-        c_matrix = np.zeros((1, n))
         c_matrix[0, 0] = 1.0
-        d_matrix = np.array([[b[0]]])
-        return a_matrix, b_matrix, c_matrix, d_matrix
+    b_matrix = (b[1:] - a[1:] * b[0]).reshape(n, 1)
+    return a_matrix, b_matrix, c_matrix, np.array([[b[0]]])
 
 
 def _padded(num: ArrayLike, den: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -274,7 +283,7 @@ class StageController:
     def __len__(self) -> int:
         return len(self.axes)
 
-    def state_space(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    def state_space(self) -> StateSpace:
         """Block-diagonal discrete ``(A, B, C, D)`` with 6 inputs (errors) and 6 outputs."""
         blocks = [axis.state_space() for axis in self.axes]
         return tuple(  # type: ignore[return-value]

@@ -40,12 +40,20 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 import scipy.signal
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.errors import NapasError
-from napas_gpt.sim.control import AxisController, StageController, zoh_double_integrator
+from napas_gpt.sim.control import (
+    AxisController,
+    ComplexArray,
+    FloatArray,
+    StageController,
+    StateSpace,
+    observer_canonical,
+    zoh_double_integrator,
+)
 
 __all__ = [
     "CONTROLLER_POLE_TOL",
@@ -55,10 +63,6 @@ __all__ = [
     "closed_loop_state_poles",
     "crossover_hz",
 ]
-
-FloatArray = NDArray[np.float64]
-ComplexArray = NDArray[np.complex128]
-StateSpace = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 
 #: A controller pole with ``|z| > 1 + CONTROLLER_POLE_TOL`` is unstable (integrators,
 #: ``z = 1``, are fine: the loop closes them).
@@ -78,17 +82,7 @@ def _trim(num: ArrayLike, den: ArrayLike) -> tuple[FloatArray, FloatArray]:
 
 def _tf_state_space(num: ArrayLike, den: ArrayLike) -> StateSpace:
     """Observer canonical (DF2T) form, as :meth:`AxisController.state_space`."""
-    b, a = _trim(num, den)
-    n = len(a) - 1
-    a_matrix = np.zeros((n, n))
-    if n:
-        a_matrix[:, 0] = -a[1:]
-        a_matrix[:-1, 1:] = np.eye(n - 1)
-    b_matrix = (b[1:] - a[1:] * b[0]).reshape(n, 1)
-    c_matrix = np.zeros((1, n))
-    if n:
-        c_matrix[0, 0] = 1.0
-    return a_matrix, b_matrix, c_matrix, np.array([[b[0]]])
+    return observer_canonical(*_trim(num, den))
 
 
 def _series(first: StateSpace, second: StateSpace) -> StateSpace:
