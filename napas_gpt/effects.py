@@ -43,6 +43,8 @@ __all__ = [
     "LoopState",
     "SensorEffect",
     "StaticEffect",
+    "axis_mask",
+    "on_axis",
     "parse_axes",
     "parse_axis",
 ]
@@ -138,6 +140,21 @@ def parse_axis(axis: str | int, where: str) -> int:
     if axis == "all":
         raise NapasError(f"{where}: expected one axis of {AXIS_NAMES}, got 'all'")
     return parse_axes([axis], where)[0]
+
+
+def axis_mask(axes: str | Iterable[str] | Iterable[int], where: str) -> Tensor:
+    """(6,) float64 mask, 1 on ``axes`` (as :func:`parse_axes`) and 0 elsewhere: an effect
+    on some axes multiplies its (B, T, 6) wrench by it."""
+    mask = torch.zeros(len(AXIS_NAMES), dtype=DTYPE)
+    mask[list(parse_axes(axes, where))] = 1.0
+    return mask
+
+
+def on_axis(values: Tensor, axis: str, like: Tensor) -> Tensor:
+    """``values`` (B, T) on the column of ``axis`` (a name) of zeros shaped ``like``
+    (B, T, 6): the wrench or pose error of an effect that acts on one axis."""
+    index = torch.tensor([AXIS_NAMES.index(axis)])
+    return torch.zeros_like(like).index_copy(-1, index, values.unsqueeze(-1))
 
 
 @dataclass(frozen=True)

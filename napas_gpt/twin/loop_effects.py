@@ -31,10 +31,11 @@ from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.effects import (
-    DTYPE,
     DynamicEffect,
     LoopState,
     SensorEffect,
+    axis_mask,
+    on_axis,
     parse_axes,
     parse_axis,
 )
@@ -133,8 +134,7 @@ class ForceCrosstalk(DynamicEffect):
     def force(self, state: LoopState) -> Tensor:
         u = state.command
         fz = self.x_to_z * u[..., 0] + self.y_to_z * u[..., 1]
-        out = torch.zeros_like(u)
-        return out.index_copy(-1, torch.tensor([2]), fz.unsqueeze(-1))
+        return on_axis(fz, "z", u)
 
 
 class ActuatorDelay(DynamicEffect):
@@ -183,9 +183,7 @@ class ActuatorDelay(DynamicEffect):
         late = u[:, torch.clamp(k - whole, min=0)]
         later = u[:, torch.clamp(k - whole - 1, min=0)]
         applied = (1.0 - fraction) * late + fraction * later
-        mask = torch.zeros(len(AXIS_NAMES), dtype=DTYPE)
-        mask[list(parse_axes(self.axes, self.name))] = 1.0
-        return (applied - u) * mask
+        return (applied - u) * axis_mask(self.axes, self.where)
 
 
 class GainError(DynamicEffect):
@@ -215,9 +213,7 @@ class GainError(DynamicEffect):
         self.axes = [AXIS_NAMES[i] for i in parse_axes(axes, where)]
 
     def force(self, state: LoopState) -> Tensor:
-        mask = torch.zeros(len(AXIS_NAMES), dtype=DTYPE)
-        mask[list(parse_axes(self.axes, self.name))] = 1.0
-        return self.error * state.command * mask
+        return self.error * state.command * axis_mask(self.axes, self.where)
 
 
 class SensorPeriodicError(SensorEffect):
@@ -258,6 +254,4 @@ class SensorPeriodicError(SensorEffect):
     def measurement_error(self, state: LoopState) -> Tensor:
         source = state.position[..., AXIS_NAMES.index(self.source_axis)]
         error = self.amplitude * torch.sin(2.0 * math.pi * source / self.period + self.phase)
-        out = torch.zeros_like(state.position)
-        index = torch.tensor([AXIS_NAMES.index(self.axis)])
-        return out.index_copy(-1, index, error.unsqueeze(-1))
+        return on_axis(error, self.axis, state.position)

@@ -35,7 +35,16 @@ import torch
 from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES
-from napas_gpt.effects import DTYPE, DynamicEffect, LoopState, SensorEffect, parse_axes, parse_axis
+from napas_gpt.effects import (
+    DTYPE,
+    DynamicEffect,
+    LoopState,
+    SensorEffect,
+    axis_mask,
+    on_axis,
+    parse_axes,
+    parse_axis,
+)
 from napas_gpt.errors import NapasError, finite_number, nonnegative_number, positive_number
 from napas_gpt.twin.loop_effects import SensorPeriodicError
 
@@ -53,12 +62,6 @@ __all__ = [
 _X, _Y, _Z = (AXIS_NAMES.index(a) for a in ("x", "y", "z"))
 #: Relative size of the impulse-response tail a filter kernel may drop.
 _TAIL = 1e-16
-
-
-def _axis_mask(axes: Sequence[str], where: str) -> Tensor:
-    mask = torch.zeros(len(AXIS_NAMES), dtype=DTYPE)
-    mask[list(parse_axes(list(axes), where))] = 1.0
-    return mask
 
 
 def _float(x: Any) -> float:
@@ -197,7 +200,7 @@ class AmplifierLag(DynamicEffect):
         u = state.command
         h = self.kernel(state.ts, u.shape[1])
         applied = _causal_filter(u, h, torch.ones((), dtype=DTYPE))
-        return (applied - u) * _axis_mask(self.axes, self.where)
+        return (applied - u) * axis_mask(self.axes, self.where)
 
 
 class CrossAxisCrosstalk(DynamicEffect):
@@ -506,8 +509,7 @@ class FlexibleMode(SensorEffect):
             )
         h = self.kernel(state.ts, u.shape[1])[1:]
         x_f = _causal_filter(previous, h, self.static_compliance())
-        out = torch.zeros_like(state.position)
-        return out.index_copy(-1, torch.tensor([AXIS_NAMES.index(self.axis)]), x_f)
+        return on_axis(x_f[..., 0], self.axis, state.position)
 
 
 class ColouredSensorNoise(SensorEffect):
