@@ -131,38 +131,26 @@ def csv_columns(log: ClosedLoopLog) -> dict:
     return cols
 
 
+#: MAT layout -> (file name, tree builder, MAT version, mapping name).
+MAT_LAYOUTS = {
+    "simulink": ("sl.mat", simulink_tree, "7", "simulink_example"),
+    "simulink_v73": ("sl73.mat", simulink_tree, "7.3", "simulink_example"),
+    "simulink_array": ("arr.mat", simulink_array_tree, "7", "simulink_array_example"),
+    "dspace": ("ds.mat", dspace_tree, "7", "dspace_example"),
+    "dspace_v73": ("ds73.mat", dspace_tree, "7.3", "dspace_example"),
+}
+LAYOUTS = ("flat_npz", "flat_mat", *MAT_LAYOUTS, "csv")
+
+
 def write_layout(log: ClosedLoopLog, layout: str, directory: Path) -> tuple[Path, str]:
     """``(file, mapping name)`` of ``log`` written in ``layout``."""
     d = Path(directory)
-    if layout == "flat_npz":
-        return save_log(log, d / "flat.npz"), "canonical"
-    if layout == "flat_mat":
-        return save_log(log, d / "flat.mat"), "canonical"
-    if layout == "simulink":
-        return save_mat(d / "sl.mat", simulink_tree(log)), "simulink_example"
-    if layout == "simulink_v73":
-        return save_mat(d / "sl73.mat", simulink_tree(log), "7.3"), "simulink_example"
-    if layout == "simulink_array":
-        return save_mat(d / "arr.mat", simulink_array_tree(log)), "simulink_array_example"
-    if layout == "dspace":
-        return save_mat(d / "ds.mat", dspace_tree(log)), "dspace_example"
-    if layout == "dspace_v73":
-        return save_mat(d / "ds73.mat", dspace_tree(log), "7.3"), "dspace_example"
+    if layout in ("flat_npz", "flat_mat"):
+        return save_log(log, d / layout.replace("_", ".")), "canonical"  # flat.npz, flat.mat
     if layout == "csv":
         return save_csv(d / "log.csv", csv_columns(log)), "csv_example"
-    raise ValueError(layout)
-
-
-LAYOUTS = (
-    "flat_npz",
-    "flat_mat",
-    "simulink",
-    "simulink_v73",
-    "simulink_array",
-    "dspace",
-    "dspace_v73",
-    "csv",
-)
+    name, tree, version, mapping = MAT_LAYOUTS[layout]
+    return save_mat(d / name, tree(log), version), mapping
 
 
 def assert_same_log(got: ClosedLoopLog, want: ClosedLoopLog, exact: bool = False) -> None:
