@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -57,18 +57,8 @@ class RankRow:
     on_bound: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "effect": self.effect,
-            "kind": self.kind,
-            "explained_heldout_pct": self.explained_heldout_pct,
-            "explained_heldout_total_pct": self.explained_heldout_total_pct,
-            "explained_train_pct": self.explained_train_pct,
-            "z_score": self.z_score,
-            "significant": self.significant,
-            "params": self.params,
-            "per_axis_explained_pct": self.per_axis_explained_pct,
-            "on_bound": list(self.on_bound),
-        }
+        """Every field, in field order (deep copies, as the JSON report wants plain values)."""
+        return asdict(self)
 
 
 def _pct(num: float, den: float) -> float:
