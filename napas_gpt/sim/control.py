@@ -73,6 +73,7 @@ __all__ = [
     "complementary_sensitivity",
     "design_axis_controller",
     "design_controller",
+    "evaluate_z",
     "frequency_grid",
     "loop_analysis",
     "loop_frequency_response",
@@ -93,7 +94,11 @@ _RULE_NAMES = ("integrator_ratio", "lead_ratio", "lowpass_ratio", "lowpass_dampi
 
 def _evaluate_discrete(num: ArrayLike, den: ArrayLike, freq_hz: ArrayLike, fs: float) -> Any:
     """``H(e^{j 2 pi f / fs})`` of a transfer function in ``z^-1`` polynomials."""
-    z_inv = np.exp(-2j * np.pi * np.asarray(freq_hz, dtype=np.float64) / fs)
+    return evaluate_z(num, den, np.exp(-2j * np.pi * np.asarray(freq_hz, dtype=np.float64) / fs))
+
+
+def evaluate_z(num: ArrayLike, den: ArrayLike, z_inv: Any) -> Any:
+    """``num / den`` at the points ``z_inv`` (= ``z^-1``), polynomials in ``z^-1``."""
     # np.polyval wants highest power first; in z^-1 that is the last coefficient.
     return np.polyval(np.asarray(num)[::-1], z_inv) / np.polyval(np.asarray(den)[::-1], z_inv)
 

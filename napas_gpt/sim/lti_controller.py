@@ -51,6 +51,7 @@ from napas_gpt.sim.control import (
     FloatArray,
     StageController,
     StateSpace,
+    evaluate_z,
     observer_canonical,
     zoh_double_integrator,
 )
@@ -106,10 +107,6 @@ def _sos_state_space(sos: FloatArray) -> StateSpace:
     return realisation
 
 
-def _evaluate(num: FloatArray, den: FloatArray, z_inv: ComplexArray) -> ComplexArray:
-    return np.polyval(num[::-1], z_inv) / np.polyval(den[::-1], z_inv)
-
-
 def crossover_hz(axis: Any, mass: float) -> float:
     """First frequency [Hz] where ``|C P_d| = 1`` (``P_d``: ZOH ``1/(m s^2)``), nan if none.
 
@@ -121,7 +118,7 @@ def crossover_hz(axis: Any, mass: float) -> float:
 
     def gain(f: Any) -> Any:
         z_inv = np.exp(-2j * np.pi * np.asarray(f, dtype=np.float64) / fs)
-        return np.abs(axis.frequency_response(f) * _evaluate(num_p, den_p, z_inv))
+        return np.abs(axis.frequency_response(f) * evaluate_z(num_p, den_p, z_inv))
 
     with np.errstate(divide="ignore", invalid="ignore"):
         excess = np.log(gain(grid))
@@ -234,8 +231,7 @@ class LTIAxisController:
     @classmethod
     def from_axis(cls, axis: AxisController, mass: float | None = None) -> LTIAxisController:
         """A design-family axis as a ``tf`` (the same DF2T realisation it runs)."""
-        out = cls.from_tf(axis.num, axis.den, axis.fs, axis.mass if mass is None else mass)
-        return out
+        return cls.from_tf(axis.num, axis.den, axis.fs, axis.mass if mass is None else mass)
 
     @functools.cached_property
     def bandwidth_hz(self) -> float:
@@ -268,10 +264,10 @@ class LTIAxisController:
         if self.form == "sos":
             out = np.ones(f.shape, dtype=np.complex128)
             for row in self.coefficients:
-                out = out * _evaluate(row[:3], row[3:], z_inv)
+                out = out * evaluate_z(row[:3], row[3:], z_inv)
             return out
         if self.form == "tf":
-            return _evaluate(self.num, self.den, z_inv)
+            return evaluate_z(self.num, self.den, z_inv)
         a, b, c, d = self.coefficients
         n = a.shape[0]
         if n == 0:

@@ -249,8 +249,7 @@ class CrossAxisCrosstalk(DynamicEffect):
             u[..., _X] * torch.cos(k * q[..., _X] + self.phase_x)
             + u[..., _Y] * torch.cos(k * q[..., _Y] + self.phase_y)
         )
-        zero = torch.zeros_like(fz)
-        return torch.stack([zero, zero, fz, zero, zero, zero], dim=-1)
+        return on_axis(fz, "z", u)
 
 
 class EncoderPeriodicError(SensorPeriodicError):
