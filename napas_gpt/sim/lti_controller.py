@@ -40,12 +40,21 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 import scipy.signal
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.errors import NapasError
-from napas_gpt.sim.control import AxisController, StageController, zoh_double_integrator
+from napas_gpt.sim.control import (
+    AxisController,
+    ComplexArray,
+    FloatArray,
+    StageController,
+    StateSpace,
+    evaluate_z,
+    observer_canonical,
+    zoh_double_integrator,
+)
 
 __all__ = [
     "CONTROLLER_POLE_TOL",
@@ -55,10 +64,6 @@ __all__ = [
     "closed_loop_state_poles",
     "crossover_hz",
 ]
-
-FloatArray = NDArray[np.float64]
-ComplexArray = NDArray[np.complex128]
-StateSpace = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 
 #: A controller pole with ``|z| > 1 + CONTROLLER_POLE_TOL`` is unstable (integrators,
 #: ``z = 1``, are fine: the loop closes them).
@@ -78,17 +83,7 @@ def _trim(num: ArrayLike, den: ArrayLike) -> tuple[FloatArray, FloatArray]:
 
 def _tf_state_space(num: ArrayLike, den: ArrayLike) -> StateSpace:
     """Observer canonical (DF2T) form, as :meth:`AxisController.state_space`."""
-    b, a = _trim(num, den)
-    n = len(a) - 1
-    a_matrix = np.zeros((n, n))
-    if n:
-        a_matrix[:, 0] = -a[1:]
-        a_matrix[:-1, 1:] = np.eye(n - 1)
-    b_matrix = (b[1:] - a[1:] * b[0]).reshape(n, 1)
-    c_matrix = np.zeros((1, n))
-    if n:
-        c_matrix[0, 0] = 1.0
-    return a_matrix, b_matrix, c_matrix, np.array([[b[0]]])
+    return observer_canonical(*_trim(num, den))
 
 
 def _series(first: StateSpace, second: StateSpace) -> StateSpace:
@@ -112,10 +107,6 @@ def _sos_state_space(sos: FloatArray) -> StateSpace:
     return realisation
 
 
-def _evaluate(num: FloatArray, den: FloatArray, z_inv: ComplexArray) -> ComplexArray:
-    return np.polyval(num[::-1], z_inv) / np.polyval(den[::-1], z_inv)
-
-
 def crossover_hz(axis: Any, mass: float) -> float:
     """First frequency [Hz] where ``|C P_d| = 1`` (``P_d``: ZOH ``1/(m s^2)``), nan if none.
 
@@ -127,7 +118,7 @@ def crossover_hz(axis: Any, mass: float) -> float:
 
     def gain(f: Any) -> Any:
         z_inv = np.exp(-2j * np.pi * np.asarray(f, dtype=np.float64) / fs)
-        return np.abs(axis.frequency_response(f) * _evaluate(num_p, den_p, z_inv))
+        return np.abs(axis.frequency_response(f) * evaluate_z(num_p, den_p, z_inv))
 
     with np.errstate(divide="ignore", invalid="ignore"):
         excess = np.log(gain(grid))
@@ -240,8 +231,7 @@ class LTIAxisController:
     @classmethod
     def from_axis(cls, axis: AxisController, mass: float | None = None) -> LTIAxisController:
         """A design-family axis as a ``tf`` (the same DF2T realisation it runs)."""
-        out = cls.from_tf(axis.num, axis.den, axis.fs, axis.mass if mass is None else mass)
-        return out
+        return cls.from_tf(axis.num, axis.den, axis.fs, axis.mass if mass is None else mass)
 
     @functools.cached_property
     def bandwidth_hz(self) -> float:
@@ -274,10 +264,10 @@ class LTIAxisController:
         if self.form == "sos":
             out = np.ones(f.shape, dtype=np.complex128)
             for row in self.coefficients:
-                out = out * _evaluate(row[:3], row[3:], z_inv)
+                out = out * evaluate_z(row[:3], row[3:], z_inv)
             return out
         if self.form == "tf":
-            return _evaluate(self.num, self.den, z_inv)
+            return evaluate_z(self.num, self.den, z_inv)
         a, b, c, d = self.coefficients
         n = a.shape[0]
         if n == 0:
