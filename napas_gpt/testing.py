@@ -5,6 +5,7 @@ Nothing in the library imports this module; it may import every stage.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -122,3 +123,9 @@ def carrier_spec(compensation: Any = None) -> PredictorSpec:
         compensation=compensation,
         metadata={"model": "placeholder (compensation carrier)"},
     )
+
+
+def term_coefficient(terms: Sequence[Any], axis: str, monomial: Mapping[str, int]) -> float:
+    """The summed coefficient of the compensation ``terms`` on ``axis`` with ``monomial``
+    (:class:`~napas_gpt.export.compensation.CompensationTerm`), 0 if none."""
+    return sum(t.coefficient for t in terms if t.axis == axis and t.monomial == monomial)

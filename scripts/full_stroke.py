@@ -11,7 +11,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from napas_gpt.config import register_all
-from napas_gpt.data.lab import mapped_dataset
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.export.training_run import train_and_export
 from napas_gpt.twin.source import dataset_from_config
@@ -23,7 +22,7 @@ register_all()
 @exit_on_user_error
 def main(cfg: DictConfig) -> float:
     out = HydraConfig.get().runtime.output_dir
-    dataset = mapped_dataset(cfg.data) or dataset_from_config(cfg)
+    dataset = dataset_from_config(cfg)
     m = train_and_export(cfg, out, dataset)
     sel, n_sp, M = m["selection_seconds"], m["n_train_sparse"], m["num_inducing"]
     sgpr_run = m["model"] == "sgpr"

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
-from sim_helpers import SHORT
 
 from napas_gpt.constants import PAPER_VALIDATION
 from napas_gpt.errors import NapasError
@@ -26,8 +25,6 @@ from napas_gpt.sim.calibration import (
 )
 from napas_gpt.sim.config import TrajectoryConfig
 from napas_gpt.sim.experiment import build_trajectory
-from napas_gpt.testing import quick_predictor
-from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -93,17 +90,11 @@ def test_superposition_and_fit_recover_a_known_scale():
 
 
 @pytest.fixture(scope="module")
-def short_cfg(twin_cfg):
-    twin = OmegaConf.merge(twin_cfg, {"drift": {"between_std": [0.0] * 6}})
-    return OmegaConf.create({"twin": twin, "seed": 1, "trajectory": SHORT})
-
-
-@pytest.fixture(scope="module")
-def calibrated(short_cfg, tmp_path_factory):
-    path = tmp_path_factory.mktemp("predictor") / "predictor.pt"
-    predictor = quick_predictor(build_twin(short_cfg.twin), path, num_points=600, adam_steps=0)
+def calibrated(short_cfg, short_predictor, tmp_path_factory):
     out = tmp_path_factory.mktemp("calibration")
-    result = calibrate(short_cfg, predictor, out / "run", out / "napas_machine.yaml", grid_points=3)
+    result = calibrate(
+        short_cfg, short_predictor, out / "run", out / "napas_machine.yaml", grid_points=3
+    )
     return short_cfg, result
 
 

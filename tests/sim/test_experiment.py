@@ -22,24 +22,18 @@ from napas_gpt.sim.experiment import (
     simulate_logs,
     validation_table,
 )
-from napas_gpt.testing import quick_predictor
-from napas_gpt.twin.plant import build_twin
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def cfg(twin_cfg):
-    # No between-repetition air-mount offsets: the small test predictor (3 coarse grid
-    # repetitions, untrained hyperparameters) cannot extrapolate over new offsets.
-    twin = OmegaConf.merge(twin_cfg, {"drift": {"between_std": [0.0] * 6}})
-    return OmegaConf.create({"twin": twin, "seed": 1, "trajectory": SHORT})
+def cfg(short_cfg):
+    return short_cfg
 
 
 @pytest.fixture(scope="module")
-def predictor(cfg, tmp_path_factory):
-    path = tmp_path_factory.mktemp("predictor") / "predictor.pt"
-    return quick_predictor(build_twin(cfg.twin), path, num_points=600, adam_steps=0)
+def predictor(short_predictor):
+    return short_predictor
 
 
 @pytest.fixture(scope="module")

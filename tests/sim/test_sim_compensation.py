@@ -23,13 +23,10 @@ from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.twin_plant import plant_from_twin
 from napas_gpt.testing import carrier_spec
+from napas_gpt.testing import term_coefficient as _coef
 from napas_gpt.twin.loop_effects import EddyDamping, ForceCrosstalk, SensorPeriodicError
 
 M = NAPAS_MASSES
-
-
-def _coef(terms, axis, monomial):
-    return sum(t.coefficient for t in terms if t.axis == axis and t.monomial == monomial)
 
 
 def test_builders_cancel_the_effect_force():
