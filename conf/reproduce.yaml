@@ -39,6 +39,19 @@ validation:          # section 6 (paper Tables 2-3): the deployed GP and the cla
     kernel: linear_rbf
     selection: random_best_of
     num_inducing: 200
+  diagnosis:         # section 6b: the gap diagnosis of this validation's own feedforward-on log
+    enabled: true
+    variant: gp_paper  # which flown run: gp (the deployed GP) or gp_paper
+    seed: 101          # noise and air-mount realisation of the held-out flight
+    heldout:           # a second path on the same machine at the same speed (trajectory keys)
+      vmax: 0.0023
+      amax: 0.0025
+      jmax: 0.01
+      dmax: 0.05
+      dwell: 4.0
+      lead_in: 2.0
+      lead_out: 4.0
+      waypoints: [[0.03, 0.08], [0.07, 0.08], [0.07, 0.04]]
 gap_demo:            # section 7: one sim-to-real gap diagnosis (napas_gpt.gap) on twin logs
   withheld: [eddy_damping]   # twin.effects switched on in the "real" plant only (loop effects)
   seed: 100                  # noise and air-mount realisation of the two logs

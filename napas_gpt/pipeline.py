@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.constants import PAPER_TABLE1_BFR
@@ -37,16 +36,14 @@ from napas_gpt.io import atomic_write_json
 from napas_gpt.report import figures
 from napas_gpt.report.markdown import Report
 from napas_gpt.report.tables import markdown_table, write_tables
-from napas_gpt.sim.calibration import paper_comparison_table
 from napas_gpt.sim.config import TrajectoryConfig
 from napas_gpt.sim.experiment import (
     config_section,
     fly_compensated,
-    run_validation,
     simulate_logs,
-    validation_table,
 )
 from napas_gpt.twin.source import dataset_from_config
+from napas_gpt.validation_report import simulation_section, validation_diagnosis
 
 ABLATION_COLUMNS = (
     "kernel",
@@ -340,7 +337,11 @@ def paper_predictor(cfg: DictConfig, data_path: Path, out: Path) -> dict[str, An
     exported = export_all(
         run_dir / "predictor_spec.pt", out / "predictor_paper", formats=["torchscript"]
     )
-    return {"row": row, "predictor": str(exported["torchscript"])}
+    return {
+        "row": row,
+        "predictor": str(exported["torchscript"]),
+        "spec": run_dir / "predictor_spec.pt",
+    }
 
 
 def sparse_section(
@@ -404,84 +405,6 @@ def export_section(report: Report, spec_path: Path, out: Path) -> dict[str, Any]
         "paths": {k: str(v) for k, v in result.items() if isinstance(v, (str, Path))},
         "parity": parity,
     }
-
-
-def _hydra_choice(group: str) -> str | None:
-    """The config Hydra chose for ``group`` (e.g. the twin preset), None outside a Hydra run."""
-    if not HydraConfig.initialized():
-        return None
-    return HydraConfig.get().runtime.choices.get(group)
-
-
-def _paper_keys(metrics: dict[str, Any], variant: str) -> dict[str, Any]:
-    """The :data:`~napas_gpt.constants.PAPER_VALIDATION` metrics of one flown variant."""
-    suffix = "" if variant == "gp" else f"_{variant}"
-    out = {k: metrics[k] for k in ("l2_none", "linf_none", "l2cv_none")}
-    for k in ("l2", "linf", "l2cv"):
-        out[f"reduction_{k}_pct"] = metrics[f"reduction_{k}{suffix}_pct"]
-    return out
-
-
-def simulation_section(
-    report: Report,
-    cfg: DictConfig,
-    predictor: Path,
-    out: Path,
-    paper: dict[str, Any],
-    deployed_bfr: float,
-) -> dict[str, Any]:
-    """Paper Tables 2-3 on the machine preset (``validation.twin``, the loop effects on): the
-    deployed GP and the predictor class the paper flew, in one batch with shared noise."""
-    vcfg = cfg.copy()
-    OmegaConf.set_struct(vcfg, False)
-    vcfg.twin = cfg.validation.twin
-    metrics = run_validation(
-        vcfg,
-        out / "sim",
-        predictor,
-        extra_predictors={"gp_paper": paper["predictor"]},
-        twin_name=_hydra_choice("twin@validation.twin"),
-        verbose=False,
-    )
-    row = paper["row"]
-    text = validation_table(metrics)
-    text += (
-        "\n\nThe machine: `twin=napas_machine` (the grid's twin with the loop effects on at "
-        f"plausible, calibrated magnitudes: {', '.join(metrics['enabled_loop_effects'])}; the split "
-        "between them is an assumption about a machine we do not have), on `trajectory="
-        f"paper_machine` (the paper's duty cycle, {metrics['duration_s']:.0f} s). Paper | twin, "
-        "with the deployed GP and with the predictor class the paper flew (its Section 4: "
-        f"{row['kernel']}, SR on the best of 1000 random {row['num_inducing']}-point subsets, "
-        f"BFR {row['bfr_val']:.2f} % here, 65.37 % on the machine):\n\n"
-        + paper_comparison_table(
-            {
-                f"twin, deployed GP (BFR {deployed_bfr:.1f} %)": _paper_keys(metrics, "gp"),
-                f"twin, paper's class (BFR {row['bfr_val']:.1f} %)": _paper_keys(
-                    metrics, "gp_paper"
-                ),
-            }
-        )
-        + "\n\nThe deployed GP removes "
-        f"{metrics['reduction_l2_pct']:.1f} % of the z error l2/sqrt(N) "
-        f"({metrics['gp_share_of_oracle_pct']:.0f} % of the oracle's "
-        f"{metrics['oracle_reduction_l2_pct']:.1f} %), the paper's predictor class "
-        f"{metrics['reduction_l2_gp_paper_pct']:.1f} % (paper 47 %). On this twin the answer to "
-        '"why 47 % and not 93 %" is the flown predictor\'s map error: the loop effects, at '
-        "plausible sizes and the paper's 2.3 mm/s, change the z error by tens of nm "
-        "(`docs/benchmarks.md`, the machine preset)."
-    )
-    ood = metrics.get("gp_out_of_domain_fraction")
-    if ood is not None:
-        text += (
-            f" The predictors flagged at most {100 * ood:.1f} % of the samples out of their "
-            "training domain (this run has its own air-mount offset)."
-        )
-    report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
-    report.figure(
-        out / "sim" / "fig_validation.png",
-        "Fig. 5 analogue: reference and z error with and without the GP feedforward",
-    )
-    return metrics
 
 
 def close_the_loop(
@@ -704,6 +627,10 @@ def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
         paper,
         sparse["deploy"]["bfr_val"],
     )
+    if cfg.validation.get("diagnosis", {}).get("enabled", False):
+        summary["validation_diagnosis"] = validation_diagnosis(
+            report, cfg, out, summary["simulation"], paper["spec"]
+        )
     summary["gap"] = gap_section(
         report,
         cfg,

@@ -44,6 +44,7 @@ OVERRIDES = [
     "trajectory.dwell=0.2",
     "trajectory.lead_in=0.2",
     "trajectory.lead_out=0.3",
+    f"validation.diagnosis.heldout={SHORT_MOVE},waypoints:[[0.03,0.06],[0.05,0.06]]}}",
     f"gap_demo.trajectories.train={SHORT_MOVE},waypoints:[[0.02,0.02],[0.06,0.02],[0.06,0.06]]}}",
     f"gap_demo.trajectories.heldout={SHORT_MOVE},waypoints:[[0.08,0.08],[0.04,0.08],[0.08,0.04]]}}",
 ]
@@ -125,3 +126,20 @@ def test_the_diagnosed_effects_are_compensated_and_flown_again(run):
         assert comp[f"l2_{v}"] > 0 and comp[f"l2_x_{v}"] >= 0
     assert comp["terms"], "a named eddy damping must give compensation terms"
     assert "GP + compensation" in (out / "report.md").read_text()
+
+
+def test_the_validation_is_diagnosed_on_its_own_logs(run):
+    """Section 6b: the diagnosis reads the validation's feedforward-on log of the paper's
+    predictor class and a held-out flight on the same machine, and its compensation (or the
+    reason there is none) is reported."""
+    out, summary = run
+    diag = summary["validation_diagnosis"]
+    assert diag["variant"] == "gp_paper"
+    report = json.loads((out / "sim" / "gap" / "gap_report.json").read_text())
+    assert report["top_effect"] == diag["top_effect"] and "per_axis" in report
+    assert (out / "sim" / "gap" / "log_heldout.npz").is_file()
+    comp = json.loads((out / "sim" / "gap" / "compensation_metrics.json").read_text())
+    assert "terms" in comp and "not_compensable" in comp
+    if comp["terms"]:
+        assert comp["l2_comp"] > 0 and comp["l2_oracle"] > 0
+    assert "## 6b. Why the paper's class removes about half" in (out / "report.md").read_text()

@@ -1,0 +1,246 @@
+"""Main job section 6: the closed-loop validation on the paper's machine, and its diagnosis.
+
+The validation flies the exported predictors on the machine preset ``validation.twin``
+(``twin=napas_machine``: the grid's twin with the loop effects on) along the paper's duty
+cycle, beside paper Tables 2-3: the deployed GP and the predictor class the paper flew.
+Then the gap diagnosis reads that run's own feedforward-on log (the paper's class, whose
+reduction is the paper's) and a second trajectory flown on the same machine, and answers
+"why about 47 % and not 93 %": which effects, on which axis, how much of the z error left
+each explains. What it names as compensable goes into an exported compensation next to
+the GP and is flown again (GP alone | GP + compensation | oracle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from napas_gpt.data.log import load_log, save_log
+from napas_gpt.export.pipeline import export_all
+from napas_gpt.export.spec import load_spec
+from napas_gpt.gap import diagnose, write_report
+from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
+from napas_gpt.gap.report import GapReport, verdict_markdown
+from napas_gpt.io import atomic_write_json
+from napas_gpt.report.markdown import Report
+from napas_gpt.sim.calibration import paper_comparison_table
+from napas_gpt.sim.config import TrajectoryConfig
+from napas_gpt.sim.experiment import (
+    config_section,
+    fly_compensated,
+    run_validation,
+    simulate_logs,
+    validation_table,
+)
+
+__all__ = ["machine_config", "simulation_section", "validation_diagnosis"]
+
+
+def machine_config(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with its ``twin`` replaced by the machine preset ``cfg.validation.twin``."""
+    vcfg = cfg.copy()
+    OmegaConf.set_struct(vcfg, False)
+    vcfg.twin = cfg.validation.twin
+    return vcfg
+
+
+def _hydra_choice(group: str) -> str | None:
+    """The config Hydra chose for ``group`` (e.g. the twin preset), None outside a Hydra run."""
+    if not HydraConfig.initialized():
+        return None
+    return HydraConfig.get().runtime.choices.get(group)
+
+
+def _paper_keys(metrics: dict[str, Any], variant: str) -> dict[str, Any]:
+    """The :data:`~napas_gpt.constants.PAPER_VALIDATION` metrics of one flown variant."""
+    suffix = "" if variant == "gp" else f"_{variant}"
+    out = {k: metrics[k] for k in ("l2_none", "linf_none", "l2cv_none")}
+    for k in ("l2", "linf", "l2cv"):
+        out[f"reduction_{k}_pct"] = metrics[f"reduction_{k}{suffix}_pct"]
+    return out
+
+
+def simulation_section(
+    report: Report,
+    cfg: DictConfig,
+    predictor: Path,
+    out: Path,
+    paper: dict[str, Any],
+    deployed_bfr: float,
+) -> dict[str, Any]:
+    """Paper Tables 2-3 on the machine preset (``validation.twin``, the loop effects on): the
+    deployed GP and the predictor class the paper flew, in one batch with shared noise."""
+    metrics = run_validation(
+        machine_config(cfg),
+        out / "sim",
+        predictor,
+        extra_predictors={"gp_paper": paper["predictor"]},
+        twin_name=_hydra_choice("twin@validation.twin"),
+        verbose=False,
+    )
+    row = paper["row"]
+    text = validation_table(metrics)
+    text += (
+        "\n\nThe machine: `twin=napas_machine` (the grid's twin with the loop effects on at "
+        f"plausible, calibrated magnitudes: {', '.join(metrics['enabled_loop_effects'])}; the split "
+        "between them is an assumption about a machine we do not have), on `trajectory="
+        f"paper_machine` (the paper's duty cycle, {metrics['duration_s']:.0f} s). Paper | twin, "
+        "with the deployed GP and with the predictor class the paper flew (its Section 4: "
+        f"{row['kernel']}, SR on the best of 1000 random {row['num_inducing']}-point subsets, "
+        f"BFR {row['bfr_val']:.2f} % here, 65.37 % on the machine):\n\n"
+        + paper_comparison_table(
+            {
+                f"twin, deployed GP (BFR {deployed_bfr:.1f} %)": _paper_keys(metrics, "gp"),
+                f"twin, paper's class (BFR {row['bfr_val']:.1f} %)": _paper_keys(
+                    metrics, "gp_paper"
+                ),
+            }
+        )
+        + "\n\nThe deployed GP removes "
+        f"{metrics['reduction_l2_pct']:.1f} % of the z error l2/sqrt(N) "
+        f"({metrics['gp_share_of_oracle_pct']:.0f} % of the oracle's "
+        f"{metrics['oracle_reduction_l2_pct']:.1f} %), the paper's predictor class "
+        f"{metrics['reduction_l2_gp_paper_pct']:.1f} % (paper 47 %). On this twin the answer to "
+        '"why 47 % and not 93 %" is the flown predictor\'s map error: the loop effects, at '
+        "plausible sizes and the paper's 2.3 mm/s, change the z error by tens of nm "
+        "(`docs/benchmarks.md`, the machine preset)."
+    )
+    ood = metrics.get("gp_out_of_domain_fraction")
+    if ood is not None:
+        text += (
+            f" The predictors flagged at most {100 * ood:.1f} % of the samples out of their "
+            "training domain (this run has its own air-mount offset)."
+        )
+    report.section("6. Closed-loop validation (paper Section 4, Tables 2-3)", text)
+    report.figure(
+        out / "sim" / "fig_validation.png",
+        "Fig. 5 analogue: reference and z error with and without the GP feedforward",
+    )
+    return metrics
+
+
+def _um(value: float | None) -> str:
+    return "-" if value is None else f"{1e6 * value:.3g} um"
+
+
+def validation_diagnosis(
+    report: Report,
+    cfg: DictConfig,
+    out: Path,
+    validation: dict[str, Any],
+    spec_path: Path,
+) -> dict[str, Any]:
+    """Section 6b: the gap diagnosis of the validation's own feedforward-on log (variant
+    ``validation.diagnosis.variant``) against a second trajectory on the same machine, with
+    the same predictor as the sim's learned static model; then its compensable effects
+    exported beside that GP (``spec_path``) and the validation flown again."""
+    dcfg = cfg.validation.diagnosis
+    variant = str(dcfg.variant)
+    predictor = Path(validation["extra_predictors"].get(variant) or validation["predictor"])
+    vcfg = machine_config(cfg)
+    gap_out = out / "sim" / "gap"
+    real = load_log(out / "sim" / f"log_{variant}.npz")
+    heldout_traj = config_section(dcfg, "heldout", TrajectoryConfig, "validation.diagnosis.heldout")
+    heldout = simulate_logs(vcfg, {"heldout": heldout_traj}, predictor, seed=int(dcfg.seed))[
+        "heldout"
+    ]
+    save_log(heldout, gap_out / "log_heldout.npz")
+    gap_cfg = OmegaConf.merge(cfg.gap, {"sim": {"predictor": str(predictor)}})
+    result = diagnose(real, heldout, gap_cfg)
+    write_report(result, gap_out)
+    lines = [
+        f"- real log: this validation's own `{variant}` run (`sim/log_{variant}.npz`, "
+        f"{real.t[-1]:.0f} s); held-out: another path on the same machine and GP "
+        f"(`sim/gap/log_heldout.npz`, {heldout.t[-1]:.0f} s at "
+        f"{1e3 * heldout_traj.vmax:.1f} mm/s); sim: the nominal rigid body and controller "
+        f"with `{predictor.name}` as its learned static model. The machine's loop effects: "
+        f"{', '.join(validation['enabled_loop_effects'])}.",
+        f"- diagnosis: top effect `{result.top_effect}`, selected "
+        f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_pct:.1f} %",
+    ]
+    lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
+    closed = _compensate(cfg, vcfg, result, real, predictor, spec_path, gap_out)
+    lines += closed.pop("lines")
+    text = (
+        "\n".join(lines)
+        + "\n"
+        + verdict_markdown(result)
+        + "\n\nFull diagnosis: [sim/gap/gap_report.md](sim/gap/gap_report.md)."
+    )
+    report.section("6b. Why the paper's class removes about half: the validation diagnosed", text)
+    return {
+        "variant": variant,
+        "top_effect": result.top_effect,
+        "selected": list(result.selected),
+        "shrink_pct": result.shrink_pct,
+        "per_axis": {a: v["verdict"] for a, v in result.details.get("per_axis", {}).items()},
+        "generic_findings": [f["text"] for f in result.details.get("generic_findings", [])],
+        "timing_s": result.details.get("timing_s", {}).get("total_s"),
+        "compensation": closed,
+    }
+
+
+def _compensate(
+    cfg: DictConfig,
+    vcfg: DictConfig,
+    result: GapReport,
+    real: Any,
+    predictor: Path,
+    spec_path: Path,
+    gap_out: Path,
+) -> dict[str, Any]:
+    """The diagnosed compensable effects beside the GP, flown again on the validation
+    trajectory: the ``_comp`` metrics (GP alone | GP + compensation | oracle) and lines."""
+    comp = compensation_from_report(result, log_reference_signals(real))
+    out: dict[str, Any] = {
+        "terms": [t.label() for t in comp.terms],
+        "not_compensable": comp.not_compensable,
+    }
+    if not comp.terms:
+        out["lines"] = [
+            "- compensation: the diagnosis names no effect a feedforward can compensate"
+            + (
+                " (not compensable: "
+                + ", ".join(f"{n['effect']} ({n['reason']})" for n in comp.not_compensable)
+                + ")"
+                if comp.not_compensable
+                else ""
+            )
+            + ", so GP + compensation is the GP alone; what is left on z is the flown "
+            "predictor's own map error, which only a better map removes (the deployed GP above)."
+        ]
+        atomic_write_json(gap_out / "compensation_metrics.json", out)
+        return out
+    spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
+    exported = export_all(spec, gap_out / "compensated", formats=["torchscript"])
+    trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
+    flown = fly_compensated(
+        vcfg, trajectory, predictor, exported["torchscript"], seed=int(cfg.get("seed", 0) or 0)
+    )
+    out.update({f"{k}": v for k, v in flown.items()})
+    share = (
+        100.0 * flown["reduction_l2_comp_pct"] / flown["reduction_l2_oracle_pct"]
+        if flown["reduction_l2_oracle_pct"]
+        else None
+    )
+    out["comp_share_of_oracle_pct"] = share
+    out["lines"] = [
+        f"- compensation ({len(comp.terms)} terms, `sim/gap/compensated/predictor.pt`), flown "
+        f"again on the validation trajectory: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
+        f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
+        f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "
+        f"(the true map and every true loop effect compensated) {_um(flown['l2_oracle'])} "
+        f"({flown['reduction_l2_oracle_pct']:.1f} %). GP + compensation reaches "
+        + ("-" if share is None else f"{share:.0f} %")
+        + " of the oracle's reduction (target >= 80 %), "
+        f"{flown['reduction_l2_comp_pct'] - flown['reduction_l2_gp_pct']:+.1f} points on the "
+        "GP alone (target >= +20)."
+    ]
+    atomic_write_json(
+        gap_out / "compensation_metrics.json", {k: v for k, v in out.items() if k != "lines"}
+    )
+    return out
