@@ -72,17 +72,29 @@ class GenericCandidate(Candidate):
     #: What the finding is called in a report.
     label = "generic term"
 
+    #: Parts whose columns are kept (:meth:`basis`): the training, held-out and test parts.
+    CACHED_PARTS = 8
+
     def __init__(self, *, axes: Sequence[str] | str = AXIS_NAMES, **switches: Any) -> None:
         super().__init__(**switches)
         self.axes = parse_axes(axes, self.where)
+        self._columns: dict[int, tuple[Signals, list[tuple[int, FloatArray]]]] = {}
 
     def columns_per_axis(self, signals: Signals) -> list[tuple[int, FloatArray]]:
         """``[(axis, column (T,)), ...]`` of the basis."""
         raise NotImplementedError
 
     def basis(self, signals: Signals, nonlinear: Mapping[str, float]) -> Basis:
-        entries = self.columns_per_axis(signals)
-        return Basis(place_columns(signals.q, entries), self.basis_names(nonlinear))
+        # A generic term has no nonlinear parameter, so its columns depend on the part
+        # alone; the selection asks for them many times (the static-map term evaluates the
+        # learned map five times per call), so they are kept per part.
+        cached = self._columns.get(id(signals))
+        if cached is None or cached[0] is not signals:
+            if len(self._columns) >= self.CACHED_PARTS:
+                self._columns.pop(next(iter(self._columns)))
+            cached = (signals, self.columns_per_axis(signals))
+            self._columns[id(signals)] = cached
+        return Basis(place_columns(signals.q, cached[1]), self.basis_names(nonlinear))
 
     def axis_of_columns(self) -> list[int]:
         """The axis of each basis column (same order as :meth:`basis_names`)."""
@@ -275,6 +287,7 @@ class StaticMapError(GenericCandidate):
     def attach(self, static_model: Any) -> None:
         """Use the learned map ``w (T x 8) -> F (T,)`` [N] for the map-error columns."""
         self.static_model = static_model
+        self._columns.clear()
 
     @property
     def _with_map(self) -> bool:
