@@ -14,6 +14,7 @@ __all__ = [
     "NAPAS_INERTIAS",
     "NAPAS_MASS",
     "NAPAS_MASSES",
+    "PAPER_FLOWN_BFR",
     "PAPER_TABLE1_BFR",
     "PAPER_VALIDATION",
     "VALIDATION_BANDWIDTH_HZ",
@@ -40,6 +41,9 @@ PAPER_TABLE1_BFR: dict[str, float] = {
     "linear_rbf": 77.60,
     "linear_rbf_periodic": 85.77,
 }
+#: Paper Section 4: held-out BFR [%] of the predictor flown on the machine (Linear + RBF, SR on
+#: the best of 1000 random 200-point subsets).
+PAPER_FLOWN_BFR = 65.37
 #: Paper Tables 2-3, under the validation ``metrics.json`` keys: the uncompensated z error
 #: [m] (whole trajectory, and l2 at constant velocity) and the GP feedforward's reductions [%].
 PAPER_VALIDATION: dict[str, float] = {

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from napas_gpt.constants import PAPER_TABLE1_BFR
+from napas_gpt.constants import PAPER_FLOWN_BFR, PAPER_TABLE1_BFR
 from napas_gpt.data.dataset import GridDataset, save_dataset
 from napas_gpt.data.log import save_log
 from napas_gpt.data.spatial import force_map, spatial_spectrum
@@ -260,6 +260,7 @@ def _init_sensitivity(
             + init_ablation_table(rows)
         )
         score = {}
+        text += "\n"
         for init in dict.fromkeys(r["init"] for r in rows):
             bfr = {r["kernel"]: r["bfr_val"] for r in rows if r["init"] == init}
             common = [k for k in bfr if k in PAPER_TABLE1_BFR]
@@ -369,8 +370,9 @@ def sparse_section(
     text += (
         f"\nExact GP with the same kernel ({cfg.kernel.name}, N={deploy['n_train']}): BFR {exact_bfr:.2f} %. "
         f"Deployed: SR with M={deploy['num_inducing']} chosen by `{deploy['selection']}`: BFR {deploy['bfr_val']:.2f} % "
-        f"({exact_bfr - deploy['bfr_val']:.2f} points below exact; target <= 3; the paper lost 12.2 points, "
-        "77.60 -> 65.37 %, with the best of 1000 random subsets). `random_best_of` is scored on a selection split "
+        f"({exact_bfr - deploy['bfr_val']:.2f} points below exact; target <= 3; the paper lost "
+        f"{PAPER_TABLE1_BFR['linear_rbf'] - PAPER_FLOWN_BFR:.1f} points, "
+        f"{PAPER_TABLE1_BFR['linear_rbf']:.2f} -> {PAPER_FLOWN_BFR} %, with the best of 1000 random subsets). `random_best_of` is scored on a selection split "
         "of leftover training-repetition points, never on the validation repetition. Latency: eager torch mean "
         "predictor, median of repeated calls."
     )
@@ -605,43 +607,56 @@ def gap_section(
 
 
 def reproduce(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
+    """Every section in order; ``summary.json`` gets each section's result and its wall
+    time (``section_seconds``)."""
     out = Path(out_dir)
     t0 = time.perf_counter()
     report = Report(out, title="napas_gpt: GP disturbance feedforward on the NAPAS twin")
+    summary: dict[str, Any] = {}
+    seconds: dict[str, float] = {}
+
+    def timed(name: str, run: Any) -> Any:
+        start = time.perf_counter()
+        value = run()
+        seconds[name] = time.perf_counter() - start
+        return value
+
     ds = dataset_from_config(cfg)
     data_path = save_dataset(ds, out / "grid.npz")
-    summary: dict[str, Any] = {"data": data_section(report, ds, out)}
-    summary["ablation"] = ablation_section(report, cfg, data_path, out, ds)
+    seconds["grid"] = time.perf_counter() - t0
+    summary["data"] = timed("data", lambda: data_section(report, ds, out))
+    summary["ablation"] = timed(
+        "ablation", lambda: ablation_section(report, cfg, data_path, out, ds)
+    )
     exact_run = out / "ablation" / f"kernel={cfg.kernel.name}"
-    sparse = sparse_section(report, cfg, data_path, out, exact_run)
+    sparse = timed("sparse", lambda: sparse_section(report, cfg, data_path, out, exact_run))
     summary["sparse"] = sparse["rows"]
-    exported = export_section(report, Path(sparse["deploy_dir"]) / "predictor_spec.pt", out)
+    deployed_spec = Path(sparse["deploy_dir"]) / "predictor_spec.pt"
+    exported = timed("export", lambda: export_section(report, deployed_spec, out))
     summary["export"] = exported
-    paper = paper_predictor(cfg, data_path, out)
+    predictor = Path(exported["paths"]["torchscript"])
+    paper = timed("paper_predictor", lambda: paper_predictor(cfg, data_path, out))
     summary["paper_predictor"] = paper["row"]
-    summary["simulation"] = simulation_section(
-        report,
-        cfg,
-        Path(exported["paths"]["torchscript"]),
-        out,
-        paper,
-        sparse["deploy"]["bfr_val"],
+    summary["simulation"] = timed(
+        "validation",
+        lambda: simulation_section(report, cfg, predictor, out, paper, sparse["deploy"]["bfr_val"]),
     )
     if cfg.validation.get("diagnosis", {}).get("enabled", False):
-        summary["validation_diagnosis"] = validation_diagnosis(
-            report, cfg, out, summary["simulation"], paper["spec"]
+        specs = {"gp": deployed_spec, "gp_paper": paper["spec"]}
+        summary["validation_diagnosis"] = timed(
+            "validation_diagnosis",
+            lambda: validation_diagnosis(report, cfg, out, summary["simulation"], specs),
         )
-    summary["gap"] = gap_section(
-        report,
-        cfg,
-        Path(exported["paths"]["torchscript"]),
-        out,
-        Path(sparse["deploy_dir"]) / "predictor_spec.pt",
+    summary["gap"] = timed(
+        "gap_demo", lambda: gap_section(report, cfg, predictor, out, deployed_spec)
     )
     summary["total_seconds"] = time.perf_counter() - t0
+    summary["section_seconds"] = seconds
     report.section(
         "Run",
-        f"Total time {summary['total_seconds']:.0f} s. Config: `.hydra/config.yaml` in this directory.",
+        f"Total time {summary['total_seconds']:.0f} s ("
+        + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
+        + "). Config: `.hydra/config.yaml` in this directory.",
     )
     report.write()
     atomic_write_json(out / "summary.json", summary)

@@ -19,6 +19,7 @@ from typing import Any
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.constants import PAPER_FLOWN_BFR
 from napas_gpt.data.log import load_log, save_log
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.spec import load_spec
@@ -55,6 +56,10 @@ def _hydra_choice(group: str) -> str | None:
     return HydraConfig.get().runtime.choices.get(group)
 
 
+def _um(value: float | None) -> str:
+    return "-" if value is None else f"{1e6 * value:.3g} um"
+
+
 def _paper_keys(metrics: dict[str, Any], variant: str) -> dict[str, Any]:
     """The :data:`~napas_gpt.constants.PAPER_VALIDATION` metrics of one flown variant."""
     suffix = "" if variant == "gp" else f"_{variant}"
@@ -83,15 +88,16 @@ def simulation_section(
         verbose=False,
     )
     row = paper["row"]
+    twin = metrics.get("twin") or "validation.twin"
     text = validation_table(metrics)
     text += (
-        "\n\nThe machine: `twin=napas_machine` (the grid's twin with the loop effects on at "
-        f"plausible, calibrated magnitudes: {', '.join(metrics['enabled_loop_effects'])}; the split "
-        "between them is an assumption about a machine we do not have), on `trajectory="
-        f"paper_machine` (the paper's duty cycle, {metrics['duration_s']:.0f} s). Paper | twin, "
-        "with the deployed GP and with the predictor class the paper flew (its Section 4: "
-        f"{row['kernel']}, SR on the best of 1000 random {row['num_inducing']}-point subsets, "
-        f"BFR {row['bfr_val']:.2f} % here, 65.37 % on the machine):\n\n"
+        f"\n\nThe machine: `twin={twin}` (the grid's twin with the loop effects on: "
+        f"{', '.join(metrics['enabled_loop_effects'])}; the split between them is an assumption "
+        f"about a machine we do not have), on `trajectory={_hydra_choice('trajectory') or '-'}` "
+        f"({metrics['duration_s']:.0f} s). Paper | twin, with the deployed GP and with the "
+        f"predictor class the paper flew (its Section 4: {row['kernel']}, SR on the best of "
+        f"random {row['num_inducing']}-point subsets, BFR {row['bfr_val']:.2f} % here, "
+        f"{PAPER_FLOWN_BFR} % on the machine):\n\n"
         + paper_comparison_table(
             {
                 f"twin, deployed GP (BFR {deployed_bfr:.1f} %)": _paper_keys(metrics, "gp"),
@@ -100,14 +106,14 @@ def simulation_section(
                 ),
             }
         )
-        + "\n\nThe deployed GP removes "
-        f"{metrics['reduction_l2_pct']:.1f} % of the z error l2/sqrt(N) "
-        f"({metrics['gp_share_of_oracle_pct']:.0f} % of the oracle's "
+        + f"\n\nThe deployed GP removes {metrics['reduction_l2_pct']:.1f} % of the z error "
+        f"l2/sqrt(N) ({metrics['gp_share_of_oracle_pct']:.0f} % of the oracle's "
         f"{metrics['oracle_reduction_l2_pct']:.1f} %), the paper's predictor class "
-        f"{metrics['reduction_l2_gp_paper_pct']:.1f} % (paper 47 %). On this twin the answer to "
-        '"why 47 % and not 93 %" is the flown predictor\'s map error: the loop effects, at '
-        "plausible sizes and the paper's 2.3 mm/s, change the z error by tens of nm "
-        "(`docs/benchmarks.md`, the machine preset)."
+        f"{metrics['reduction_l2_gp_paper_pct']:.1f} % (paper 47 %). The oracle knows the true "
+        "static disturbance but not the loop effects, so the "
+        f"{_um(metrics['l2_oracle'])} it leaves bound what the loop effects add along this "
+        f"trajectory; the paper's class leaves {_um(metrics['l2_gp_paper'])}, the deployed GP "
+        f"{_um(metrics['l2_gp'])}. Section 6b diagnoses the paper's class's run."
     )
     ood = metrics.get("gp_out_of_domain_fraction")
     if ood is not None:
@@ -123,21 +129,18 @@ def simulation_section(
     return metrics
 
 
-def _um(value: float | None) -> str:
-    return "-" if value is None else f"{1e6 * value:.3g} um"
-
-
 def validation_diagnosis(
     report: Report,
     cfg: DictConfig,
     out: Path,
     validation: dict[str, Any],
-    spec_path: Path,
+    specs: dict[str, Path],
 ) -> dict[str, Any]:
     """Section 6b: the gap diagnosis of the validation's own feedforward-on log (variant
     ``validation.diagnosis.variant``) against a second trajectory on the same machine, with
     the same predictor as the sim's learned static model; then its compensable effects
-    exported beside that GP (``spec_path``) and the validation flown again."""
+    exported beside that GP (its spec in ``specs``, by variant) and the validation flown
+    again."""
     dcfg = cfg.validation.diagnosis
     variant = str(dcfg.variant)
     predictor = Path(validation["extra_predictors"].get(variant) or validation["predictor"])
@@ -163,7 +166,7 @@ def validation_diagnosis(
         f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_pct:.1f} %",
     ]
     lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
-    closed = _compensate(cfg, vcfg, result, real, predictor, spec_path, gap_out)
+    closed = _compensate(cfg, vcfg, result, real, predictor, specs[variant], gap_out)
     lines += closed.pop("lines")
     text = (
         "\n".join(lines)
