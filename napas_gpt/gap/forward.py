@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.config import SignificanceSection
 from napas_gpt.gap.fit import (
     CandidateSet,
@@ -132,6 +133,10 @@ def forward_select(
             **beat,
         }
         step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
+        if not step["accepted"] and c.kind != GENERIC_KIND and z > z_crit and gain > 0:
+            axis_step = _axis_step(pred, current_pred, heldout, ranking, z_crit, min_step)
+            if axis_step is not None:
+                step.update(axis_step, accepted=True)
         out.steps.append(step)
         if not step["accepted"]:
             # Another term may still pass: a small generic term rejected here must not end
@@ -142,6 +147,43 @@ def forward_select(
         out.nonlinear.append(nl_now[c.name])
         current_pred, current_ssr = pred, ssr
     return out
+
+
+def _axis_step(
+    pred: FloatArray,
+    current_pred: FloatArray,
+    heldout: PartData,
+    ranking: Ranking,
+    z_crit: float,
+    min_step: float,
+) -> dict[str, Any] | None:
+    """Rules (1) and (2) of :mod:`napas_gpt.gap.selection` on one axis: the axis where the
+    step explains the largest share of what is left there, or None if on none it passes.
+
+    On axis ``a``: ``D_a = SSR_old,a - SSR_new,a`` (held-out, whitened), ``left_a =
+    max(SSR_old,a - N_a, z sqrt(2 N_a))`` (the noise energy of ``N_a`` whitened samples has
+    variance ``2 N_a``) and the z-test of the prediction change on that axis alone.
+    """
+    assert heldout.y is not None
+    before = np.sum((heldout.y - current_pred) ** 2, axis=0)
+    after = np.sum((heldout.y - pred) ** 2, axis=0)
+    noise = np.asarray(ranking.stats_h.noise, dtype=np.float64)
+    best: dict[str, Any] | None = None
+    for a in range(heldout.y.shape[1]):
+        gain = float(before[a] - after[a])
+        left = max(float(before[a] - noise[a]), z_crit * math.sqrt(2.0 * max(noise[a], 0.0)))
+        if not (gain > 0 and left > 0 and gain >= min_step * left):
+            continue
+        change = np.zeros_like(pred)
+        change[:, a] = pred[:, a] - current_pred[:, a]
+        z = float(z_score(gain, noise_product_var(change, heldout)))
+        if z > z_crit and (best is None or gain / left > best["axis_fraction_of_remaining"]):
+            best = {
+                "axis": AXIS_NAMES[a],
+                "axis_fraction_of_remaining": gain / left,
+                "axis_z_score": z,
+            }
+    return best
 
 
 def _research_nonlinear(

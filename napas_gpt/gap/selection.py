@@ -22,7 +22,11 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   prediction, ``var(p . n) = int S_w |P(f)|^2 df`` (4x zero-padded, so a DC regressor
   sees the noise its segments' edges let in) is what the noise alone can give;
   (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)`` (default 20 %): it explains
-  a real share of what is left, which is not known better than ``z sigma_E``; and
+  a real share of what is left, which is not known better than ``z sigma_E``; a named
+  effect also passes (2) on one axis ``a`` alone, with ``D_a``, ``SSR_old,a``, ``N_a`` and
+  ``sigma_E,a = sqrt(2 N_a)`` of that axis and (1) on that axis' prediction change: pooled
+  over axes, a large gap on one axis (the learned map's error on z) would hide an effect
+  that explains most of another axis' gap (eddy drag on x and y); and
   (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
   only mops up the misfit of another effect is not a second effect. Selection stops at
   the first rejected step (or ``max_effects``);
