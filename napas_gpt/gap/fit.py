@@ -338,7 +338,7 @@ class CandidateSet:
     def blocks(self, part: PartData, cache: dict) -> list[Block]:
         out = []
         for c, nl in zip(self.candidates, self.nonlinear):
-            key = (part.name, c.name, tuple(sorted(nl.items())))
+            key = (part.name, c.cache_key, tuple(sorted(nl.items())))
             if key not in cache:
                 cache[key] = candidate_block(c, nl, part)
             out.append(cache[key])
@@ -390,7 +390,7 @@ def search_nonlinear(
         def objective(value: float, name: str = name) -> float:
             trial = dict(nl)
             trial[name] = float(value)
-            key = (train.name, cand.name, tuple(sorted(trial.items())))
+            key = (train.name, cand.cache_key, tuple(sorted(trial.items())))
             if key not in cache:
                 cache[key] = candidate_block(cand, trial, train)
             return _train_ssr(others + [cache[key]], train)
@@ -413,11 +413,11 @@ def search_nonlinear(
                 nl[name] = float(res.x)
     # Drop cached trial blocks of the training part for this candidate except the winner:
     # the cache (and the Gram products keyed by block id) would otherwise grow by the grid.
-    keep = (train.name, cand.name, tuple(sorted(nl.items())))
+    keep = (train.name, cand.cache_key, tuple(sorted(nl.items())))
     dropped = {
-        id(cache[k]) for k in cache if k[0] == train.name and k[1] == cand.name and k != keep
+        id(cache[k]) for k in cache if k[0] == train.name and k[1] == cand.cache_key and k != keep
     }
-    for key in [k for k in cache if k[0] == train.name and k[1] == cand.name and k != keep]:
+    for key in [k for k in cache if k[0] == train.name and k[1] == cand.cache_key and k != keep]:
         del cache[key]
     if dropped:
         for key in [k for k in train._gram if isinstance(k, tuple) and (set(k[1:]) & dropped)]:

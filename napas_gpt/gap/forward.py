@@ -25,7 +25,7 @@ from napas_gpt.gap.fit import (
     search_nonlinear,
 )
 from napas_gpt.gap.ranking import Ranking, z_score
-from napas_gpt.gap.terms import Candidate
+from napas_gpt.gap.terms import Candidate, OnAxes
 from napas_gpt.gap.verdict import GENERIC_KIND
 
 FloatArray = NDArray[np.float64]
@@ -77,7 +77,7 @@ def forward_select(
             # modelled effect (negative alone) is not a second effect. A candidate whose
             # nonlinear parameter could not be fitted alone (a delay hidden by a larger
             # effect) is searched again beyond the selected terms and may enter then.
-            if c in out.candidates or c.name in rejected:
+            if c.name in {s.name for s in out.candidates} or c.name in rejected:
                 continue
             if not (ranking.alone_ok[c.name] or c.name in retry):
                 continue
@@ -136,7 +136,14 @@ def forward_select(
         if not step["accepted"] and c.kind != GENERIC_KIND and z > z_crit and gain > 0:
             axis_step = _axis_step(pred, current_pred, heldout, ranking, z_crit, min_step)
             if axis_step is not None:
-                step.update(axis_step, accepted=True)
+                # Accepted on these axes only: elsewhere its columns would fit another
+                # axis' remainder (module docstring of napas_gpt.gap.selection).
+                c = OnAxes(c, [AXIS_NAMES.index(a) for a in axis_step["axes"]])
+                model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
+                th, _ = fit_t.solve(model.blocks(train, cache))
+                pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
+                ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+                step.update(axis_step, accepted=True, heldout_gain=current_ssr - ssr)
         out.steps.append(step)
         if not step["accepted"]:
             # Another term may still pass: a small generic term rejected here must not end
@@ -158,7 +165,8 @@ def _axis_step(
     min_step: float,
 ) -> dict[str, Any] | None:
     """Rules (1) and (2) of :mod:`napas_gpt.gap.selection` on one axis: the axis where the
-    step explains the largest share of what is left there, or None if on none it passes.
+    step explains the largest share of what is left there and every axis where it passes
+    (``axes``), or None if on none it passes.
 
     On axis ``a``: ``D_a = SSR_old,a - SSR_new,a`` (held-out, whitened), ``left_a =
     max(SSR_old,a - N_a, z sqrt(2 N_a))`` (the noise energy of ``N_a`` whitened samples has
@@ -169,6 +177,7 @@ def _axis_step(
     after = np.sum((heldout.y - pred) ** 2, axis=0)
     noise = np.asarray(ranking.stats_h.noise, dtype=np.float64)
     best: dict[str, Any] | None = None
+    passed: list[str] = []
     for a in range(heldout.y.shape[1]):
         gain = float(before[a] - after[a])
         left = max(float(before[a] - noise[a]), z_crit * math.sqrt(2.0 * max(noise[a], 0.0)))
@@ -177,12 +186,17 @@ def _axis_step(
         change = np.zeros_like(pred)
         change[:, a] = pred[:, a] - current_pred[:, a]
         z = float(z_score(gain, noise_product_var(change, heldout)))
-        if z > z_crit and (best is None or gain / left > best["axis_fraction_of_remaining"]):
+        if not z > z_crit:
+            continue
+        passed.append(AXIS_NAMES[a])
+        if best is None or gain / left > best["axis_fraction_of_remaining"]:
             best = {
                 "axis": AXIS_NAMES[a],
                 "axis_fraction_of_remaining": gain / left,
                 "axis_z_score": z,
             }
+    if best is not None:
+        best["axes"] = passed
     return best
 
 

@@ -131,7 +131,7 @@ def _nuisance_matrix(
     raw = part.block(entries, None, "force")
     blocks = [raw.free[axis]] if axis in raw.free else [np.zeros((part.n, 0))]
     for c in generic:
-        key = (part.name, c.name, ())
+        key = (part.name, c.cache_key, ())
         if key not in cache:
             cache[key] = candidate_block(c, {}, part)
         free = cache[key].free.get(axis)
@@ -214,7 +214,7 @@ def surviving_share(
 ) -> float:
     """Mean over ``cand``'s columns (and its fixed part) of the whitened energy left after
     the projection."""
-    key = (part.name, cand.name, tuple(sorted(nonlinear.items())))
+    key = (part.name, cand.cache_key, tuple(sorted(nonlinear.items())))
     if key not in cache:
         cache[key] = candidate_block(cand, nonlinear, part)
     before = cache[key]

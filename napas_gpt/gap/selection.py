@@ -26,7 +26,10 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   effect also passes (2) on one axis ``a`` alone, with ``D_a``, ``SSR_old,a``, ``N_a`` and
   ``sigma_E,a = sqrt(2 N_a)`` of that axis and (1) on that axis' prediction change: pooled
   over axes, a large gap on one axis (the learned map's error on z) would hide an effect
-  that explains most of another axis' gap (eddy drag on x and y); and
+  that explains most of another axis' gap (eddy drag on x and y). Such an effect enters on
+  the axes where it passes only (:class:`~napas_gpt.gap.terms.OnAxes`): on the others its
+  columns would fit that axis' remainder (the map's error, through the measured z
+  velocity of an eddy z damping); and
   (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
   only mops up the misfit of another effect is not a second effect. Selection stops at
   the first rejected step (or ``max_effects``);

@@ -285,8 +285,79 @@ class Candidate:
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         return []
 
+    @property
+    def cache_key(self) -> str:
+        """What the fits cache this candidate's blocks under (its name; a restricted copy,
+        :class:`OnAxes`, adds its axes)."""
+        return self.name
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, kind={self.kind!r})"
+
+
+class OnAxes(Candidate):
+    """``inner`` acting on ``axes`` only: its columns and offset are zero on the others, so
+    its parameters there fit to 0.
+
+    The selection accepts a named effect on the axes where it passes its rules (an eddy
+    drag on x and y): left on the others, its columns there would fit whatever is left of
+    another axis' gap (the learned map's error on z, through the measured z velocity).
+    """
+
+    def __init__(self, inner: Candidate, axes: Sequence[int]) -> None:
+        self.inner = inner
+        self.axes = tuple(sorted(int(a) for a in axes))
+        self.name = inner.name  # type: ignore[misc]
+        self.kind = inner.kind  # type: ignore[misc]
+        self.enters = inner.enters  # type: ignore[misc]
+        self.exogenous = inner.exogenous  # type: ignore[misc]
+        self.enabled = inner.enabled
+        self._mask = np.zeros(_N_AXES)
+        self._mask[list(self.axes)] = 1.0
+
+    def __getattr__(self, attr: str) -> Any:
+        # Everything else (settings, findings, helpers) is the inner candidate's.
+        if attr == "inner":
+            raise AttributeError(attr)
+        return getattr(self.inner, attr)
+
+    @property
+    def cache_key(self) -> str:
+        return f"{self.inner.cache_key}@{''.join(str(a) for a in self.axes)}"
+
+    def _masked(self, values: Any, columns: bool) -> Any:
+        mask = self._mask.reshape((_N_AXES, 1) if columns else (_N_AXES,))
+        if isinstance(values, Tensor):
+            return values * torch.as_tensor(mask, dtype=values.dtype)
+        return values * mask
+
+    def nonlinear_bounds(self) -> dict[str, tuple[float, float]]:
+        return self.inner.nonlinear_bounds()
+
+    def nonlinear_grid(self, name: str) -> FloatArray:
+        return self.inner.nonlinear_grid(name)
+
+    def basis(self, signals: Signals, nonlinear: Mapping[str, float]) -> Basis:
+        b = self.inner.basis(signals, nonlinear)
+        offset = None if b.offset is None else self._masked(b.offset, False)
+        return Basis(self._masked(b.columns, True), b.names, offset)
+
+    def loop_basis(
+        self, signals: LoopSignals, nonlinear: Mapping[str, float]
+    ) -> tuple[Any, Any | None]:
+        columns, offset = self.inner.loop_basis(signals, nonlinear)
+        return self._masked(columns, True), (
+            None if offset is None else self._masked(offset, False)
+        )
+
+    def history_samples(self, nonlinear: Mapping[str, float], fs: float) -> int:
+        return self.inner.history_samples(nonlinear, fs)
+
+    def parameters(self, theta: Sequence[float], nonlinear: Mapping[str, float]) -> dict:
+        return self.inner.parameters(theta, nonlinear)
+
+    def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
+        return self.inner.basis_names(nonlinear)
 
 
 # --------------------------------------------------------------------------------------

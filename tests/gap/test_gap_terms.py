@@ -12,7 +12,13 @@ from napas_gpt.effects import LoopState
 from napas_gpt.gap.candidates import BUILTIN, EddyDamping, GainError
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.sim_model import build_sim_model, run_engine
-from napas_gpt.gap.terms import FittedCandidate, LinearForce, LinearSensorError, exogenous_term
+from napas_gpt.gap.terms import (
+    FittedCandidate,
+    LinearForce,
+    LinearSensorError,
+    OnAxes,
+    exogenous_term,
+)
 
 
 @pytest.fixture(scope="module")
@@ -91,3 +97,24 @@ def test_exogenous_term_follows_the_state_times(signals):
     term = exogenous_term("d", "force", values, signals.fs)
     rows = [10, 11, 12]
     assert np.array_equal(term(_state_of(signals, rows))[0].numpy(), values[rows])
+
+
+@pytest.mark.parametrize("name", ("eddy_damping", "actuator_delay", "magnet_pitch_ripple"))
+def test_on_axes_is_the_candidate_with_zero_columns_elsewhere(name, signals):
+    """OnAxes: the same basis on its axes, zero on the others (log and loop forms), the
+    same name and parameters, another cache key."""
+    cand = BUILTIN[name]()
+    nl = {k: 0.5 * (lo + hi) for k, (lo, hi) in cand.nonlinear_bounds().items()}
+    axes = [0, 1] if name != "magnet_pitch_ripple" else [2]
+    restricted = OnAxes(cand, axes)
+    assert restricted.name == cand.name and restricted.kind == cand.kind
+    assert restricted.cache_key != cand.cache_key
+    assert restricted.basis_names(nl) == cand.basis_names(nl)
+    full, part = cand.basis(signals, nl), restricted.basis(signals, nl)
+    others = [a for a in range(6) if a not in axes]
+    assert np.array_equal(part.columns[:, axes], full.columns[:, axes])
+    assert not np.any(part.columns[:, others])
+    theta = np.full(full.columns.shape[2], 1e-3)
+    values = FittedCandidate(restricted, theta, nl).effect(signals)(_state_of(signals))[0]
+    assert np.allclose(values.numpy(), part.evaluate(theta), rtol=1e-12, atol=1e-15)
+    assert not np.any(values.numpy()[:, others])
