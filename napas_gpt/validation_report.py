@@ -16,6 +16,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
@@ -33,6 +34,7 @@ from napas_gpt.sim.config import TrajectoryConfig
 from napas_gpt.sim.experiment import (
     config_section,
     fly_compensated,
+    reduction_pct,
     run_validation,
     simulate_logs,
     validation_table,
@@ -166,7 +168,9 @@ def validation_diagnosis(
         f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_pct:.1f} %",
     ]
     lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
-    closed = _compensate(cfg, vcfg, result, real, predictor, specs[variant], gap_out)
+    closed = _compensate(
+        cfg, vcfg, validation, result, real, predictor, specs[variant], gap_out, variant
+    )
     lines += closed.pop("lines")
     text = (
         "\n".join(lines)
@@ -187,17 +191,49 @@ def validation_diagnosis(
     }
 
 
+def _flown_before(validation: dict[str, Any], sim_dir: Path, variant: str) -> dict[str, Any]:
+    """``none`` and ``gp`` of :func:`~napas_gpt.sim.experiment.fly_compensated` from the
+    validation run of ``variant`` (its metrics, and the x / y error of its logs)."""
+    suffix = "" if variant == "gp" else f"_{variant}"
+    out: dict[str, Any] = {}
+    for v, log_name in (("none", "none"), ("gp", variant)):
+        for k in ("l2", "linf", "l2cv"):
+            out[f"{k}_{v}"] = validation[f"{k}_none" if v == "none" else f"{k}_gp{suffix}"]
+        error = load_log(sim_dir / f"log_{log_name}.npz").error
+        out[f"l2_x_{v}"] = float(np.sqrt(np.mean(error[:, 0] ** 2)))
+        out[f"l2_y_{v}"] = float(np.sqrt(np.mean(error[:, 1] ** 2)))
+    return out
+
+
+def _comp_keys(flown: dict[str, Any]) -> dict[str, Any]:
+    """The compensated flight under the validation ``metrics.json`` keys: ``<norm>_comp``
+    and ``reduction_<norm>_comp_pct`` for the GP plus the compensation, and
+    ``<norm>_oracle_every_effect`` / ``reduction_l2_oracle_every_effect_pct`` for the oracle
+    that also compensates every true loop effect (the validation's own ``oracle_*`` knows
+    the static disturbance only) [m, %]."""
+    out: dict[str, Any] = {}
+    for k in ("l2", "linf", "l2cv"):
+        out[f"{k}_comp"] = flown[f"{k}_comp"]
+        out[f"reduction_{k}_comp_pct"] = reduction_pct(flown[f"{k}_none"], flown[f"{k}_comp"])
+        out[f"{k}_oracle_every_effect"] = flown[f"{k}_oracle"]
+    out["reduction_l2_oracle_every_effect_pct"] = flown["reduction_l2_oracle_pct"]
+    return out
+
+
 def _compensate(
     cfg: DictConfig,
     vcfg: DictConfig,
+    validation: dict[str, Any],
     result: GapReport,
     real: Any,
     predictor: Path,
     spec_path: Path,
     gap_out: Path,
+    variant: str,
 ) -> dict[str, Any]:
     """The diagnosed compensable effects beside the GP, flown again on the validation
-    trajectory: the ``_comp`` metrics (GP alone | GP + compensation | oracle) and lines."""
+    trajectory (GP alone | GP + compensation | oracle): report lines, and the ``_comp``
+    keys added to ``validation`` and its ``metrics.json``."""
     comp = compensation_from_report(result, log_reference_signals(real))
     out: dict[str, Any] = {
         "terms": [t.label() for t in comp.terms],
@@ -221,10 +257,21 @@ def _compensate(
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
     exported = export_all(spec, gap_out / "compensated", formats=["torchscript"])
     trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
+    # The validation flew none and this GP with the same seed and shared noise already.
     flown = fly_compensated(
-        vcfg, trajectory, predictor, exported["torchscript"], seed=int(cfg.get("seed", 0) or 0)
+        vcfg,
+        trajectory,
+        predictor,
+        exported["torchscript"],
+        seed=int(cfg.get("seed", 0) or 0),
+        variants=("comp", "oracle"),
     )
+    flown.update(_flown_before(validation, gap_out.parent, variant))
+    for v in ("gp", "comp", "oracle"):
+        flown[f"reduction_l2_{v}_pct"] = reduction_pct(flown["l2_none"], flown[f"l2_{v}"])
     out.update({f"{k}": v for k, v in flown.items()})
+    validation.update(_comp_keys(flown))
+    atomic_write_json(gap_out.parent / "metrics.json", validation)
     share = (
         100.0 * flown["reduction_l2_comp_pct"] / flown["reduction_l2_oracle_pct"]
         if flown["reduction_l2_oracle_pct"]
@@ -241,7 +288,10 @@ def _compensate(
         + ("-" if share is None else f"{share:.0f} %")
         + " of the oracle's reduction (target >= 80 %), "
         f"{flown['reduction_l2_comp_pct'] - flown['reduction_l2_gp_pct']:+.1f} points on the "
-        "GP alone (target >= +20)."
+        "GP alone (target >= +20). In-plane error l2/sqrt(N) x / y: GP alone "
+        f"{_um(flown['l2_x_gp'])} / {_um(flown['l2_y_gp'])}, GP + compensation "
+        f"{_um(flown['l2_x_comp'])} / {_um(flown['l2_y_comp'])}, oracle "
+        f"{_um(flown['l2_x_oracle'])} / {_um(flown['l2_y_oracle'])}."
     ]
     atomic_write_json(
         gap_out / "compensation_metrics.json", {k: v for k, v in out.items() if k != "lines"}

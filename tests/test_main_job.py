@@ -142,4 +142,7 @@ def test_the_validation_is_diagnosed_on_its_own_logs(run):
     assert "terms" in comp and "not_compensable" in comp
     if comp["terms"]:
         assert comp["l2_comp"] > 0 and comp["l2_oracle"] > 0
+        metrics = json.loads((out / "sim" / "metrics.json").read_text())
+        assert metrics["l2_comp"] == comp["l2_comp"] and "reduction_l2_comp_pct" in metrics
+        assert metrics["l2_oracle_every_effect"] == comp["l2_oracle"]
     assert "## 6b. Why the paper's class removes about half" in (out / "report.md").read_text()

@@ -373,6 +373,7 @@ def fly_compensated(
     *,
     loop_effects: Sequence[str] = (),
     seed: int = 0,
+    variants: Sequence[str] = COMPENSATED_VARIANTS,
 ) -> dict[str, Any]:
     """The z error with no feedforward, the GP alone, the GP plus its exported compensation
     (``compensated_path``: an artifact with a compensation function) and the oracle that
@@ -380,10 +381,18 @@ def fly_compensated(
     effects, :func:`~napas_gpt.sim.compensation.oracle_compensation`), on the "real" twin
     (``cfg.twin`` with ``loop_effects`` on), shared noise.
 
-    Returns ``l2_<v>``, ``linf_<v>``, ``l2cv_<v>`` (z) and ``l2_x_<v>``, ``l2_y_<v>`` [m]
-    for ``v`` in :data:`COMPENSATED_VARIANTS` and ``reduction_l2_<v>_pct`` [%] (z) against
-    ``none``.
+    ``variants``: which of :data:`COMPENSATED_VARIANTS` to fly (the shared noise does not
+    depend on the batch, so ``none`` and ``gp`` of an earlier run with the same seed need
+    not be flown again). Returns ``l2_<v>``, ``linf_<v>``, ``l2cv_<v>`` (z) and
+    ``l2_x_<v>``, ``l2_y_<v>`` [m] for each flown ``v``, and ``reduction_l2_<v>_pct`` [%]
+    (z) against ``none`` when ``none`` is flown.
     """
+    unknown = sorted(set(variants) - set(COMPENSATED_VARIANTS))
+    if unknown or not variants:
+        raise NapasError(
+            f"fly_compensated: variants {list(variants)}; valid: {list(COMPENSATED_VARIANTS)}"
+        )
+    variants = [v for v in COMPENSATED_VARIANTS if v in variants]
     controller, plant, sim_cfg = _real_plant(cfg, loop_effects, "fly_compensated")
     traj = build_trajectory(trajectory, controller.fs)
     oracle = oracle_compensation(
@@ -391,28 +400,31 @@ def fly_compensated(
     )
     gp = load_feedforward_predictor(predictor_path)
     comp = load_feedforward_predictor(compensated_path)
+    feedforward = {"none": None, "gp": gp, "comp": comp, "oracle": "oracle"}
+    compensation = {"none": None, "gp": None, "comp": "auto", "oracle": oracle}
     with _torch_threads(sim_cfg.threads):
         result = simulate(
             traj,
             controller,
             plant,
-            feedforward=[None, gp, comp, "oracle"],
-            compensation=[None, None, "auto", oracle],
+            feedforward=[feedforward[v] for v in variants],
+            compensation=[compensation[v] for v in variants],
             seed=seed,
             shared_noise=True,
             z_reference=trajectory.z_reference,
             options=sim_cfg.loop_options(),
         )
     out: dict[str, Any] = {"oracle_terms": [t.label() for t in oracle.terms]}
-    for i, v in enumerate(COMPENSATED_VARIANTS):
+    for i, v in enumerate(variants):
         norms = z_error_metrics(result, i)
         for k in ("l2", "linf", "l2cv"):
             out[f"{k}_{v}"] = norms.get(k)
         for a, axis in ((0, "x"), (1, "y")):  # what an in-plane compensation acts on first
             err = result.error[i, :, a].detach().cpu().numpy()
             out[f"l2_{axis}_{v}"] = float(np.sqrt(np.mean(err**2)))
-    for v in COMPENSATED_VARIANTS[1:]:
-        out[f"reduction_l2_{v}_pct"] = reduction_pct(out["l2_none"], out[f"l2_{v}"])
+    if "none" in variants:
+        for v in variants[1:]:
+            out[f"reduction_l2_{v}_pct"] = reduction_pct(out["l2_none"], out[f"l2_{v}"])
     return out
 
 

@@ -13,15 +13,20 @@ from sim_helpers import SHORT
 
 from napas_gpt.data.log import load_log
 from napas_gpt.errors import NapasError
+from napas_gpt.export.compensation import CompensationSpec
+from napas_gpt.export.pipeline import export_all
+from napas_gpt.sim.compensation import eddy_terms
 from napas_gpt.sim.config import ControlConfig, TrajectoryConfig
 from napas_gpt.sim.experiment import (
     build_controller,
     build_trajectory,
     config_section,
+    fly_compensated,
     run_validation,
     simulate_logs,
     validation_table,
 )
+from napas_gpt.testing import carrier_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -202,3 +207,29 @@ def test_config_section_names_where_a_bad_key_sits():
     ):
         config_section(cfg, "train", TrajectoryConfig, "gap_demo.trajectories.train")
     assert config_section(cfg, "missing", TrajectoryConfig) == TrajectoryConfig()
+
+
+def test_fly_compensated_flies_only_the_variants_asked(cfg, tmp_path):
+    """The shared noise does not depend on the batch: comp and oracle flown alone give the
+    numbers of the four-run flight (so a validation's none and gp need not be flown again);
+    an unknown variant is refused in one line."""
+    comp = CompensationSpec(
+        eddy_terms({"x": 20.0, "y": 20.0}, 0.0),
+        ref_low=np.full(24, -1.0),
+        ref_high=np.full(24, 1.0),
+        clamp=np.full(6, 10.0),
+    )
+    gp = export_all(carrier_spec(), tmp_path / "gp", formats=["torchscript"], n_check=50)
+    with_comp = export_all(carrier_spec(comp), tmp_path / "c", formats=["torchscript"], n_check=50)
+    traj = TrajectoryConfig(**SHORT)
+    args = (cfg, traj, gp["torchscript"], with_comp["torchscript"])
+    full = fly_compensated(*args, loop_effects=["eddy_damping"], seed=2)
+    part = fly_compensated(
+        *args, loop_effects=["eddy_damping"], seed=2, variants=("oracle", "comp")
+    )
+    for key in ("l2_comp", "l2_oracle", "l2_x_comp", "linf_oracle"):
+        assert part[key] == full[key]
+    assert "l2_none" not in part and "reduction_l2_comp_pct" not in part
+    assert full["l2_x_comp"] < full["l2_x_gp"]  # the drag compensation acts on x
+    with pytest.raises(NapasError, match="fly_compensated: variants"):
+        fly_compensated(*args, variants=("nope",))
