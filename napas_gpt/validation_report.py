@@ -194,12 +194,11 @@ def validation_diagnosis(
 def _flown_before(validation: dict[str, Any], sim_dir: Path, variant: str) -> dict[str, Any]:
     """``none`` and ``gp`` of :func:`~napas_gpt.sim.experiment.fly_compensated` from the
     validation run of ``variant`` (its metrics, and the x / y error of its logs)."""
-    suffix = "" if variant == "gp" else f"_{variant}"
     out: dict[str, Any] = {}
-    for v, log_name in (("none", "none"), ("gp", variant)):
+    for v, flown in (("none", "none"), ("gp", variant)):
         for k in ("l2", "linf", "l2cv"):
-            out[f"{k}_{v}"] = validation[f"{k}_none" if v == "none" else f"{k}_gp{suffix}"]
-        error = load_log(sim_dir / f"log_{log_name}.npz").error
+            out[f"{k}_{v}"] = validation[f"{k}_{flown}"]
+        error = load_log(sim_dir / f"log_{flown}.npz").error
         out[f"l2_x_{v}"] = float(np.sqrt(np.mean(error[:, 0] ** 2)))
         out[f"l2_y_{v}"] = float(np.sqrt(np.mean(error[:, 1] ** 2)))
     return out

@@ -16,6 +16,7 @@ from hydra import compose, initialize_config_dir
 
 from napas_gpt.config import register_all
 from napas_gpt.pipeline import reproduce
+from napas_gpt.validation_report import _flown_before
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -146,3 +147,15 @@ def test_the_validation_is_diagnosed_on_its_own_logs(run):
         assert metrics["l2_comp"] == comp["l2_comp"] and "reduction_l2_comp_pct" in metrics
         assert metrics["l2_oracle_every_effect"] == comp["l2_oracle"]
     assert "## 6b. Why the paper's class removes about half" in (out / "report.md").read_text()
+
+
+def test_the_compensated_flight_reuses_the_validation_runs(run):
+    """6b flies only the compensated GP and the oracle; none and the GP come from the
+    validation's metrics and logs (same seed, shared noise)."""
+    out, summary = run
+    validation = summary["simulation"]
+    before = _flown_before(validation, out / "sim", "gp_paper")
+    assert before["l2_none"] == validation["l2_none"]
+    assert before["l2_gp"] == validation["l2_gp_paper"]
+    assert before["l2cv_gp"] == validation["l2cv_gp_paper"]
+    assert before["l2_x_gp"] > 0 and before["l2_y_none"] > 0
