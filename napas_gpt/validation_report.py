@@ -149,6 +149,8 @@ def validation_diagnosis(
     vcfg = machine_config(cfg)
     gap_out = out / "sim" / "gap"
     real = load_log(out / "sim" / f"log_{variant}.npz")
+    if dcfg.get("window_s") is not None:
+        real = real.window(*(float(t) for t in dcfg.window_s))
     heldout_traj = config_section(dcfg, "heldout", TrajectoryConfig, "validation.diagnosis.heldout")
     heldout = simulate_logs(vcfg, {"heldout": heldout_traj}, predictor, seed=int(dcfg.seed))[
         "heldout"
@@ -159,7 +161,7 @@ def validation_diagnosis(
     write_report(result, gap_out)
     lines = [
         f"- real log: this validation's own `{variant}` run (`sim/log_{variant}.npz`, "
-        f"{real.t[-1]:.0f} s); held-out: another path on the same machine and GP "
+        f"{real.t[0]:.0f}..{real.t[-1]:.0f} s of it: `validation.diagnosis.window_s`); held-out: another path on the same machine and GP "
         f"(`sim/gap/log_heldout.npz`, {heldout.t[-1]:.0f} s at "
         f"{1e3 * heldout_traj.vmax:.1f} mm/s); sim: the nominal rigid body and controller "
         f"with `{predictor.name}` as its learned static model. The machine's loop effects: "

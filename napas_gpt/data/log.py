@@ -63,6 +63,21 @@ class ClosedLoopLog:
     def __len__(self) -> int:
         return len(self.t)
 
+    def window(self, t_start: float, t_stop: float) -> ClosedLoopLog:
+        """The samples with ``t_start <= t < t_stop`` [s] as a log of their own (times kept:
+        a window of a long log, e.g. the first moves of a duty cycle with long dwells)."""
+        keep = (self.t >= float(t_start)) & (self.t < float(t_stop))
+        if int(keep.sum()) < 2:
+            raise NapasError(
+                f"{self.source}: the window [{t_start}, {t_stop}) s holds fewer than 2 samples"
+                f" (the log spans {self.t[0]:g}..{self.t[-1]:g} s)"
+            )
+        return ClosedLoopLog(
+            *(getattr(self, name)[keep] for name in LOG_CHANNELS),
+            meta=dict(self.meta),
+            source=f"{self.source}[{t_start:g}..{t_stop:g} s]",
+        )
+
 
 def validate_log(log: ClosedLoopLog) -> None:
     where = log.source

@@ -57,7 +57,14 @@ import numpy as np
 
 from napas_gpt.data.dataset import INPUT_NAMES, INPUT_UNITS
 from napas_gpt.errors import NapasError
-from napas_gpt.export.compensation import N_AXES, N_REF, reference_rows
+from napas_gpt.export.compensation import (
+    N_AXES,
+    N_REF,
+    REF_SIGNALS,
+    CompensationSpec,
+    reference_rows,
+)
+from napas_gpt.export.compensation_table import flat_tables
 from napas_gpt.export.folded import FoldedPredictor, fold_constants
 from napas_gpt.export.meta import export_meta, parse_meta
 from napas_gpt.export.spec import N_INPUTS, PredictorSpec, input_rows
@@ -226,7 +233,34 @@ def _compensation_source(spec: PredictorSpec, name: str) -> str:
         high=_array(comp.ref_high),
         used=", ".join(str(int(u)) for u in comp.used),
         clamp=_array(comp.clamp, per_line=6),
+        **_table_constants(comp),
     )
+
+
+def _table_constants(comp: CompensationSpec) -> dict[str, Any]:
+    """The ``${tab_*}`` placeholders of ``compensation.c.in`` (a padding entry when the
+    spec has no table: the arrays are then compiled out)."""
+    flat = flat_tables(comp.tables, REF_SIGNALS)
+    n = len(comp.tables)
+
+    def ints(values: np.ndarray) -> str:
+        return ", ".join(str(int(v)) for v in values.ravel()) or "0"
+
+    def pairs(values: np.ndarray, fmt: Any) -> str:
+        return ", ".join("{ " + ", ".join(fmt(v) for v in row) + " }" for row in values) or "0"
+
+    return {
+        "n_tables": n,
+        "n_values": int(flat["values"].size),
+        "tab_axis": ints(flat["axis"]),
+        "tab_signal": pairs(flat["signal"], lambda v: str(int(v))),
+        "tab_origin": pairs(flat["origin"], _num),
+        "tab_step": pairs(flat["step"], _num),
+        "tab_size": pairs(flat["size"], lambda v: str(int(v))),
+        "tab_offset": ints(flat["offset"]),
+        "tab_values": _array(flat["values"]),
+        "tab_supported": ints(flat["supported"].astype(np.int64)),
+    }
 
 
 def _constants(spec: PredictorSpec, f: FoldedPredictor, meta: dict[str, Any], name: str) -> str:

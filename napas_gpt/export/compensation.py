@@ -47,6 +47,12 @@ from torch import Tensor, nn
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
+from napas_gpt.export.compensation_table import (
+    CompensationTable,
+    check_table,
+    flat_tables,
+    table_value,
+)
 
 __all__ = [
     "COMPENSATION_FORMAT",
@@ -55,6 +61,7 @@ __all__ = [
     "REF_UNITS",
     "CompensationModule",
     "CompensationSpec",
+    "CompensationTable",
     "CompensationTerm",
     "check_box",
     "reference_compensation",
@@ -76,7 +83,9 @@ N_AXES = len(AXIS_NAMES)
 MAX_DEGREE = 4
 """Largest total degree of a term's monomial."""
 COMPENSATION_FORMAT = "napas_gpt.compensation_spec"
-COMPENSATION_VERSION = 1
+COMPENSATION_VERSION = 2
+"""2 adds ``tables`` (:mod:`napas_gpt.export.compensation_table`); version 1 files still read."""
+_READABLE_VERSIONS = (1, 2)
 _ONE = N_REF  # index of the constant 1 appended to ref in the fast evaluator
 
 
@@ -181,6 +190,9 @@ class CompensationSpec:
         clamp: (6,) bound on ``|u_comp|`` per axis [N, N m] (> 0).
         not_compensable: ``[{"effect": ..., "reason": ...}]``, diagnosed effects left out.
         metadata: JSON-able dict (source, masses used, ...).
+        tables: :class:`~napas_gpt.export.compensation_table.CompensationTable` list, added
+            to the terms before the clamp; a sample in a table cell without fitted data is
+            out of the domain.
     """
 
     terms: list[CompensationTerm]
@@ -189,11 +201,16 @@ class CompensationSpec:
     clamp: np.ndarray
     not_compensable: list[dict[str, str]] = field(default_factory=list)
     metadata: dict[str, Any] = field(default_factory=dict)
+    tables: list[CompensationTable] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.terms, (list, tuple)):
-            raise NapasError(f"compensation spec terms must be a list, got {type(self.terms)}")
+        for name in ("terms", "tables"):
+            if not isinstance(getattr(self, name), (list, tuple)):
+                raise NapasError(
+                    f"compensation spec {name} must be a list, got {type(getattr(self, name))}"
+                )
         self.terms = [_check_term(i, t) for i, t in enumerate(self.terms)]
+        self.tables = [check_table(i, t, REF_SIGNALS) for i, t in enumerate(self.tables)]
         self.ref_low = _vector(self.ref_low, (N_REF,), "ref_low")
         self.ref_high = _vector(self.ref_high, (N_REF,), "ref_high")
         self.clamp = _vector(self.clamp, (N_AXES,), "clamp")
@@ -225,10 +242,12 @@ class CompensationSpec:
     # ------------------------------------------------------------------ derived arrays
     @property
     def used(self) -> np.ndarray:
-        """(24,) bool: the signals some term uses (the ones the domain rule checks)."""
+        """(24,) bool: the signals some term or table uses (the ones the domain rule checks)."""
         mask = np.zeros(N_REF, dtype=bool)
         for term in self.terms:
             mask[[REF_SIGNALS.index(s) for s in term.monomial]] = True
+        for table in self.tables:
+            mask[[REF_SIGNALS.index(s) for s in table.signals]] = True
         return mask
 
     def factor_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -259,6 +278,7 @@ class CompensationSpec:
             "clamp": self.clamp.tolist(),
             "not_compensable": [dict(e) for e in self.not_compensable],
             "metadata": json.loads(json.dumps(self.metadata)),
+            "tables": [t.to_dict() for t in self.tables],
         }
 
     @classmethod
@@ -271,10 +291,10 @@ class CompensationSpec:
                 f"compensation spec has format {data.get('format')!r},"
                 f" expected {COMPENSATION_FORMAT!r}"
             )
-        if data.get("format_version") != COMPENSATION_VERSION:
+        if data.get("format_version") not in _READABLE_VERSIONS:
             raise NapasError(
                 f"compensation spec has format_version {data.get('format_version')!r};"
-                f" this napas_gpt reads {COMPENSATION_VERSION}"
+                f" this napas_gpt reads {list(_READABLE_VERSIONS)}"
             )
         if list(data.get("ref_signals", [])) != list(REF_SIGNALS):
             raise NapasError(
@@ -288,6 +308,7 @@ class CompensationSpec:
                 clamp=data["clamp"],
                 not_compensable=list(data.get("not_compensable", [])),
                 metadata=dict(data.get("metadata", {})),
+                tables=list(data.get("tables", [])),
             )
         except KeyError as err:
             raise NapasError(f"compensation spec is missing field {err}") from None
@@ -330,14 +351,21 @@ def reference_compensation(spec: CompensationSpec, ref: Any) -> tuple[Tensor, Te
             value = value * r[:, REF_SIGNALS.index(signal)] ** power
         a = AXIS_NAMES.index(term.axis)
         out[a] = out[a] + value
+    finite = torch.isfinite(r).all(dim=1)
+    unsupported = torch.zeros(r.shape[0], dtype=torch.bool)
+    for table in spec.tables:
+        s1, s2 = (torch.where(finite, r[:, REF_SIGNALS.index(s)], 0.0) for s in table.signals)
+        value, bad = table_value(table, s1, s2)
+        a = AXIS_NAMES.index(table.axis)
+        out[a] = out[a] + value
+        unsupported = unsupported | bad
     clamp = torch.as_tensor(spec.clamp)
     y = torch.maximum(torch.minimum(torch.stack(out, dim=1), clamp), -clamp)
-    finite = torch.isfinite(r).all(dim=1)
     y = torch.where(finite[:, None], y, torch.zeros_like(y))
     used = torch.as_tensor(spec.used)
     low, high = torch.as_tensor(spec.ref_low), torch.as_tensor(spec.ref_high)
     outside = (((r < low) | (r > high)) & used).any(dim=1)
-    return y, outside | ~finite
+    return y, outside | unsupported | ~finite
 
 
 class CompensationModule(nn.Module):
@@ -345,7 +373,10 @@ class CompensationModule(nn.Module):
 
     ``forward(ref) -> (u_comp (B, 6), out_of_domain (B,))`` for ``ref`` (B, 24): the
     monomials are gathered from ``[ref, 1]`` (:meth:`CompensationSpec.factor_table`) and
-    multiplied, then one matmul with the one-hot axis matrix scaled by the coefficients.
+    multiplied, then one matmul with the one-hot axis matrix scaled by the coefficients;
+    each table adds its bilinear value, gathered from the flat node arrays
+    (:func:`~napas_gpt.export.compensation_table.flat_tables`; its per-table constants are
+    Python lists, so TorchScript and torch.export see them as constants).
     """
 
     def __init__(self, spec: CompensationSpec) -> None:
@@ -359,25 +390,70 @@ class CompensationModule(nn.Module):
         self.register_buffer("ref_high", torch.as_tensor(spec.ref_high))
         self.register_buffer("used", torch.as_tensor(spec.used))
         self.register_buffer("clamp", torch.as_tensor(spec.clamp))
+        flat = flat_tables(spec.tables, REF_SIGNALS)
+        self.n_tables = len(spec.tables)
+        # One padding entry when there is no table: TorchScript cannot type an empty list.
+        pad = self.n_tables == 0
+        self.tab_axis = [0] if pad else [int(a) for a in flat["axis"]]
+        self.tab_s1 = [0] if pad else [int(s) for s in flat["signal"][:, 0]]
+        self.tab_s2 = [0] if pad else [int(s) for s in flat["signal"][:, 1]]
+        self.tab_o1 = [0.0] if pad else [float(v) for v in flat["origin"][:, 0]]
+        self.tab_o2 = [0.0] if pad else [float(v) for v in flat["origin"][:, 1]]
+        self.tab_h1 = [1.0] if pad else [float(v) for v in flat["step"][:, 0]]
+        self.tab_h2 = [1.0] if pad else [float(v) for v in flat["step"][:, 1]]
+        self.tab_n1 = [2] if pad else [int(n) for n in flat["size"][:, 0]]
+        self.tab_n2 = [2] if pad else [int(n) for n in flat["size"][:, 1]]
+        self.tab_offset = [0] if pad else [int(o) for o in flat["offset"]]
+        self.register_buffer("tab_values", torch.as_tensor(flat["values"]))
+        self.register_buffer("tab_supported", torch.as_tensor(flat["supported"]))
+        self.register_buffer("eye", torch.eye(6, dtype=torch.float64))
 
-    def values(self, ref: Tensor) -> Tensor:
-        """Clamped ``u_comp`` (B, 6); a row with a non-finite signal gives 0."""
+    def _tables(self, ref: Tensor, finite: Tensor) -> tuple[Tensor, Tensor]:
+        """``(sum of the tables (B, 6), a corner unsupported (B,))`` of float64 ``ref``."""
+        y = torch.zeros(ref.size(0), 6, dtype=torch.float64, device=ref.device)
+        bad = torch.zeros(ref.size(0), dtype=torch.bool, device=ref.device)
+        zero = torch.zeros_like(ref[:, 0])
+        for t in range(self.n_tables):
+            n1, n2 = self.tab_n1[t], self.tab_n2[t]
+            s1 = torch.where(finite, ref[:, self.tab_s1[t]], zero)
+            s2 = torch.where(finite, ref[:, self.tab_s2[t]], zero)
+            g1 = torch.clamp((s1 - self.tab_o1[t]) / self.tab_h1[t], 0.0, float(n1 - 1))
+            g2 = torch.clamp((s2 - self.tab_o2[t]) / self.tab_h2[t], 0.0, float(n2 - 1))
+            i1 = torch.clamp(torch.floor(g1), max=float(n1 - 2))
+            i2 = torch.clamp(torch.floor(g2), max=float(n2 - 2))
+            f1, f2 = g1 - i1, g2 - i2
+            k = self.tab_offset[t] + i1.long() * n2 + i2.long()
+            v = self.tab_values
+            value = (1.0 - f1) * (1.0 - f2) * v[k] + f1 * (1.0 - f2) * v[k + n2]
+            value = value + (1.0 - f1) * f2 * v[k + 1] + f1 * f2 * v[k + n2 + 1]
+            y = y + value.unsqueeze(1) * self.eye[self.tab_axis[t]]
+            ok = self.tab_supported
+            bad = bad | ~(ok[k] & ok[k + n2] & ok[k + 1] & ok[k + n2 + 1])
+        return y, bad
+
+    def _evaluate(self, ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(clamped u_comp (B, 6), unsupported (B,), finite (B,))`` of float64 ``ref``."""
         if ref.dim() != 2 or ref.size(1) != 24:  # N_REF (a literal for TorchScript)
             raise RuntimeError(
                 "compensation expects reference signals of shape (B, 24), got "
                 + str(list(ref.shape))
             )
-        if ref.dtype != torch.float64:
-            ref = ref.to(torch.float64)
+        finite = torch.isfinite(ref).all(dim=1)
         r1 = torch.cat([ref, torch.ones_like(ref[:, :1])], dim=1)
         y = torch.mm(r1[:, self.factors].prod(dim=-1), self.mix)
-        y = torch.maximum(torch.minimum(y, self.clamp), -self.clamp)
-        finite = torch.isfinite(ref).all(dim=1)
-        return torch.where(finite.unsqueeze(1), y, torch.zeros_like(y))
+        table, unsupported = self._tables(ref, finite)
+        y = torch.maximum(torch.minimum(y + table, self.clamp), -self.clamp)
+        return torch.where(finite.unsqueeze(1), y, torch.zeros_like(y)), unsupported, finite
 
-    def forward(self, ref: Tensor) -> tuple[Tensor, Tensor]:
-        y = self.values(ref)
+    def values(self, ref: Tensor) -> Tensor:
+        """Clamped ``u_comp`` (B, 6); a row with a non-finite signal gives 0."""
         if ref.dtype != torch.float64:
             ref = ref.to(torch.float64)
+        return self._evaluate(ref)[0]
+
+    def forward(self, ref: Tensor) -> tuple[Tensor, Tensor]:
+        if ref.dtype != torch.float64:
+            ref = ref.to(torch.float64)
+        y, unsupported, finite = self._evaluate(ref)
         outside = ((ref < self.ref_low) | (ref > self.ref_high)) & self.used
-        return y, outside.any(dim=1) | ~torch.isfinite(ref).all(dim=1)
+        return y, outside.any(dim=1) | unsupported | ~finite

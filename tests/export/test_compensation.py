@@ -17,12 +17,28 @@ from napas_gpt.export.compensation import (
     REF_SIGNALS,
     CompensationModule,
     CompensationSpec,
+    CompensationTable,
     CompensationTerm,
     reference_compensation,
 )
 from napas_gpt.export.pipeline import compensation_parity_inputs, export_all, verify_artifact
 
 V_X, A_Y, J_Z = REF_SIGNALS.index("vel_x"), REF_SIGNALS.index("acc_y"), REF_SIGNALS.index("jerk_z")
+
+
+def make_tables() -> list[CompensationTable]:
+    """A z table over the position (one unsupported corner) and an rx table over two
+    other signals, both covering part of make_comp's box."""
+    rng = np.random.default_rng(4)
+    supported = np.ones((7, 5), bool)
+    supported[6, 4] = False
+    return [
+        CompensationTable(
+            "z", ("pos_x", "pos_y"), [-0.2, -0.3], [0.05, 0.1], rng.normal(size=(7, 5)),
+            supported, "static_map_per_log",
+        ),
+        CompensationTable("rx", ("vel_x", "acc_y"), [0.0, -0.5], [0.1, 0.2], rng.normal(size=(3, 4))),
+    ]  # fmt: skip
 
 
 def make_comp(terms=None, **kw) -> CompensationSpec:
@@ -92,22 +108,61 @@ def test_reference_evaluator_values_clamp_and_domain():
     assert ood.tolist() == [False, True, False, True]
 
 
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"axis": "q"}, "axis 'q'"),
+        ({"signals": ("pos_x", "speed")}, "signal 'speed'"),
+        ({"signals": ("pos_x", "pos_x")}, "two different names"),
+        ({"step": [0.1, 0.0]}, "step must be > 0"),
+        ({"values": np.zeros((1, 3))}, "at least 2 x 2"),
+        ({"values": np.full((2, 2), np.nan)}, "values has a non-finite value"),
+        ({"supported": np.ones((3, 3), bool)}, "supported must be a"),
+    ],
+)
+def test_bad_tables_are_named_in_one_line(change, message):
+    table = dataclasses.replace(make_tables()[1], **change)
+    with pytest.raises(NapasError, match=message) as info:
+        make_comp(tables=[make_tables()[0], table])
+    assert "compensation table 1" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_table_is_bilinear_holds_its_edges_and_flags_unsupported_cells():
+    values = np.array([[0.0, 1.0], [2.0, 4.0], [6.0, 6.0]])
+    supported = np.array([[True, True], [True, True], [True, False]])
+    table = CompensationTable("z", ("pos_x", "pos_y"), [0.0, 0.0], [0.1, 0.2], values, supported)
+    comp = make_comp(terms=[], tables=[table], ref_low=np.full(24, -1.0), ref_high=np.ones(24))
+    ref = np.zeros((5, 24))
+    x, y = REF_SIGNALS.index("pos_x"), REF_SIGNALS.index("pos_y")
+    ref[:, [x, y]] = [[0.05, 0.1], [0.1, 0.2], [-0.5, 0.05], [0.9, 0.9], [0.05, -0.1]]
+    u, ood = reference_compensation(comp, ref)
+    # cell centre: mean of 0, 1, 2, 4; a node; x held at its edge; a corner cell; y held
+    np.testing.assert_allclose(u[:, 2].numpy(), [1.75, 4.0, 0.25, 5.0, 1.0], rtol=1e-15)
+    assert ood.tolist() == [False, True, False, True, False]
+    fast_u, fast_ood = CompensationModule(comp)(torch.from_numpy(ref))
+    np.testing.assert_allclose(fast_u.numpy(), u.numpy(), rtol=1e-15, atol=1e-15)
+    assert torch.equal(fast_ood, ood)
+
+
 def test_fast_module_matches_and_round_trips():
-    comp = make_comp()
+    comp = make_comp(tables=make_tables())
     ref = compensation_parity_inputs(comp, 2000, seed=1)
     u_ref, ood_ref = reference_compensation(comp, ref)
     u, ood = CompensationModule(comp)(torch.from_numpy(ref))
     assert torch.max(torch.abs(u - u_ref)) <= 1e-13 * torch.max(torch.abs(u_ref))
-    assert torch.equal(ood, ood_ref) and 0.05 < float(ood.double().mean()) < 0.95
+    assert torch.equal(ood, ood_ref) and 0.05 < float(ood.double().mean()) < 0.99
     back = CompensationSpec.from_dict(json.loads(json.dumps(comp.to_dict())))
     assert back.to_dict() == comp.to_dict()
     with pytest.raises(NapasError, match="format_version"):
         CompensationSpec.from_dict({**comp.to_dict(), "format_version": 9})
+    old = {k: v for k, v in make_comp().to_dict().items() if k != "tables"}
+    assert CompensationSpec.from_dict({**old, "format_version": 1}).tables == []
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> tuple[object, dict]:
-    spec = dataclasses.replace(make_spec("linear_rbf_periodic", m=24), compensation=make_comp())
+    comp = make_comp(tables=make_tables())
+    spec = dataclasses.replace(make_spec("linear_rbf_periodic", m=24), compensation=comp)
     out = tmp_path_factory.mktemp("comp_export")
     return spec, export_all(spec, out, n_check=2000)
 
@@ -117,10 +172,17 @@ def test_every_artifact_carries_the_compensation(exported):
     artifacts = result.manifest["artifacts"]
     keys = [k for k in ("spec", "torchscript", "torch_export", "c_library") if k in result]
     assert len(keys) >= 3
+    ref = compensation_parity_inputs(spec.compensation, 2000, seed=5)
+    u_ref, ood_ref = reference_compensation(spec.compensation, ref)
+    assert 0.01 < float(ood_ref.double().mean()) < 0.99
     for key in keys:
         assert artifacts[key]["compensation_parity_rel_error"] <= 1e-10, key
         loaded = load_predictor(result[key])
         assert loaded.has_compensation
+        u, ood = loaded.compensation_checked(ref)
+        np.testing.assert_allclose(u, u_ref.numpy(), rtol=1e-12, atol=1e-12 * 5.0)
+        assert np.array_equal(np.asarray(ood, bool), ood_ref.numpy()), key
+        assert loaded.meta["compensation"]["tables"] == spec.compensation.to_dict()["tables"]
         assert loaded.meta["compensation"]["terms"] == spec.compensation.to_dict()["terms"]
         assert (
             loaded.meta["compensation"]["not_compensable"][0]["effect"] == "sensor_periodic_error"

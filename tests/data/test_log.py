@@ -1,0 +1,29 @@
+"""The closed-loop log container (napas_gpt.data.log)."""
+
+import numpy as np
+import pytest
+
+from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.errors import NapasError
+
+
+def _log(n: int = 10, fs: float = 100.0) -> ClosedLoopLog:
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / fs
+    chans = [rng.standard_normal((n, 6)) for _ in range(5)]
+    return ClosedLoopLog(t, *chans, meta={"sample_rate": fs}, source="log.npz")
+
+
+def test_window_keeps_the_samples_and_times_in_it():
+    log = _log()
+    w = log.window(0.03, 0.07)
+    np.testing.assert_array_equal(w.t, log.t[3:7])
+    np.testing.assert_array_equal(w.f_fb, log.f_fb[3:7])
+    np.testing.assert_array_equal(w.q_cm, log.q_cm[3:7])
+    assert w.sample_rate == log.sample_rate
+    assert w.source == "log.npz[0.03..0.07 s]"
+
+
+def test_window_outside_the_log_is_a_one_line_error():
+    with pytest.raises(NapasError, match=r"log.npz: the window \[5.0, 6.0\) s holds fewer"):
+        _log().window(5.0, 6.0)
