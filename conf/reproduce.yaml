@@ -43,8 +43,7 @@ validation:          # section 6 (paper Tables 2-3): the deployed GP and the cla
     enabled: true
     variant: gp_paper  # which flown run: gp (the deployed GP) or gp_paper
     seed: 101          # noise and air-mount realisation of the held-out flight
-    window_s: [0.0, 90.0]  # the part of the run diagnosed [s] (null: all of it): its first two
-                           # moves (+y, diagonal) and dwells; the last two repeat them
+    window_s: null     # [t0, t1] s: diagnose only this part of the run (null: all of it)
     heldout:           # a second path on the same machine at the same speed (trajectory keys)
       vmax: 0.0023
       amax: 0.0025

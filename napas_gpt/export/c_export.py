@@ -259,7 +259,7 @@ def _table_constants(comp: CompensationSpec) -> dict[str, Any]:
         "tab_size": pairs(flat["size"], lambda v: str(int(v))),
         "tab_offset": ints(flat["offset"]),
         "tab_values": _array(flat["values"]),
-        "tab_supported": ints(flat["supported"].astype(np.int64)),
+        "tab_missing": _array((~flat["supported"]).astype(np.float64), per_line=8),
     }
 
 

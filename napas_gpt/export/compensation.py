@@ -405,7 +405,9 @@ class CompensationModule(nn.Module):
         self.tab_n2 = [2] if pad else [int(n) for n in flat["size"][:, 1]]
         self.tab_offset = [0] if pad else [int(o) for o in flat["offset"]]
         self.register_buffer("tab_values", torch.as_tensor(flat["values"]))
-        self.register_buffer("tab_supported", torch.as_tensor(flat["supported"]))
+        self.register_buffer(
+            "tab_missing", torch.as_tensor((~flat["supported"]).astype(np.float64))
+        )
         self.register_buffer("eye", torch.eye(6, dtype=torch.float64))
 
     def _tables(self, ref: Tensor, finite: Tensor) -> tuple[Tensor, Tensor]:
@@ -423,12 +425,12 @@ class CompensationModule(nn.Module):
             i2 = torch.clamp(torch.floor(g2), max=float(n2 - 2))
             f1, f2 = g1 - i1, g2 - i2
             k = self.tab_offset[t] + i1.long() * n2 + i2.long()
-            v = self.tab_values
-            value = (1.0 - f1) * (1.0 - f2) * v[k] + f1 * (1.0 - f2) * v[k + n2]
-            value = value + (1.0 - f1) * f2 * v[k + 1] + f1 * f2 * v[k + n2 + 1]
+            w00, w10, w01, w11 = (1.0 - f1) * (1.0 - f2), f1 * (1.0 - f2), (1.0 - f1) * f2, f1 * f2
+            v, no = self.tab_values, self.tab_missing
+            value = w00 * v[k] + w10 * v[k + n2] + w01 * v[k + 1] + w11 * v[k + n2 + 1]
+            missing = w00 * no[k] + w10 * no[k + n2] + w01 * no[k + 1] + w11 * no[k + n2 + 1]
             y = y + value.unsqueeze(1) * self.eye[self.tab_axis[t]]
-            ok = self.tab_supported
-            bad = bad | ~(ok[k] & ok[k + n2] & ok[k + 1] & ok[k + n2 + 1])
+            bad = bad | (missing > 0.01)  # UNSUPPORTED_WEIGHT (a literal for TorchScript)
         return y, bad
 
     def _evaluate(self, ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -14,9 +14,10 @@ values on a regular grid over two reference signals ``s1, s2`` (usually ``pos_x,
 
 with origin ``o`` and step ``h`` in the signals' SI units and ``V`` (n1, n2) in N (or N m).
 Outside the grid the edge value holds. ``supported`` (n1, n2) marks the nodes the fit had
-data next to: a sample whose cell has an unsupported corner is out of the table's domain
-(the compensation's out-of-domain flag), because a table learned along one path says
-nothing about the stage elsewhere, whatever value its smooth fill gives there.
+data next to: a sample that takes more than :data:`UNSUPPORTED_WEIGHT` of its value from
+unsupported nodes (the sum of their bilinear weights) is out of the table's domain (the
+compensation's out-of-domain flag), because a table learned along one path says nothing
+about the stage elsewhere, whatever value its smooth fill gives there.
 
 The evaluators live with the spec (:mod:`napas_gpt.export.compensation`): the literal
 :func:`table_value` here is the parity reference; the fast module and the C source read
@@ -35,7 +36,10 @@ from torch import Tensor
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
 
-__all__ = ["CompensationTable", "check_table", "flat_tables", "table_value"]
+__all__ = ["UNSUPPORTED_WEIGHT", "CompensationTable", "check_table", "flat_tables", "table_value"]
+
+UNSUPPORTED_WEIGHT = 0.01
+"""Largest share of a sample's value that may come from nodes without data [-]."""
 
 _FIELDS = {"axis", "signals", "origin", "step", "values", "supported", "effect", "note"}
 
@@ -160,15 +164,18 @@ def table_value(table: CompensationTable, s1: Tensor, s2: Tensor) -> tuple[Tenso
     i1, f1 = _cell((s1 - float(table.origin[0])) / float(table.step[0]), n1)
     i2, f2 = _cell((s2 - float(table.origin[1])) / float(table.step[1]), n2)
     v = torch.as_tensor(table.values, dtype=torch.float64)
-    ok = torch.as_tensor(table.supported)
-    value = (
-        (1 - f1) * (1 - f2) * v[i1, i2]
-        + f1 * (1 - f2) * v[i1 + 1, i2]
-        + (1 - f1) * f2 * v[i1, i2 + 1]
-        + f1 * f2 * v[i1 + 1, i2 + 1]
-    )
-    good = ok[i1, i2] & ok[i1 + 1, i2] & ok[i1, i2 + 1] & ok[i1 + 1, i2 + 1]
-    return value, ~good
+    missing = (~torch.as_tensor(table.supported)).double()
+    value = torch.zeros_like(s1)
+    unsupported = torch.zeros_like(s1)
+    for w, j1, j2 in (
+        ((1 - f1) * (1 - f2), i1, i2),
+        (f1 * (1 - f2), i1 + 1, i2),
+        ((1 - f1) * f2, i1, i2 + 1),
+        (f1 * f2, i1 + 1, i2 + 1),
+    ):
+        value = value + w * v[j1, j2]
+        unsupported = unsupported + w * missing[j1, j2]
+    return value, unsupported > UNSUPPORTED_WEIGHT
 
 
 def flat_tables(tables: list[CompensationTable], ref_signals: tuple[str, ...]) -> dict[str, Any]:

@@ -132,13 +132,14 @@ def test_table_is_bilinear_holds_its_edges_and_flags_unsupported_cells():
     supported = np.array([[True, True], [True, True], [True, False]])
     table = CompensationTable("z", ("pos_x", "pos_y"), [0.0, 0.0], [0.1, 0.2], values, supported)
     comp = make_comp(terms=[], tables=[table], ref_low=np.full(24, -1.0), ref_high=np.ones(24))
-    ref = np.zeros((5, 24))
+    ref = np.zeros((6, 24))
     x, y = REF_SIGNALS.index("pos_x"), REF_SIGNALS.index("pos_y")
-    ref[:, [x, y]] = [[0.05, 0.1], [0.1, 0.2], [-0.5, 0.05], [0.9, 0.9], [0.05, -0.1]]
+    ref[:, [x, y]] = [[0.05, 0.1], [0.1, 0.2], [-0.5, 0.05], [0.9, 0.9], [0.05, -0.1], [0.15, 0.1]]
     u, ood = reference_compensation(comp, ref)
-    # cell centre: mean of 0, 1, 2, 4; a node; x held at its edge; a corner cell; y held
-    np.testing.assert_allclose(u[:, 2].numpy(), [1.75, 4.0, 0.25, 5.0, 1.0], rtol=1e-15)
-    assert ood.tolist() == [False, True, False, True, False]
+    # a cell centre (the mean of 0, 1, 2, 4); a supported node; x held at its edge; the
+    # unsupported corner node (6, clamped to 5); y held; a cell a quarter unsupported
+    np.testing.assert_allclose(u[:, 2].numpy(), [1.75, 4.0, 0.25, 5.0, 1.0, 4.5], rtol=1e-15)
+    assert ood.tolist() == [False, False, False, True, False, True]
     fast_u, fast_ood = CompensationModule(comp)(torch.from_numpy(ref))
     np.testing.assert_allclose(fast_u.numpy(), u.numpy(), rtol=1e-15, atol=1e-15)
     assert torch.equal(fast_ood, ood)
