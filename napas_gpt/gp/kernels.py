@@ -126,7 +126,30 @@ class _Hyperparameter:
         kernel.initialize(**{self.raw: raw})
 
 
-class RBFPeriodicKernel(Kernel):
+class _UnbatchedKernel(Kernel):
+    """A kernel evaluated by :meth:`_evaluate` (the full matrix, or its diagonal).
+
+    ``last_dim_is_batch`` (deprecated in gpytorch >= 1.12, removed in 2.0) serves additive
+    structure over the input dimensions, which these kernels do not have: it raises.
+    """
+
+    def forward(
+        self,
+        x1: Tensor,
+        x2: Tensor,
+        diag: bool = False,
+        last_dim_is_batch: bool = False,
+        **params,
+    ) -> Tensor:
+        if last_dim_is_batch:
+            raise NotImplementedError(f"{type(self).__name__} does not support last_dim_is_batch")
+        return self._evaluate(x1, x2, diag)
+
+    def _evaluate(self, x1: Tensor, x2: Tensor, diag: bool) -> Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+
+class RBFPeriodicKernel(_UnbatchedKernel):
     r"""ARD RBF kernel times a shared-period periodic kernel, with an output scale (eq. 9).
 
     .. math::
@@ -260,18 +283,7 @@ class RBFPeriodicKernel(Kernel):
         self.input_scale = scale.expand(*self.batch_shape, 1, num_dims).clone()
 
     # --- evaluation --------------------------------------------------------------------
-    def forward(
-        self,
-        x1: Tensor,
-        x2: Tensor,
-        diag: bool = False,
-        last_dim_is_batch: bool = False,
-        **params,
-    ) -> Tensor:
-        if last_dim_is_batch:
-            # Deprecated in gpytorch >= 1.12 (removed in 2.0); the additive-structure use case
-            # does not apply to this kernel.
-            raise NotImplementedError("RBFPeriodicKernel does not support last_dim_is_batch")
+    def _evaluate(self, x1: Tensor, x2: Tensor, diag: bool) -> Tensor:
         if diag:
             return self._forward_diag(x1, x2)
         # One matmul of N x (3D + 2) features (class docstring, "Cost"), centred on the mean
@@ -314,7 +326,7 @@ def _cat_last(parts: list[Tensor]) -> Tensor:
     return torch.cat([p.expand(*batch, *p.shape[-2:]) for p in parts], dim=-1)
 
 
-class OffsetLinearKernel(Kernel):
+class OffsetLinearKernel(_UnbatchedKernel):
     r"""Linear kernel with a per-dimension variance and offset (second line of eq. 9).
 
     .. math::
@@ -363,16 +375,7 @@ class OffsetLinearKernel(Kernel):
     offset = _Hyperparameter(""":math:`c_v` (unconstrained), shape ``... x 1 x num_dims``.""")
     variance = _Hyperparameter(""":math:`\\sigma_v^2`, shape ``... x 1 x num_dims``.""")
 
-    def forward(
-        self,
-        x1: Tensor,
-        x2: Tensor,
-        diag: bool = False,
-        last_dim_is_batch: bool = False,
-        **params,
-    ) -> Tensor:
-        if last_dim_is_batch:
-            raise NotImplementedError("OffsetLinearKernel does not support last_dim_is_batch")
+    def _evaluate(self, x1: Tensor, x2: Tensor, diag: bool) -> Tensor:
         if self.num_dims > 1 and x1.shape[-1] != self.num_dims:
             raise RuntimeError(
                 f"OffsetLinearKernel(num_dims={self.num_dims}) got inputs with "
