@@ -39,7 +39,14 @@ AXES = AXIS_NAMES
 _Z = AXIS_NAMES.index("z")
 
 
-class EddyDamping(Candidate):
+class _DynamicCandidate(Candidate):
+    """A force candidate evaluated in the loop (its basis is a function of the loop state)."""
+
+    kind = "dynamic"
+    exogenous = False
+
+
+class EddyDamping(_DynamicCandidate):
     r"""Eddy-current forces from the magnets moving over conductive coil-array parts.
 
     .. math::
@@ -55,8 +62,6 @@ class EddyDamping(Candidate):
     """
 
     name = "eddy_damping"
-    kind = "dynamic"
-    exogenous = False
 
     def __init__(
         self,
@@ -81,7 +86,7 @@ class EddyDamping(Candidate):
         return place_columns(v, entries), None
 
 
-class ForceCrosstalk(Candidate):
+class ForceCrosstalk(_DynamicCandidate):
     r"""Force crosstalk: a force on ``targets`` proportional to the commanded ``sources``.
 
     .. math:: F_z = \kappa_x F_{x,\mathrm{cmd}} + \kappa_y F_{y,\mathrm{cmd}}
@@ -91,8 +96,6 @@ class ForceCrosstalk(Candidate):
     """
 
     name = "force_crosstalk"
-    kind = "dynamic"
-    exogenous = False
 
     def __init__(
         self,
@@ -119,7 +122,7 @@ class ForceCrosstalk(Candidate):
         return place_columns(u, [(t, u[..., s]) for t, s in self._pairs()]), None
 
 
-class ActuatorDelay(Candidate):
+class ActuatorDelay(_DynamicCandidate):
     r"""Actuator / computation delay on the whole commanded wrench.
 
     .. math:: F_\mathrm{applied}(t) = F_\mathrm{cmd}(t - \tau),\quad
@@ -132,8 +135,6 @@ class ActuatorDelay(Candidate):
     """
 
     name = "actuator_delay"
-    kind = "dynamic"
-    exogenous = False
 
     def __init__(
         self,
@@ -164,7 +165,7 @@ class ActuatorDelay(Candidate):
         return place_columns(u, []), place_offset(delayed - u, self.axes)
 
 
-class GainError(Candidate):
+class GainError(_DynamicCandidate):
     r"""Actuator gain error on the commanded wrench of ``axes`` (default z).
 
     .. math:: F_{a,\mathrm{applied}} = (1 + \varepsilon_a) F_{a,\mathrm{cmd}},\quad
@@ -175,8 +176,6 @@ class GainError(Candidate):
     """
 
     name = "gain_error"
-    kind = "dynamic"
-    exogenous = False
 
     def __init__(
         self,
