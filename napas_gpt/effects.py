@@ -85,8 +85,12 @@ class Effect(nn.Module):
             return self._zeros(x)
         return self.scale * self._term(x)
 
-    def _term(self, x: Any) -> Tensor:  # pragma: no cover - abstract
+    def force(self, x: Any) -> Tensor:  # pragma: no cover - abstract
+        """The force at ``x`` (the subclass says its shape and units)."""
         raise NotImplementedError
+
+    def _term(self, x: Any) -> Tensor:
+        return self.force(x)
 
     def _zeros(self, x: Any) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -96,12 +100,6 @@ class StaticEffect(Effect):
     """A static z force F(w) in newtons. Subclasses implement :meth:`force`."""
 
     kind = "static"
-
-    def force(self, w: Tensor) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _term(self, w: Tensor) -> Tensor:
-        return self.force(w)
 
     def _zeros(self, w: Tensor) -> Tensor:
         return torch.zeros(w.shape[:-1], dtype=w.dtype, device=w.device)
@@ -216,16 +214,11 @@ class LoopEffect(Effect):
 
 
 class DynamicEffect(LoopEffect):
-    """An additive wrench from the motion / commands. Subclasses implement :meth:`force`."""
+    """An additive wrench from the motion / commands. Subclasses implement :meth:`force`:
+    the wrench (B, T, 6) [N, N m] at a :class:`LoopState`, causal in time (module docstring).
+    """
 
     kind = "dynamic"
-
-    def force(self, state: LoopState) -> Tensor:  # pragma: no cover - abstract
-        """Additive wrench (B, T, 6) [N, N m]; causal in time (module docstring)."""
-        raise NotImplementedError
-
-    def _term(self, state: LoopState) -> Tensor:
-        return self.force(state)
 
 
 class SensorEffect(LoopEffect):
