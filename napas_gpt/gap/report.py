@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -218,6 +219,17 @@ def _ci(ci: Any) -> str:
     return f" [{ci[0]:.1f}, {ci[1]:.1f}]"
 
 
+def _section(title: str, columns: Sequence[str] = (), align: str = "") -> list[str]:
+    """The lines that open a markdown section ``title`` (with its ``#`` marks), then the
+    head of a table of ``columns`` if any, aligned by ``align`` (a letter a column: ``l``
+    left, ``r`` right, ``c`` centred)."""
+    lines = ["", title, ""]
+    if columns:
+        marks = {"l": "---", "r": "---:", "c": ":-:"}
+        lines += ["| " + " | ".join(columns) + " |", "|" + "".join(marks[a] + "|" for a in align)]
+    return lines
+
+
 def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Title, top effect, selection and shrink, with how the headline figures relate."""
     boot = d.get("bootstrap", {})
@@ -267,11 +279,8 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
 
 def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Per-axis verdicts, generic findings, confusion and selection frequency."""
-    lines = ["", "## Per-axis verdicts (test part)", ""]
-    lines += [
-        "| axis | verdict | named effects | generic terms | explained % [90 % CI] | note |",
-        "|---|---|---|---|---|---|",
-    ]
+    columns = ["axis", "verdict", "named effects", "generic terms", "explained % [90 % CI]", "note"]
+    lines = _section("## Per-axis verdicts (test part)", columns, "llllll")
     for axis, v in d.get("per_axis", {}).items():
         note = v.get("note", "")
         limit = v.get("detection_limit")
@@ -293,19 +302,19 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
         "in-sample, it names no effect."
     )
     findings = d.get("generic_findings", [])
-    lines += ["", "### Generic findings (not library effects)", ""]
+    lines += _section("### Generic findings (not library effects)")
     lines += [f"- {f['text']} ({f['share_pct']:.0f} % of the axis' gap)" for f in findings] or [
         "- none"
     ]
     boot = d.get("bootstrap", {})
     freq = {k: v for k, v in boot.get("selection_frequency", {}).items() if v > 0}
     if freq:
-        lines += ["", f"### Selection frequency over {boot.get('n_resamples', 0)} resamples", ""]
+        lines += _section(f"### Selection frequency over {boot.get('n_resamples', 0)} resamples")
         lines += [
             f"- `{k}`: {100 * v:.0f} %" for k, v in sorted(freq.items(), key=lambda kv: -kv[1])
         ]
     pairs = d.get("confusion_pairs", [])
-    lines += ["", "### Confounded pairs (whitened signature correlation > 0.9)", ""]
+    lines += _section("### Confounded pairs (whitened signature correlation > 0.9)")
     lines += [f"- `{p['a']}` ~ `{p['b']}`: {p['correlation']:+.3f}" for p in pairs] or ["- none"]
     return lines
 
@@ -313,8 +322,8 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
 def _md_limits(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Detection limits and the discrepancy model."""
     limits = d.get("detection_limits", {})
-    lines = ["", "## Detection limits (rms of the smallest detectable term, test part)", ""]
-    lines += ["| candidate | " + " | ".join(AXIS_NAMES) + " |", "|---|" + "---:|" * 6]
+    title = "## Detection limits (rms of the smallest detectable term, test part)"
+    lines = _section(title, ["candidate", *AXIS_NAMES], "l" + "r" * 6)
     for name, per_axis in limits.items():
         cells = []
         for axis in AXIS_NAMES:
@@ -331,7 +340,7 @@ def _md_limits(report: GapReport, d: dict[str, Any]) -> list[str]:
         "the selection's threshold; *unobservable*: the loop and whitening leave no signature.)"
     )
     disc = d.get("discrepancy", {})
-    lines += ["", "## Discrepancy model of what stays unexplained", ""]
+    lines += _section("## Discrepancy model of what stays unexplained")
     if not disc.get("fits"):
         lines.append("- no unexplained axis")
     for axis, fit in disc.get("fits", {}).items():
@@ -351,12 +360,10 @@ def _md_limits(report: GapReport, d: dict[str, Any]) -> list[str]:
 
 def _md_ranking(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Ranking table and the fitted parameters of the selected effects."""
-    lines: list[str] = []
-    lines += ["", "## Ranking (each candidate alone, fitted on training data)", ""]
-    lines += [
-        "| effect | kind | held-out explained % | total % | train % | z | significant |",
-        "|---|---|---:|---:|---:|---:|:-:|",
-    ]
+    columns = ["effect", "kind", "held-out explained %", "total %", "train %", "z", "significant"]
+    lines = _section(
+        "## Ranking (each candidate alone, fitted on training data)", columns, "llrrrrc"
+    )
     for r in report.ranking:
         lines.append(
             f"| `{r['effect']}` | {r['kind']} | {r['explained_heldout_pct']:.1f} | "
@@ -364,7 +371,7 @@ def _md_ranking(report: GapReport, d: dict[str, Any]) -> list[str]:
             f"{_fmt(r['z_score'])} | {'yes' if r['significant'] else 'no'} |"
         )
     if d["selected_params"]:
-        lines += ["", "## Fitted parameters of the selected effects", ""]
+        lines += _section("## Fitted parameters of the selected effects")
         stds = d.get("selected_params_std", {})
         for name, params in d["selected_params"].items():
             lines.append(f"- `{name}`: {format_parameters(params, stds.get(name, {}))}")
@@ -379,12 +386,15 @@ def _md_ranking(report: GapReport, d: dict[str, Any]) -> list[str]:
 
 def _md_before_after(report: GapReport, d: dict[str, Any]) -> list[str]:
     """The held-out gap before / after, per axis."""
-    lines: list[str] = []
-    lines += ["", "## Gap before / after (held-out)", ""]
-    lines += [
-        "| axis | error rms before | after | force rms before [N] | after [N] | shrink of the excess % |",
-        "|---|---:|---:|---:|---:|---:|",
+    columns = [
+        "axis",
+        "error rms before",
+        "after",
+        "force rms before [N]",
+        "after [N]",
+        "shrink of the excess %",
     ]
+    lines = _section("## Gap before / after (held-out)", columns, "lrrrrr")
     for a, row in d["shrink"]["per_axis"].items():
         unit = " um" if a in ("x", "y", "z") else " urad"
         lines.append(
@@ -396,29 +406,25 @@ def _md_before_after(report: GapReport, d: dict[str, Any]) -> list[str]:
 
 def _md_where(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Where the gap lies on the real log: axis, phase, band, regressors."""
-    lines: list[str] = []
     loc = report.localization
-    lines += ["", "## Where the gap lies (real log)", "", "### By axis", ""]
-    lines += [
-        "| axis | error rms | force rms [N] | excess over noise | gap |",
-        "|---|---:|---:|---:|:-:|",
-    ]
+    columns = ["axis", "error rms", "force rms [N]", "excess over noise", "gap"]
+    lines = ["", "## Where the gap lies (real log)", *_section("### By axis", columns, "lrrrc")]
     for a, row in loc["by_axis"].items():
         unit = " um" if a in ("x", "y", "z") else " urad"
         lines.append(
             f"| {a} | {_fmt(row['error_rms'], unit, 1e6)} | {_fmt(row['force_rms'])} | "
             f"{_fmt(row['excess_over_noise'])} | {'yes' if row['gap_present'] else 'no'} |"
         )
-    lines += ["", "### By phase (display-band force rms [N])", ""]
-    lines += ["| phase | share | x | y | z |", "|---|---:|---:|---:|---:|"]
+    columns = ["phase", "share", "x", "y", "z"]
+    lines += _section("### By phase (display-band force rms [N])", columns, "lrrrr")
     for name, row in loc["by_phase"].items():
         fr = row["force_rms"]
         lines.append(
             f"| {name} | {100 * row['fraction']:.0f} % | {_fmt(fr['x'])} | {_fmt(fr['y'])} | {_fmt(fr['z'])} |"
         )
-    lines += ["", "### By band (share of the excess over the noise floor)", ""]
     bands = list(next(iter(loc["by_band"].values())).keys())
-    lines += ["| axis | " + " | ".join(bands) + " |", "|---|" + "---:|" * len(bands)]
+    title = "### By band (share of the excess over the noise floor)"
+    lines += _section(title, ["axis", *bands], "l" + "r" * len(bands))
     for a in ("x", "y", "z"):
         row = loc["by_band"][a]
         lines.append(
@@ -427,7 +433,7 @@ def _md_where(report: GapReport, d: dict[str, Any]) -> list[str]:
             + " |"
         )
     coh = loc["coherence"]
-    lines += ["", "### Strongest regressors (correlation with the display-band gap)", ""]
+    lines += _section("### Strongest regressors (correlation with the display-band gap)")
     lines.append(
         f"- pitch estimated from the z gap: {_fmt(coh['pitch_estimate_m'], ' mm', 1e3)} "
         f"(R^2 {_fmt(coh['pitch_r2_z'])})"
@@ -442,9 +448,8 @@ def _md_where(report: GapReport, d: dict[str, Any]) -> list[str]:
 
 def _md_data_and_rule(report: GapReport, d: dict[str, Any]) -> list[str]:
     """The data, the sim, the significance rule, figures and timing."""
-    lines: list[str] = []
     data = d["data"]
-    lines += ["", "## Data", ""]
+    lines = _section("## Data")
     for key in ("real", "heldout"):
         info = data.get(key)
         if not info:
