@@ -21,6 +21,7 @@ from napas_gpt.export.from_gp import spec_from_posterior
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.sparse import SubsetOfRegressors
 from napas_gpt.gp.train import TrainConfig, train_exact
+from napas_gpt.sim.trajectory import Trajectory, xy_path
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import Twin, build_twin
@@ -129,3 +130,9 @@ def term_coefficient(terms: Sequence[Any], axis: str, monomial: Mapping[str, int
     """The summed coefficient of the compensation ``terms`` on ``axis`` with ``monomial``
     (:class:`~napas_gpt.export.compensation.CompensationTerm`), 0 if none."""
     return sum(t.coefficient for t in terms if t.axis == axis and t.monomial == monomial)
+
+
+def validation_move(waypoints: Any, ts: float, **kw: Any) -> Trajectory:
+    """:func:`~napas_gpt.sim.trajectory.xy_path` at the validation scans' limits: 50 mm/s,
+    0.5 m/s^2, 10 m/s^3 and 500 m/s^4 along the path (``kw``: its keyword arguments)."""
+    return xy_path(waypoints, 0.05, 0.5, 10.0, 500.0, ts, **kw)

@@ -11,6 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from napas_gpt.config import register_all
+from napas_gpt.sim.control import design_controller
 from napas_gpt.testing import quick_exact_model, small_twin_split
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
@@ -32,6 +33,12 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def controller():
+    """The paper's 9.5 Hz, 2 kHz validation controller (:func:`design_controller`'s default)."""
+    return design_controller()
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,6 @@ from gap_helpers import load_bench
 
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap import diagnose
-from napas_gpt.sim.control import design_controller
 
 
 @pytest.fixture(scope="session")
@@ -29,11 +28,6 @@ def quick_case(bench):
         return _CASES[name]
 
     return get
-
-
-@pytest.fixture(scope="session")
-def controller():
-    return design_controller()
 
 
 def _with_dropout(log: ClosedLoopLog, start: int, stop: int) -> ClosedLoopLog:

@@ -17,7 +17,7 @@ from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.sim_model import SimModel, resimulate
 from napas_gpt.gap.terms import exogenous_term
 from napas_gpt.sim.control import rigid_body_feedforward
-from napas_gpt.sim.trajectory import xy_path
+from napas_gpt.testing import validation_move
 
 ROOT = Path(__file__).resolve().parents[2]
 FS = CONTROL_RATE_HZ
@@ -49,15 +49,8 @@ def synthetic_log(
     ``effect``) of the "real" stage; ``noise`` [m] white measurement noise on every axis.
     """
     ts = 1.0 / controller.fs
-    traj = xy_path(
-        np.array([[0.02, 0.02], [0.05, 0.04]]),
-        0.05,
-        0.5,
-        10.0,
-        500.0,
-        ts,
-        lead_in=0.2,
-        lead_out=max(seconds - 1.0, 0.1),
+    traj = validation_move(
+        np.array([[0.02, 0.02], [0.05, 0.04]]), ts, lead_in=0.2, lead_out=max(seconds - 1.0, 0.1)
     )
     n = len(traj)
     ref = np.zeros((n, 6))

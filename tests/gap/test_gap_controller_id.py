@@ -22,7 +22,7 @@ from napas_gpt.sim.control import controller_meta, design_controller
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.lti_controller import LTIAxisController, LTIStageController
 from napas_gpt.sim.plant import RigidBodyPlant
-from napas_gpt.sim.trajectory import xy_path
+from napas_gpt.testing import validation_move
 
 FS = 5000.0
 
@@ -61,10 +61,9 @@ def notched():
     """A 5 kHz log of the notched controller (the simulator writes its sos into the meta)
     with interferometer noise, and that noise as a re-simulation term."""
     design, stage = _notched_stage()
-    traj = xy_path(
-        np.array([[0.02, 0.02], [0.05, 0.04]]), 0.05, 0.5, 10.0, 500.0, 1 / FS,
-        lead_in=0.2, lead_out=0.5,
-    )  # fmt: skip
+    traj = validation_move(
+        np.array([[0.02, 0.02], [0.05, 0.04]]), 1 / FS, lead_in=0.2, lead_out=0.5
+    )
     plant = RigidBodyPlant(position_noise=(5e-9,) * 3 + (5e-8,) * 3)
     result = simulate(traj, stage, plant, seed=0)
     noise = (result.q_meas - result.q)[0].numpy()

@@ -13,20 +13,12 @@ from napas_gpt.gap.generic_candidates import Offset
 from napas_gpt.gap.local_map import local_map_columns, map_force_rms, project_part
 from napas_gpt.gap.noise import estimate_noise
 from napas_gpt.gap.signals import signals_from_log
-from napas_gpt.sim.trajectory import xy_path
+from napas_gpt.testing import validation_move
 
 
 def _moving_signals(n_extra: float = 1.0):
-    traj = xy_path(
-        np.array([[0.02, 0.02], [0.07, 0.03], [0.05, 0.07]]),
-        0.05,
-        0.5,
-        10.0,
-        500.0,
-        1.0 / FS,
-        lead_in=0.2,
-        lead_out=n_extra,
-    )
+    waypoints = np.array([[0.02, 0.02], [0.07, 0.03], [0.05, 0.07]])
+    traj = validation_move(waypoints, 1.0 / FS, lead_in=0.2, lead_out=n_extra)
     n = len(traj)
     ref = np.zeros((n, 6))
     ref[:, :2] = traj.pos

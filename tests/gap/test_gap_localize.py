@@ -19,22 +19,14 @@ from napas_gpt.gap.localize import (
 )
 from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.signals import signals_from_log
-from napas_gpt.sim.trajectory import Phase, xy_path
+from napas_gpt.sim.trajectory import Phase
+from napas_gpt.testing import validation_move
 
 
 def test_phases_follow_the_reference():
     ts = 5e-4
-    traj = xy_path(
-        np.array([[0.02, 0.02], [0.05, 0.02], [0.05, 0.05]]),
-        0.05,
-        0.5,
-        10.0,
-        500.0,
-        ts,
-        dwell=0.5,
-        lead_in=0.2,
-        lead_out=0.6,
-    )
+    waypoints = np.array([[0.02, 0.02], [0.05, 0.02], [0.05, 0.05]])
+    traj = validation_move(waypoints, ts, dwell=0.5, lead_in=0.2, lead_out=0.6)
     n = len(traj)
     ref = np.zeros((n, 6))
     ref[:, :2] = traj.pos

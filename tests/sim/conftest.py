@@ -1,4 +1,4 @@
-"""Fixtures of the simulator tests: the 9.5 Hz stage controller, a short move, a short
+"""Fixtures of the simulator tests: one thread, a short move, a short
 validation config and its small predictor."""
 
 from __future__ import annotations
@@ -7,7 +7,6 @@ import pytest
 from omegaconf import OmegaConf
 from sim_helpers import SHORT
 
-from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.trajectory import xy_path
 from napas_gpt.testing import quick_predictor
 from napas_gpt.twin.plant import build_twin
@@ -19,11 +18,6 @@ TS = 1.0 / FS
 @pytest.fixture(scope="module", autouse=True)
 def _single_thread(single_thread):
     """Every simulator test module runs on one torch thread (``tests/conftest.py``)."""
-
-
-@pytest.fixture(scope="module")
-def controller():
-    return design_controller(9.5, FS)
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,10 @@ import torch
 from napas_gpt.constants import GRAVITY, NAPAS_MASS
 from napas_gpt.effects import LoopState
 from napas_gpt.errors import NapasError
-from napas_gpt.sim.control import design_controller
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.solver import LoopOptions
-from napas_gpt.sim.trajectory import xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.testing import validation_move
 from napas_gpt.twin.loop_effects import SensorPeriodicError
 from napas_gpt.twin.misspecified_effects import (
     AmplifierLag,
@@ -51,16 +50,9 @@ ALL = (
 
 
 @pytest.fixture(scope="module")
-def controller():
-    return design_controller()
-
-
-@pytest.fixture(scope="module")
 def move():
     """25 mm +x, 15 mm +y at up to 50 mm/s (the validation speeds), ~1.3 s."""
-    return xy_path(
-        [[0.02, 0.02], [0.045, 0.035]], 0.05, 0.5, 10.0, 500.0, TS, lead_in=0.2, lead_out=0.4
-    )
+    return validation_move([[0.02, 0.02], [0.045, 0.035]], TS, lead_in=0.2, lead_out=0.4)
 
 
 @pytest.fixture(scope="module")
@@ -302,7 +294,7 @@ def test_coloured_noise_is_pink_with_the_given_rms(light, controller, move, nois
 
 
 def test_fixed_point_equals_dense_loop(light, controller):
-    short = xy_path([[0.03, 0.03], [0.034, 0.033]], 0.05, 0.5, 10.0, 500.0, TS, lead_in=0.02)
+    short = validation_move([[0.03, 0.03], [0.034, 0.033]], TS, lead_in=0.02)
     effects = [
         QuadraticDrag(),
         AmplifierLag(),
