@@ -331,20 +331,22 @@ def _adam_loop(
     return history
 
 
+def _maximise(
+    model: Any, objective: Any, steps: int, lr: float, name: str, progress: bool
+) -> list[float]:
+    """:func:`_adam_loop` on ``-objective()`` of a sparse model, labelled ``name`` and its
+    number of inducing points M."""
+    label = f"{name} (M={model.num_inducing})"
+    return _adam_loop(model, lambda: -objective(), steps, lr, label=label, progress=progress)
+
+
 def fit_sr_hyperparameters(
     model: SubsetOfRegressors, steps: int = 100, lr: float = 0.01, *, progress: bool = False
 ) -> list[float]:
     """Maximise the SR marginal likelihood over the kernel and noise hyperparameters
     (inducing points fixed) with Adam, in place. Returns the loss (-mll/N) history."""
     model.train()
-    return _adam_loop(
-        model,
-        lambda: -model.marginal_log_likelihood(),
-        steps,
-        lr,
-        label=f"SR hypers (M={model.num_inducing})",
-        progress=progress,
-    )
+    return _maximise(model, model.marginal_log_likelihood, steps, lr, "SR hypers", progress)
 
 
 class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
@@ -472,13 +474,6 @@ def fit_sgpr(
     ``train_inducing=False``) with Adam, in place. Returns (loss history, seconds)."""
     t0 = time.perf_counter()
     model.covar_module.inducing_points.requires_grad_(train_inducing)
-    history = _adam_loop(
-        model,
-        lambda: -model.collapsed_bound(),
-        iters,
-        lr,
-        label=f"SGPR (M={model.num_inducing})",
-        progress=progress,
-    )
+    history = _maximise(model, model.collapsed_bound, iters, lr, "SGPR", progress)
     model.eval()
     return history, time.perf_counter() - t0
