@@ -20,12 +20,18 @@ import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from napas_gpt.constants import PAPER_FLOWN_BFR
-from napas_gpt.data.log import load_log, save_log
+from napas_gpt.constants import AXIS_NAMES, PAPER_FLOWN_BFR
+from napas_gpt.data.log import ClosedLoopLog, load_log, save_log
+from napas_gpt.export.compensation import CompensationTable, reference_compensation
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.spec import load_spec
 from napas_gpt.gap import diagnose, write_report
-from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
+from napas_gpt.gap.compensation import (
+    compensation_from_report,
+    log_reference_signals,
+    report_masses,
+)
+from napas_gpt.gap.map_correction import fit_map_correction
 from napas_gpt.gap.report import GapReport, verdict_markdown
 from napas_gpt.io import atomic_write_json
 from napas_gpt.report.markdown import Report
@@ -148,9 +154,10 @@ def validation_diagnosis(
     predictor = Path(validation["extra_predictors"].get(variant) or validation["predictor"])
     vcfg = machine_config(cfg)
     gap_out = out / "sim" / "gap"
-    real = load_log(out / "sim" / f"log_{variant}.npz")
+    flown = load_log(out / "sim" / f"log_{variant}.npz")
+    real = flown
     if dcfg.get("window_s") is not None:
-        real = real.window(*(float(t) for t in dcfg.window_s))
+        real = flown.window(*(float(t) for t in dcfg.window_s))
     heldout_traj = config_section(dcfg, "heldout", TrajectoryConfig, "validation.diagnosis.heldout")
     heldout = simulate_logs(vcfg, {"heldout": heldout_traj}, predictor, seed=int(dcfg.seed))[
         "heldout"
@@ -171,7 +178,7 @@ def validation_diagnosis(
     ]
     lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
     closed = _compensate(
-        cfg, vcfg, validation, result, real, predictor, specs[variant], gap_out, variant
+        cfg, vcfg, validation, result, (flown, heldout), predictor, specs[variant], gap_out
     )
     lines += closed.pop("lines")
     text = (
@@ -211,8 +218,13 @@ def _comp_keys(flown: dict[str, Any]) -> dict[str, Any]:
     and ``reduction_<norm>_comp_pct`` for the GP plus the compensation, and
     ``<norm>_oracle_every_effect`` / ``reduction_l2_oracle_every_effect_pct`` for the oracle
     that also compensates every true loop effect (the validation's own ``oracle_*`` knows
-    the static disturbance only) [m, %]."""
-    out: dict[str, Any] = {}
+    the static disturbance only) [m, %]; ``comp_flight_seed`` and the ``none`` / GP runs of
+    that flight as ``<norm>_none_comp_flight``, ``<norm>_gp_comp_flight`` (the reductions
+    are against the same flight's ``none``)."""
+    out: dict[str, Any] = {"comp_flight_seed": flown["flight_seed"]}
+    for v in ("none", "gp"):
+        for k in ("l2", "linf", "l2cv"):
+            out[f"{k}_{v}_comp_flight"] = flown[f"{k}_{v}"]
     for k in ("l2", "linf", "l2cv"):
         out[f"{k}_comp"] = flown[f"{k}_comp"]
         out[f"reduction_{k}_comp_pct"] = reduction_pct(flown[f"{k}_none"], flown[f"{k}_comp"])
@@ -221,26 +233,95 @@ def _comp_keys(flown: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _map_correction(
+    mcfg: Any, result: GapReport, flown: ClosedLoopLog, signals: np.ndarray
+) -> tuple[list[CompensationTable], dict[str, Any]]:
+    """The in-motion map correction (:mod:`napas_gpt.gap.map_correction`) of each axis on
+    which the diagnosis found the learned static map's error, fitted along the whole flown
+    log beside the named effects' terms; ``([], {})`` when off or not found."""
+    axes = sorted(
+        {
+            f["axis"]
+            for f in result.details.get("generic_findings", [])
+            if str(f.get("term", "")).startswith("static_map")
+        }
+    )
+    if mcfg is None or not bool(mcfg.enabled) or not axes:
+        return [], {}
+    terms_only = compensation_from_report(result, signals)
+    other = reference_compensation(terms_only, signals)[0].numpy()
+    masses = report_masses(result)
+    tables, fits = [], {}
+    for axis in axes:
+        table, fit = fit_map_correction(
+            flown,
+            axis=axis,
+            mass=masses[AXIS_NAMES.index(axis)],
+            spacing_m=float(mcfg.spacing_m),
+            smoothing=float(mcfg.smoothing),
+            other=other,
+        )
+        tables.append(table)
+        fits[axis] = {**fit, "spacing_m": float(mcfg.spacing_m)}
+    return tables, fits
+
+
+def _table_lines(fits: dict[str, Any], heldout_ood: float | None) -> list[str]:
+    lines = []
+    for axis, fit in fits.items():
+        lines.append(
+            f"- the learned map's error on {axis} is compensated along this path: a "
+            f"{1e3 * fit['spacing_m']:g} mm table over the reference x-y ({fit['supported_nodes']}"
+            f" of {fit['nodes']} nodes with data), fitted on the whole flown run to the force "
+            f"the feedforward missed ({fit['missed_rms']:.3g} N rms, wideband noise included; "
+            f"the table supplies {fit['table_rms']:.3g} N rms along the run). It holds on the "
+            "path it was learned on only: "
+            + (
+                f"{100 * heldout_ood:.0f} % of the held-out path lies outside its domain."
+                if heldout_ood is not None
+                else "elsewhere it is out of its domain."
+            )
+        )
+    return lines
+
+
 def _compensate(
     cfg: DictConfig,
     vcfg: DictConfig,
     validation: dict[str, Any],
     result: GapReport,
-    real: Any,
+    logs: tuple[ClosedLoopLog, ClosedLoopLog],
     predictor: Path,
     spec_path: Path,
     gap_out: Path,
-    variant: str,
 ) -> dict[str, Any]:
     """The diagnosed compensable effects beside the GP, flown again on the validation
     trajectory (GP alone | GP + compensation | oracle): report lines, and the ``_comp``
-    keys added to ``validation`` and its ``metrics.json``."""
-    comp = compensation_from_report(result, log_reference_signals(real))
+    keys added to ``validation`` and its ``metrics.json``.
+
+    ``logs``: the flown run of ``validation.diagnosis.variant`` (whole) and the held-out
+    flight. With ``validation.diagnosis.compensation_seed`` the four runs are flown again
+    with that seed (new noise and air-mount motion: what a table learned from the first
+    run cannot have learned); without it, none and the GP are the validation's own runs.
+    """
+    dcfg = cfg.validation.diagnosis
+    variant = str(dcfg.variant)
+    flown_log, heldout = logs
+    signals = log_reference_signals(flown_log)
+    tables, fits = _map_correction(dcfg.get("map_correction"), result, flown_log, signals)
+    comp = compensation_from_report(result, signals, tables=tables)
     out: dict[str, Any] = {
-        "terms": [t.label() for t in comp.terms],
+        "terms": [t.label() for t in comp.terms] + [t.label() for t in comp.tables],
         "not_compensable": comp.not_compensable,
+        "map_correction": fits,
     }
-    if not comp.terms:
+    table_lines: list[str] = []
+    if fits:
+        only_tables = dataclasses.replace(comp, terms=[])
+        ood = reference_compensation(only_tables, log_reference_signals(heldout))[1]
+        out["heldout_out_of_domain_fraction"] = float(ood.double().mean())
+        table_lines = _table_lines(fits, out["heldout_out_of_domain_fraction"])
+    if not comp.terms and not comp.tables:
         out["lines"] = [
             "- compensation: the diagnosis names no effect a feedforward can compensate"
             + (
@@ -258,20 +339,27 @@ def _compensate(
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
     exported = export_all(spec, gap_out / "compensated", formats=["torchscript"])
     trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
-    # The validation flew none and this GP with the same seed and shared noise already.
-    flown = fly_compensated(
-        vcfg,
-        trajectory,
-        predictor,
-        exported["torchscript"],
-        seed=int(cfg.get("seed", 0) or 0),
-        variants=("comp", "oracle"),
-    )
-    flown.update(_flown_before(validation, gap_out.parent, variant))
+    seed = dcfg.get("compensation_seed")
+    if seed is None:
+        # The validation flew none and this GP with the same seed and shared noise already.
+        flown = fly_compensated(
+            vcfg,
+            trajectory,
+            predictor,
+            exported["torchscript"],
+            seed=int(cfg.get("seed", 0) or 0),
+            variants=("comp", "oracle"),
+        )
+        flown.update(_flown_before(validation, gap_out.parent, variant))
+    else:
+        flown = fly_compensated(
+            vcfg, trajectory, predictor, exported["torchscript"], seed=int(seed)
+        )
+    out["flight_seed"] = int(cfg.get("seed", 0) or 0) if seed is None else int(seed)
     for v in ("gp", "comp", "oracle"):
         flown[f"reduction_l2_{v}_pct"] = reduction_pct(flown["l2_none"], flown[f"l2_{v}"])
     out.update({f"{k}": v for k, v in flown.items()})
-    validation.update(_comp_keys(flown))
+    validation.update(_comp_keys(out))
     atomic_write_json(gap_out.parent / "metrics.json", validation)
     share = (
         100.0 * flown["reduction_l2_comp_pct"] / flown["reduction_l2_oracle_pct"]
@@ -279,9 +367,15 @@ def _compensate(
         else None
     )
     out["comp_share_of_oracle_pct"] = share
-    out["lines"] = [
-        f"- compensation ({len(comp.terms)} terms, `sim/gap/compensated/predictor.pt`), flown "
-        f"again on the validation trajectory: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
+    again = (
+        "with the validation's own noise and air-mount motion"
+        if seed is None
+        else f"with new noise and air-mount motion (seed {int(seed)}; none and the GP flown again)"
+    )
+    out["lines"] = table_lines + [
+        f"- compensation ({len(comp.terms)} terms, {len(comp.tables)} tables, "
+        f"`sim/gap/compensated/predictor.pt`), flown again on the validation trajectory "
+        f"{again}: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
         f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
         f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "
         f"(the true map and every true loop effect compensated) {_um(flown['l2_oracle'])} "

@@ -34,7 +34,7 @@ import numpy as np
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.errors import NapasError
-from napas_gpt.export.compensation import CompensationSpec, CompensationTerm
+from napas_gpt.export.compensation import CompensationSpec, CompensationTable, CompensationTerm
 from napas_gpt.gap.candidates import BUILTIN
 from napas_gpt.gap.core import GapReport
 from napas_gpt.gap.loop_candidates import ActuatorDelay, EddyDamping, ForceCrosstalk, GainError
@@ -56,6 +56,7 @@ __all__ = [
     "compensation_from_report",
     "effect_compensation",
     "log_reference_signals",
+    "report_masses",
 ]
 
 STATIC_REASON = (
@@ -118,6 +119,7 @@ def _spec(
     masses: Sequence[float],
     reference_signals: Any,
     metadata: Mapping[str, Any],
+    tables: Sequence[CompensationTable] = (),
 ) -> CompensationSpec:
     terms: list[CompensationTerm] = []
     left: list[dict[str, str]] = []
@@ -127,7 +129,9 @@ def _spec(
         if reason is not None:
             left.append({"effect": name, "reason": reason})
     meta = {"masses": [float(m) for m in masses], **dict(metadata)}
-    return compensation_spec(terms, reference_signals, not_compensable=left, metadata=meta)
+    return compensation_spec(
+        terms, reference_signals, not_compensable=left, metadata=meta, tables=tables
+    )
 
 
 def compensation_from_fitted(
@@ -172,25 +176,34 @@ def identified_parameters(
     return out
 
 
+def report_masses(report: GapReport) -> list[float]:
+    """The report's sim controller masses (the feedforward's) [kg, kg m^2]."""
+    try:
+        return [float(m) for m in report.details["sim"]["controller"]["masses"]]
+    except (KeyError, TypeError):
+        raise NapasError(
+            "compensation_from_report: the report has no sim controller masses"
+        ) from None
+
+
 def compensation_from_report(
-    report: GapReport, reference_signals: Any, *, masses: Sequence[float] | None = None
+    report: GapReport,
+    reference_signals: Any,
+    *,
+    masses: Sequence[float] | None = None,
+    tables: Sequence[CompensationTable] = (),
 ) -> CompensationSpec:
     """The compensation of a :func:`~napas_gpt.gap.core.diagnose` report's named effects
     (selected and partial, with their fitted parameters; a selected effect's parameters
-    that the logs do not identify, :func:`identified_parameters`, are compensated as 0).
+    that the logs do not identify, :func:`identified_parameters`, are compensated as 0),
+    plus ``tables`` (e.g. :func:`~napas_gpt.gap.map_correction.fit_map_correction`).
 
-    ``masses`` default to the report's sim controller masses (the feedforward's); the
-    report does not record an actuator delay's axes, so it is applied on all axes (the
-    candidate's default).
+    ``masses`` default to :func:`report_masses`; the report does not record an actuator
+    delay's axes, so it is applied on all axes (the candidate's default).
     """
     details = report.details
     if masses is None:
-        try:
-            masses = [float(m) for m in details["sim"]["controller"]["masses"]]
-        except (KeyError, TypeError):
-            raise NapasError(
-                "compensation_from_report: the report has no sim controller masses"
-            ) from None
+        masses = report_masses(report)
     stds = details.get("selected_params_std", {})
     named = [
         (name, identified_parameters(params, stds.get(name, {})))
@@ -199,4 +212,4 @@ def compensation_from_report(
     named += [(p["effect"], p["params"]) for p in details.get("partial", [])]
     effects = [(name, name, params, AXIS_NAMES) for name, params in named]
     meta = {"source": "gap diagnosis report", "top_effect": report.top_effect}
-    return _spec(effects, masses, reference_signals, meta)
+    return _spec(effects, masses, reference_signals, meta, tables)

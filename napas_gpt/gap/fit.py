@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.optimize
@@ -369,6 +371,21 @@ def _train_ssr(blocks: list[Block], train: PartData) -> float:
     return LinearFit(train).solve(blocks)[1]
 
 
+SEARCH_THREADS = 2
+"""Threads that evaluate the points of a coarse nonlinear grid. Each point is a basis on the
+whole training part, whitened (numpy and scipy's filters, which release the GIL): on a
+long log this is most of the diagnosis. The points are independent, so the result does
+not depend on the number of threads."""
+
+
+def _grid_values(objective: Any, grid: FloatArray) -> list[float]:
+    """``[objective(g) for g in grid]``, on :data:`SEARCH_THREADS` threads."""
+    if SEARCH_THREADS <= 1 or len(grid) < 2:
+        return [objective(g) for g in grid]
+    with ThreadPoolExecutor(max_workers=min(SEARCH_THREADS, len(grid))) as pool:
+        return list(pool.map(objective, grid))
+
+
 def search_nonlinear(
     cand: Candidate,
     start: Mapping[str, float] | None,
@@ -401,7 +418,7 @@ def search_nonlinear(
             a, b = max(lo, nl[name] - 2 * step), min(hi, nl[name] + 2 * step)
         else:
             grid = np.asarray(cand.nonlinear_grid(name), dtype=np.float64)
-            values = [objective(g) for g in grid]
+            values = _grid_values(objective, grid)
             i = int(np.argmin(values))
             a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
             nl[name] = float(grid[i])

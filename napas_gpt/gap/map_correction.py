@@ -94,8 +94,9 @@ def fit_map_correction(
 ) -> tuple[CompensationTable, dict[str, float]]:
     """The table ``T`` on ``axis`` over the reference ``signals`` (two positions, node
     ``spacing_m`` [m]) that cancels what the feedforward missed along ``log`` (module
-    docstring), and its fit: ``missed_rms`` and ``left_rms`` [N] (in-sample, the samples
-    used), ``samples``, ``nodes``, ``supported_nodes``.
+    docstring), and its fit: ``missed_rms``, ``table_rms`` (the table along the log) and
+    ``left_rms`` [N] (in-sample, about the mean, over the samples used; what is left is
+    mostly the wideband noise no table follows), ``samples``, ``nodes``, ``supported_nodes``.
 
     ``mass``: the axis' feedforward mass [kg]; ``other`` (T, 6): the rest of the
     compensation along the log [N, N m] (None: nothing else); ``smoothing``: ``lambda``.
@@ -137,9 +138,11 @@ def fit_map_correction(
     normal = normal + 1e-12 * len(y) * identity(normal.shape[0])
     values = spsolve(normal.tocsc(), design.T @ y)
     supported = np.asarray(np.abs(design).sum(axis=0)).ravel() > 0
+    along = design @ values
     fit = {
         "missed_rms": float(np.sqrt(np.mean((y - y.mean()) ** 2))),
-        "left_rms": float(np.sqrt(np.mean((y - design @ values) ** 2))),
+        "table_rms": float(np.sqrt(np.mean((along - along.mean()) ** 2))),
+        "left_rms": float(np.sqrt(np.mean((y - along) ** 2))),
         "samples": int(keep.sum()),
         "nodes": int(values.size),
         "supported_nodes": int(supported.sum()),

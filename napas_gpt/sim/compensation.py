@@ -38,6 +38,7 @@ from napas_gpt.data.statistics import CLAMP_FACTOR
 from napas_gpt.errors import NapasError
 from napas_gpt.export.compensation import (
     CompensationSpec,
+    CompensationTable,
     CompensationTerm,
     reference_compensation,
     signal_box,
@@ -135,15 +136,18 @@ def compensation_spec(
     metadata: Mapping[str, Any] | None = None,
     clamp_factor: float = CLAMP_FACTOR,
     margin: float = BOX_MARGIN,
+    tables: Sequence[CompensationTable] = (),
 ) -> CompensationSpec:
-    """The spec of ``terms`` with the box of ``reference_signals`` (N, 24) (widened by
-    ``margin`` of its width) and a clamp of ``clamp_factor`` times the largest ``|u_comp|``
-    along them per axis (at least :data:`CLAMP_FLOOR`), as the GP's clamp is a multiple
-    of its training range."""
+    """The spec of ``terms`` and ``tables`` with the box of ``reference_signals`` (N, 24)
+    (widened by ``margin`` of its width) and a clamp of ``clamp_factor`` times the largest
+    ``|u_comp|`` along them per axis (at least :data:`CLAMP_FLOOR`), as the GP's clamp is a
+    multiple of its training range."""
     ref = np.asarray(reference_signals, dtype=np.float64).reshape(-1, 24)
     low, high = signal_box(ref)
     low, high = low - margin * (high - low), high + margin * (high - low)
-    wide = CompensationSpec(list(terms), low, high, np.full(len(AXIS_NAMES), 1e300))
+    wide = CompensationSpec(
+        list(terms), low, high, np.full(len(AXIS_NAMES), 1e300), tables=list(tables)
+    )
     u, _ = reference_compensation(wide, ref)
     peak = np.abs(u.numpy()).max(axis=0)
     clamp = np.maximum(float(clamp_factor) * peak, CLAMP_FLOOR)
@@ -154,6 +158,7 @@ def compensation_spec(
         clamp,
         [dict(e) for e in not_compensable],
         dict(metadata or {}),
+        list(tables),
     )
 
 
