@@ -45,11 +45,10 @@ validation:          # section 6 (paper Tables 2-3): the deployed GP and the cla
     seed: 101          # noise and air-mount realisation of the held-out flight
     window_s: null     # [t0, t1] s: diagnose only this part of the run (null: all of it)
     map_correction:    # where the diagnosis finds the learned map's error (generic finding): a
-      enabled: true    # table over the reference x-y learned from the whole flown run
+      enabled: true    # table over the reference x-y, learned from a second flight of the path
+      learning_seed: 102 # that flight's noise and air-mount motion (not the validation's)
       spacing_m: 0.002 # node spacing [m] (the magnet pitch is 27 mm)
       smoothing: 1.0e-6  # first-difference penalty (relative to the data term)
-    compensation_seed: 102  # fly none | GP | GP + compensation | oracle again with new noise and
-                            # air-mount motion (null: reuse the validation's none and GP runs)
     heldout:           # a second path on the same machine at the same speed (trajectory keys)
       vmax: 0.0023
       amax: 0.0025

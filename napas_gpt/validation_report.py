@@ -7,7 +7,11 @@ Then the gap diagnosis reads that run's own feedforward-on log (the paper's clas
 reduction is the paper's) and a second trajectory flown on the same machine, and answers
 "why about 47 % and not 93 %": which effects, on which axis, how much of the z error left
 each explains. What it names as compensable goes into an exported compensation next to
-the GP and is flown again (GP alone | GP + compensation | oracle).
+the GP: the named loop effects' terms and, where it reports the learned static map's own
+error, a table of that error along this path learned from the whole flown run
+(:mod:`napas_gpt.gap.map_correction`). The validation is then flown again with new noise
+and air-mount motion, which the table cannot have learned (GP alone | GP + compensation |
+oracle).
 """
 
 from __future__ import annotations
@@ -168,7 +172,12 @@ def validation_diagnosis(
     write_report(result, gap_out)
     lines = [
         f"- real log: this validation's own `{variant}` run (`sim/log_{variant}.npz`, "
-        f"{real.t[0]:.0f}..{real.t[-1]:.0f} s of it: `validation.diagnosis.window_s`); held-out: another path on the same machine and GP "
+        + (
+            f"{real.t[-1] - real.t[0]:.0f} s"
+            if real is flown
+            else f"its {real.t[0]:.0f}..{real.t[-1]:.0f} s: `validation.diagnosis.window_s`"
+        )
+        + "); held-out: another path on the same machine and GP "
         f"(`sim/gap/log_heldout.npz`, {heldout.t[-1]:.0f} s at "
         f"{1e3 * heldout_traj.vmax:.1f} mm/s); sim: the nominal rigid body and controller "
         f"with `{predictor.name}` as its learned static model. The machine's loop effects: "
@@ -218,13 +227,8 @@ def _comp_keys(flown: dict[str, Any]) -> dict[str, Any]:
     and ``reduction_<norm>_comp_pct`` for the GP plus the compensation, and
     ``<norm>_oracle_every_effect`` / ``reduction_l2_oracle_every_effect_pct`` for the oracle
     that also compensates every true loop effect (the validation's own ``oracle_*`` knows
-    the static disturbance only) [m, %]; ``comp_flight_seed`` and the ``none`` / GP runs of
-    that flight as ``<norm>_none_comp_flight``, ``<norm>_gp_comp_flight`` (the reductions
-    are against the same flight's ``none``)."""
-    out: dict[str, Any] = {"comp_flight_seed": flown["flight_seed"]}
-    for v in ("none", "gp"):
-        for k in ("l2", "linf", "l2cv"):
-            out[f"{k}_{v}_comp_flight"] = flown[f"{k}_{v}"]
+    the static disturbance only) [m, %]."""
+    out: dict[str, Any] = {}
     for k in ("l2", "linf", "l2cv"):
         out[f"{k}_comp"] = flown[f"{k}_comp"]
         out[f"reduction_{k}_comp_pct"] = reduction_pct(flown[f"{k}_none"], flown[f"{k}_comp"])
@@ -234,11 +238,13 @@ def _comp_keys(flown: dict[str, Any]) -> dict[str, Any]:
 
 
 def _map_correction(
-    mcfg: Any, result: GapReport, flown: ClosedLoopLog, signals: np.ndarray
+    mcfg: Any, result: GapReport, learning: Any, gap_out: Path
 ) -> tuple[list[CompensationTable], dict[str, Any]]:
     """The in-motion map correction (:mod:`napas_gpt.gap.map_correction`) of each axis on
-    which the diagnosis found the learned static map's error, fitted along the whole flown
-    log beside the named effects' terms; ``([], {})`` when off or not found."""
+    which the diagnosis found the learned static map's error, fitted along a learning
+    flight of the path (``learning()``: the log, flown only when needed; saved as
+    ``log_map_learning.npz``) beside the named effects' terms; ``([], {})`` when off or
+    not found."""
     axes = sorted(
         {
             f["axis"]
@@ -248,6 +254,9 @@ def _map_correction(
     )
     if mcfg is None or not bool(mcfg.enabled) or not axes:
         return [], {}
+    flown = learning()
+    save_log(flown, gap_out / "log_map_learning.npz")
+    signals = log_reference_signals(flown)
     terms_only = compensation_from_report(result, signals)
     other = reference_compensation(terms_only, signals)[0].numpy()
     masses = report_masses(result)
@@ -262,7 +271,7 @@ def _map_correction(
             other=other,
         )
         tables.append(table)
-        fits[axis] = {**fit, "spacing_m": float(mcfg.spacing_m)}
+        fits[axis] = {**fit, "spacing_m": float(mcfg.spacing_m), "seed": mcfg.learning_seed}
     return tables, fits
 
 
@@ -272,10 +281,11 @@ def _table_lines(fits: dict[str, Any], heldout_ood: float | None) -> list[str]:
         lines.append(
             f"- the learned map's error on {axis} is compensated along this path: a "
             f"{1e3 * fit['spacing_m']:g} mm table over the reference x-y ({fit['supported_nodes']}"
-            f" of {fit['nodes']} nodes with data), fitted on the whole flown run to the force "
-            f"the feedforward missed ({fit['missed_rms']:.3g} N rms, wideband noise included; "
-            f"the table supplies {fit['table_rms']:.3g} N rms along the run). It holds on the "
-            "path it was learned on only: "
+            f" of {fit['nodes']} nodes with data), fitted to the force the feedforward missed "
+            "along a second flight of the path with its own noise and air-mount motion (seed "
+            f"{fit['seed']}, `sim/gap/log_map_learning.npz`: {fit['missed_rms']:.3g} N rms, "
+            f"wideband noise included; the table supplies {fit['table_rms']:.3g} N rms along "
+            "it). It holds on the path it was learned on only: "
             + (
                 f"{100 * heldout_ood:.0f} % of the held-out path lies outside its domain."
                 if heldout_ood is not None
@@ -300,15 +310,24 @@ def _compensate(
     keys added to ``validation`` and its ``metrics.json``.
 
     ``logs``: the flown run of ``validation.diagnosis.variant`` (whole) and the held-out
-    flight. With ``validation.diagnosis.compensation_seed`` the four runs are flown again
-    with that seed (new noise and air-mount motion: what a table learned from the first
-    run cannot have learned); without it, none and the GP are the validation's own runs.
+    flight. A map-correction table is learned from a second flight of the path with
+    ``validation.diagnosis.map_correction.learning_seed`` (its own noise and air-mount
+    motion, which the validation's run does not share), so the compensated run is judged
+    on noise it has not seen; none and the GP are the validation's own runs (same seed,
+    shared noise).
     """
     dcfg = cfg.validation.diagnosis
     variant = str(dcfg.variant)
     flown_log, heldout = logs
     signals = log_reference_signals(flown_log)
-    tables, fits = _map_correction(dcfg.get("map_correction"), result, flown_log, signals)
+    trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
+    mcfg = dcfg.get("map_correction")
+
+    def learning() -> ClosedLoopLog:
+        seed = int(mcfg.learning_seed)
+        return simulate_logs(vcfg, {"learning": trajectory}, predictor, seed=seed)["learning"]
+
+    tables, fits = _map_correction(mcfg, result, learning, gap_out)
     comp = compensation_from_report(result, signals, tables=tables)
     out: dict[str, Any] = {
         "terms": [t.label() for t in comp.terms] + [t.label() for t in comp.tables],
@@ -338,24 +357,16 @@ def _compensate(
         return out
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
     exported = export_all(spec, gap_out / "compensated", formats=["torchscript"])
-    trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
-    seed = dcfg.get("compensation_seed")
-    if seed is None:
-        # The validation flew none and this GP with the same seed and shared noise already.
-        flown = fly_compensated(
-            vcfg,
-            trajectory,
-            predictor,
-            exported["torchscript"],
-            seed=int(cfg.get("seed", 0) or 0),
-            variants=("comp", "oracle"),
-        )
-        flown.update(_flown_before(validation, gap_out.parent, variant))
-    else:
-        flown = fly_compensated(
-            vcfg, trajectory, predictor, exported["torchscript"], seed=int(seed)
-        )
-    out["flight_seed"] = int(cfg.get("seed", 0) or 0) if seed is None else int(seed)
+    # The validation flew none and this GP with the same seed and shared noise already.
+    flown = fly_compensated(
+        vcfg,
+        trajectory,
+        predictor,
+        exported["torchscript"],
+        seed=int(cfg.get("seed", 0) or 0),
+        variants=("comp", "oracle"),
+    )
+    flown.update(_flown_before(validation, gap_out.parent, variant))
     for v in ("gp", "comp", "oracle"):
         flown[f"reduction_l2_{v}_pct"] = reduction_pct(flown["l2_none"], flown[f"l2_{v}"])
     out.update({f"{k}": v for k, v in flown.items()})
@@ -367,15 +378,10 @@ def _compensate(
         else None
     )
     out["comp_share_of_oracle_pct"] = share
-    again = (
-        "with the validation's own noise and air-mount motion"
-        if seed is None
-        else f"with new noise and air-mount motion (seed {int(seed)}; none and the GP flown again)"
-    )
     out["lines"] = table_lines + [
         f"- compensation ({len(comp.terms)} terms, {len(comp.tables)} tables, "
-        f"`sim/gap/compensated/predictor.pt`), flown again on the validation trajectory "
-        f"{again}: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
+        "`sim/gap/compensated/predictor.pt`), flown again on the validation trajectory with "
+        f"its noise and air-mount motion: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
         f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
         f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "
         f"(the true map and every true loop effect compensated) {_um(flown['l2_oracle'])} "

@@ -146,10 +146,9 @@ def test_the_validation_is_diagnosed_on_its_own_logs(run):
         metrics = json.loads((out / "sim" / "metrics.json").read_text())
         assert metrics["l2_comp"] == comp["l2_comp"] and "reduction_l2_comp_pct" in metrics
         assert metrics["l2_oracle_every_effect"] == comp["l2_oracle"]
-        # flown again with new noise and air-mount motion, none and the GP included
-        assert comp["flight_seed"] == metrics["comp_flight_seed"] == 102
-        assert metrics["l2_none_comp_flight"] == comp["l2_none"] != metrics["l2_none"]
     for axis, fit in comp["map_correction"].items():
+        # learned from a second flight of the path, not from the run it is judged on
+        assert fit["seed"] == 102 and (out / "sim" / "gap" / "log_map_learning.npz").is_file()
         assert fit["supported_nodes"] > 0 and fit["table_rms"] > 0, axis
         assert any(t.startswith("static_map_per_log") for t in comp["terms"])
     assert "## 6b. Why the paper's class removes about half" in (out / "report.md").read_text()

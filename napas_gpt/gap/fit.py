@@ -402,6 +402,7 @@ def search_nonlinear(
     """
     bounds = cand.nonlinear_bounds()
     nl = {k: float((start or {}).get(k, 0.5 * (lo + hi))) for k, (lo, hi) in bounds.items()}
+    grid_keys: set[tuple] = set()
     for name, (lo, hi) in bounds.items():
 
         def objective(value: float, name: str = name) -> float:
@@ -419,6 +420,10 @@ def search_nonlinear(
         else:
             grid = np.asarray(cand.nonlinear_grid(name), dtype=np.float64)
             values = _grid_values(objective, grid)
+            for g in grid:
+                trial = dict(nl)
+                trial[name] = float(g)
+                grid_keys.add((train.name, cand.cache_key, tuple(sorted(trial.items()))))
             i = int(np.argmin(values))
             a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
             nl[name] = float(grid[i])
@@ -428,18 +433,45 @@ def search_nonlinear(
             )
             if res.fun <= objective(nl[name]):
                 nl[name] = float(res.x)
-    # Drop cached trial blocks of the training part for this candidate except the winner:
-    # the cache (and the Gram products keyed by block id) would otherwise grow by the grid.
-    keep = (train.name, cand.cache_key, tuple(sorted(nl.items())))
-    dropped = {
-        id(cache[k]) for k in cache if k[0] == train.name and k[1] == cand.cache_key and k != keep
-    }
-    for key in [k for k in cache if k[0] == train.name and k[1] == cand.cache_key and k != keep]:
+    # Drop cached trial blocks of the training part for this candidate except the winner
+    # and, within GRID_CACHE_BYTES, the coarse grid's points (a later search of the same
+    # candidate on this part, with other terms beside it, evaluates the same grid): the
+    # cache (and the Gram products keyed by block id) would otherwise grow by every trial.
+    keep = {(train.name, cand.cache_key, tuple(sorted(nl.items())))}
+    keep |= _keep_grid(grid_keys, train, cache)
+    mine = [k for k in cache if k[0] == train.name and k[1] == cand.cache_key and k not in keep]
+    dropped = {id(cache[k]) for k in mine}
+    for key in mine:
         del cache[key]
     if dropped:
         for key in [k for k in train._gram if isinstance(k, tuple) and (set(k[1:]) & dropped)]:
             del train._gram[key]
     return nl
+
+
+GRID_CACHE_BYTES = 3e9
+"""Memory the coarse grids' whitened blocks may keep between searches [bytes]: the blocks
+do not depend on the terms fitted beside them, so a re-search reuses them (on a long log
+this halves the diagnosis); beyond it, they are recomputed as before."""
+# In ``cache``: the running total of the kept grid blocks [bytes] and their keys.
+_GRID_BYTES = ("__grid_bytes__", "", ())
+_KEPT = ("__grid_kept__", "", ())
+
+
+def _block_bytes(block: Block) -> int:
+    return sum(a.nbytes for a in block.free.values()) + sum(a.nbytes for a in block.offset.values())
+
+
+def _keep_grid(grid_keys: set[tuple], train: PartData, cache: dict) -> set[tuple]:
+    """The coarse grid's cache keys to keep after a search: those kept before, and the new
+    ones while the kept total stays within :data:`GRID_CACHE_BYTES`."""
+    new = {k for k in grid_keys if k in cache and k not in cache.get(_KEPT, set())}
+    size = sum(_block_bytes(cache[k]) for k in new)
+    kept = cache.setdefault(_KEPT, set())
+    if cache.get(_GRID_BYTES, 0) + size <= GRID_CACHE_BYTES:
+        cache[_GRID_BYTES] = cache.get(_GRID_BYTES, 0) + size
+        kept |= new
+    return kept & grid_keys
 
 
 # --------------------------------------------------------------------------------------
