@@ -51,6 +51,7 @@ from napas_gpt.export.compensation_table import (
     CompensationTable,
     check_table,
     flat_tables,
+    spec_entry,
     table_value,
 )
 
@@ -87,6 +88,7 @@ COMPENSATION_VERSION = 2
 """2 adds ``tables`` (:mod:`napas_gpt.export.compensation_table`); version 1 files still read."""
 _READABLE_VERSIONS = (1, 2)
 _ONE = N_REF  # index of the constant 1 appended to ref in the fast evaluator
+_TERM_FIELDS = {"axis", "coefficient", "monomial", "effect", "note"}
 
 
 @dataclass
@@ -125,20 +127,7 @@ class CompensationTerm:
 
 def _check_term(i: int, term: Any) -> CompensationTerm:
     """A validated copy of term ``i`` (a :class:`CompensationTerm` or its dict)."""
-    where = f"compensation term {i}"
-    if isinstance(term, dict):
-        unknown = sorted(set(term) - {"axis", "coefficient", "monomial", "effect", "note"})
-        if unknown:
-            raise NapasError(f"{where}: unknown fields {unknown}")
-        try:
-            term = CompensationTerm(**term)
-        except TypeError as err:
-            raise NapasError(f"{where}: {err}") from None
-    if not isinstance(term, CompensationTerm):
-        raise NapasError(f"{where}: expected a CompensationTerm or dict, got {type(term).__name__}")
-    where = f"compensation term {i} ({term.effect or 'no effect'})"
-    if term.axis not in AXIS_NAMES:
-        raise NapasError(f"{where}: axis {term.axis!r} is not one of {list(AXIS_NAMES)}")
+    term, where = spec_entry(term, CompensationTerm, _TERM_FIELDS, f"compensation term {i}")
     coef = term.coefficient
     if isinstance(coef, bool) or not isinstance(coef, (int, float, np.floating, np.integer)):
         raise NapasError(f"{where}: coefficient must be a number, got {coef!r}")

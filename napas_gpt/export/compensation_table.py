@@ -36,7 +36,14 @@ from torch import Tensor
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
 
-__all__ = ["UNSUPPORTED_WEIGHT", "CompensationTable", "check_table", "flat_tables", "table_value"]
+__all__ = [
+    "UNSUPPORTED_WEIGHT",
+    "CompensationTable",
+    "check_table",
+    "flat_tables",
+    "spec_entry",
+    "table_value",
+]
 
 UNSUPPORTED_WEIGHT = 0.01
 """Largest share of a sample's value that may come from nodes without data [-]."""
@@ -107,23 +114,30 @@ def _numbers(value: Any, where: str, name: str, ndim: int) -> np.ndarray:
     return arr
 
 
-def check_table(i: int, table: Any, ref_signals: tuple[str, ...]) -> CompensationTable:
-    """A validated copy of table ``i`` (a :class:`CompensationTable` or its dict); a
-    one-line NapasError naming the table and the field else."""
-    where = f"compensation table {i}"
-    if isinstance(table, dict):
-        unknown = sorted(set(table) - _FIELDS)
+def spec_entry(entry: Any, cls: type, fields: set[str], where: str) -> tuple[Any, str]:
+    """``(entry as a cls, where with its effect)``: a compensation term or table given as
+    the dataclass or its dict (unknown keys refused), with a valid ``axis``; a one-line
+    NapasError naming ``where`` else."""
+    if isinstance(entry, dict):
+        unknown = sorted(set(entry) - fields)
         if unknown:
             raise NapasError(f"{where}: unknown fields {unknown}")
         try:
-            table = CompensationTable(**table)
+            entry = cls(**entry)
         except TypeError as err:
             raise NapasError(f"{where}: {err}") from None
-    if not isinstance(table, CompensationTable):
-        raise NapasError(f"{where}: expected a CompensationTable or dict, got {type(table)}")
-    where = f"compensation table {i} ({table.effect or 'no effect'})"
-    if table.axis not in AXIS_NAMES:
-        raise NapasError(f"{where}: axis {table.axis!r} is not one of {list(AXIS_NAMES)}")
+    if not isinstance(entry, cls):
+        raise NapasError(f"{where}: expected a {cls.__name__} or dict, got {type(entry).__name__}")
+    where = f"{where} ({entry.effect or 'no effect'})"
+    if entry.axis not in AXIS_NAMES:
+        raise NapasError(f"{where}: axis {entry.axis!r} is not one of {list(AXIS_NAMES)}")
+    return entry, where
+
+
+def check_table(i: int, table: Any, ref_signals: tuple[str, ...]) -> CompensationTable:
+    """A validated copy of table ``i`` (a :class:`CompensationTable` or its dict); a
+    one-line NapasError naming the table and the field else."""
+    table, where = spec_entry(table, CompensationTable, _FIELDS, f"compensation table {i}")
     signals = tuple(str(s) for s in table.signals)
     if len(signals) != 2 or signals[0] == signals[1]:
         raise NapasError(f"{where}: signals must be two different names, got {table.signals!r}")
