@@ -356,7 +356,8 @@ def _compensate(
         atomic_write_json(gap_out / "compensation_metrics.json", out)
         return out
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
-    exported = export_all(spec, gap_out / "compensated", formats=["torchscript"])
+    # The C header carries the compensation as a second function, for the real-time target.
+    exported = export_all(spec, gap_out / "compensated", formats=["torchscript", "c"])
     # The validation flew none and this GP with the same seed and shared noise already.
     flown = fly_compensated(
         vcfg,
@@ -380,7 +381,8 @@ def _compensate(
     out["comp_share_of_oracle_pct"] = share
     out["lines"] = table_lines + [
         f"- compensation ({len(comp.terms)} terms, {len(comp.tables)} tables, "
-        "`sim/gap/compensated/predictor.pt`), flown again on the validation trajectory with "
+        "`sim/gap/compensated/predictor.pt`; in C `napas_ff_compensation()` in "
+        "`sim/gap/compensated/napas_ff.h`), flown again on the validation trajectory with "
         f"its noise and air-mount motion: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
         f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
         f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "

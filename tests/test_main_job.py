@@ -146,6 +146,9 @@ def test_the_validation_is_diagnosed_on_its_own_logs(run):
         metrics = json.loads((out / "sim" / "metrics.json").read_text())
         assert metrics["l2_comp"] == comp["l2_comp"] and "reduction_l2_comp_pct" in metrics
         assert metrics["l2_oracle_every_effect"] == comp["l2_oracle"]
+    if comp["terms"]:
+        header = (out / "sim" / "gap" / "compensated" / "napas_ff.h").read_text()
+        assert "int napas_ff_compensation(const double ref[24], double out[6]);" in header
     for axis, fit in comp["map_correction"].items():
         # learned from a second flight of the path, not from the run it is judged on
         assert fit["seed"] == 102 and (out / "sim" / "gap" / "log_map_learning.npz").is_file()

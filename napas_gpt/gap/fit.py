@@ -161,10 +161,12 @@ class LinearFit:
         self.part = part
         self.y = part.y
         self.cache = part._gram
-        if "yy" not in self.cache:
+        if "ycols" not in self.cache:
+            # Contiguous per-axis columns: a strided column dot is ~1000x slower. "ycols" is
+            # written last: it marks both as there for a fit on another search thread.
+            ycols = [np.ascontiguousarray(self.y[:, a]) for a in range(6)]
             self.cache["yy"] = float(np.sum(self.y**2))
-            # Contiguous per-axis columns: a strided column dot is ~1000x slower.
-            self.cache["ycols"] = [np.ascontiguousarray(self.y[:, a]) for a in range(6)]
+            self.cache["ycols"] = ycols
         self.ycols = self.cache["ycols"]
 
     def _ff(self, i: int, bi: Block, j: int, bj: Block) -> FloatArray:
