@@ -47,6 +47,7 @@ from napas_gpt.sim.experiment import (
     reduction_pct,
     run_validation,
     simulate_logs,
+    true_loop_forces,
     validation_table,
 )
 
@@ -186,6 +187,7 @@ def validation_diagnosis(
         f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_pct:.1f} %",
     ]
     lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
+    lines.append(_preset_table(true_loop_forces(vcfg, log_reference_signals(real)), result))
     closed = _compensate(
         cfg, vcfg, validation, result, (flown, heldout), predictor, specs[variant], gap_out
     )
@@ -207,6 +209,54 @@ def validation_diagnosis(
         "timing_s": result.details.get("timing_s", {}).get("total_s"),
         "compensation": closed,
     }
+
+
+def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
+    """The machine preset's loop effects (ground truth along the diagnosed run) beside
+    what the diagnosis says of each: named, below its detection limit, or not told apart."""
+    per_axis = result.details.get("per_axis", {})
+    limits = result.details.get("detection_limits", {})
+    pairs = result.details.get("confusion_pairs", [])
+    rows = []
+    for effect, true in truth.items():
+        named = [a for a, v in per_axis.items() if effect in v.get("effects", [])]
+        if "measurement_amplitude" in true:
+            size = (
+                f"a measurement error of {true['measurement_amplitude']:.2g} m (no force; its "
+                "limit is the force m D2 s)"
+            )
+            verdict = f"named on {', '.join(named)}" if named else "not named"
+        else:
+            size = ", ".join(f"{a} {v:.2g}" for a, v in true["force_rms"].items())
+            below = [
+                a
+                for a, v in true["force_rms"].items()
+                if v < limits.get(effect, {}).get(a, {}).get("force_rms_limit", 0.0)
+            ]
+            verdict = (
+                f"named on {', '.join(named)}"
+                if named
+                else "not named: below its detection limit on " + ", ".join(below)
+                if below
+                else "not named, though above its detection limit (see the ranking)"
+            )
+        confused = [p for p in pairs if effect in (p.get("a"), p.get("b"), *p.get("pair", []))]
+        if confused:
+            verdict += "; confused with " + ", ".join(
+                str(next(x for x in (p.get("a"), p.get("b"), *p.get("pair", [])) if x != effect))
+                for p in confused
+            )
+        lim = ", ".join(
+            f"{a} {v['force_rms_limit']:.2g}"
+            for a, v in limits.get(effect, {}).items()
+            if a in true.get("force_rms", {}) or "measurement_amplitude" in true
+        )
+        rows.append(f"| `{effect}` | {size} | {lim or '-'} | {verdict} |")
+    return (
+        "\nThe preset's loop effects (the twin's ground truth, which the diagnosis never "
+        "reads) beside the diagnosis:\n\n| effect | true force rms along the run [N, N m] "
+        "| detection limit [N, N m] | diagnosis |\n|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
 
 
 def _flown_before(validation: dict[str, Any], sim_dir: Path, variant: str) -> dict[str, Any]:

@@ -154,7 +154,10 @@ def test_the_validation_is_diagnosed_on_its_own_logs(run):
         assert fit["seed"] == 102 and (out / "sim" / "gap" / "log_map_learning.npz").is_file()
         assert fit["supported_nodes"] > 0 and fit["table_rms"] > 0, axis
         assert any(t.startswith("static_map_per_log") for t in comp["terms"])
-    assert "## 6b. Why the paper's class removes about half" in (out / "report.md").read_text()
+    text = (out / "report.md").read_text()
+    assert "## 6b. Why the paper's class removes about half" in text
+    # the preset's loop effects (ground truth) beside what the diagnosis says of each
+    assert "| `eddy_damping` |" in text and "| `force_crosstalk` |" in text
 
 
 def test_the_compensated_flight_reuses_the_validation_runs(run):

@@ -33,8 +33,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
+from napas_gpt.export.compensation import CompensationSpec, reference_compensation
 from napas_gpt.io import atomic_write_json
 from napas_gpt.sim.compensation import oracle_compensation
 from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
@@ -61,6 +63,7 @@ __all__ = [
     "run_validation",
     "simulate_logs",
     "speed_sweep",
+    "true_loop_forces",
     "validation_table",
     "z_error_metrics",
 ]
@@ -359,6 +362,32 @@ def _real_plant(
     sim_cfg = config_section(cfg, "sim", SimConfig)
     controller = build_controller(ctrl_cfg)
     return controller, _plant(build_twin(twin_cfg), sim_cfg), sim_cfg
+
+
+def true_loop_forces(cfg: Mapping[str, Any], reference_signals: Any) -> dict[str, dict[str, Any]]:
+    """What each enabled loop effect of the "real" twin ``cfg.twin`` does along a reference
+    (T, 24): ``{effect: {"force_rms": {axis: rms [N, N m]}}}`` from the oracle's first-order
+    model of it (:func:`~napas_gpt.sim.compensation.oracle_compensation`, ``F = -u``), or
+    ``{"measurement_amplitude": m}`` for a sensor effect (no force). Ground truth, for
+    reports that compare a diagnosis with the twin it ran on."""
+    controller, plant, _ = _real_plant(cfg, (), "true_loop_forces")
+    oracle = oracle_compensation(plant, controller.masses, reference_signals)
+    out: dict[str, dict[str, Any]] = {}
+    for effect in sorted({t.effect for t in oracle.terms}):
+        only = CompensationSpec(
+            [t for t in oracle.terms if t.effect == effect],
+            oracle.ref_low,
+            oracle.ref_high,
+            np.full(6, 1e300),
+        )
+        u = reference_compensation(only, reference_signals)[0].numpy()
+        rms = np.sqrt(np.mean(u**2, axis=0))
+        out[effect] = {"force_rms": {a: float(r) for a, r in zip(AXIS_NAMES, rms) if r > 0}}
+    for effect in plant.sensor_effects:
+        if effect.enabled and effect.scale != 0.0:
+            amplitude = float(effect.scale) * float(getattr(effect, "amplitude", math.nan))
+            out[effect.name] = {"measurement_amplitude": amplitude}
+    return out
 
 
 #: The runs of :func:`fly_compensated`, in batch order.
