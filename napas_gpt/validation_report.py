@@ -8,10 +8,11 @@ reduction is the paper's) and a second trajectory flown on the same machine, and
 "why about 47 % and not 93 %": which effects, on which axis, how much of the z error left
 each explains. What it names as compensable goes into an exported compensation next to
 the GP: the named loop effects' terms and, where it reports the learned static map's own
-error, a table of that error along this path learned from the whole flown run
-(:mod:`napas_gpt.gap.map_correction`). The validation is then flown again with new noise
-and air-mount motion, which the table cannot have learned (GP alone | GP + compensation |
-oracle).
+error, a table of that error along this path (:mod:`napas_gpt.gap.map_correction`) learned
+from a second flight of the path with its own noise and air-mount motion. The validation is
+then flown again with the compensation, on its own noise, which the table has not seen (GP
+alone | GP + compensation | oracle). The preset's loop effects (ground truth) are set beside
+what the diagnosis says of each.
 """
 
 from __future__ import annotations
@@ -240,12 +241,11 @@ def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
                 if below
                 else "not named, though above its detection limit (see the ranking)"
             )
-        confused = [p for p in pairs if effect in (p.get("a"), p.get("b"), *p.get("pair", []))]
+        confused = [
+            p["b"] if p["a"] == effect else p["a"] for p in pairs if effect in (p["a"], p["b"])
+        ]
         if confused:
-            verdict += "; confused with " + ", ".join(
-                str(next(x for x in (p.get("a"), p.get("b"), *p.get("pair", [])) if x != effect))
-                for p in confused
-            )
+            verdict += "; not told apart from " + ", ".join(f"`{c}`" for c in confused)
         lim = ", ".join(
             f"{a} {v['force_rms_limit']:.2g}"
             for a, v in limits.get(effect, {}).items()

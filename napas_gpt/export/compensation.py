@@ -16,6 +16,9 @@ and rad, rad/s, ...), ``a_k`` the target axis, ``c_k`` the coefficient (the unit
 make the term N or N m) and ``p_ks`` small integer powers (a term with no factor is a
 constant). One evaluator covers every effect; the effect-to-term physics lives with whoever
 builds the spec (:mod:`napas_gpt.sim.compensation`, :mod:`napas_gpt.gap.compensation`).
+Corrections with more detail than a monomial (the learned map's error along a path) are
+lookup tables in two reference signals (:mod:`napas_gpt.export.compensation_table`),
+added to the terms' sum before the clip.
 
 Out-of-domain rule (as the GP predictor's box): the spec records the box
 ``[ref_low, ref_high]`` of the reference signals seen in the diagnosed log; a sample is

@@ -1,0 +1,37 @@
+"""Section 6b's comparison of the preset's loop effects with the diagnosis
+(napas_gpt.validation_report)."""
+
+from napas_gpt.validation_report import _preset_table
+
+
+class _Report:
+    details = {
+        "per_axis": {"x": {"effects": ["eddy_damping"]}, "z": {"effects": []}},
+        "detection_limits": {
+            "eddy_damping": {"x": {"force_rms_limit": 1e-5}},
+            "force_crosstalk": {"z": {"force_rms_limit": 6e-4}},
+            "actuator_delay": {"z": {"force_rms_limit": 1e-4}},
+        },
+        "confusion_pairs": [{"a": "actuator_delay", "b": "gain_error", "correlation": 0.97}],
+    }
+
+
+def test_each_preset_effect_gets_the_diagnosis_verdict():
+    truth = {
+        "eddy_damping": {"force_rms": {"x": 2e-3}},
+        "force_crosstalk": {"force_rms": {"z": 2e-4}},
+        "actuator_delay": {"force_rms": {"z": 5e-4}},
+        "sensor_periodic_error": {"measurement_amplitude": 1e-8},
+    }
+    rows = {
+        line.split("|")[1].strip(): line.split("|")[4].strip()
+        for line in _preset_table(truth, _Report).splitlines()
+        if line.startswith("| `")
+    }
+    assert rows["`eddy_damping`"] == "named on x"
+    assert rows["`force_crosstalk`"] == "not named: below its detection limit on z"
+    assert rows["`actuator_delay`"] == (
+        "not named, though above its detection limit (see the ranking); "
+        "not told apart from `gain_error`"
+    )
+    assert rows["`sensor_periodic_error`"] == "not named"
