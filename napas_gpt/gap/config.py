@@ -142,9 +142,7 @@ class SignificanceSection:
     ``min_axis_share``: a named effect is named on an axis where it explains at least this
     share of what the earlier terms left of the axis' gap (and significantly): small, since
     a learned map's residual that no term models stays in what is left, and an effect
-    significant on the test part beside it is still an effect; ``min_gap_share``: and at
-    least this share of the axis' whole gap (what is left can be the noise floor itself,
-    behind a large generic term such as a z offset: a term there is not an effect).
+    significant on the test part beside it is still an effect.
     """
 
     z_critical: float = 5.0
@@ -153,7 +151,6 @@ class SignificanceSection:
     gap_excess_min: float = 0.05
     max_effects: int = 8
     min_axis_share: float = 0.05
-    min_gap_share: float = 0.01
 
 
 @dataclass

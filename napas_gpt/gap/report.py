@@ -294,8 +294,7 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
     lines.append(
         "\nRule: an effect is named on an axis where it explains, significantly, at least "
         f"{100 * d['significance']['min_axis_share']:.0f} % of what the earlier terms "
-        f"left there and at least {100 * d['significance'].get('min_gap_share', 0.0):.0f} % "
-        "of the axis' gap, and the axis is `effect` when all terms explain at least "
+        "left there, and the axis is `effect` when all terms explain at least "
         f"{100 * d['significance']['min_explained']:.0f} % of its gap; a gap that only the "
         "generic terms explain stays `unexplained` (module `napas_gpt.gap.verdict`). "
         "The loop effects are also searched beyond the learned map's error refitted on each "

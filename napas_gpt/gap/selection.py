@@ -293,7 +293,6 @@ def attribute(
         z_critical=z_crit,
         gap_excess_min=excess_min,
         min_axis_share=float(sig.min_axis_share),
-        min_gap_share=float(sig.min_gap_share),
         min_explained=float(sig.min_explained),
     )
     by_name = {f.name: f for f in fitted}
@@ -352,7 +351,6 @@ def attribute(
             "min_step_fraction": float(sig.min_step_fraction),
             "min_explained": float(sig.min_explained),
             "min_axis_share": float(sig.min_axis_share),
-            "min_gap_share": float(sig.min_gap_share),
             "local_map": {
                 "enabled": bool(cfg.local_map.enabled),
                 "axes": list(cfg.local_map.axes),

@@ -15,10 +15,8 @@ role in the selection:
 * a named effect is *named on axis a* if ``z_{k,a} > z_critical`` and
   ``g_{k,a} >= min_axis_share L_{k,a}``, with ``L_{k,a} = max(SSR_{k-1,a} - N_a,
   z \sigma_{E,a})`` what the earlier terms left of the axis' gap (a second effect next
-  to a large first one is judged against what is left, as in the selection), and
-  ``g_{k,a} >= min_gap_share E_a`` (what is left can be the floor itself, behind a large
-  generic term: a z offset explaining 99.7 % leaves a bar of 5 % of the floor, which a
-  0.001 % term clears); a generic term gives a *generic finding* by the first two rules;
+  to a large first one is judged against what is left, as in the selection); a generic
+  term likewise gives a *generic finding*;
 * the verdict of axis ``a``: ``effect`` if an effect is named on it and all selected
   terms together explain at least ``min_explained`` of ``E_a``; else ``unexplained`` if a
   gap is present on it (or a term is significant on it); else ``none``.
@@ -167,7 +165,6 @@ def axis_verdicts(
     gap_excess_min: float,
     min_axis_share: float,
     min_explained: float,
-    min_gap_share: float,
 ) -> Verdicts:
     """The per-axis verdicts of the module docstring from the test-part contributions."""
     present = stats.present(z_critical, gap_excess_min)
@@ -185,11 +182,7 @@ def axis_verdicts(
             for i in range(len(contrib.names))
             if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
         ]
-        effects = [
-            contrib.names[i]
-            for i in significant
-            if contrib.kinds[i] != GENERIC_KIND and gains[i, a] >= min_gap_share * energy[a]
-        ]
+        effects = [contrib.names[i] for i in significant if contrib.kinds[i] != GENERIC_KIND]
         generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
         explained = float(gains[:, a].sum() / energy[a])
         if effects and explained >= min_explained:

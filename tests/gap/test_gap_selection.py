@@ -50,7 +50,6 @@ def _verdicts(contrib: Contributions, stats: PartStats):
         gap_excess_min=sig.gap_excess_min,
         min_axis_share=sig.min_axis_share,
         min_explained=sig.min_explained,
-        min_gap_share=sig.min_gap_share,
     )
 
 
@@ -88,16 +87,6 @@ def test_verdict_small_share_is_partial_not_named():
     v = _verdicts(_contrib([("gain_error", "dynamic", 2, 50.0)]), _stats())
     assert v.per_axis["z"].verdict == "unexplained" and v.partial == ["gain_error"]
     assert v.top_effect == "unexplained"
-
-
-def test_verdict_term_at_the_floor_behind_a_generic_term_is_not_named():
-    # A z offset explains 99.9 % of the gap; what it leaves is the noise floor, and a
-    # significant term there (0.05 % of the gap, 5 % of z sigma_E = 50) is no effect.
-    stats = _stats(excess_z=10000.0)
-    rows = [("offset", "generic", 2, 99950.0), ("eddy_damping", "dynamic", 2, 50.0)]
-    v = _verdicts(_contrib(rows), stats)
-    assert v.per_axis["z"].verdict == "unexplained" and v.per_axis["z"].effects == []
-    assert v.partial == ["eddy_damping"] and not v.selected
 
 
 def test_stages_find_and_fit_a_gain_error(controller):
