@@ -407,10 +407,14 @@ def search_nonlinear(
     grid_keys: set[tuple] = set()
     for name, (lo, hi) in bounds.items():
 
-        def objective(value: float, name: str = name) -> float:
+        def key_of(value: float, name: str = name) -> tuple:
             trial = dict(nl)
             trial[name] = float(value)
-            key = (train.name, cand.cache_key, tuple(sorted(trial.items())))
+            return (train.name, cand.cache_key, tuple(sorted(trial.items())))
+
+        def objective(value: float, name: str = name) -> float:
+            key = key_of(value, name)
+            trial = dict(key[2])
             if key not in cache:
                 cache[key] = candidate_block(cand, trial, train)
             return _train_ssr(others + [cache[key]], train)
@@ -422,10 +426,7 @@ def search_nonlinear(
         else:
             grid = np.asarray(cand.nonlinear_grid(name), dtype=np.float64)
             values = _grid_values(objective, grid)
-            for g in grid:
-                trial = dict(nl)
-                trial[name] = float(g)
-                grid_keys.add((train.name, cand.cache_key, tuple(sorted(trial.items()))))
+            grid_keys.update(key_of(g) for g in grid)
             i = int(np.argmin(values))
             a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
             nl[name] = float(grid[i])
@@ -454,7 +455,7 @@ def search_nonlinear(
 GRID_CACHE_BYTES = 3e9
 """Memory the coarse grids' whitened blocks may keep between searches [bytes]: the blocks
 do not depend on the terms fitted beside them, so a re-search reuses them (on a long log
-this halves the diagnosis); beyond it, they are recomputed as before."""
+the grids are most of the diagnosis); beyond it, they are recomputed as before."""
 # In ``cache``: the running total of the kept grid blocks [bytes] and their keys.
 _GRID_BYTES = ("__grid_bytes__", "", ())
 _KEPT = ("__grid_kept__", "", ())
