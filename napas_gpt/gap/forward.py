@@ -30,7 +30,7 @@ from napas_gpt.gap.verdict import GENERIC_KIND
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["Selection", "forward_select"]
+__all__ = ["Selection", "forward_select", "physical_fit"]
 
 
 # --------------------------------------------------------------------------------------
@@ -83,6 +83,7 @@ def forward_select(
                 continue
             model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
             th, _ = fit_t.solve(model.blocks(train, cache))
+            c, model, th = physical_fit(c, model, th, fit_t, train, cache)
             ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
             key = c.kind == GENERIC_KIND
             if key not in trials or ssr < trials[key][1]:
@@ -132,6 +133,8 @@ def forward_select(
             "fraction_of_remaining": gain / left if left > 0 else math.inf,
             **beat,
         }
+        if getattr(c, "zero", ()):
+            step["held_at_zero"] = list(c.zero)
         step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
         if not step["accepted"] and c.kind != GENERIC_KIND and z > z_crit and gain > 0:
             axis_step = _axis_step(pred, current_pred, heldout, ranking, z_crit, min_step)
@@ -141,6 +144,7 @@ def forward_select(
                 c = OnAxes(c, [AXIS_NAMES.index(a) for a in axis_step["axes"]])
                 model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
                 th, _ = fit_t.solve(model.blocks(train, cache))
+                c, model, th = physical_fit(c, model, th, fit_t, train, cache)
                 pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
                 ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
                 step.update(axis_step, accepted=True, heldout_gain=current_ssr - ssr)
@@ -154,6 +158,41 @@ def forward_select(
         out.nonlinear.append(nl_now[c.name])
         current_pred, current_ssr = pred, ssr
     return out
+
+
+def physical_fit(
+    cand: Candidate,
+    model: CandidateSet,
+    theta: FloatArray,
+    fit: LinearFit,
+    part: PartData,
+    cache: dict,
+) -> tuple[Candidate, CandidateSet, FloatArray]:
+    """``model`` (whose last term is ``cand``) refitted under ``cand``'s sign constraints.
+
+    Active set: while a parameter of :attr:`Candidate.nonnegative` fits negative, it is
+    held at 0 (:class:`~napas_gpt.gap.terms.OnAxes` ``zero``) and the model refitted. A
+    passive eddy-current damping that fits negative is no damping: what it would fit is
+    noise or another misfit that correlates with the velocity (a coloured sensor noise, a
+    flexible mode), and with the constraint the candidate must explain the gap with
+    physical values or fail its rules. Returns the (possibly restricted) candidate, its
+    model and parameters.
+    """
+    if not cand.nonnegative:
+        return cand, model, theta
+    names = cand.basis_names(model.nonlinear[-1])
+    while True:
+        own = theta[len(theta) - len(names) :]
+        held = tuple(getattr(cand, "zero", ()))
+        negative = [
+            n for n, v in zip(names, own) if n in cand.nonnegative and n not in held and v < 0.0
+        ]
+        if not negative:
+            return cand, model, theta
+        axes = cand.axes if isinstance(cand, OnAxes) else range(len(AXIS_NAMES))
+        cand = OnAxes(cand, axes, zero=negative)
+        model = CandidateSet(model.candidates[:-1] + [cand], model.nonlinear)
+        theta, _ = fit.solve(model.blocks(part, cache))
 
 
 def _axis_step(

@@ -62,6 +62,16 @@ class EddyDamping(_DynamicCandidate):
     """
 
     name = "eddy_damping"
+    # Eddy currents dissipate (c_a >= 0) and a conducting sheet repels (c_L >= 0).
+    nonnegative = (
+        "damping_x",
+        "damping_y",
+        "damping_z",
+        "damping_rx",
+        "damping_ry",
+        "damping_rz",
+        "lift_z",
+    )
 
     def __init__(
         self,

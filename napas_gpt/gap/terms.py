@@ -220,12 +220,16 @@ class Candidate:
         enters: ``force`` or ``measurement``.
         exogenous: evaluated once along the logged signals (True), or in the loop on the
             simulator's state (False: implement :meth:`loop_basis`).
+        nonnegative: basis names whose fitted value physics requires to be >= 0 (a
+            passive damping cannot feed energy in); the selection fits them under that
+            constraint (:func:`napas_gpt.gap.forward.physical_fit`).
     """
 
     name: ClassVar[str] = "candidate"
     kind: ClassVar[str] = "static"
     enters: ClassVar[str] = "force"
     exogenous: ClassVar[bool] = True
+    nonnegative: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, *, enabled: bool = True, name: str | None = None) -> None:
         self.enabled = bool(enabled)
@@ -296,21 +300,31 @@ class Candidate:
 
 
 class OnAxes(Candidate):
-    """``inner`` acting on ``axes`` only: its columns and offset are zero on the others, so
-    its parameters there fit to 0.
+    """``inner`` acting on ``axes`` only, with the columns named in ``zero`` held at 0: its
+    columns and offset are zero on the other axes and those columns are zero everywhere,
+    so their parameters fit to 0.
 
     The selection accepts a named effect on the axes where it passes its rules (an eddy
     drag on x and y): left on the others, its columns there would fit whatever is left of
     another axis' gap (the learned map's error on z, through the measured z velocity).
+    ``zero`` holds the parameters whose sign constraint is active (a damping that would
+    fit negative: :func:`napas_gpt.gap.forward.physical_fit`).
     """
 
-    def __init__(self, inner: Candidate, axes: Sequence[int]) -> None:
+    def __init__(self, inner: Candidate, axes: Sequence[int], zero: Sequence[str] = ()) -> None:
+        if isinstance(inner, OnAxes):
+            # Restricting a restricted copy: one wrapper, the intersection of both.
+            axes = sorted(set(int(a) for a in axes) & set(inner.axes))
+            zero = tuple(inner.zero) + tuple(z for z in zero if z not in inner.zero)
+            inner = inner.inner
         self.inner = inner
         self.axes = tuple(sorted(int(a) for a in axes))
+        self.zero = tuple(str(z) for z in zero)
         self.name = inner.name  # type: ignore[misc]
         self.kind = inner.kind  # type: ignore[misc]
         self.enters = inner.enters  # type: ignore[misc]
         self.exogenous = inner.exogenous  # type: ignore[misc]
+        self.nonnegative = inner.nonnegative  # type: ignore[misc]
         self.enabled = inner.enabled
         self._mask = np.zeros(_N_AXES)
         self._mask[list(self.axes)] = 1.0
@@ -323,10 +337,15 @@ class OnAxes(Candidate):
 
     @property
     def cache_key(self) -> str:
-        return f"{self.inner.cache_key}@{''.join(str(a) for a in self.axes)}"
+        zero = f"-{','.join(self.zero)}" if self.zero else ""
+        return f"{self.inner.cache_key}@{''.join(str(a) for a in self.axes)}{zero}"
 
-    def _masked(self, values: Any, columns: bool) -> Any:
-        mask = self._mask.reshape((_N_AXES, 1) if columns else (_N_AXES,))
+    def _masked(self, values: Any, names: Sequence[str] | None = None) -> Any:
+        """``values`` masked to the axes; with ``names`` they are columns (..., 6, p)."""
+        if names is None:
+            mask = self._mask
+        else:
+            mask = np.outer(self._mask, [0.0 if n in self.zero else 1.0 for n in names])
         if isinstance(values, Tensor):
             return values * torch.as_tensor(mask, dtype=values.dtype)
         return values * mask
@@ -339,16 +358,15 @@ class OnAxes(Candidate):
 
     def basis(self, signals: Signals, nonlinear: Mapping[str, float]) -> Basis:
         b = self.inner.basis(signals, nonlinear)
-        offset = None if b.offset is None else self._masked(b.offset, False)
-        return Basis(self._masked(b.columns, True), b.names, offset)
+        offset = None if b.offset is None else self._masked(b.offset)
+        return Basis(self._masked(b.columns, b.names), b.names, offset)
 
     def loop_basis(
         self, signals: LoopSignals, nonlinear: Mapping[str, float]
     ) -> tuple[Any, Any | None]:
         columns, offset = self.inner.loop_basis(signals, nonlinear)
-        return self._masked(columns, True), (
-            None if offset is None else self._masked(offset, False)
-        )
+        names = self.inner.basis_names(nonlinear)
+        return self._masked(columns, names), (None if offset is None else self._masked(offset))
 
     def history_samples(self, nonlinear: Mapping[str, float], fs: float) -> int:
         return self.inner.history_samples(nonlinear, fs)

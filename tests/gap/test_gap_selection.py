@@ -7,7 +7,7 @@ import pytest
 from gap_helpers import synthetic_log
 
 from napas_gpt.constants import NAPAS_MASSES
-from napas_gpt.gap.candidates import GainError, MagnetPitchRipple
+from napas_gpt.gap.candidates import EddyDamping, GainError, MagnetPitchRipple
 from napas_gpt.gap.config import GapConfig, SignificanceSection
 from napas_gpt.gap.core import replay_parts
 from napas_gpt.gap.fit import PartStats
@@ -103,3 +103,24 @@ def test_stages_find_and_fit_a_gain_error(controller):
     assert result.steps[0]["accepted"] and result.steps[0]["candidate"] == "gain_error"
     assert result.selected[0].theta[0] == pytest.approx(0.01, rel=0.01)
     assert result.ranking[0].effect == "gain_error" and result.ranking[0].significant
+
+
+@pytest.mark.parametrize("drag", (20.0, -20.0))
+def test_eddy_damping_is_fitted_under_its_sign_constraint(controller, drag):
+    """A passive drag (c > 0) is found with its value; an anti-damping (c < 0, a force
+    along the velocity: no eddy current does that) is held at 0 and not named."""
+    cand = EddyDamping(axes=("x", "y"), lift=False)
+    sig = signals_from_log(synthetic_log(controller), NAPAS_MASSES)
+    truth = FittedCandidate(cand, np.array([drag, drag]), {}).effect(sig)
+    real = synthetic_log(controller, seconds=3.0, noise=5e-9, terms=[truth])
+    cfg = GapConfig()
+    parts = replay_parts(real, None, build_sim_model(cfg.sim, real), cfg)
+    result = attribute([cand, GainError()], parts.train, parts.heldout)
+    eddy_steps = [s for s in result.steps if s["candidate"] == "eddy_damping"]
+    if drag > 0:
+        assert [f.name for f in result.selected] == ["eddy_damping"]
+        assert result.selected[0].theta == pytest.approx([drag, drag], rel=0.02)
+        assert "held_at_zero" not in eddy_steps[0]
+    else:
+        assert "eddy_damping" not in [f.name for f in result.selected]
+        assert eddy_steps and eddy_steps[0]["held_at_zero"] == ["damping_x", "damping_y"]

@@ -99,6 +99,26 @@ def test_exogenous_term_follows_the_state_times(signals):
     assert np.array_equal(term(_state_of(signals, rows))[0].numpy(), values[rows])
 
 
+def test_on_axes_holds_named_columns_at_zero_and_nests_to_one_wrapper(signals):
+    """``zero`` columns vanish on every axis (log and loop forms); a restricted copy of a
+    restricted copy is one wrapper with the common axes and both sets of held columns."""
+    cand = BUILTIN["eddy_damping"]()
+    names = cand.basis_names({})
+    held = OnAxes(cand, range(6), zero=["damping_z"])
+    full, part = cand.basis(signals, {}), held.basis(signals, {})
+    j = names.index("damping_z")
+    assert not np.any(part.columns[..., j])
+    keep = [i for i in range(len(names)) if i != j]
+    assert np.array_equal(part.columns[..., keep], full.columns[..., keep])
+    theta = np.arange(1.0, len(names) + 1.0)
+    values = FittedCandidate(held, theta, {}).effect(signals)(_state_of(signals))[0]
+    assert np.allclose(values.numpy(), part.evaluate(theta), rtol=1e-12, atol=1e-12)
+    nested = OnAxes(held, [0, 2], zero=["lift_z"])
+    assert nested.inner is cand and nested.axes == (0, 2)
+    assert nested.zero == ("damping_z", "lift_z") and nested.nonnegative == cand.nonnegative
+    assert len({cand.cache_key, held.cache_key, nested.cache_key}) == 3
+
+
 @pytest.mark.parametrize("name", ("eddy_damping", "actuator_delay", "magnet_pitch_ripple"))
 def test_on_axes_is_the_candidate_with_zero_columns_elsewhere(name, signals):
     """OnAxes: the same basis on its axes, zero on the others (log and loop forms), the
