@@ -30,10 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.gap.fit import Block, CandidateSet, LinearFit, PartData, predict_blocks
 from napas_gpt.gap.terms import Candidate
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "CONFUSED",

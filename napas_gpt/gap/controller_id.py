@@ -44,6 +44,7 @@ import scipy.linalg
 import scipy.signal
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.errors import NapasError
@@ -65,8 +66,6 @@ __all__ = [
     "identify_controller",
     "tail_vaf",
 ]
-
-FloatArray = NDArray[np.float64]
 
 #: The sim's design is kept on an axis whose held-out VAF reaches this [%].
 DESIGN_MATCH_VAF = 99.99

@@ -33,13 +33,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.equivalent_force import to_gap_domain
 from napas_gpt.gap.fit import CandidateSet, PartData
 from napas_gpt.gap.signals import segments_mask
 from napas_gpt.gap.terms import Candidate
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["UNOBSERVABLE_FACTOR", "axis_limits", "detection_limits"]
 

@@ -85,8 +85,8 @@ from dataclasses import asdict, dataclass
 import gpytorch
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gp.kernels import build_kernel
@@ -94,7 +94,6 @@ from napas_gpt.gp.mll import cholesky_with_jitter, exact_mll
 from napas_gpt.gp.selection import _single_thread
 from napas_gpt.gp.sparse import _adam_loop
 
-FloatArray = NDArray[np.float64]
 DTYPE = torch.float64
 
 __all__ = [

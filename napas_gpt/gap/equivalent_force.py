@@ -33,12 +33,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.sim_model import SimTrace
 from napas_gpt.gap.terms import ENTRY_POINTS
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "Gap",

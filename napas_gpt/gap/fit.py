@@ -21,13 +21,12 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.equivalent_force import force_to_gap_domain, to_gap_domain
 from napas_gpt.gap.noise import NoiseModel, Whitener
 from napas_gpt.gap.signals import Signals, segments_mask
 from napas_gpt.gap.terms import Candidate
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "Block",

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.config import SignificanceSection
 from napas_gpt.gap.fit import (
@@ -27,8 +27,6 @@ from napas_gpt.gap.fit import (
 from napas_gpt.gap.ranking import Ranking, z_score
 from napas_gpt.gap.terms import Candidate, OnAxes
 from napas_gpt.gap.verdict import GENERIC_KIND
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["Selection", "forward_select"]
 

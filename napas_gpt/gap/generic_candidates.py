@@ -39,12 +39,13 @@ from typing import Any
 import numpy as np
 from numpy.polynomial import legendre
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.effects import parse_axes, parse_axis
 from napas_gpt.errors import NapasError, positive_number
 from napas_gpt.gap.signals import Signals
-from napas_gpt.gap.terms import Basis, Candidate, FloatArray, place_columns
+from napas_gpt.gap.terms import Basis, Candidate, place_columns
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE
 
 __all__ = [

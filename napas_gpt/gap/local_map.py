@@ -42,9 +42,9 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.interpolate import BSpline
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.gap.equivalent_force import force_to_gap_domain
@@ -58,8 +58,6 @@ from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.terms import Candidate, FittedCandidate
 from napas_gpt.gap.verdict import GENERIC_KIND, Contributions, contributions
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "LOCAL_MAP_NAME",

@@ -28,13 +28,12 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.gap.config import LocalizeSection, section
 from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.signals import Signals, segments_mask
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "PHASE_NAMES",

@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.signals import fractional_delay
 from napas_gpt.effects import parse_axes, parse_axis
@@ -30,8 +30,6 @@ from napas_gpt.gap.terms import (
     place_offset,
     value_range,
 )
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["ActuatorDelay", "EddyDamping", "ForceCrosstalk", "GainError", "SensorPeriodicError"]
 

@@ -42,12 +42,10 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 import scipy.signal
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["NoiseModel", "Whitener", "estimate_noise", "segment_psd"]
 

@@ -15,7 +15,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.config import SignificanceSection
@@ -33,8 +32,6 @@ from napas_gpt.gap.fit import (
 )
 from napas_gpt.gap.terms import Candidate
 from napas_gpt.gap.verdict import GENERIC_KIND
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["RankRow", "Ranking", "generic_blocks", "nuisance_model", "rank_candidates"]
 

@@ -18,9 +18,8 @@ import numpy as np
 import scipy.signal
 from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.data.log import ClosedLoopLog
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "POSE_LOWPASS_HZ",

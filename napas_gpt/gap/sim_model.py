@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES, GRAVITY, NAPAS_MASSES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
@@ -56,7 +56,6 @@ from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.replay import replay
 from napas_gpt.sim.solver import LoopOptions
 
-FloatArray = NDArray[np.float64]
 StaticModel = Callable[[FloatArray], FloatArray]
 Term = LinearForce | LinearSensorError
 

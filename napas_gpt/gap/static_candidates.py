@@ -15,15 +15,13 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.effects import parse_axis
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.terms import Basis, Candidate, period_search, place_columns
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["FrameCoupling", "MagnetPitchRipple", "TiltTrend"]
 

@@ -61,15 +61,14 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.effects import DTYPE, DynamicEffect, LoopState, SensorEffect
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 
-FloatArray = NDArray[np.float64]
 Array = TypeVar("Array", np.ndarray, Tensor)
 
 __all__ = [

@@ -52,6 +52,7 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import (
     AXIS_NAMES,
     CONTROL_RATE_HZ,
@@ -84,7 +85,6 @@ __all__ = [
     "zoh_double_integrator",
 ]
 
-FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
 #: A discrete SISO realisation ``(A, B, C, D)``: ``x[k+1] = A x + B e``, ``u = C x + D e``.
 StateSpace = tuple[FloatArray, FloatArray, FloatArray, FloatArray]

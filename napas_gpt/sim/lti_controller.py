@@ -42,13 +42,13 @@ import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import (
     AxisController,
     ComplexArray,
-    FloatArray,
     StageController,
     StateSpace,
     evaluate_z,

@@ -42,6 +42,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.errors import NapasError, nonnegative_number, positive_number
 
 __all__ = [
@@ -56,8 +57,6 @@ __all__ = [
     "paper_validation_waypoints",
     "xy_path",
 ]
-
-FloatArray = NDArray[np.float64]
 
 #: Default admissible x and y range of the NAPAS translator, ``((xmin, xmax), (ymin, ymax))`` [m].
 DEFAULT_STAGE_RANGE: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.11), (0.0, 0.11))
