@@ -124,7 +124,7 @@ def ablation_section(
         run_cfg = OmegaConf.merge(
             cfg, {"kernel": {"name": kernel}, "data": data, "model": {"name": "exact"}}
         )
-        return train_and_export(run_cfg, out / "ablation" / name, dataset_from_config(run_cfg))
+        return train_and_export(run_cfg, out / "ablation" / name)
 
     rows = [exact_run(kernel) for kernel in cfg.ablation.kernels]
     # The same kernels on fewer training points (same split, validation repetition).
@@ -309,7 +309,7 @@ def _sr_run(
             },
         },
     )
-    return train_and_export(run_cfg, run_dir, dataset_from_config(run_cfg))
+    return train_and_export(run_cfg, run_dir)
 
 
 def paper_predictor(cfg: DictConfig, data_path: Path, out: Path) -> dict[str, Any]:

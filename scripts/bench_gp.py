@@ -124,7 +124,6 @@ def full_training() -> str:
 
     from napas_gpt.config import register_all
     from napas_gpt.export.training_run import train_and_export
-    from napas_gpt.twin.source import dataset_from_config
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     register_all()
@@ -132,7 +131,7 @@ def full_training() -> str:
         cfg = compose(config_name="train", overrides=["train.progress=false"])
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        m = train_and_export(cfg, out, dataset_from_config(cfg))
+        m = train_and_export(cfg, out)
         wall = time.perf_counter() - t0
     return (
         f"full training ({m['kernel']}, N={m['n_train']}): fit {m['fit_seconds']:.1f} s "

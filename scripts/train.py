@@ -12,7 +12,6 @@ from omegaconf import DictConfig
 from napas_gpt.config import register_all
 from napas_gpt.errors import exit_on_user_error
 from napas_gpt.export.training_run import train_and_export
-from napas_gpt.twin.source import dataset_from_config
 
 register_all()
 
@@ -20,9 +19,7 @@ register_all()
 @hydra.main(config_path="../conf", config_name="train", version_base="1.3")
 @exit_on_user_error
 def main(cfg: DictConfig) -> float:
-    out = HydraConfig.get().runtime.output_dir
-    dataset = dataset_from_config(cfg)
-    metrics = train_and_export(cfg, out, dataset)
+    metrics = train_and_export(cfg, HydraConfig.get().runtime.output_dir)
     print(
         f"{metrics['kernel']} ({metrics['model']}): BFR {metrics['bfr_val']:.2f} % on the held-out repetition"
     )

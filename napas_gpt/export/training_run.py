@@ -29,6 +29,7 @@ from napas_gpt.export.spec import PredictorSpec, save_spec
 from napas_gpt.export.torch_export import GPMeanPredictor
 from napas_gpt.gp.runner import TrainingRun, run_training
 from napas_gpt.io import atomic_write_json
+from napas_gpt.twin.source import dataset_from_config
 
 __all__ = ["measure_latency", "run_spec", "train_and_export"]
 
@@ -113,10 +114,15 @@ def _latencies(run: TrainingRun, spec: PredictorSpec) -> dict[str, Any]:
     }
 
 
-def train_and_export(cfg: DictConfig, out_dir: str | Path, dataset: GridDataset) -> dict[str, Any]:
-    """Train as ``cfg`` says on ``dataset``; write ``predictor_spec.pt`` (sparse models) and
-    then ``metrics.json`` into ``out_dir``. Returns the metrics."""
+def train_and_export(
+    cfg: DictConfig, out_dir: str | Path, dataset: GridDataset | None = None
+) -> dict[str, Any]:
+    """Train as ``cfg`` says on ``dataset`` (default: the one ``cfg`` names,
+    :func:`~napas_gpt.twin.source.dataset_from_config`); write ``predictor_spec.pt`` (sparse
+    models) and then ``metrics.json`` into ``out_dir``. Returns the metrics."""
     out_dir = Path(out_dir)
+    if dataset is None:
+        dataset = dataset_from_config(cfg)
     run = run_training(cfg, out_dir, dataset)
     metrics = dict(run.metrics)
     if run.posterior is not None:
