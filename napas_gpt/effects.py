@@ -24,26 +24,31 @@ candidate terms, so none of them depends on another to share it.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from napas_gpt.constants import AXIS_NAMES
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, finite_number
 
 __all__ = [
     "DTYPE",
+    "Check",
     "DynamicEffect",
     "Effect",
     "LoopEffect",
     "LoopState",
     "SensorEffect",
     "StaticEffect",
+    "above",
     "axis_mask",
+    "flag",
+    "named_axes",
+    "named_axis",
     "on_axis",
     "parse_axes",
     "parse_axis",
@@ -52,24 +57,49 @@ __all__ = [
 DTYPE = torch.float64
 
 
+#: A parameter check: ``check(value, name, where)`` is the value to store, or it raises a
+#: one-line :class:`NapasError` naming ``name`` and ``where``.
+Check = Callable[[Any, str, str], Any]
+
+
 class Effect(nn.Module):
     """A named physical term with parameters, switchable and scalable.
+
+    A subclass lists its own keyword parameters in :attr:`defaults` (name: default, in
+    order); ``Effect.__init__`` takes them as keywords and stores each as the attribute of
+    that name, passed through its entry in :attr:`checks` (else :meth:`check`). An effect
+    that needs more than stored values writes its own ``__init__`` (a keyword-only
+    signature, ``**switches`` passed on), as a plug-in may.
 
     Args:
         enabled: whether the effect acts at all.
         scale: multiplier on the effect's default (realistic) magnitude.
+        **values: the parameters of :attr:`defaults`.
     """
 
     name: str = "effect"
     #: ``static`` (force from w), ``dynamic`` (force from motion) or ``sensor``.
     kind: str = "static"
+    defaults: ClassVar[dict[str, Any]] = {}
+    checks: ClassVar[dict[str, Check]] = {}
 
-    def __init__(self, *, enabled: bool = True, scale: float = 1.0) -> None:
+    def __init__(self, *, enabled: bool = True, scale: float = 1.0, **values: Any) -> None:
         super().__init__()
         if not math.isfinite(float(scale)):
             raise NapasError(f"{self.where}: scale must be finite, got {scale}")
         self.enabled = bool(enabled)
         self.scale = float(scale)
+        unknown = [key for key in values if key not in self.defaults]
+        if unknown:
+            raise TypeError(f"Effect.__init__() got an unexpected keyword argument {unknown[0]!r}")
+        for key, default in self.defaults.items():
+            check = self.checks.get(key, self.check)
+            setattr(self, key, check(values.get(key, default), key, self.where))
+
+    @staticmethod
+    def check(value: Any, name: str, where: str) -> Any:
+        """A parameter without an entry in :attr:`checks`: ``float(value)``."""
+        return float(value)
 
     @property
     def where(self) -> str:
@@ -155,6 +185,37 @@ def on_axis(values: Tensor, axis: str, like: Tensor) -> Tensor:
     return torch.zeros_like(like).index_copy(-1, index, values.unsqueeze(-1))
 
 
+def named_axes(value: Any, name: str, where: str) -> list[str]:
+    """A parameter check: the axis names of ``value`` (as :func:`parse_axes`)."""
+    return [AXIS_NAMES[i] for i in parse_axes(value, where)]
+
+
+def named_axis(value: Any, name: str, where: str) -> str:
+    """A parameter check: the name of exactly one axis (as :func:`parse_axis`)."""
+    return AXIS_NAMES[parse_axis(value, where)]
+
+
+def flag(value: Any, name: str, where: str) -> bool:
+    """A parameter check: ``bool(value)``."""
+    return bool(value)
+
+
+def above(
+    low: float, unit: str, *, inclusive: bool = False, convert: Check = finite_number
+) -> Check:
+    """A parameter check: ``convert``'s number, which must be ``> low`` (``>= low`` with
+    ``inclusive``); the error names the bound and ``unit`` (e.g. ``" m"``)."""
+    sign = ">=" if inclusive else ">"
+
+    def check(value: Any, name: str, where: str) -> float:
+        number = convert(value, name, where)
+        if not (number >= low if inclusive else number > low):
+            raise NapasError(f"{where}: {name} must be {sign} {low:g}{unit}, got {value}")
+        return number
+
+    return check
+
+
 @dataclass(frozen=True)
 class LoopState:
     """Closed-loop signals an effect sees (torch float64, axis order x, y, z, rx, ry, rz).
@@ -183,7 +244,12 @@ class LoopState:
 
 
 class LoopEffect(Effect):
-    """Common parts of dynamic and sensor effects: causality window, trainable parameters."""
+    """Common parts of dynamic and sensor effects: causality window, trainable parameters.
+
+    A parameter without an entry in :attr:`checks` must be a finite number.
+    """
+
+    check = staticmethod(finite_number)
 
     def history_samples(self, ts: float) -> int:
         """Samples (including the current one) the effect needs to see at sampling time ``ts``."""

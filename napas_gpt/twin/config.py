@@ -1,7 +1,7 @@
 """The twin's default configuration, built from the classes' own defaults: one source.
 
-Every physical default lives once, in the signature of its class (the effects'
-``__init__``, :class:`~napas_gpt.twin.plant.AirMountDrift`, :class:`~napas_gpt.twin.plant.Sensors`,
+Every physical default lives once, in its class (the effects' ``defaults`` or ``__init__``
+signature, :class:`~napas_gpt.twin.plant.AirMountDrift`, :class:`~napas_gpt.twin.plant.Sensors`,
 :class:`~napas_gpt.twin.grid.GridSpec`) or in :mod:`napas_gpt.constants`. This module reads
 them into the ``twin`` and ``grid`` config nodes; :func:`register_configs` stores those in
 Hydra's ConfigStore as ``twin/base_napas`` and ``grid/base_paper``, which
@@ -60,9 +60,11 @@ def _plain(value: Any) -> Any:
 
 
 def effect_node(cls: type[Effect], **overrides: Any) -> dict[str, Any]:
-    """``{_target_, <every keyword of cls.__init__>: its default}``, then ``overrides``."""
+    """``{_target_, <every keyword of cls>: its default}``, then ``overrides``."""
     node: dict[str, Any] = {"_target_": f"{cls.__module__}.{cls.__qualname__}"}
-    # The effect's own keywords, then the switches every effect takes (Effect.__init__).
+    # The effect's own keywords (its table, or its __init__'s), then the switches every
+    # effect takes (Effect.__init__).
+    node.update({name: _plain(default) for name, default in cls.defaults.items()})
     for init in (cls.__init__, Effect.__init__):
         for name, parameter in inspect.signature(init).parameters.items():
             if parameter.kind is inspect.Parameter.KEYWORD_ONLY:

@@ -14,9 +14,10 @@ of the metrology frame relative to the coil array (air-mount motion, um / urad s
 
 Writing your own effect
 -----------------------
-Subclass :class:`StaticEffect`, implement :meth:`StaticEffect.force` (a torch function of
-``w`` with shape ``(..., 8)`` returning ``(...)`` newtons, float64, differentiable) and list
-it in the twin config with a ``_target_``::
+Subclass :class:`StaticEffect`, list its parameters in ``defaults`` (or write a keyword-only
+``__init__``, see :class:`~napas_gpt.effects.Effect`), implement :meth:`StaticEffect.force` (a
+torch function of ``w`` with shape ``(..., 8)`` returning ``(...)`` newtons, float64,
+differentiable) and list it in the twin config with a ``_target_``::
 
     twin:
       effects:
@@ -40,7 +41,7 @@ import torch
 from torch import Tensor
 
 from napas_gpt.data.geometry import translator_in_coil_frame
-from napas_gpt.effects import StaticEffect
+from napas_gpt.effects import StaticEffect, above
 from napas_gpt.errors import NapasError
 
 
@@ -58,27 +59,21 @@ class MagnetPitchRipple(StaticEffect):
     """
 
     name = "magnet_pitch_ripple"
-
-    def __init__(
-        self,
-        *,
-        pitch: float = 0.027,
-        amplitude: float = 3.0,
-        cross_amplitude: float = 1.0,
-        harmonics: tuple[tuple[float, float, float], ...] | list = ((2, 0.35, 0.6), (3, 0.45, 1.3)),
-        phase_x: float = 0.4,
-        phase_y: float = -0.9,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        if not pitch > 0:
-            raise NapasError(f"effect {self.name}: pitch must be > 0 m, got {pitch}")
-        self.pitch = float(pitch)
-        self.amplitude = float(amplitude)
-        self.cross_amplitude = float(cross_amplitude)
-        self.harmonics = [(float(h), float(a), float(ph)) for h, a, ph in harmonics]
-        self.phase_x = float(phase_x)
-        self.phase_y = float(phase_y)
+    defaults = {
+        "pitch": 0.027,
+        "amplitude": 3.0,
+        "cross_amplitude": 1.0,
+        "harmonics": ((2, 0.35, 0.6), (3, 0.45, 1.3)),
+        "phase_x": 0.4,
+        "phase_y": -0.9,
+    }
+    checks = {
+        "pitch": above(0.0, " m", convert=StaticEffect.check),
+        # (h, A_h, phi_h) triples.
+        "harmonics": lambda value, name, where: [
+            (float(h), float(a), float(p)) for h, a, p in value
+        ],
+    }
 
     def force(self, w: Tensor) -> Tensor:
         u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
@@ -205,21 +200,8 @@ class TiltTrend(StaticEffect):
     """
 
     name = "tilt_trend"
-
-    def __init__(
-        self,
-        *,
-        gap_stiffness: float = 4.0e4,
-        chi0: float = -120e-6,
-        psi0: float = 180e-6,
-        center: tuple[float, float] | list = (0.055, 0.055),
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        self.gap_stiffness = float(gap_stiffness)
-        self.chi0 = float(chi0)
-        self.psi0 = float(psi0)
-        self.center = (float(center[0]), float(center[1]))
+    defaults = {"gap_stiffness": 4.0e4, "chi0": -120e-6, "psi0": 180e-6, "center": (0.055, 0.055)}
+    checks = {"center": lambda value, name, where: (float(value[0]), float(value[1]))}
 
     def force(self, w: Tensor) -> Tensor:
         u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
@@ -238,19 +220,7 @@ class FrameCoupling(StaticEffect):
     """
 
     name = "frame_coupling"
-
-    def __init__(
-        self,
-        *,
-        gap_stiffness: float = 1.0e5,
-        x_stiffness: float = 1.5e4,
-        y_stiffness: float = -1.0e4,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        self.gap_stiffness = float(gap_stiffness)
-        self.x_stiffness = float(x_stiffness)
-        self.y_stiffness = float(y_stiffness)
+    defaults = {"gap_stiffness": 1.0e5, "x_stiffness": 1.5e4, "y_stiffness": -1.0e4}
 
     def force(self, w: Tensor) -> Tensor:
         return (

@@ -24,7 +24,6 @@ at 2 kHz) on all axes; ``gain_error`` 1 % on z; ``sensor_periodic_error`` 5 nm a
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -34,12 +33,13 @@ from napas_gpt.effects import (
     DynamicEffect,
     LoopState,
     SensorEffect,
+    above,
     axis_mask,
+    flag,
+    named_axes,
+    named_axis,
     on_axis,
-    parse_axes,
-    parse_axis,
 )
-from napas_gpt.errors import NapasError, finite_number
 
 __all__ = [
     "ActuatorDelay",
@@ -74,28 +74,8 @@ class EddyDamping(DynamicEffect):
     """
 
     name = "eddy_damping"
-
-    def __init__(
-        self,
-        *,
-        damping: float = 40.0,
-        drag: float = 20.0,
-        characteristic_speed: float = 2.0,
-        in_plane_drag: bool = True,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.damping = finite_number(damping, "damping", where)
-        self.drag = finite_number(drag, "drag", where)
-        self.characteristic_speed = finite_number(
-            characteristic_speed, "characteristic_speed", where
-        )
-        if self.characteristic_speed <= 0.0:
-            raise NapasError(
-                f"{where}: characteristic_speed must be > 0 m/s, got {characteristic_speed}"
-            )
-        self.in_plane_drag = bool(in_plane_drag)
+    defaults = {"damping": 40.0, "drag": 20.0, "characteristic_speed": 2.0, "in_plane_drag": True}
+    checks = {"characteristic_speed": above(0.0, " m/s"), "in_plane_drag": flag}
 
     def force(self, state: LoopState) -> Tensor:
         v = state.velocity
@@ -119,17 +99,7 @@ class ForceCrosstalk(DynamicEffect):
     """
 
     name = "force_crosstalk"
-
-    def __init__(
-        self,
-        *,
-        x_to_z: float = 0.02,
-        y_to_z: float = -0.015,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        self.x_to_z = finite_number(x_to_z, "x_to_z", f"effect {self.name}")
-        self.y_to_z = finite_number(y_to_z, "y_to_z", f"effect {self.name}")
+    defaults = {"x_to_z": 0.02, "y_to_z": -0.015}
 
     def force(self, state: LoopState) -> Tensor:
         u = state.command
@@ -153,20 +123,8 @@ class ActuatorDelay(DynamicEffect):
     """
 
     name = "actuator_delay"
-
-    def __init__(
-        self,
-        *,
-        delay: float = 1e-3,
-        axes: str | list[str] = "all",
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.delay = finite_number(delay, "delay", where)
-        if self.delay < 0.0:
-            raise NapasError(f"{where}: delay must be >= 0 s, got {delay}")
-        self.axes = [AXIS_NAMES[i] for i in parse_axes(axes, where)]
+    defaults = {"delay": 1e-3, "axes": "all"}
+    checks = {"delay": above(0.0, " s", inclusive=True), "axes": named_axes}
 
     def history_samples(self, ts: float) -> int:
         return int(math.floor(float(self.delay) / ts)) + 2
@@ -195,22 +153,8 @@ class GainError(DynamicEffect):
     """
 
     name = "gain_error"
-
-    def __init__(
-        self,
-        *,
-        error: float = 0.01,
-        axes: str | list[str] = "z",
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.error = finite_number(error, "error", where)
-        if self.error <= -1.0:
-            raise NapasError(
-                f"{where}: error must be > -1 (applied = (1 + error) cmd), got {error}"
-            )
-        self.axes = [AXIS_NAMES[i] for i in parse_axes(axes, where)]
+    defaults = {"error": 0.01, "axes": "z"}
+    checks = {"error": above(-1.0, " (applied = (1 + error) cmd)"), "axes": named_axes}
 
     def force(self, state: LoopState) -> Tensor:
         return self.error * state.command * axis_mask(self.axes, self.where)
@@ -230,26 +174,14 @@ class SensorPeriodicError(SensorEffect):
     """
 
     name = "sensor_periodic_error"
-
-    def __init__(
-        self,
-        *,
-        amplitude: float = 5e-9,
-        period: float = 316.4e-9,
-        phase: float = 0.0,
-        axis: str = "z",
-        source_axis: str = "y",
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.amplitude = finite_number(amplitude, "amplitude", where)
-        self.period = finite_number(period, "period", where)
-        if self.period <= 0.0:
-            raise NapasError(f"{where}: period must be > 0 m, got {period}")
-        self.phase = finite_number(phase, "phase", where)
-        self.axis = AXIS_NAMES[parse_axis(axis, where)]
-        self.source_axis = AXIS_NAMES[parse_axis(source_axis, where)]
+    defaults = {
+        "amplitude": 5e-9,
+        "period": 316.4e-9,
+        "phase": 0.0,
+        "axis": "z",
+        "source_axis": "y",
+    }
+    checks = {"period": above(0.0, " m"), "axis": named_axis, "source_axis": named_axis}
 
     def measurement_error(self, state: LoopState) -> Tensor:
         source = state.position[..., AXIS_NAMES.index(self.source_axis)]

@@ -26,7 +26,6 @@ masses is the plant (``tests/twin/test_misspecified_effects.py::test_mass_error_
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -41,9 +40,10 @@ from napas_gpt.effects import (
     LoopState,
     SensorEffect,
     axis_mask,
+    flag,
+    named_axes,
+    named_axis,
     on_axis,
-    parse_axes,
-    parse_axis,
 )
 from napas_gpt.errors import NapasError, finite_number, nonnegative_number, positive_number
 from napas_gpt.twin.loop_effects import SensorPeriodicError
@@ -97,6 +97,43 @@ def _causal_filter(u: Tensor, h: Tensor, dc: Tensor) -> Tensor:
     return y + dc * u0
 
 
+def _point(value: Any, name: str, where: str) -> tuple[float, float]:
+    """A parameter check: a finite ``(x, y)`` [m]."""
+    try:
+        x, y = (finite_number(c, name, where) for c in value)
+    except (TypeError, ValueError):
+        raise NapasError(f"{where}: {name} must be (x, y) [m], got {value!r}") from None
+    return x, y
+
+
+def _damping_ratio(value: Any, name: str, where: str) -> float:
+    """A parameter check: a damping ratio in (0, 1)."""
+    zeta = finite_number(value, name, where)
+    if not 0.0 < zeta < 1.0:
+        raise NapasError(f"{where}: {name} must be in (0, 1), got {value}")
+    return zeta
+
+
+def _frequencies(value: Any, name: str, where: str) -> list[float]:
+    """A parameter check: a non-empty list of positive frequencies [Hz]."""
+    try:
+        frequencies = [positive_number(f, name, where) for f in value]
+    except TypeError:
+        raise NapasError(
+            f"{where}: {name} must be a list of frequencies [Hz], got {value!r}"
+        ) from None
+    if not frequencies:
+        raise NapasError(f"{where}: {name} must not be empty")
+    return frequencies
+
+
+def _seed(value: Any, name: str, where: str) -> int:
+    """A parameter check: an integer >= 0 (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise NapasError(f"{where}: {name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 class QuadraticDrag(DynamicEffect):
     r"""A drag growing with the squared speed (the library's eddy drag is linear in v).
 
@@ -117,13 +154,8 @@ class QuadraticDrag(DynamicEffect):
     """
 
     name = "quadratic_drag"
-
-    def __init__(
-        self, *, coefficient: float = 400.0, z_coefficient: float = 0.0, **switches: Any
-    ) -> None:
-        super().__init__(**switches)
-        self.coefficient = nonnegative_number(coefficient, "coefficient", self.where)
-        self.z_coefficient = nonnegative_number(z_coefficient, "z_coefficient", self.where)
+    defaults = {"coefficient": 400.0, "z_coefficient": 0.0}
+    checks = {"coefficient": nonnegative_number, "z_coefficient": nonnegative_number}
 
     def force(self, state: LoopState) -> Tensor:
         v = state.velocity
@@ -165,17 +197,8 @@ class AmplifierLag(DynamicEffect):
     """
 
     name = "amplifier_lag"
-
-    def __init__(
-        self,
-        *,
-        time_constant: float = 4e-4,
-        axes: str | list[str] = "all",
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        self.time_constant = nonnegative_number(time_constant, "time_constant", self.where)
-        self.axes = [AXIS_NAMES[i] for i in parse_axes(axes, self.where)]
+    defaults = {"time_constant": 4e-4, "axes": "all"}
+    checks = {"time_constant": nonnegative_number, "axes": named_axes}
 
     def _pole(self, ts: float) -> float:
         tau = _float(self.time_constant)
@@ -225,22 +248,8 @@ class CrossAxisCrosstalk(DynamicEffect):
     """
 
     name = "cross_axis_crosstalk"
-
-    def __init__(
-        self,
-        *,
-        gain: float = 0.01,
-        pitch: float = 0.027,
-        phase_x: float = 0.0,
-        phase_y: float = 0.0,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.gain = finite_number(gain, "gain", where)
-        self.pitch = positive_number(pitch, "pitch", where)
-        self.phase_x = finite_number(phase_x, "phase_x", where)
-        self.phase_y = finite_number(phase_y, "phase_y", where)
+    defaults = {"gain": 0.01, "pitch": 0.027, "phase_x": 0.0, "phase_y": 0.0}
+    checks = {"pitch": positive_number}
 
     def force(self, state: LoopState) -> Tensor:
         u, q = state.command, state.position
@@ -274,29 +283,12 @@ class EncoderPeriodicError(SensorPeriodicError):
     """
 
     name = "encoder_periodic_error"
-
-    def __init__(
-        self,
-        *,
-        amplitude: float = 5e-9,
-        period: float = 2e-6,
-        phase: float = 0.0,
-        second_harmonic: float = 2e-9,
-        second_phase: float = 0.0,
-        axis: str = "z",
-        source_axis: str = "y",
-        **switches: Any,
-    ) -> None:
-        super().__init__(
-            amplitude=amplitude,
-            period=period,
-            phase=phase,
-            axis=axis,
-            source_axis=source_axis,
-            **switches,
-        )
-        self.second_harmonic = finite_number(second_harmonic, "second_harmonic", self.where)
-        self.second_phase = finite_number(second_phase, "second_phase", self.where)
+    defaults = {
+        **SensorPeriodicError.defaults,
+        "period": 2e-6,
+        "second_harmonic": 2e-9,
+        "second_phase": 0.0,
+    }
 
     def measurement_error(self, state: LoopState) -> Tensor:
         out = super().measurement_error(state)
@@ -326,20 +318,8 @@ class SlowForceDrift(DynamicEffect):
     """
 
     name = "slow_force_drift"
-
-    def __init__(
-        self,
-        *,
-        amplitude: float = 0.04,
-        time_constant: float = 5.0,
-        axis: str = "z",
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.amplitude = finite_number(amplitude, "amplitude", where)
-        self.time_constant = positive_number(time_constant, "time_constant", where)
-        self.axis = AXIS_NAMES[parse_axis(axis, where)]
+    defaults = {"amplitude": 0.04, "time_constant": 5.0, "axis": "z"}
+    checks = {"time_constant": positive_number, "axis": named_axis}
 
     def force(self, state: LoopState) -> Tensor:
         t = state.t.to(DTYPE)
@@ -372,34 +352,16 @@ class PositionDependentForce(DynamicEffect):
     """
 
     name = "position_dependent_force"
-
-    def __init__(
-        self,
-        *,
-        stiffness_x: float = 10.0,
-        stiffness_y: float = 10.0,
-        center_x: float = 0.055,
-        center_y: float = 0.055,
-        bump_amplitude: float = 0.0,
-        bump_center: Sequence[float] = (0.035, 0.035),
-        bump_width: float = 0.01,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.stiffness_x = finite_number(stiffness_x, "stiffness_x", where)
-        self.stiffness_y = finite_number(stiffness_y, "stiffness_y", where)
-        self.center_x = finite_number(center_x, "center_x", where)
-        self.center_y = finite_number(center_y, "center_y", where)
-        self.bump_amplitude = finite_number(bump_amplitude, "bump_amplitude", where)
-        try:
-            cx, cy = (finite_number(c, "bump_center", where) for c in bump_center)
-        except (TypeError, ValueError):
-            raise NapasError(
-                f"{where}: bump_center must be (x, y) [m], got {bump_center!r}"
-            ) from None
-        self.bump_center = (cx, cy)
-        self.bump_width = positive_number(bump_width, "bump_width", where)
+    defaults = {
+        "stiffness_x": 10.0,
+        "stiffness_y": 10.0,
+        "center_x": 0.055,
+        "center_y": 0.055,
+        "bump_amplitude": 0.0,
+        "bump_center": (0.035, 0.035),
+        "bump_width": 0.01,
+    }
+    checks = {"bump_center": _point, "bump_width": positive_number}
 
     def force(self, state: LoopState) -> Tensor:
         q = state.position
@@ -451,27 +413,28 @@ class FlexibleMode(SensorEffect):
     """
 
     name = "flexible_mode"
+    defaults = {
+        "frequency": 40.0,
+        "damping": 0.02,
+        "modal_mass": 100.0,
+        "axis": "x",
+        "source_axis": None,
+    }
+    checks = {
+        "frequency": positive_number,
+        "damping": _damping_ratio,
+        "modal_mass": positive_number,
+        "axis": named_axis,
+        # None: the measured axis (set in __init__).
+        "source_axis": lambda value, name, where: (
+            None if value is None else named_axis(value, name, where)
+        ),
+    }
 
-    def __init__(
-        self,
-        *,
-        frequency: float = 40.0,
-        damping: float = 0.02,
-        modal_mass: float = 100.0,
-        axis: str = "x",
-        source_axis: str | None = None,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.frequency = positive_number(frequency, "frequency", where)
-        self.damping = finite_number(damping, "damping", where)
-        if not 0.0 < self.damping < 1.0:
-            raise NapasError(f"{where}: damping must be in (0, 1), got {damping}")
-        self.modal_mass = positive_number(modal_mass, "modal_mass", where)
-        self.axis = AXIS_NAMES[parse_axis(axis, where)]
-        source = axis if source_axis is None else source_axis
-        self.source_axis = AXIS_NAMES[parse_axis(source, where)]
+    def __init__(self, **values: Any) -> None:
+        super().__init__(**values)
+        if self.source_axis is None:
+            self.source_axis = self.axis
 
     def history_samples(self, ts: float) -> int:
         decay = _float(self.damping) * 2.0 * math.pi * _float(self.frequency) * ts
@@ -541,35 +504,23 @@ class ColouredSensorNoise(SensorEffect):
     """
 
     name = "coloured_sensor_noise"
+    defaults = {
+        "rms": 3e-9,
+        "corner_frequencies": (0.1, 1.0, 10.0, 100.0),
+        "axes": ("x", "y", "z"),
+        "seed": 0,
+        "shared": False,
+    }
+    checks = {
+        "rms": nonnegative_number,
+        "corner_frequencies": _frequencies,
+        "axes": named_axes,
+        "seed": _seed,
+        "shared": flag,
+    }
 
-    def __init__(
-        self,
-        *,
-        rms: float = 3e-9,
-        corner_frequencies: Sequence[float] = (0.1, 1.0, 10.0, 100.0),
-        axes: str | list[str] = ("x", "y", "z"),
-        seed: int = 0,
-        shared: bool = False,
-        **switches: Any,
-    ) -> None:
-        super().__init__(**switches)
-        where = self.where
-        self.rms = nonnegative_number(rms, "rms", where)
-        try:
-            corners = [positive_number(f, "corner_frequencies", where) for f in corner_frequencies]
-        except TypeError:
-            raise NapasError(
-                f"{where}: corner_frequencies must be a list of frequencies [Hz], "
-                f"got {corner_frequencies!r}"
-            ) from None
-        if not corners:
-            raise NapasError(f"{where}: corner_frequencies must not be empty")
-        self.corner_frequencies = corners
-        self.axes = [AXIS_NAMES[i] for i in parse_axes(axes, where)]
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise NapasError(f"{where}: seed must be an integer >= 0, got {seed!r}")
-        self.seed = int(seed)
-        self.shared = bool(shared)
+    def __init__(self, **values: Any) -> None:
+        super().__init__(**values)
         self._cache: dict[tuple[int, float], np.ndarray] = {}
 
     def unit_noise(self, stream: int, n_samples: int, ts: float) -> np.ndarray:
