@@ -282,6 +282,10 @@ def main_misspecified(args: argparse.Namespace) -> None:
     print(f"diagnosis time: median {median:.1f} s, slowest {worst:.1f} s")
     sc = mis.scores(results)
     print(
+        "library cases whose truth the report says it cannot tell from the per-log map and "
+        f"offset (not counted as top-1): {sc['top1_cannot_tell']:.3f}"
+    )
+    print(
         f"misattribution {sc['misattribution']:.3f}, false alarm {sc['false_alarm']:.3f}, "
         f"secondary recall {sc['secondary_recall']:.3f}, top-1 {sc['top1']:.3f}"
     )

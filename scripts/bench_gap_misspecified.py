@@ -125,6 +125,8 @@ class MisResult:
     diag_s: float
     sim_s: float
     missing_effects: list[str] = field(default_factory=list)
+    #: Candidates the report says it cannot tell from the per-log map and offset.
+    cannot_tell: list[str] = field(default_factory=list)
 
 
 def _logs(
@@ -180,12 +182,13 @@ def run_case(args: tuple[str, int, str, bool]) -> MisResult:
         diag_s=t_diag,
         sim_s=t_sim,
         missing_effects=missing,
+        cannot_tell=[p["a"] for p in report.details["confusion_pairs"] if p.get("nuisance")],
     )
 
 
 def scores(results: list[MisResult]) -> dict[str, float]:
     """Misattribution, false alarm, secondary recall and top-1 (module docstring of bench_gap)."""
-    wrong = nonnull = alarms = nulls = found = wanted = top_ok = top_n = 0
+    wrong = nonnull = alarms = nulls = found = wanted = top_ok = top_n = told = 0
     for r in results:
         case = CASES[r.case]
         if not case.effects:
@@ -200,7 +203,9 @@ def scores(results: list[MisResult]) -> dict[str, float]:
         if case.library:
             top_n += 1
             top_ok += r.top == case.truth[0]
+            told += r.top != case.truth[0] and case.truth[0] in r.cannot_tell
     return {
+        "top1_cannot_tell": told / max(top_n, 1),
         "misattribution": wrong / max(nonnull, 1),
         "false_alarm": alarms / max(nulls, 1),
         "secondary_recall": found / max(wanted, 1),

@@ -240,7 +240,18 @@ def diagnose(
         "block_s": unc.get("block_s"),
         "level": "90 % (5-95 % percentiles of a moving-block bootstrap of the test part)",
     }
-    details["confusion_pairs"] = unc.get("confusion", {}).get("confused", [])
+    details["confusion_pairs"] = unc.get("confusion", {}).get("confused", []) + [
+        {
+            # The share of its signature that survives the per-log nuisance is 1 - R^2 of
+            # its regression on it: the correlation with the nuisance is sqrt(R^2).
+            "a": s["candidate"],
+            "b": "static_map_per_log+offset",
+            "correlation": math.sqrt(max(0.0, 1.0 - float(s["surviving_share"]))),
+            "nuisance": True,
+        }
+        for s in result.steps
+        if "surviving_share" in s
+    ]
     details["discrepancy"] = {
         "relevance": {a: d["relevance"] for a, d in discrepancy_fits.items()},
         "explained_pct": {a: d["explained_pct"] for a, d in discrepancy_fits.items()},

@@ -9,8 +9,9 @@ z effect (a 1-2 % commutation crosstalk is a few % of it).
 
 Here it is a *per-log nuisance*: on each part ``p`` a fine x-y basis ``N_p`` (tensor
 cubic B-splines of knot spacing ``h`` over the stage range, the columns the part's path
-touches) is fitted separately, and the loop effects are judged on what is left
-(Frisch-Waugh-Lovell):
+touches, and the coil pose's deviations, since the map's error also changes with the
+pose the air mounts give the coils: :func:`map_error_columns`) is fitted separately, and
+the loop effects are judged on what is left (Frisch-Waugh-Lovell):
 
 .. math::
     y_p \to P_p y_p, \quad \Phi_p \to P_p \Phi_p, \qquad
@@ -64,6 +65,7 @@ __all__ = [
     "LocalMap",
     "beyond_local_map",
     "local_map_columns",
+    "map_error_columns",
     "map_force_rms",
     "project_part",
     "surviving_share",
@@ -107,6 +109,20 @@ def local_map_columns(signals: Signals, knot_spacing: float) -> FloatArray:
     return cols[:, keep]
 
 
+def map_error_columns(signals: Signals, knot_spacing: float) -> FloatArray:
+    """The per-log basis of the learned map's error (T, K + 4): the coil-frame B-splines
+    (:func:`local_map_columns`) and the coil/metrology pose's z, chi, psi, zeta deviations
+    from their log means, each scaled to a peak of 1.
+
+    The learned map has eight inputs: along one log its error changes with the coil pose
+    too (the air mounts move it), to first order linearly in the small pose deviations.
+    A pose that does not move gives a zero column, which the projection drops.
+    """
+    pose = signals.q_cm[:, 2:] - signals.q_cm[:, 2:].mean(axis=0)
+    pose = pose / np.maximum(np.abs(pose).max(axis=0), 1e-300)
+    return np.concatenate([local_map_columns(signals, knot_spacing), pose], axis=1)
+
+
 def _orthonormal(m: FloatArray) -> FloatArray:
     """Orthonormal basis (n, r) of the column space of ``m`` (rank-revealing)."""
     norms = np.linalg.norm(m, axis=0)
@@ -123,7 +139,7 @@ def _nuisance_matrix(
 ) -> FloatArray:
     """Whitened per-log nuisance columns of ``axis`` on ``part``: the map's B-splines, then
     the generic terms' columns on that axis."""
-    cols = local_map_columns(part.signals, knot_spacing)
+    cols = map_error_columns(part.signals, knot_spacing)
     entries = np.zeros((len(part.signals), 6, cols.shape[1]))
     entries[:, axis, :] = cols
     raw = part.block(entries, None, "force")
@@ -188,7 +204,7 @@ def map_force_rms(
                 :, axis
             ]
         )
-    splines = local_map_columns(sig, knot_spacing)[rows]
+    splines = map_error_columns(sig, knot_spacing)[rows]
     y = r[rows] - np.mean(r[rows])
     coef, *_ = np.linalg.lstsq(splines, y, rcond=1e-10)
     fit = splines @ coef

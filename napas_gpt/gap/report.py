@@ -315,7 +315,15 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
         ]
     pairs = d.get("confusion_pairs", [])
     lines += _section("### Confounded pairs (whitened signature correlation > 0.9)")
-    lines += [f"- `{p['a']}` ~ `{p['b']}`: {p['correlation']:+.3f}" for p in pairs] or ["- none"]
+    lines += [
+        f"- `{p['a']}` ~ `{p['b']}`: {p['correlation']:+.3f}"
+        + (
+            " (not searched beyond them: these logs cannot tell it from them)"
+            if p.get("nuisance")
+            else ""
+        )
+        for p in pairs
+    ] or ["- none"]
     return lines
 
 

@@ -10,7 +10,12 @@ from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap.fit import LinearFit, PartData
 from napas_gpt.gap.generic_candidates import Offset
-from napas_gpt.gap.local_map import local_map_columns, map_force_rms, project_part
+from napas_gpt.gap.local_map import (
+    local_map_columns,
+    map_error_columns,
+    map_force_rms,
+    project_part,
+)
 from napas_gpt.gap.noise import estimate_noise
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.testing import validation_move
@@ -96,6 +101,31 @@ def test_projection_equals_the_joint_fit_and_the_refit_on_each_part(noise):
     only_map[:, 2] = map_error
     map_part = _part(only_map + equivalent_force_noise(n, 0.01, 5e-9, 12), sig, noise)
     assert map_force_rms(map_part, [], 2, 0.02) == pytest.approx(np.std(map_error), rel=0.2)
+
+
+def test_map_error_follows_the_coil_pose_too(noise):
+    """A map error linear in the coil's z pose, which the air mounts move during the log:
+    the x-y splines alone leave it, the per-log nuisance removes it to the noise floor."""
+    sig = _moving_signals()
+    n = len(sig)
+    rng = np.random.default_rng(5)
+    sig.q_cm = sig.q_cm.copy()
+    sig.q_cm[:, 2] = 2e-6 * np.cumsum(rng.standard_normal(n)) / np.sqrt(n)  # slow wander
+    cols = map_error_columns(sig, 0.02)
+    assert cols.shape[1] == local_map_columns(sig, 0.02).shape[1] + 4
+    assert np.max(np.abs(cols[:, -4])) == pytest.approx(1.0) and not np.any(cols[:, -3:])
+    target = np.zeros((n, 6))
+    target[:, 2] = 2e5 * (sig.q_cm[:, 2] - sig.q_cm[:, 2].mean())  # 0.2 N per um
+    target += equivalent_force_noise(n, 0.01, 5e-9, 13)
+    part = _part(target, sig, noise)
+    projected, _ = project_part(part, part.y, [2], 0.02)
+    floor = _part(equivalent_force_noise(n, 0.01, 5e-9, 13), sig, noise)
+    floor_energy = float(np.sum(project_part(floor, floor.y, [2], 0.02)[0].y[:, 2] ** 2))
+    splines = _map_block(part)
+    coef, *_ = np.linalg.lstsq(splines, part.y[:, 2], rcond=None)
+    left_by_splines = float(np.sum((part.y[:, 2] - splines @ coef) ** 2))
+    assert float(np.sum(projected.y[:, 2] ** 2)) == pytest.approx(floor_energy, rel=0.05)
+    assert left_by_splines > 2.0 * floor_energy
 
 
 def _map_block(part):
