@@ -94,7 +94,13 @@ from napas_gpt.gap.local_map import LocalMap, beyond_local_map
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candidates
 from napas_gpt.gap.terms import Candidate, FittedCandidate
-from napas_gpt.gap.verdict import GENERIC_KIND, Verdicts, axis_verdicts, contributions
+from napas_gpt.gap.verdict import (
+    GENERIC_KIND,
+    Verdicts,
+    axis_verdicts,
+    contributions,
+    unidentified_effects,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -294,6 +300,7 @@ def attribute(
         gap_excess_min=excess_min,
         min_axis_share=float(sig.min_axis_share),
         min_explained=float(sig.min_explained),
+        unidentified=unidentified_effects(fitted),
     )
     by_name = {f.name: f for f in fitted}
     selected = [by_name[n] for n in verdicts.selected]

@@ -17,6 +17,9 @@ role in the selection:
   z \sigma_{E,a})`` what the earlier terms left of the axis' gap (a second effect next
   to a large first one is judged against what is left, as in the selection); a generic
   term likewise gives a *generic finding*;
+* a named effect must also be *identified*: at least one of its linear parameters at
+  least :data:`IDENTIFIED_T` (block-robust) standard errors from zero
+  (:func:`unidentified_effects`); one that is not stays partial;
 * the verdict of axis ``a``: ``effect`` if an effect is named on it and all selected
   terms together explain at least ``min_explained`` of ``E_a``; else ``unexplained`` if a
   gap is present on it (or a term is significant on it); else ``none``.
@@ -50,7 +53,14 @@ from napas_gpt.gap.terms import FittedCandidate
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["AxisVerdict", "Contributions", "Verdicts", "axis_verdicts", "contributions"]
+__all__ = [
+    "AxisVerdict",
+    "Contributions",
+    "Verdicts",
+    "axis_verdicts",
+    "contributions",
+    "unidentified_effects",
+]
 
 GENERIC_KIND = "generic"
 
@@ -157,6 +167,33 @@ def _decision(per_axis: dict[str, AxisVerdict], top: str) -> str:
     return f"{top}: " + " | ".join(parts)
 
 
+#: A named effect is identified if a linear parameter lies this many standard errors from 0.
+IDENTIFIED_T = 2.0
+
+
+def unidentified_effects(fitted: Sequence[FittedCandidate]) -> list[str]:
+    """Names of the fitted named effects whose every linear parameter lies within
+    :data:`IDENTIFIED_T` standard errors of zero (block-robust errors of the training fit).
+
+    The held-out z-test judges a term against the *noise*; a structured residual that no
+    term models (a thermal drift the time polynomial cannot carry over to another log)
+    also lowers the held-out energy of whatever correlates with it, with parameters the
+    data do not fix (a frame stiffness of 2e4 +- 4e4 N/m). An effect is named only if its
+    own parameters are established. One without linear parameters or errors (a delay's
+    fixed part) is not judged here.
+    """
+    out = []
+    for f in fitted:
+        if f.candidate.kind == GENERIC_KIND or f.theta_std is None or not len(f.theta):
+            continue
+        std = np.asarray(f.theta_std, dtype=np.float64)
+        theta = np.asarray(f.theta, dtype=np.float64)
+        free = np.isfinite(std) & (std > 0)
+        if np.any(free) and not np.any(np.abs(theta[free]) >= IDENTIFIED_T * std[free]):
+            out.append(f.name)
+    return out
+
+
 def axis_verdicts(
     contrib: Contributions,
     stats: PartStats,
@@ -165,8 +202,10 @@ def axis_verdicts(
     gap_excess_min: float,
     min_axis_share: float,
     min_explained: float,
+    unidentified: Sequence[str] = (),
 ) -> Verdicts:
-    """The per-axis verdicts of the module docstring from the test-part contributions."""
+    """The per-axis verdicts of the module docstring from the test-part contributions;
+    the named effects in ``unidentified`` (:func:`unidentified_effects`) are partial."""
     present = stats.present(z_critical, gap_excess_min)
     gains = np.maximum(contrib.gain, 0.0)
     energy = np.maximum.reduce(
@@ -182,7 +221,11 @@ def axis_verdicts(
             for i in range(len(contrib.names))
             if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
         ]
-        effects = [contrib.names[i] for i in significant if contrib.kinds[i] != GENERIC_KIND]
+        effects = [
+            contrib.names[i]
+            for i in significant
+            if contrib.kinds[i] != GENERIC_KIND and contrib.names[i] not in unidentified
+        ]
         generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
         explained = float(gains[:, a].sum() / energy[a])
         if effects and explained >= min_explained:

@@ -11,11 +11,12 @@ from napas_gpt.gap.candidates import EddyDamping, GainError, MagnetPitchRipple
 from napas_gpt.gap.config import GapConfig, SignificanceSection
 from napas_gpt.gap.core import replay_parts
 from napas_gpt.gap.fit import PartStats
+from napas_gpt.gap.generic_candidates import Offset
 from napas_gpt.gap.selection import attribute
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.sim_model import build_sim_model
 from napas_gpt.gap.terms import FittedCandidate
-from napas_gpt.gap.verdict import Contributions, axis_verdicts
+from napas_gpt.gap.verdict import Contributions, axis_verdicts, unidentified_effects
 
 
 def _stats(excess_z: float = 100.0) -> PartStats:
@@ -41,7 +42,7 @@ def _contrib(rows: list[tuple[str, str, int, float]]) -> Contributions:
     )
 
 
-def _verdicts(contrib: Contributions, stats: PartStats):
+def _verdicts(contrib: Contributions, stats: PartStats, unidentified=()):
     sig = SignificanceSection()
     return axis_verdicts(
         contrib,
@@ -50,6 +51,7 @@ def _verdicts(contrib: Contributions, stats: PartStats):
         gap_excess_min=sig.gap_excess_min,
         min_axis_share=sig.min_axis_share,
         min_explained=sig.min_explained,
+        unidentified=unidentified,
     )
 
 
@@ -87,6 +89,30 @@ def test_verdict_small_share_is_partial_not_named():
     v = _verdicts(_contrib([("gain_error", "dynamic", 2, 50.0)]), _stats())
     assert v.per_axis["z"].verdict == "unexplained" and v.partial == ["gain_error"]
     assert v.top_effect == "unexplained"
+
+
+def test_effect_with_no_parameter_off_zero_is_unidentified():
+    """Named only if some linear parameter is >= 2 standard errors from 0; generic terms
+    and terms without errors are not judged."""
+
+    def fitted(cand, theta, std):
+        return FittedCandidate(cand, np.array(theta), {}, None if std is None else np.array(std))
+
+    eddy = EddyDamping(axes=("x",), lift=False)
+    assert unidentified_effects([fitted(eddy, [3.0], [2.0])]) == ["eddy_damping"]
+    assert unidentified_effects([fitted(eddy, [-4.1], [2.0])]) == []
+    assert unidentified_effects([fitted(GainError(), [0.01], None)]) == []
+    assert unidentified_effects([fitted(Offset(axes=("z",)), [0.1], [1.0])]) == []
+    # A column held at 0 (infinite error) does not count either way.
+    two = EddyDamping(axes=("x", "y"), lift=False)
+    assert unidentified_effects([fitted(two, [0.0, 5.0], [np.inf, 1.0])]) == []
+    assert unidentified_effects([fitted(two, [0.0, 1.0], [np.inf, 1.0])]) == ["eddy_damping"]
+    # Applied in the verdict: an unidentified effect is partial, not named.
+    contrib = _contrib([("eddy_damping", "dynamic", 2, 800.0)])
+    named = _verdicts(contrib, _stats())
+    demoted = _verdicts(contrib, _stats(), unidentified=["eddy_damping"])
+    assert named.selected == ["eddy_damping"]
+    assert demoted.selected == [] and demoted.partial == ["eddy_damping"]
 
 
 def test_stages_find_and_fit_a_gain_error(controller):
