@@ -24,6 +24,16 @@ class NapasError(ValueError):
         super().__init__(" ".join(str(message).split()))
 
 
+class LoopDiverged(NapasError):
+    """The simulated closed loop ran away: the controller is unstable with that plant
+    (a caller that re-simulates fitted terms can report this instead of stopping);
+    ``axes``: the names of the axes whose tracking error ran away."""
+
+    def __init__(self, message: str, axes: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.axes = tuple(axes)
+
+
 def exit_on_user_error(func: F) -> F:
     """Decorate a script's ``main``: print a :class:`NapasError` as one line and exit 2."""
 

@@ -132,7 +132,7 @@ def gap_section(
             if top_correct and extra
             else ""
         ),
-        f"- held-out gap shrink after adding the accepted terms: {result.shrink_pct:.1f} %"
+        f"- held-out gap shrink after adding the accepted terms: {result.shrink_text}"
         + (
             f" (90 % CI {ci[0]:.1f} - {ci[1]:.1f} %)"
             if (ci := result.details.get("bootstrap", {}).get("shrink_ci"))

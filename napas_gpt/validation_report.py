@@ -185,7 +185,7 @@ def validation_diagnosis(
         f"with `{predictor.name}` as its learned static model. The machine's loop effects: "
         f"{', '.join(validation['enabled_loop_effects'])}.",
         f"- diagnosis: top effect `{result.top_effect}`, selected "
-        f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_pct:.1f} %",
+        f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_text}",
     ]
     lines += [f"- generic finding: {f['text']}" for f in result.details.get("generic_findings", [])]
     lines.append(_preset_table(true_loop_forces(vcfg, log_reference_signals(real)), result))

@@ -53,7 +53,7 @@ def main(cfg: DictConfig) -> None:
     write_report(report, out)
     print(
         f"top effect: {report.top_effect} (selected: {', '.join(report.selected) or 'none'}); "
-        f"held-out gap shrink {report.shrink_pct:.1f} %; report: {out}/gap_report.md"
+        f"held-out gap shrink {report.shrink_text}; report: {out}/gap_report.md"
     )
 
 

@@ -52,7 +52,7 @@ from napas_gpt.gap.parts import (
     Parts,
     replay_parts,
 )
-from napas_gpt.gap.selection import Attribution, attribute
+from napas_gpt.gap.selection import Attribution, attribute, rejudge
 from napas_gpt.gap.shrink import shrink
 from napas_gpt.gap.sim_model import StaticModel, build_sim_model, check_log
 from napas_gpt.gap.terms import Candidate
@@ -82,6 +82,15 @@ class GapReport:
     details: dict[str, Any] = field(default_factory=dict)
     # Arrays for figures (not in JSON).
     arrays: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def shrink_text(self) -> str:
+        """The shrink for a sentence: ``"32.3 %"``, or why it could not be computed (the
+        sim with the fitted terms diverges: ``shrink_pct`` is NaN)."""
+        if math.isfinite(self.shrink_pct):
+            return f"{self.shrink_pct:.1f} %"
+        reason = self.details.get("shrink", {}).get("not_computable") or "no re-simulation"
+        return f"not computable ({reason})"
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -212,6 +221,16 @@ def diagnose(
         result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
     timing["attribution_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    after = shrink(parts, result, model, cfg)
+    result = rejudge(
+        result,
+        after.dropped,
+        "the sim's closed loop diverges with it on these axes (fitted values that no stable "
+        "machine has)",
+        after.accepted,
+    )
+    timing["resimulation_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     limits = detection_limits(
         library,
         result.single_nonlinear,
@@ -222,9 +241,6 @@ def diagnose(
     t0 = time.perf_counter()
     loc, force_display_real, real_segments = localize_real(parts, result, cfg)
     timing["localization_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    after = shrink(parts, result, model, cfg)
-    timing["resimulation_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     discrepancy_fits = discrepancy(parts, result, int(cfg.attribution.bootstrap.seed))
     timing["discrepancy_s"] = time.perf_counter() - t0

@@ -87,6 +87,8 @@ def plot_heldout(report: GapReport, path: str | Path) -> Path:
     axes[0].set_title(
         f"held-out gap before / after adding {', '.join(report.selected) or 'nothing'} "
         f"(shrink {report.shrink_pct:.0f} %)"
+        if math.isfinite(report.shrink_pct)
+        else "(shrink not computable)"
     )
     axes[-1].set_xlabel("t [s]")
     return save_figure(fig, path)
@@ -243,7 +245,7 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
         f"the test part's gap above the noise floor; with the generic terms "
         f"**{explained:.1f} %**{_ci(boot.get('explained_ci'))}",
         f"- re-simulated with every accepted term the test gap shrinks by "
-        f"**{report.shrink_pct:.1f} %**{_ci(boot.get('shrink_ci'))} (rms of the gap above the "
+        f"**{report.shrink_text}**{_ci(boot.get('shrink_ci'))} (rms of the gap above the "
         "floor: a share E of the gap *energy* explained is a shrink of 100 (1 - sqrt(1 - E)), "
         f"so 54 % explained is 32 % shrink; shrinks above "
         f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)",
@@ -251,6 +253,12 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
         "effects; [a, b] are 90 % block-bootstrap intervals",
         f"- axes with a gap above the noise floor: {', '.join(d['gap_present_axes']) or 'none'}",
     ]
+    for name, axes in (d["shrink"].get("dropped_unstable") or {}).items():
+        lines.append(
+            f"- `{name}` is not named on {', '.join(axes)}: with its fitted values there the "
+            "sim's closed loop diverges (no stable machine has them; they fit a response of "
+            "the loop, not a force)"
+        )
     if d.get("alternatives"):
         lines.append(
             "- also nearly as consistent with the held-out data (alone): "

@@ -62,8 +62,8 @@ limit the excess estimate is noisier than a good candidate's gain).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -96,6 +96,7 @@ from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candida
 from napas_gpt.gap.terms import Candidate, FittedCandidate
 from napas_gpt.gap.verdict import (
     GENERIC_KIND,
+    Contributions,
     Verdicts,
     axis_verdicts,
     contributions,
@@ -114,6 +115,7 @@ __all__ = [
     "final_fit",
     "forward_select",
     "rank_candidates",
+    "rejudge",
 ]
 
 #: Block length of the block-robust standard errors [s].
@@ -153,6 +155,9 @@ class Attribution:
     uncertainty: dict[str, Any] = field(default_factory=dict)
     #: Per axis, the per-log map term of stage 2 (:mod:`.local_map`): force_rms [N], columns.
     local_map: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: The test-part contributions and the rules the verdicts were judged with.
+    contributions: Contributions | None = None
+    verdict_rules: dict[str, float] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------
@@ -293,14 +298,14 @@ def attribute(
     if stage2 is not None:
         contrib = stage2.contributions
         fitted = fitted + stage2.fitted
+    rules = {
+        "z_critical": z_crit,
+        "gap_excess_min": excess_min,
+        "min_axis_share": float(sig.min_axis_share),
+        "min_explained": float(sig.min_explained),
+    }
     verdicts = axis_verdicts(
-        contrib,
-        stats_test,
-        z_critical=z_crit,
-        gap_excess_min=excess_min,
-        min_axis_share=float(sig.min_axis_share),
-        min_explained=float(sig.min_explained),
-        unidentified=unidentified_effects(fitted),
+        contrib, stats_test, **rules, unidentified=unidentified_effects(fitted)
     )
     by_name = {f.name: f for f in fitted}
     selected = [by_name[n] for n in verdicts.selected]
@@ -375,6 +380,48 @@ def attribute(
         single_nonlinear=single_nl,
         uncertainty=uncertainty,
         local_map={} if stage2 is None else stage2.findings,
+        contributions=contrib,
+        verdict_rules=rules,
+    )
+
+
+def rejudge(
+    result: Attribution,
+    rejected: Mapping[str, Sequence[str]],
+    reason: str,
+    accepted: Sequence[FittedCandidate],
+) -> Attribution:
+    """``result`` with the named effects of ``rejected`` (name -> axis names) no longer
+    named on those axes, for ``reason`` (a step records it), and ``accepted`` (the terms
+    restricted accordingly) as its accepted terms; the per-axis verdicts and what derives
+    from them are judged again on the same test-part contributions."""
+    if not rejected or result.verdicts is None or result.contributions is None:
+        return result
+    assert result.test_stats is not None
+    verdicts = axis_verdicts(
+        result.contributions,
+        result.test_stats,
+        **result.verdict_rules,
+        unidentified=unidentified_effects(result.accepted),
+        off_axes=rejected,
+    )
+    every = {f.name: f for f in result.selected + result.partial}
+    every.update({f.name: f for f in accepted})
+    steps = result.steps + [
+        {"candidate": n, "stage": "re-simulation", "accepted": False, "axes": list(a)}
+        | {"reason": reason}
+        for n, a in rejected.items()
+    ]
+    return replace(
+        result,
+        top_effect=verdicts.top_effect,
+        selected=[every[n] for n in verdicts.selected if n in every],
+        partial=[every[n] for n in verdicts.partial if n in every],
+        steps=steps,
+        explained_pct=verdicts.explained_pct,
+        decision=verdicts.decision,
+        verdicts=verdicts,
+        accepted=list(accepted),
     )
 
 

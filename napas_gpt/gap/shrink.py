@@ -3,13 +3,14 @@ r"""Stage 4 of the diagnosis: how far the held-out gap shrinks once the terms ar
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.errors import LoopDiverged
 from napas_gpt.gap.bootstrap import BlockResampler, energy_interval
 from napas_gpt.gap.config import GapConfig
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
@@ -24,6 +25,8 @@ from napas_gpt.gap.parts import LogPart, Parts
 from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.signals import segments_mask
 from napas_gpt.gap.sim_model import SimModel, resimulate
+from napas_gpt.gap.terms import FittedCandidate, OnAxes
+from napas_gpt.gap.verdict import GENERIC_KIND
 
 # --------------------------------------------------------------------------------------
 # Stage 4: how far the gap shrinks on the held-out log
@@ -54,6 +57,10 @@ class Shrink:
     force_before: NDArray[np.float64]
     force_after: NDArray[np.float64]
     has_after: bool
+    #: Named effect -> the axes it was taken off because the sim's loop diverges with it.
+    dropped: dict[str, list[str]] = field(default_factory=dict)
+    #: The accepted terms as re-simulated (restricted where ``dropped`` says).
+    accepted: list[FittedCandidate] = field(default_factory=list)
 
 
 def _shrink_by(
@@ -76,17 +83,73 @@ def _shrink_by(
     return out
 
 
+def _resimulate_stable(
+    held: LogPart, result: Attribution, model: SimModel
+) -> tuple[Gap, list[Any], dict[str, list[str]], str | None, list[FittedCandidate]]:
+    """The held-out gap re-simulated with the accepted terms: ``(gap_after, terms, dropped,
+    diverged)``.
+
+    The machine ran stably, so fitted terms with which the sim's closed loop diverges are
+    no model of it (a z damping of 5e4 N s/m fitted to the tracking-error motion that the
+    map's error itself causes). On the axes that run away, the named effects are taken
+    off, the last selected first, until the loop is stable (``dropped``: effect -> axes);
+    if it still diverges with none there, the shrink is not computable (``diverged`` says
+    why, ``terms`` is empty).
+    """
+    accepted = list(result.accepted)
+    dropped: dict[str, list[str]] = {}
+    for _ in range(len(accepted) * len(AXIS_NAMES) + 1):
+        terms = [f.effect(held.signals) for f in accepted]
+        try:
+            trace = resimulate(held.log, model, terms, held.signals)
+            return compute_gap(held.log, trace, model.masses), terms, dropped, None, accepted
+        except LoopDiverged as exc:
+            axes = [AXIS_NAMES.index(a) for a in exc.axes]
+            i = _last_named_on(accepted, axes)
+            if i is None:
+                return held.gap, [], dropped, str(exc), accepted
+            f = accepted[i]
+            keep = [a for a in _axes_of(f) if a not in axes]
+            dropped.setdefault(f.name, []).extend(AXIS_NAMES[a] for a in _axes_of(f) if a in axes)
+            if keep:
+                accepted[i] = _restricted(f, keep, held.signals)
+            else:
+                del accepted[i]
+    return held.gap, [], dropped, None, accepted
+
+
+def _restricted(f: FittedCandidate, axes: list[int], signals: Any) -> FittedCandidate:
+    """``f`` acting on ``axes`` only, its parameters of the columns that vanish there set
+    to 0 (so the report and the compensation do not carry them)."""
+    cand = OnAxes(f.candidate, axes)
+    columns = np.asarray(cand.basis(signals, f.nonlinear).columns)
+    live = np.any(columns.reshape(-1, columns.shape[-1]) != 0.0, axis=0)
+    theta = np.where(live, f.theta, 0.0)
+    std = None if f.theta_std is None else np.where(live, f.theta_std, np.inf)
+    return FittedCandidate(cand, theta, f.nonlinear, std)
+
+
+def _axes_of(f: FittedCandidate) -> list[int]:
+    """The axes a fitted term acts on (those of a restricted copy, else all six)."""
+    return list(f.candidate.axes) if isinstance(f.candidate, OnAxes) else list(range(6))
+
+
+def _last_named_on(accepted: list[FittedCandidate], axes: list[int]) -> int | None:
+    """Index of the last accepted named effect that acts on one of ``axes``, or None."""
+    for i in range(len(accepted) - 1, -1, -1):
+        f = accepted[i]
+        if f.candidate.kind != GENERIC_KIND and set(_axes_of(f)) & set(axes):
+            return i
+    return None
+
+
 def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -> Shrink:
     """Re-simulate the held-out log with the selected effects; the gap before and after
     (on the test part)."""
     held = parts.held
     segments = (parts.test or parts.heldout).segments
     # Every accepted term: the named effects were fitted jointly with the generic ones.
-    terms = [f.effect(held.signals) for f in result.accepted]
-    gap_after = held.gap
-    if terms:
-        trace = resimulate(held.log, model, terms, held.signals)
-        gap_after = compute_gap(held.log, trace, model.masses)
+    gap_after, terms, dropped, diverged, accepted = _resimulate_stable(held, result, model)
     after = PartData("heldout_after", held.signals, gap_after.force, segments)
     after.prepare(result.noise)
     after.floor = result.heldout_noise
@@ -100,6 +163,8 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
     energy = result.heldout_gap_energy
     resolution = 100.0 * (1.0 - math.sqrt(min(2.0 * noise_sd / energy, 1.0)))
     pct = 100.0 * (1.0 - math.sqrt(min(excess_after / energy, 1e6))) if terms else 0.0
+    if diverged is not None:
+        pct = math.nan
     fs, cutoff = held.log.sample_rate, float(cfg.localize.display_lowpass_hz)
     fd_before = display_band(np.nan_to_num(held.gap.force), segments, fs, cutoff)
     fd_after = display_band(np.nan_to_num(gap_after.force), segments, fs, cutoff)
@@ -144,6 +209,8 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
         "heldout_gap_energy": energy,
         "resolution_pct": resolution if terms else 0.0,
         "heldout_gap_energy_after": excess_after,
+        "not_computable": diverged,
+        "dropped_unstable": dropped,
         "per_axis": per_axis,
         **_shrink_by(
             held,
@@ -163,4 +230,6 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
         force_before=fd_before,
         force_after=fd_after,
         has_after=bool(terms),
+        dropped=dropped,
+        accepted=accepted,
     )

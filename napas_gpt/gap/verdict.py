@@ -33,7 +33,7 @@ the selection accepted but that carry no axis are ``partial`` (listed, not asser
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -203,9 +203,12 @@ def axis_verdicts(
     min_axis_share: float,
     min_explained: float,
     unidentified: Sequence[str] = (),
+    off_axes: Mapping[str, Sequence[str]] | None = None,
 ) -> Verdicts:
     """The per-axis verdicts of the module docstring from the test-part contributions;
-    the named effects in ``unidentified`` (:func:`unidentified_effects`) are partial."""
+    the named effects in ``unidentified`` (:func:`unidentified_effects`) are partial, and
+    those in ``off_axes`` (name -> axis names) are not named on those axes."""
+    off_axes = off_axes or {}
     present = stats.present(z_critical, gap_excess_min)
     gains = np.maximum(contrib.gain, 0.0)
     energy = np.maximum.reduce(
@@ -224,7 +227,9 @@ def axis_verdicts(
         effects = [
             contrib.names[i]
             for i in significant
-            if contrib.kinds[i] != GENERIC_KIND and contrib.names[i] not in unidentified
+            if contrib.kinds[i] != GENERIC_KIND
+            and contrib.names[i] not in unidentified
+            and axis not in off_axes.get(contrib.names[i], ())
         ]
         generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
         explained = float(gains[:, a].sum() / energy[a])

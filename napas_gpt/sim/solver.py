@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import LoopDiverged, NapasError
 from napas_gpt.sim.dense import solve_dense
 from napas_gpt.sim.lifted import DEFAULT_BLOCK_LENGTH
 from napas_gpt.sim.problem import LoopProblem, LoopSolution, StaticCache, effect_terms, loop_state
@@ -170,10 +170,16 @@ def solve(problem: LoopProblem, options: LoopOptions, where: str) -> LoopSolutio
             )
     if solution is None:
         solution = solve_dense(problem)
-    runaway = (solution.q - problem.setpoint).detach().abs().amax()
+    error = (solution.q - problem.setpoint).detach().abs()
+    per_axis = error.reshape(-1, error.shape[-1]).amax(dim=0)
+    runaway = per_axis.amax()
     if not bool(torch.isfinite(runaway)) or float(runaway) > 1.0:
-        raise NapasError(
-            f"{where}: the closed loop diverges (tracking error {float(runaway):.3g} m) with "
-            f"effects {names}: the controller is unstable with this plant"
+        bad = ~torch.isfinite(per_axis) | (per_axis > 1.0)
+        axes = tuple(AXIS_NAMES[i] for i in torch.nonzero(bad).flatten().tolist())
+        raise LoopDiverged(
+            f"{where}: the closed loop diverges on {', '.join(axes)} (tracking error "
+            f"{float(runaway):.3g} m) with effects {names}: the controller is unstable with "
+            "this plant",
+            axes,
         )
     return solution
