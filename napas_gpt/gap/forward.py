@@ -25,7 +25,7 @@ from napas_gpt.gap.fit import (
     search_nonlinear,
 )
 from napas_gpt.gap.ranking import Ranking, z_score
-from napas_gpt.gap.terms import Candidate, OnAxes
+from napas_gpt.gap.terms import Candidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import GENERIC_KIND
 
 __all__ = ["Selection", "forward_select", "physical_fit"]
@@ -187,8 +187,7 @@ def physical_fit(
         ]
         if not negative:
             return cand, model, theta
-        axes = cand.axes if isinstance(cand, OnAxes) else range(len(AXIS_NAMES))
-        cand = OnAxes(cand, axes, zero=negative)
+        cand = OnAxes(cand, acting_axes(cand), zero=negative)
         model = CandidateSet(model.candidates[:-1] + [cand], model.nonlinear)
         theta, _ = fit.solve(model.blocks(part, cache))
 

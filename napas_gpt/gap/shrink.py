@@ -25,7 +25,7 @@ from napas_gpt.gap.parts import LogPart, Parts
 from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.signals import segments_mask
 from napas_gpt.gap.sim_model import SimModel, resimulate
-from napas_gpt.gap.terms import FittedCandidate, OnAxes
+from napas_gpt.gap.terms import FittedCandidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import GENERIC_KIND
 
 # --------------------------------------------------------------------------------------
@@ -109,8 +109,10 @@ def _resimulate_stable(
             if i is None:
                 return held.gap, [], dropped, str(exc), accepted
             f = accepted[i]
-            keep = [a for a in _axes_of(f) if a not in axes]
-            dropped.setdefault(f.name, []).extend(AXIS_NAMES[a] for a in _axes_of(f) if a in axes)
+            keep = [a for a in acting_axes(f.candidate) if a not in axes]
+            dropped.setdefault(f.name, []).extend(
+                AXIS_NAMES[a] for a in acting_axes(f.candidate) if a in axes
+            )
             if keep:
                 accepted[i] = _restricted(f, keep, held.signals)
             else:
@@ -129,16 +131,11 @@ def _restricted(f: FittedCandidate, axes: list[int], signals: Any) -> FittedCand
     return FittedCandidate(cand, theta, f.nonlinear, std)
 
 
-def _axes_of(f: FittedCandidate) -> list[int]:
-    """The axes a fitted term acts on (those of a restricted copy, else all six)."""
-    return list(f.candidate.axes) if isinstance(f.candidate, OnAxes) else list(range(6))
-
-
 def _last_named_on(accepted: list[FittedCandidate], axes: list[int]) -> int | None:
     """Index of the last accepted named effect that acts on one of ``axes``, or None."""
     for i in range(len(accepted) - 1, -1, -1):
         f = accepted[i]
-        if f.candidate.kind != GENERIC_KIND and set(_axes_of(f)) & set(axes):
+        if f.candidate.kind != GENERIC_KIND and set(acting_axes(f.candidate)) & set(axes):
             return i
     return None
 

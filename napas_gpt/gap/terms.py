@@ -73,6 +73,7 @@ Array = TypeVar("Array", np.ndarray, Tensor)
 
 __all__ = [
     "ENTRY_POINTS",
+    "acting_axes",
     "Basis",
     "Candidate",
     "FittedCandidate",
@@ -375,6 +376,11 @@ class OnAxes(Candidate):
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         return self.inner.basis_names(nonlinear)
+
+
+def acting_axes(cand: Candidate) -> list[int]:
+    """The axes a candidate may act on: a restricted copy's (:class:`OnAxes`), else all six."""
+    return list(cand.axes) if isinstance(cand, OnAxes) else list(range(_N_AXES))
 
 
 # --------------------------------------------------------------------------------------
