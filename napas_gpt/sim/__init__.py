@@ -1,6 +1,7 @@
 """napas_gpt.sim: reference trajectories, feedback design and the 6-DOF closed-loop simulation.
 
-* :mod:`~napas_gpt.sim.trajectory` -- 4th-order (Lambrechts) set points and x-y paths.
+* :mod:`~napas_gpt.sim.profile` -- 4th-order (Lambrechts) point-to-point set points.
+* :mod:`~napas_gpt.sim.trajectory` -- x-y move sequences built of them, with motion phases.
 * :mod:`~napas_gpt.sim.control` -- per-axis PID + lead + low-pass design and loop analysis.
 * :mod:`~napas_gpt.sim.plant` -- the simulated plant (rigid body, a static disturbance,
   :mod:`napas_gpt.effects` plug-ins); :mod:`~napas_gpt.sim.twin_plant` -- the twin as a plant.

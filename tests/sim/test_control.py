@@ -27,7 +27,7 @@ from napas_gpt.sim.control import (
     zoh_double_integrator,
 )
 from napas_gpt.sim.lifted import LiftedLoop
-from napas_gpt.sim.trajectory import fourth_order_profile
+from napas_gpt.sim.profile import fourth_order_profile
 
 MASS = 9.4
 BANDWIDTH = 9.5

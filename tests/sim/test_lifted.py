@@ -11,9 +11,9 @@ from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.sim.lifted import LiftedLoop, closed_loop_matrices
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
+from napas_gpt.sim.profile import fourth_order_profile
 from napas_gpt.sim.reference import Reference
 from napas_gpt.sim.solver import LoopOptions
-from napas_gpt.sim.trajectory import fourth_order_profile
 
 FS = 2000.0
 TS = 1.0 / FS

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from napas_gpt.errors import NapasError
+from napas_gpt.sim.profile import fourth_order_profile
 from napas_gpt.sim.trajectory import (
     DEFAULT_STAGE_RANGE,
     Phase,
-    fourth_order_profile,
     paper_validation_waypoints,
     xy_path,
 )
