@@ -9,6 +9,7 @@ fitted parameters back as physical ones and hands them to the builders of
 candidate              fitted parameter (basis column)             physical parameter
 =====================  ==========================================  ===========================
 ``eddy_damping``       ``damping_a`` (column ``-v_a``)             ``c_a`` [N s/m], F = -c v
+                       ``cubic_a`` (column ``-s^2 v_a``)           ``c_3a`` [N s^3/m^3]
                        ``lift_z`` (column ``v_x^2 + v_y^2``)       ``c_L`` [N s^2/m^2]
 ``force_crosstalk``    ``t_from_s`` (column ``F_s,cmd``)           ``k_ts`` [-]
 ``actuator_delay``     ``delay`` (nonlinear; offset gain 1)        ``tau`` [s]
@@ -91,7 +92,8 @@ def effect_compensation(
     name = name or kind
     if kind == EddyDamping.name:
         lift = float(params.get("lift_z", 0.0))
-        return eddy_terms(_prefixed(params, "damping_"), lift, name), None
+        cubic = _prefixed(params, "cubic_")
+        return eddy_terms(_prefixed(params, "damping_"), lift, name, cubic), None
     if kind == ForceCrosstalk.name:
         gains = {}
         for key, value in params.items():

@@ -48,15 +48,23 @@ class EddyDamping(_DynamicCandidate):
     r"""Eddy-current forces from the magnets moving over conductive coil-array parts.
 
     .. math::
-        F_a = -c_a\, \dot q_a \ (a \in \text{axes}), \qquad
-        F_z \mathrel{+}= c_L (\dot x^2 + \dot y^2) \ (\text{``lift``})
+        F_a = -\left(c_a + c_{3,a} s^2\right) \dot q_a \ (a \in \text{axes}), \qquad
+        F_z \mathrel{+}= c_L s^2, \qquad s^2 = \dot x^2 + \dot y^2
 
     damping opposing the velocity [c_a in N s/m] (in-plane drag, and z damping of the
     tracking-error motion) and, for a thin conducting sheet, a lift growing with the
-    squared in-plane speed [c_L in N s^2/m^2] (thin-sheet model: drag ``c s``, lift
+    squared in-plane speed s [c_L in N s^2/m^2] (thin-sheet model: drag ``c s``, lift
     ``c s^2 / w`` for speeds s well below the sheet's characteristic speed w). Fitted with
     the velocity of the measured pose (:attr:`Signals.vel`: the z damping acts on the
     tracking-error motion, which the reference lacks); re-simulated with the sim's own.
+
+    The cubic term [c_3 in N s^3/m^3, either sign] on the ``cubic`` axes (default x, y)
+    is the next odd term of a drag that is not linear in the speed, isotropic in the
+    plane (it follows the speed s, not each axis' own velocity): a thin sheet's drag
+    saturates towards w (``c_3 < 0``), an air or cable drag grows like ``s v``
+    (``c_3 > 0``). Without it such a drag leaves a misfit that hides smaller effects on
+    the same axis (an amplifier lag, a delay). It is not fitted on z, whose velocity is
+    the tracking error's alone.
     """
 
     name = "eddy_damping"
@@ -76,21 +84,27 @@ class EddyDamping(_DynamicCandidate):
         *,
         axes: Sequence[str] = ("x", "y", "z"),
         lift: bool = True,
+        cubic: Sequence[str] = ("x", "y"),
         **switches: Any,
     ) -> None:
         super().__init__(**switches)
         self.axes = parse_axes(axes, f"{self.where}")
         self.lift = bool(lift)
+        cubic_axes = parse_axes(cubic, self.where) if len(cubic) else []
+        self.cubic = [a for a in cubic_axes if a in self.axes]
 
     def basis_names(self, nonlinear: Mapping[str, float]) -> list[str]:
         names = [f"damping_{AXES[a]}" for a in self.axes]
+        names += [f"cubic_{AXES[a]}" for a in self.cubic]
         return names + (["lift_z"] if self.lift else [])
 
     def loop_basis(self, signals: LoopSignals, nonlinear: Mapping[str, float]) -> tuple[Any, None]:
         v = signals.velocity
         entries = [(a, -v[..., a]) for a in self.axes]
+        speed2 = v[..., 0] ** 2 + v[..., 1] ** 2
+        entries += [(a, -speed2 * v[..., a]) for a in self.cubic]
         if self.lift:
-            entries.append((_Z, v[..., 0] ** 2 + v[..., 1] ** 2))
+            entries.append((_Z, speed2))
         return place_columns(v, entries), None
 
 

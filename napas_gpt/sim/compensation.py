@@ -84,12 +84,21 @@ def crosstalk_terms(
 
 
 def eddy_terms(
-    damping: Mapping[str, float], lift: float, effect: str = "eddy_damping"
+    damping: Mapping[str, float],
+    lift: float,
+    effect: str = "eddy_damping",
+    cubic: Mapping[str, float] | None = None,
 ) -> list[CompensationTerm]:
-    """``F_a = -c_a v_a`` (``damping[a] = c_a``) and ``F_z = c_L |v_xy|^2`` (``lift``)."""
+    """``F_a = -(c_a + c_3a |v_xy|^2) v_a`` (``damping[a] = c_a``, ``cubic[a] = c_3a``) and
+    ``F_z = c_L |v_xy|^2`` (``lift``)."""
     out = [
         CompensationTerm(a, float(c), {f"vel_{a}": 1}, effect, f"c_{a}") for a, c in damping.items()
     ]
+    for a, c in (cubic or {}).items():
+        for b in ("x", "y") if c != 0.0 else ():
+            monomial = {f"vel_{b}": 2}
+            monomial[f"vel_{a}"] = monomial.get(f"vel_{a}", 0) + 1
+            out.append(CompensationTerm(a, float(c), monomial, effect, f"c3_{a}"))
     if lift != 0.0:
         out += [
             CompensationTerm("z", -float(lift), {f"vel_{a}": 2}, effect, "-c_L") for a in ("x", "y")

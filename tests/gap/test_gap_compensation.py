@@ -33,6 +33,9 @@ def test_fitted_parameters_map_to_cancelling_terms():
     assert why is None
     assert _coef(terms, "x", {"vel_x": 1}) == 20.0 and _coef(terms, "z", {"vel_z": 1}) == 40.0
     assert _coef(terms, "z", {"vel_x": 2}) == -10.0 == _coef(terms, "z", {"vel_y": 2})
+    terms, _ = effect_compensation("eddy_damping", {"damping_x": 2.0, "cubic_x": 300.0}, M)
+    # F = -c_3 (v_x^2 + v_y^2) v_x: u = +c_3 (v_x^3 + v_y^2 v_x) along the reference
+    assert _coef(terms, "x", {"vel_x": 3}) == 300.0 == _coef(terms, "x", {"vel_y": 2, "vel_x": 1})
     # force_crosstalk: column F_s,cmd, theta = k; the known command is m_s a_s,ref
     terms, _ = effect_compensation("force_crosstalk", {"z_from_x": 0.02, "z_from_y": -0.015}, M)
     assert _coef(terms, "z", {"acc_x": 1}) == pytest.approx(-0.02 * M[0])

@@ -98,13 +98,13 @@ def test_effect_with_no_parameter_off_zero_is_unidentified():
     def fitted(cand, theta, std):
         return FittedCandidate(cand, np.array(theta), {}, None if std is None else np.array(std))
 
-    eddy = EddyDamping(axes=("x",), lift=False)
+    eddy = EddyDamping(axes=("x",), lift=False, cubic=())
     assert unidentified_effects([fitted(eddy, [3.0], [2.0])]) == ["eddy_damping"]
     assert unidentified_effects([fitted(eddy, [-4.1], [2.0])]) == []
     assert unidentified_effects([fitted(GainError(), [0.01], None)]) == []
     assert unidentified_effects([fitted(Offset(axes=("z",)), [0.1], [1.0])]) == []
     # A column held at 0 (infinite error) does not count either way.
-    two = EddyDamping(axes=("x", "y"), lift=False)
+    two = EddyDamping(axes=("x", "y"), lift=False, cubic=())
     assert unidentified_effects([fitted(two, [0.0, 5.0], [np.inf, 1.0])]) == []
     assert unidentified_effects([fitted(two, [0.0, 1.0], [np.inf, 1.0])]) == ["eddy_damping"]
     # Applied in the verdict: an unidentified effect is partial, not named.
@@ -135,7 +135,7 @@ def test_stages_find_and_fit_a_gain_error(controller):
 def test_eddy_damping_is_fitted_under_its_sign_constraint(controller, drag):
     """A passive drag (c > 0) is found with its value; an anti-damping (c < 0, a force
     along the velocity: no eddy current does that) is held at 0 and not named."""
-    cand = EddyDamping(axes=("x", "y"), lift=False)
+    cand = EddyDamping(axes=("x", "y"), lift=False, cubic=())
     sig = signals_from_log(synthetic_log(controller), NAPAS_MASSES)
     truth = FittedCandidate(cand, np.array([drag, drag]), {}).effect(sig)
     real = synthetic_log(controller, seconds=3.0, noise=5e-9, terms=[truth])
@@ -150,3 +150,20 @@ def test_eddy_damping_is_fitted_under_its_sign_constraint(controller, drag):
     else:
         assert "eddy_damping" not in [f.name for f in result.selected]
         assert eddy_steps and eddy_steps[0]["held_at_zero"] == ["damping_x", "damping_y"]
+
+
+def test_a_drag_that_is_not_linear_in_the_speed_is_fitted_with_its_cubic_term(controller):
+    """F = -c v - c_3 v^3 on x and y (a drag that grows faster than the speed): both
+    coefficients are recovered, on the in-plane axes only."""
+    cand = EddyDamping(axes=("x", "y"), lift=False)
+    assert cand.basis_names({}) == ["damping_x", "damping_y", "cubic_x", "cubic_y"]
+    sig = signals_from_log(synthetic_log(controller), NAPAS_MASSES)
+    theta = np.array([20.0, 20.0, 2e4, 2e4])
+    truth = FittedCandidate(cand, theta, {}).effect(sig)
+    real = synthetic_log(controller, seconds=3.0, noise=5e-9, terms=[truth])
+    cfg = GapConfig()
+    parts = replay_parts(real, None, build_sim_model(cfg.sim, real), cfg)
+    result = attribute([cand, GainError()], parts.train, parts.heldout)
+    assert [f.name for f in result.selected] == ["eddy_damping"]
+    assert result.selected[0].theta == pytest.approx(theta, rel=0.05)
+    assert EddyDamping(axes=("z",)).cubic == []  # z moves by its tracking error alone

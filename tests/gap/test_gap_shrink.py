@@ -30,7 +30,7 @@ def held(controller):
 
 def _eddy(dx: float, dz: float) -> FittedCandidate:
     # damping_x, damping_y, damping_z, lift_z [N s/m, N s^2/m^2]
-    return FittedCandidate(EddyDamping(), np.array([dx, dx, dz, 0.0]), {}, np.ones(4))
+    return FittedCandidate(EddyDamping(cubic=()), np.array([dx, dx, dz, 0.0]), {}, np.ones(4))
 
 
 #: A 0.1 N z load from the start: the loop moves in z while its integrator takes it up.

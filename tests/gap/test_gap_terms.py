@@ -80,7 +80,9 @@ def test_a_window_of_the_state_gives_the_same_rows(name, signals):
 
 def test_replay_is_differentiable_in_a_fitted_dynamic_candidate(log, signals, controller):
     model = build_sim_model({"fs": controller.fs}, log)
-    eddy = FittedCandidate(EddyDamping(), np.array([20.0, 15.0, 8.0, 5.0]), {}).effect(signals)
+    eddy = FittedCandidate(EddyDamping(cubic=()), np.array([20.0, 15.0, 8.0, 5.0]), {}).effect(
+        signals
+    )
     gain = FittedCandidate(GainError(), np.array([0.01]), {}).effect(signals)
     theta = eddy.term.theta.requires_grad_(True)
     result, _ = run_engine(log, model, [eddy, gain], signals)
