@@ -144,11 +144,6 @@ class Trajectory(Setpoint):
     segments: tuple[PathSegment, ...]
 
     @property
-    def phases(self) -> NDArray[np.int8]:
-        """Alias of :attr:`phase`."""
-        return self.phase
-
-    @property
     def duration(self) -> float:
         """Time of the last sample [s]."""
         return float(self.t[-1])

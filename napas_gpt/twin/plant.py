@@ -21,8 +21,6 @@ from napas_gpt.constants import GRAVITY, NAPAS_INERTIAS, NAPAS_MASS
 from napas_gpt.effects import Effect, StaticEffect
 from napas_gpt.errors import NapasError
 
-POSE_NAMES = ("x_M_C", "y_M_C", "z_M_C", "chi_M_C", "psi_M_C", "zeta_M_C")
-
 
 @dataclass
 class AirMountDrift:

@@ -286,7 +286,6 @@ def test_xy_path_on_paper_trajectory():
     np.testing.assert_array_equal(trajectory.pos[0], [0.015, 0.015])
     np.testing.assert_array_equal(trajectory.pos[-1], [0.015, 0.015])
     assert np.all((trajectory.pos >= 0.015 - 1e-15) & (trajectory.pos <= 0.055 + 1e-15))
-    assert np.array_equal(trajectory.phases, trajectory.phase)
     assert set(np.unique(trajectory.segment)) == {-1, 0, 1, 2, 3}
 
     speed = np.hypot(*trajectory.vel.T)
