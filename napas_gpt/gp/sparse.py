@@ -394,28 +394,6 @@ class SparseGPR(StandardisedModel, gpytorch.models.ExactGP):
             **model.standardisation(),
         )
 
-    @classmethod
-    def from_physics(
-        cls,
-        train_w: Tensor | np.ndarray,
-        train_y: Tensor | np.ndarray,
-        kernel: str,
-        *,
-        pitch: float,
-        num_inducing: int,
-        seed: int = 0,
-    ) -> SparseGPR:
-        """SGPR from scratch: ``build_kernel`` + the physics initialisation of
-        :meth:`DisturbanceGP.initialize_from_physics`, inducing points started at a seeded
-        random subset of the training inputs."""
-        base = DisturbanceGP(train_w, train_y, kernel)
-        base.initialize_from_physics(pitch=pitch)
-        n = base.train_z.shape[0]
-        m = check_num_inducing(num_inducing, n)
-        g = torch.Generator().manual_seed(int(seed))
-        idx = torch.randperm(n, generator=g)[:m].sort().values
-        return cls.from_exact(base, base.train_z[idx])
-
     @property
     def train_z(self) -> Tensor:
         return self.train_inputs[0]

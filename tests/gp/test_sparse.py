@@ -103,16 +103,6 @@ def test_sgpr_eval_mean_equals_its_sr_mean(exact, val_data):
     assert np.array_equal(post.inducing, sgpr.inducing_z.detach().numpy())
 
 
-def test_sgpr_from_physics_builds_and_trains(data):
-    ds, split = data
-    sgpr = SparseGPR.from_physics(
-        ds.w[split.train], ds.y[split.train], "linear_rbf", pitch=0.027, num_inducing=20
-    )
-    history, _ = fit_sgpr(sgpr, iters=5, lr=0.02)
-    assert len(history) == 5 and all(math.isfinite(h) for h in history)
-    assert sgpr.num_inducing == 20
-
-
 # ---------------------------------------------------------------------- bad input
 def test_bad_num_inducing_and_hyperparameters(exact):
     n = exact.train_z.shape[0]
