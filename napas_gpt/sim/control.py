@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
@@ -292,7 +293,7 @@ class StageController:
         """Block-diagonal discrete ``(A, B, C, D)`` with 6 inputs (errors) and 6 outputs."""
         blocks = [axis.state_space() for axis in self.axes]
         return tuple(  # type: ignore[return-value]
-            _block_diagonal([block[i] for block in blocks]) for i in range(4)
+            scipy.linalg.block_diag(*[block[i] for block in blocks]) for i in range(4)
         )
 
     def margins(self) -> dict[str, LoopMargins]:
@@ -301,18 +302,6 @@ class StageController:
             name: loop_analysis(axis, mass)
             for name, axis, mass in zip(AXIS_NAMES, self.axes, self.masses)
         }
-
-
-def _block_diagonal(matrices: Sequence[FloatArray]) -> FloatArray:
-    rows = sum(m.shape[0] for m in matrices)
-    cols = sum(m.shape[1] for m in matrices)
-    out = np.zeros((rows, cols))
-    r = c = 0
-    for m in matrices:
-        out[r : r + m.shape[0], c : c + m.shape[1]] = m
-        r += m.shape[0]
-        c += m.shape[1]
-    return out
 
 
 def design_controller(
