@@ -59,10 +59,6 @@ class DriftModel(Protocol):
         ...
 
 
-#: Default rotational interferometer noise [rad]: the twin's 5 nm over a ~0.1 m lever arm.
-DEFAULT_ROTATION_NOISE = 5e-8
-
-
 def _as_six(values: Any, name: str, where: str, *, positive: bool = False) -> tuple[float, ...]:
     try:
         out = tuple(float(v) for v in values)
