@@ -204,7 +204,6 @@ class LiftedLoop:
         c_m = np.stack([m[2] for m in modal])
         self.transform = torch.as_tensor(np.stack([m[3] for m in modal]), dtype=DTYPE)
         self.inverse_transform = torch.linalg.inv(self.transform)
-        self.modal_condition = worst
         m_in, p = 2, c.shape[1]
         self.n_states, self.n_inputs, self.n_outputs = n, m_in, p
         self.lam, self.b, self.c = (torch.as_tensor(x, dtype=DTYPE) for x in (lam, b_m, c_m))
