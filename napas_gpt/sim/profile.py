@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from napas_gpt.arrays import FloatArray
-from napas_gpt.errors import NapasError, nonnegative_number, positive_number
+from napas_gpt.errors import NapasError, finite_number, nonnegative_number, positive_number
 
 __all__ = [
     "CONSTANT_VELOCITY_SEGMENT",
@@ -357,12 +357,7 @@ def fourth_order_profile(
         NapasError: a bound not positive and finite, ``ts`` negative, distance not finite.
     """
     where = "fourth_order_profile"
-    try:
-        p_signed = float(distance)
-    except (TypeError, ValueError):
-        raise NapasError(f"{where}: distance must be a number, got {distance!r}") from None
-    if not math.isfinite(p_signed):
-        raise NapasError(f"{where}: distance must be finite, got {distance!r}")
+    p_signed = finite_number(distance, "distance", where)
     v = positive_number(vmax, "vmax (velocity bound)", where)
     a = positive_number(amax, "amax (acceleration bound)", where)
     j = positive_number(jmax, "jmax (jerk bound)", where)
