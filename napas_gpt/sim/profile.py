@@ -358,13 +358,13 @@ def fourth_order_profile(
     """
     where = "fourth_order_profile"
     p_signed = finite_number(distance, "distance", where)
+    p = abs(p_signed)
     v = positive_number(vmax, "vmax (velocity bound)", where)
     a = positive_number(amax, "amax (acceleration bound)", where)
     j = positive_number(jmax, "jmax (jerk bound)", where)
     d = positive_number(dmax, "dmax (snap bound)", where)
     ts = nonnegative_number(ts, "ts (sampling time)", where)
     bounds = (v, a, j, d)
-    p = abs(p_signed)
 
     if p == 0.0:
         durations = (0.0, 0.0, 0.0, 0.0)
