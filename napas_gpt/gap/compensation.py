@@ -42,6 +42,7 @@ from napas_gpt.gap.loop_candidates import ActuatorDelay, EddyDamping, ForceCross
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.static_candidates import FrameCoupling, MagnetPitchRipple, TiltTrend
 from napas_gpt.gap.terms import FittedCandidate
+from napas_gpt.gap.verdict import IDENTIFIED_T
 from napas_gpt.sim.compensation import (
     SENSOR_REASON,
     compensation_spec,
@@ -160,20 +161,17 @@ def compensation_from_fitted(
     return _spec(effects, masses, reference_signals, meta)
 
 
-#: A fitted parameter within this many standard errors of zero is not identified by the
-#: logs (the report marks it so): it is compensated as 0, not with a sign the data cannot tell.
-MIN_T_RATIO = 2.0
-
-
 def identified_parameters(
     params: Mapping[str, float], stds: Mapping[str, float]
 ) -> dict[str, float]:
-    """``params`` with every value below :data:`MIN_T_RATIO` standard errors set to 0 (a
-    parameter without a standard error, such as a searched delay, is kept)."""
+    """``params`` with every value below :data:`~napas_gpt.gap.verdict.IDENTIFIED_T`
+    standard errors set to 0: a value the logs do not identify (the report marks it so) is
+    compensated as 0, not with a sign the data cannot tell. A parameter without a standard
+    error, such as a searched delay, is kept."""
     out = {}
     for key, value in params.items():
         std = stds.get(key)
-        keep = std is None or (math.isfinite(float(std)) and abs(value) >= MIN_T_RATIO * std)
+        keep = std is None or (math.isfinite(float(std)) and abs(value) >= IDENTIFIED_T * std)
         out[key] = float(value) if keep else 0.0
     return out
 

@@ -78,6 +78,8 @@ class EddyDamping(_DynamicCandidate):
         "damping_rz",
         "lift_z",
     )
+    # The cubic drag is a shape correction: named only where the speeds vary enough.
+    optional = ("cubic_x", "cubic_y")
 
     def __init__(
         self,

@@ -93,9 +93,10 @@ from napas_gpt.gap.forward import Selection, forward_select
 from napas_gpt.gap.local_map import LocalMap, beyond_local_map
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candidates
-from napas_gpt.gap.terms import Candidate, FittedCandidate
+from napas_gpt.gap.terms import Candidate, FittedCandidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import (
     GENERIC_KIND,
+    IDENTIFIED_T,
     Contributions,
     Verdicts,
     axis_verdicts,
@@ -234,7 +235,8 @@ def estimate_floors(
 def final_fit(
     selection: Selection, train: PartData, heldout: PartData, cache: dict
 ) -> tuple[list[FittedCandidate], FloatArray]:
-    """Refine the selected set's nonlinear parameters jointly, fit it on the training part;
+    """Refine the selected set's nonlinear parameters jointly, fit it on the training part
+    (an optional shape term it does not identify is held at 0 and the set refitted);
     returns the fitted candidates and the held-out whitened residual."""
     assert heldout.y is not None
     selected, sel_nl = selection.candidates, selection.nonlinear
@@ -250,16 +252,49 @@ def final_fit(
     if not selected:
         return [], heldout.y.copy()
     fit_t = LinearFit(train)
+    cluster = int(round(STD_CLUSTER_S * train.signals.fs))
     model = CandidateSet(selected, sel_nl)
     bt = model.blocks(train, cache)
     th, _ = fit_t.solve(bt)
-    th_std = fit_t.standard_errors(bt, th, int(round(STD_CLUSTER_S * train.signals.fs)))
+    th_std = fit_t.standard_errors(bt, th, cluster)
+    zero = _unidentified_optional(selected, sel_nl, split_theta(th, bt), split_theta(th_std, bt))
+    if any(zero):
+        # Refit without them: a shape term the logs cannot fix only blurs the errors of
+        # the parameters they do fix (a drag at one constant speed: c + c_3 s^2 is known,
+        # not its split).
+        selected = [OnAxes(c, acting_axes(c), zero=z) if z else c for c, z in zip(selected, zero)]
+        model = CandidateSet(selected, sel_nl)
+        bt = model.blocks(train, cache)
+        th, _ = fit_t.solve(bt)
+        th_std = fit_t.standard_errors(bt, th, cluster)
     fitted = [
         FittedCandidate(c, np.asarray(t), dict(nl), np.asarray(t_std))
         for c, nl, t, t_std in zip(selected, sel_nl, split_theta(th, bt), split_theta(th_std, bt))
     ]
     residual = heldout.y - predict_blocks(model.blocks(heldout, cache), th, heldout.n)
     return fitted, residual
+
+
+def _unidentified_optional(
+    selected: Sequence[Candidate],
+    nonlinear: Sequence[dict[str, float]],
+    thetas: Sequence[FloatArray],
+    stds: Sequence[FloatArray],
+) -> list[tuple[str, ...]]:
+    """Per candidate, its :attr:`~napas_gpt.gap.terms.Candidate.optional` columns that the
+    fit leaves within :data:`~napas_gpt.gap.verdict.IDENTIFIED_T` standard errors of 0."""
+    out = []
+    for c, nl, theta, std in zip(selected, nonlinear, thetas, stds):
+        names = c.basis_names(nl)
+        held = set(getattr(c, "zero", ()))
+        out.append(
+            tuple(
+                n
+                for n, t, e in zip(names, theta, std)
+                if n in c.optional and n not in held and not abs(t) >= IDENTIFIED_T * e
+            )
+        )
+    return out
 
 
 # --------------------------------------------------------------------------------------

@@ -223,6 +223,9 @@ class Candidate:
         nonnegative: basis names whose fitted value physics requires to be >= 0 (a
             passive damping cannot feed energy in); the selection fits them under that
             constraint (:func:`napas_gpt.gap.forward.physical_fit`).
+        optional: basis names of shape terms that stay in the final fit only where the
+            logs identify them (>= 2 standard errors from 0); elsewhere they are held at 0
+            (:func:`napas_gpt.gap.selection.final_fit`).
     """
 
     name: ClassVar[str] = "candidate"
@@ -230,6 +233,7 @@ class Candidate:
     enters: ClassVar[str] = "force"
     exogenous: ClassVar[bool] = True
     nonnegative: ClassVar[tuple[str, ...]] = ()
+    optional: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, *, enabled: bool = True, name: str | None = None) -> None:
         self.enabled = bool(enabled)
@@ -325,6 +329,7 @@ class OnAxes(Candidate):
         self.enters = inner.enters  # type: ignore[misc]
         self.exogenous = inner.exogenous  # type: ignore[misc]
         self.nonnegative = inner.nonnegative  # type: ignore[misc]
+        self.optional = inner.optional  # type: ignore[misc]
         self.enabled = inner.enabled
         self._mask = np.zeros(_N_AXES)
         self._mask[list(self.axes)] = 1.0

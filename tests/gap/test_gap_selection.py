@@ -167,3 +167,23 @@ def test_a_drag_that_is_not_linear_in_the_speed_is_fitted_with_its_cubic_term(co
     assert [f.name for f in result.selected] == ["eddy_damping"]
     assert result.selected[0].theta == pytest.approx(theta, rel=0.05)
     assert EddyDamping(axes=("z",)).cubic == []  # z moves by its tracking error alone
+
+
+def test_a_cubic_drag_the_speeds_cannot_fix_is_held_at_zero(controller):
+    """A linear drag alone: the cubic term is not identified (one move, one top speed), so
+    the final fit holds it at 0 and the linear damping keeps its own, smaller error."""
+    cand = EddyDamping(axes=("x", "y"), lift=False)
+    sig = signals_from_log(synthetic_log(controller), NAPAS_MASSES)
+    truth = FittedCandidate(
+        EddyDamping(axes=("x", "y"), lift=False, cubic=()), np.array([20.0, 20.0]), {}
+    )
+    real = synthetic_log(controller, seconds=3.0, noise=5e-9, terms=[truth.effect(sig)])
+    cfg = GapConfig()
+    parts = replay_parts(real, None, build_sim_model(cfg.sim, real), cfg)
+    result = attribute([cand, GainError()], parts.train, parts.heldout)
+    assert [f.name for f in result.selected] == ["eddy_damping"]
+    fitted = result.selected[0]
+    params, std = fitted.parameters(), fitted.parameter_std()
+    assert params["cubic_x"] == 0.0 == params["cubic_y"]
+    assert std["cubic_x"] == np.inf
+    assert params["damping_x"] == pytest.approx(20.0, rel=0.02)
