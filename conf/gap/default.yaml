@@ -12,7 +12,7 @@
 #   min_segment_s: valid stretches shorter than this (s) are not used
 #   attribution:  noise (bands and Welch segments of the noise floor), significance
 #                 (z_critical, min_step_fraction, min_explained, gap_excess_min, max_effects,
-#                 min_axis_share), bootstrap, local_map (stage 2: loop effects beyond the
+#                 min_axis_share, min_step_two_way), bootstrap, local_map (stage 2: loop effects beyond the
 #                 learned map's error refitted per log: enabled, axes, knot_spacing_m)
 #   localize:     settling_time, display_lowpass_hz, bands, space_bin, pitch_range
 #   candidates:   the library; add your own with _target_ (a Candidate subclass):

@@ -146,6 +146,23 @@ def forward_select(
                 pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
                 ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
                 step.update(axis_step, accepted=True, heldout_gain=current_ssr - ssr)
+        two_way = float(sig.min_step_two_way)
+        # A second effect beside a named one: its share of what is left is small when the
+        # first one's misfit is large (a drag of another form beside a lag).
+        beside_named = any(s.kind != GENERIC_KIND for s in out.candidates)
+        if (
+            not step["accepted"]
+            and beside_named
+            and c.kind != GENERIC_KIND
+            and z > z_crit
+            and gain >= two_way * left
+            and gain > 0
+        ):
+            reverse = _reverse_step(c, out, nl_now[c.name], train, heldout, ranking, cache)
+            step["reverse"] = reverse
+            step["accepted"] = bool(
+                reverse["z_score"] > z_crit and reverse["fraction_of_remaining"] >= two_way
+            )
         out.steps.append(step)
         if not step["accepted"]:
             # Another term may still pass: a small generic term rejected here must not end
@@ -156,6 +173,43 @@ def forward_select(
         out.nonlinear.append(nl_now[c.name])
         current_pred, current_ssr = pred, ssr
     return out
+
+
+def _reverse_step(
+    cand: Candidate,
+    selection: Selection,
+    nonlinear: dict[str, float],
+    train: PartData,
+    heldout: PartData,
+    ranking: Ranking,
+    cache: dict,
+) -> dict[str, float]:
+    """The step the other way round: the selected terms with and without ``cand``, fitted
+    on the held-out part (``cand``'s nonlinear parameters searched there), scored on the
+    training part. Returns its gain, z-score and share of what is left above the floor."""
+    assert train.y is not None
+    others = CandidateSet(selection.candidates, selection.nonlinear)
+    nl = dict(nonlinear)
+    if cand.nonlinear_bounds():
+        nl = search_nonlinear(cand, None, others.blocks(heldout, cache), heldout, cache)
+    with_c = CandidateSet(selection.candidates + [cand], selection.nonlinear + [nl])
+    fit_h, fit_t = LinearFit(heldout), LinearFit(train)
+    th0, _ = fit_h.solve(others.blocks(heldout, cache))
+    th1, _ = fit_h.solve(with_c.blocks(heldout, cache))
+    cand_fit, with_c, th1 = physical_fit(cand, with_c, th1, fit_h, heldout, cache)
+    ssr0 = fit_t.evaluate(others.blocks(train, cache), th0)
+    ssr1 = fit_t.evaluate(with_c.blocks(train, cache), th1)
+    pred0 = predict_blocks(others.blocks(train, cache), th0, train.n)
+    pred1 = predict_blocks(with_c.blocks(train, cache), th1, train.n)
+    gain = ssr0 - ssr1
+    z = z_score(gain, noise_product_var(pred1 - pred0, train))
+    left = ssr0 - float(ranking.stats_t.noise.sum())
+    return {
+        "gain": float(gain),
+        "z_score": float(z),
+        "fraction_of_remaining": float(gain / left) if left > 0 else 0.0,
+        **{f"nonlinear_{k}": float(v) for k, v in nl.items()},
+    }
 
 
 def physical_fit(

@@ -29,7 +29,14 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   that explains most of another axis' gap (eddy drag on x and y). Such an effect enters on
   the axes where it passes only (:class:`~napas_gpt.gap.terms.OnAxes`): on the others its
   columns would fit that axis' remainder (the map's error, through the measured z
-  velocity of an eddy z damping); and
+  velocity of an eddy z damping). Beside an effect already named, a named effect that
+  fails (2) passes it the other way round (2'): the selected terms with and without it
+  refitted on the held-out part (its nonlinear parameters searched there) and scored on
+  the training part pass (1) there, and by ``min_step_two_way`` of what is left (default
+  0: significance both ways). A large effect of another form than its candidate (a drag
+  that grows like ``s v``) leaves a misfit much larger than a second, real effect (a 0.4
+  ms amplifier lag), and the lag's share of what is left is small; but a term that only
+  soaks up one path's misfit does not also predict the other path. And
   (3) the candidate fitted alone also lowers the held-out energy with (1): a term that
   only mops up the misfit of another effect is not a second effect. Selection stops at
   the first rejected step (or ``max_effects``);
@@ -396,6 +403,7 @@ def attribute(
         settings={
             "z_critical": z_crit,
             "min_step_fraction": float(sig.min_step_fraction),
+            "min_step_two_way": float(sig.min_step_two_way),
             "min_explained": float(sig.min_explained),
             "min_axis_share": float(sig.min_axis_share),
             "local_map": {
