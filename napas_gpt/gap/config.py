@@ -142,21 +142,21 @@ class SignificanceSection:
     ``min_axis_share``: a named effect is named on an axis where it explains at least this
     share of what the earlier terms left of the axis' gap (and significantly): small, since
     a learned map's residual that no term models stays in what is left, and an effect
-    significant on the test part beside it is still an effect. ``min_step_two_way``: beside
-    a named effect, one below ``min_step_fraction`` is accepted if it also predicts the
-    other way round (refitted on the held-out part, it explains the training part
-    significantly and by at least this share of what is left there; default 0): a term
-    that only soaks up the misfit of a larger effect fits each path's own misfit and does
-    not carry over both ways.
+    significant on the test part beside it is still an effect.
     """
 
+    min_step_two_way: float = 0.0
+    """Beside a named effect, one below ``min_step_fraction`` is accepted if it also
+    predicts the other way round (refitted on the held-out part, it explains the training
+    part significantly and by at least this share of what is left there; 0: significance
+    both ways is enough): a term that only soaks up the misfit of a larger effect fits each
+    path's own misfit and does not carry over both ways."""
     z_critical: float = 5.0
     min_step_fraction: float = 0.2
     min_explained: float = 0.5
     gap_excess_min: float = 0.05
     max_effects: int = 8
     min_axis_share: float = 0.05
-    min_step_two_way: float = 0.0
 
 
 @dataclass

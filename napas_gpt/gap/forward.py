@@ -158,7 +158,8 @@ def forward_select(
             and gain >= two_way * left
             and gain > 0
         ):
-            reverse = _reverse_step(c, out, nl_now[c.name], train, heldout, ranking, cache)
+            floor = float(ranking.stats_t.noise.sum())
+            reverse = _reverse_step(c, out, (train, heldout), floor, cache)
             step["reverse"] = reverse
             step["accepted"] = bool(
                 reverse["z_score"] > z_crit and reverse["fraction_of_remaining"] >= two_way
@@ -176,23 +177,19 @@ def forward_select(
 
 
 def _reverse_step(
-    cand: Candidate,
-    selection: Selection,
-    nonlinear: dict[str, float],
-    train: PartData,
-    heldout: PartData,
-    ranking: Ranking,
-    cache: dict,
+    cand: Candidate, sel: Selection, parts: tuple[PartData, PartData], floor: float, cache: dict
 ) -> dict[str, float]:
-    """The step the other way round: the selected terms with and without ``cand``, fitted
-    on the held-out part (``cand``'s nonlinear parameters searched there), scored on the
-    training part. Returns its gain, z-score and share of what is left above the floor."""
+    """The step the other way round: the selected terms ``sel`` with and without ``cand``,
+    fitted on the held-out part of ``parts = (train, heldout)`` (``cand``'s nonlinear
+    parameters searched there), scored on the training part. Returns its gain, z-score and
+    share of what is left above the training part's noise energy ``floor``."""
+    train, heldout = parts
     assert train.y is not None
-    others = CandidateSet(selection.candidates, selection.nonlinear)
-    nl = dict(nonlinear)
+    others = CandidateSet(sel.candidates, sel.nonlinear)
+    nl: dict[str, float] = {}
     if cand.nonlinear_bounds():
         nl = search_nonlinear(cand, None, others.blocks(heldout, cache), heldout, cache)
-    with_c = CandidateSet(selection.candidates + [cand], selection.nonlinear + [nl])
+    with_c = CandidateSet(sel.candidates + [cand], sel.nonlinear + [nl])
     fit_h, fit_t = LinearFit(heldout), LinearFit(train)
     th0, _ = fit_h.solve(others.blocks(heldout, cache))
     th1, _ = fit_h.solve(with_c.blocks(heldout, cache))
@@ -203,7 +200,7 @@ def _reverse_step(
     pred1 = predict_blocks(with_c.blocks(train, cache), th1, train.n)
     gain = ssr0 - ssr1
     z = z_score(gain, noise_product_var(pred1 - pred0, train))
-    left = ssr0 - float(ranking.stats_t.noise.sum())
+    left = ssr0 - floor
     return {
         "gain": float(gain),
         "z_score": float(z),

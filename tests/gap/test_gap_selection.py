@@ -206,12 +206,9 @@ def test_the_reverse_step_carries_a_real_effect_back_and_not_an_absent_one(quick
     sig = cfg.attribution.significance
     _, nl = estimate_floors([eddy, delay], parts.train, parts.heldout, cfg.attribution.noise, cache)
     ranking = rank_candidates([eddy, delay], nl, parts.train, parts.heldout, sig, cache)
-    real = _reverse_step(
-        eddy, Selection([], [], []), nl[eddy.name], parts.train, parts.heldout, ranking, cache
-    )
+    both, floor = (parts.train, parts.heldout), float(ranking.stats_t.noise.sum())
+    real = _reverse_step(eddy, Selection([], [], []), both, floor, cache)
     assert real["z_score"] > sig.z_critical and real["fraction_of_remaining"] > 0.9
     beside = Selection([eddy], [nl[eddy.name]], [])
-    absent = _reverse_step(
-        delay, beside, nl[delay.name], parts.train, parts.heldout, ranking, cache
-    )
+    absent = _reverse_step(delay, beside, both, floor, cache)
     assert not absent["z_score"] > sig.z_critical
