@@ -193,11 +193,10 @@ def _reverse_step(
     fit_h, fit_t = LinearFit(heldout), LinearFit(train)
     th0, _ = fit_h.solve(others.blocks(heldout, cache))
     th1, _ = fit_h.solve(with_c.blocks(heldout, cache))
-    cand_fit, with_c, th1 = physical_fit(cand, with_c, th1, fit_h, heldout, cache)
-    ssr0 = fit_t.evaluate(others.blocks(train, cache), th0)
-    ssr1 = fit_t.evaluate(with_c.blocks(train, cache), th1)
-    pred0 = predict_blocks(others.blocks(train, cache), th0, train.n)
-    pred1 = predict_blocks(with_c.blocks(train, cache), th1, train.n)
+    _, with_c, th1 = physical_fit(cand, with_c, th1, fit_h, heldout, cache)
+    b0, b1 = others.blocks(train, cache), with_c.blocks(train, cache)
+    ssr0, ssr1 = fit_t.evaluate(b0, th0), fit_t.evaluate(b1, th1)
+    pred0, pred1 = predict_blocks(b0, th0, train.n), predict_blocks(b1, th1, train.n)
     gain = ssr0 - ssr1
     z = z_score(gain, noise_product_var(pred1 - pred0, train))
     left = ssr0 - floor
