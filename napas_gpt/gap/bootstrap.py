@@ -11,10 +11,12 @@ the whitening's memory) with replacement, ``n_resamples`` times, seeded:
   ``shrink = 100 (1 - sqrt(max(SS_after - N, 0) / E))`` with ``E`` as in the point
   estimate; the interval is the 5-95 % percentile range (90 %);
 * **selection frequency**: the forward selection is rerun on resampled training and
-  ranking blocks, from block-wise Gram products (``G = sum_b c_b G_b``; every column, the
-  fixed parts included, free, and the noise of a held-out gain taken as white with the
-  largest per-axis whitened variance: an approximation of the full rule, stated in the
-  report), and each named effect's share of resamples that select it is reported;
+  ranking blocks, from block-wise per-axis Gram products (``G_a = sum_b c_b G_ba``; every
+  column, the fixed parts included, free, and the noise of a held-out gain taken as white
+  with each axis' whitened variance), with the step rules, the axis rule and the sign
+  constraints of the forward selection (not its nuisance block or two-way rule: an
+  approximation, stated in the report), and each named effect's share of resamples that
+  select it is reported;
 * **confusion pairs**: the correlation of the whitened held-out signatures (each
   candidate fitted alone) of the selected effects and the runners-up; a pair above
   ``CONFUSED`` cannot be told apart by these logs, whichever was chosen.
@@ -131,7 +133,9 @@ def energy_interval(
 
 
 class _BlockGram:
-    """Block-wise Gram products of every candidate's columns on one part (all free)."""
+    """Block-wise, per-axis Gram products of every candidate's columns on one part (all
+    free): ``g[b, a] = X_ba^T X_ba``, ``r[b, a] = X_ba^T y_ba``, ``yy[b, a] = y_ba^T y_ba``
+    for block ``b`` and axis ``a``, so that a candidate can be restricted to some axes."""
 
     def __init__(self, blocks: Sequence[Block], part: PartData, resampler: BlockResampler) -> None:
         assert part.y is not None
@@ -144,10 +148,11 @@ class _BlockGram:
             k += width
         self.p = k
         edges = np.append(resampler.starts, resampler.n_rows)
-        self.g = np.zeros((resampler.n_blocks, k, k))
-        self.r = np.zeros((resampler.n_blocks, k))
-        self.yy = resampler.block_sums(np.sum(part.y**2, axis=1))
-        for a in range(6):
+        n_axes = part.y.shape[1]
+        self.g = np.zeros((resampler.n_blocks, n_axes, k, k))
+        self.r = np.zeros((resampler.n_blocks, n_axes, k))
+        self.yy = resampler.block_sums(part.y**2)
+        for a in range(n_axes):
             x = np.zeros((part.n, k))
             used = False
             for b, idx in zip(blocks, self.index):
@@ -161,15 +166,12 @@ class _BlockGram:
                 continue
             for i in range(resampler.n_blocks):
                 rows = x[edges[i] : edges[i + 1]]
-                self.g[i] += rows.T @ rows
-                self.r[i] += rows.T @ part.y[edges[i] : edges[i + 1], a]
+                self.g[i, a] = rows.T @ rows
+                self.r[i, a] = rows.T @ part.y[edges[i] : edges[i + 1], a]
 
-    def weighted(self, c: NDArray[np.int64]) -> tuple[FloatArray, FloatArray, float]:
-        return (
-            np.tensordot(c, self.g, axes=1),
-            c @ self.r,
-            float(c @ self.yy),
-        )
+    def weighted(self, c: NDArray[np.int64]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per-axis ``G`` (6, k, k), ``r`` (6, k) and ``y^T y`` (6,) of the resample ``c``."""
+        return np.tensordot(c, self.g, axes=1), np.tensordot(c, self.r, axes=1), c @ self.yy
 
 
 def _solve(g: FloatArray, r: FloatArray, idx: list[int]) -> FloatArray:
@@ -180,6 +182,48 @@ def _solve(g: FloatArray, r: FloatArray, idx: list[int]) -> FloatArray:
         th, *_ = np.linalg.lstsq(sub / np.outer(d, d), r[idx] / d, rcond=1e-12)
         theta[idx] = th / d
     return theta
+
+
+#: A term of the bootstrap's selection: candidate index and the axes its columns act on.
+_Term = tuple[int, tuple[int, ...]]
+
+
+def _axis_masks(terms: Sequence[_Term], index: Sequence[Sequence[int]], p: int, n_axes: int):
+    """(n_axes, p) 0/1 masks of the columns each axis' model uses."""
+    mask = np.zeros((n_axes, p))
+    for i, axes in terms:
+        for a in axes:
+            mask[a, index[i]] = 1.0
+    return mask
+
+
+def _fit_terms(
+    g: FloatArray, r: FloatArray, mask: FloatArray, nonnegative: NDArray[np.bool_]
+) -> FloatArray:
+    """Least squares of the masked per-axis model on ``(g, r)``; per-axis coefficients
+    (n_axes, p) (a term restricted to some axes has zero coefficients on the others).
+
+    A ``nonnegative`` column that fits negative is held at 0 and the rest refitted (the
+    active set of :func:`napas_gpt.gap.forward.physical_fit`)."""
+    mask = mask.copy()
+    while True:
+        gm = np.einsum("ai,aij,aj->ij", mask, g, mask)
+        rm = np.einsum("ai,ai->i", mask, r)
+        idx = [int(j) for j in np.flatnonzero(mask.any(axis=0))]
+        theta = _solve(gm, rm, idx)
+        negative = nonnegative & (theta < 0.0)
+        if not negative.any():
+            return mask * theta[None, :]
+        mask[:, negative] = 0.0
+
+
+def _axis_ssr(g: FloatArray, r: FloatArray, yy: FloatArray, theta: FloatArray) -> FloatArray:
+    """Per-axis residual energy ``y'y - 2 theta_a' r_a + theta_a' G_a theta_a`` (n_axes,)."""
+    return yy - 2.0 * np.einsum("ai,ai->a", theta, r) + np.einsum("ai,aij,aj->a", theta, g, theta)
+
+
+def _quadratic(g: FloatArray, d: FloatArray) -> FloatArray:
+    return np.einsum("ai,aij,aj->a", d, g, d)
 
 
 def selection_frequency(
@@ -193,51 +237,138 @@ def selection_frequency(
     z_critical: float,
     min_step_fraction: float,
     max_effects: int,
-    noise_var: float,
+    noise_var: float | FloatArray,
     block_s: float,
     n_resamples: int,
     seed: int,
 ) -> dict[str, float]:
     """Share of block-bootstrap resamples in which the forward selection picks each
-    candidate (module docstring; ``noise_var``: the whitened noise variance per row)."""
+    candidate (module docstring; ``noise_var``: the whitened noise variance per row, one
+    value or one per axis).
+
+    Each resample runs the forward selection's rules (1)-(3) with the axis rule: a named
+    effect that fails the pooled step share but passes it, with its own z-test, on some
+    axes enters on those axes only (:func:`napas_gpt.gap.forward.forward_select`), and a
+    sign-constrained parameter that fits negative is held at 0. Not repeated here: the
+    nuisance block and the two-way rule.
+    """
     model = CandidateSet(list(candidates), [single_nl[c.name] for c in candidates])
     rs_t, rs_h = BlockResampler.of(train, block_s), BlockResampler.of(heldout, block_s)
     gt = _BlockGram(model.blocks(train, cache), train, rs_t)
     gh = _BlockGram(model.blocks(heldout, cache), heldout, rs_h)
+    nonnegative = np.zeros(gt.p, dtype=bool)
+    for c, idx in zip(candidates, gt.index):
+        for j, n in zip(idx, c.basis_names(single_nl[c.name])):
+            nonnegative[j] = n in c.nonnegative
+    rules = _Rules(
+        index=gt.index,
+        named=[c.kind != "generic" for c in candidates],
+        allowed=[bool(alone_ok.get(c.name, False)) for c in candidates],
+        nonnegative=nonnegative,
+        z_critical=float(z_critical),
+        min_step_fraction=float(min_step_fraction),
+        max_effects=int(max_effects),
+    )
+    nv = np.broadcast_to(np.asarray(noise_var, dtype=np.float64), (gt.g.shape[1],))
     rng = np.random.default_rng(seed)
     counts = {c.name: 0 for c in candidates}
     for _ in range(int(n_resamples)):
-        g_t, r_t, _ = gt.weighted(rs_t.counts(rng))
-        g_h, r_h, yy_h = gh.weighted(rs_h.counts(rng))
-        n_h = noise_var * float(rs_h.n_rows)
-        chosen: list[int] = []
-        current = np.zeros(gt.p)
-        current_ssr = yy_h
-        while len(chosen) < max_effects:
-            best = None
-            for i, c in enumerate(candidates):
-                if i in chosen or not alone_ok.get(c.name, False):
-                    continue
-                idx = [j for k in chosen + [i] for j in gt.index[k]]
-                theta = _solve(g_t, r_t, idx)
-                ssr = yy_h - 2.0 * theta @ r_h + theta @ g_h @ theta
-                if best is None or ssr < best[1]:
-                    best = (i, ssr, theta)
-            if best is None:
-                break
-            i, ssr, theta = best
-            gain = current_ssr - ssr
-            delta = theta - current
-            var = noise_var * float(delta @ g_h @ delta)
-            z = gain / (2.0 * math.sqrt(var)) if var > 0 else 0.0
-            left = max(current_ssr - n_h, z_critical * math.sqrt(2.0 * rs_h.n_rows) * noise_var)
-            if not (z > z_critical and gain > 0 and gain >= min_step_fraction * left):
-                break
-            chosen.append(i)
-            current, current_ssr = theta, ssr
-        for i in chosen:
+        train_gram = gt.weighted(rs_t.counts(rng))[:2]
+        c_h = rs_h.counts(rng)
+        noise = nv * float(c_h @ rs_h.block_rows())
+        for i, _axes in rules.select(train_gram, gh.weighted(c_h), noise, nv):
             counts[candidates[i].name] += 1
     return {name: k / max(int(n_resamples), 1) for name, k in counts.items()}
+
+
+@dataclass(frozen=True)
+class _Rules:
+    """The forward selection's rules on Gram products (:func:`selection_frequency`)."""
+
+    index: list[list[int]]
+    named: list[bool]
+    allowed: list[bool]
+    nonnegative: NDArray[np.bool_]
+    z_critical: float
+    min_step_fraction: float
+    max_effects: int
+
+    def select(
+        self,
+        train: tuple[FloatArray, FloatArray],
+        heldout: tuple[FloatArray, FloatArray, FloatArray],
+        noise: FloatArray,
+        noise_var: FloatArray,
+    ) -> list[_Term]:
+        """Greedy selection on one resample: ``train = (G_a, r_a)``, ``heldout = (G_a, r_a,
+        y'y_a)``, ``noise`` the held-out noise energy per axis, ``noise_var`` per row."""
+        g_h, r_h, yy_h = heldout
+        n_axes, p = g_h.shape[0], g_h.shape[1]
+        every = tuple(range(n_axes))
+        zc = self.z_critical
+        sigma = zc * math.sqrt(2.0 * float(np.sum(noise * noise_var)))
+        terms: list[_Term] = []
+        current, current_ssr = np.zeros((n_axes, p)), yy_h.copy()
+        rejected: set[int] = set()
+
+        def trial(term: _Term) -> tuple[FloatArray, FloatArray]:
+            mask = _axis_masks(terms + [term], self.index, p, n_axes)
+            theta = _fit_terms(*train, mask, self.nonnegative)
+            return theta, _axis_ssr(g_h, r_h, yy_h, theta)
+
+        while len(terms) < self.max_effects:
+            chosen = {i for i, _ in terms} | rejected
+            tries = [
+                (i, *trial((i, every)))
+                for i in range(len(self.index))
+                if i not in chosen and self.allowed[i]
+            ]
+            if not tries:
+                break
+            i, theta, ssr = min(tries, key=lambda t: float(t[2].sum()))
+            gain = current_ssr - ssr
+            change_var = noise_var * _quadratic(g_h, theta - current)
+            total = float(gain.sum())
+            z = total / (2.0 * math.sqrt(float(change_var.sum()))) if change_var.sum() > 0 else 0.0
+            left = max(float(np.sum(current_ssr - noise)), sigma)
+            axes: tuple[int, ...] = every
+            if not (z > zc and total > 0 and total >= self.min_step_fraction * left):
+                gate = self.named[i] and z > zc and total > 0
+                axes = (
+                    _passing_axes(
+                        gain, current_ssr - noise, noise, change_var, zc, self.min_step_fraction
+                    )
+                    if gate
+                    else ()
+                )
+                if not axes:
+                    rejected.add(i)
+                    continue
+                theta, ssr = trial((i, axes))
+            terms.append((i, axes))
+            current, current_ssr = theta, ssr
+        return terms
+
+
+def _passing_axes(
+    gain: FloatArray,
+    above_floor: FloatArray,
+    noise: FloatArray,
+    change_var: FloatArray,
+    z_critical: float,
+    min_step_fraction: float,
+) -> tuple[int, ...]:
+    """Axes where a step passes rules (1)-(2) alone (``napas_gpt.gap.forward._axis_step``):
+    gain > 0, at least ``min_step_fraction`` of what is left above the floor there (no less
+    than ``z sqrt(2 N_a)``), and its own z-test."""
+    out = []
+    for a in range(len(gain)):
+        left = max(float(above_floor[a]), z_critical * math.sqrt(2.0 * max(float(noise[a]), 0.0)))
+        if not (gain[a] > 0 and left > 0 and gain[a] >= min_step_fraction * left):
+            continue
+        if change_var[a] > 0 and gain[a] / (2.0 * math.sqrt(change_var[a])) > z_critical:
+            out.append(a)
+    return tuple(out)
 
 
 def confusion_pairs(

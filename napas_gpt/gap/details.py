@@ -24,6 +24,7 @@ from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.shrink import Shrink
 from napas_gpt.gap.signals import Signals, segments_mask
 from napas_gpt.gap.sim_model import SimModel
+from napas_gpt.gap.verdict import Verdicts
 
 __all__ = ["discrepancy", "generic_findings", "report_arrays", "report_details"]
 
@@ -149,6 +150,17 @@ def _local_map_finding(axis: str, result: Attribution, share: float) -> dict[str
     }
 
 
+def _per_axis(verdicts: Verdicts) -> dict[str, dict[str, Any]]:
+    """The per-axis verdicts, each with ``gap_share_pct``: its share of the gap energy that
+    the pooled figures are weighted by (the axes whose verdict is not ``none``)."""
+    pooled = {a for a, v in verdicts.per_axis.items() if v.verdict != "none"}
+    total = max(sum(verdicts.per_axis[a].gap_energy for a in pooled), 1e-300)
+    return {
+        a: v.to_dict() | {"gap_share_pct": 100.0 * v.gap_energy / total if a in pooled else 0.0}
+        for a, v in verdicts.per_axis.items()
+    }
+
+
 def report_details(
     parts: Parts, result: Attribution, model: SimModel, after: Shrink, cfg: GapConfig
 ) -> dict[str, Any]:
@@ -158,7 +170,7 @@ def report_details(
     assert verdicts is not None
     return {
         "decision": result.decision,
-        "per_axis": {a: v.to_dict() for a, v in verdicts.per_axis.items()},
+        "per_axis": _per_axis(verdicts),
         "generic_findings": generic_findings(result, parts.real.signals),
         "partial_effects": list(verdicts.partial),
         "effects_explained_pct": _effects_share(verdicts),

@@ -13,6 +13,7 @@ from matplotlib.patches import Patch
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.gap.core import GapReport
+from napas_gpt.gap.local_map import LOCAL_MAP_NAME
 from napas_gpt.gap.noise import segment_psd
 from napas_gpt.io import atomic_write_json, atomic_write_text
 from napas_gpt.report.figures import plt, save_figure
@@ -207,7 +208,9 @@ def format_parameters(params: dict[str, float], std: dict[str, float]) -> str:
         if e is None:
             out.append(f"{k} = {_fmt(v)}")
         elif not math.isfinite(e):
-            out.append(f"{k} = {_fmt(v)} ± inf (*not identified*)")
+            # No column was fitted (a term held at 0, or an axis dropped): its value is 0,
+            # whatever round-off the restricted solve left.
+            out.append(f"{k} = 0 (held at 0, *not identified*)")
         elif abs(v) < 2.0 * e:
             out.append(f"{k} = {_fmt(v)} ± {_fmt(e)} (*not identified*)")
         else:
@@ -232,6 +235,36 @@ def _section(title: str, columns: Sequence[str] = (), align: str = "") -> list[s
     return lines
 
 
+def _pooling_note(d: dict[str, Any]) -> str:
+    """Which axis the pooled shares are mostly about (they weight each axis by its gap
+    energy, so one large axis hides what the others show; the per-axis table has them)."""
+    shares = {a: v.get("gap_share_pct", 0.0) for a, v in d.get("per_axis", {}).items()}
+    if len(shares) < 2:
+        return ""
+    top = max(shares, key=lambda a: shares[a])
+    return (
+        f". Both are pooled over the axes, weighted by their gap energy: {top} carries "
+        f"{shares[top]:.0f} % of it here (per axis: the table below)"
+    )
+
+
+def _map_note(d: dict[str, Any]) -> str:
+    """The per-log map's pooled share, which the re-simulation cannot add (it is refitted
+    on each log and does not transfer), so the shrink is below what the explained share
+    implies."""
+    share = sum(
+        v.get("shares_pct", {}).get(LOCAL_MAP_NAME, 0.0) * v.get("gap_share_pct", 0.0) / 100.0
+        for v in d.get("per_axis", {}).values()
+    )
+    if share < 0.5:
+        return ""
+    return (
+        f"; {share:.0f} points of the explained share are the learned map's error fitted on "
+        "each log in-sample (`static_map_per_log`), which the re-simulation does not add, so "
+        "the shrink is below what the explained share implies"
+    )
+
+
 def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
     """Title, top effect, selection and shrink, with how the headline figures relate."""
     boot = d.get("bootstrap", {})
@@ -243,12 +276,13 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
         f"{', '.join(f'`{s}`' for s in report.selected) or 'none'}",
         f"- the named effects alone explain **{d.get('effects_explained_pct', 0.0):.1f} %** of "
         f"the test part's gap above the noise floor; with the generic terms "
-        f"**{explained:.1f} %**{_ci(boot.get('explained_ci'))}",
+        f"**{explained:.1f} %**{_ci(boot.get('explained_ci'))}{_pooling_note(d)}",
         f"- re-simulated with every accepted term the test gap shrinks by "
         f"**{report.shrink_text}**{_ci(boot.get('shrink_ci'))} (rms of the gap above the "
         "floor: a share E of the gap *energy* explained is a shrink of 100 (1 - sqrt(1 - E)), "
         f"so 54 % explained is 32 % shrink; shrinks above "
-        f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)",
+        f"{d['shrink'].get('resolution_pct', 0.0):.1f} % are within the noise)"
+        f"{_map_note(d)}",
         "- every figure here is on the *test* part, which played no role in choosing the "
         "effects; [a, b] are 90 % block-bootstrap intervals",
         f"- axes with a gap above the noise floor: {', '.join(d['gap_present_axes']) or 'none'}",
@@ -321,6 +355,12 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
         lines += [
             f"- `{k}`: {100 * v:.0f} %" for k, v in sorted(freq.items(), key=lambda kv: -kv[1])
         ]
+        lines.append(
+            "\n(moving-block resamples of the training and ranking parts, each selected again "
+            "with the step and axis rules and the sign constraints; the nuisance block, the "
+            "two-way rule and the search beyond the per-log map are not rerun, so an effect "
+            "named only beyond the map shows a lower frequency than its evidence.)"
+        )
     pairs = d.get("confusion_pairs", [])
     lines += _section("### Confounded pairs (whitened signature correlation > 0.9)")
     lines += [

@@ -553,7 +553,7 @@ def _uncertainty(
         int(boot.seed),
     )
     assert heldout.whitener is not None
-    noise_var = float(np.max(heldout.noise_floor.whitened_variance(heldout.whitener.noise)))
+    noise_var = heldout.noise_floor.whitened_variance(heldout.whitener.noise)
     frequency = selection_frequency(
         candidates,
         single_nl,

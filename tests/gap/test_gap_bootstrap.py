@@ -14,6 +14,22 @@ from napas_gpt.gap.bootstrap import (
 )
 from napas_gpt.gap.generic_candidates import Offset, TimeDrift
 from napas_gpt.gap.noise import estimate_noise
+from napas_gpt.gap.terms import Basis, Candidate, place_columns
+
+
+class _XAndZ(Candidate):
+    """A named term with a 1.3 Hz column on x and a 0.7 Hz column on z (log time)."""
+
+    name = "x_and_z"
+    kind = "dynamic"
+
+    def basis_names(self, nonlinear):
+        return ["on_x", "on_z"]
+
+    def basis(self, signals, nonlinear):
+        t = np.arange(len(signals)) / FS
+        cols = [(0, np.sin(2 * np.pi * 1.3 * t)), (2, np.sin(2 * np.pi * 0.7 * t))]
+        return Basis(place_columns(signals.q, cols), self.basis_names(nonlinear))
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +95,37 @@ def test_a_clear_drift_is_selected_in_every_resample(parts):
     assert freq["drift"] == 1.0 and freq["offset"] < 0.2
     conf = confusion_pairs(cands, nl, ["drift", "offset"], train, heldout, {})
     assert np.allclose(np.diag(conf["correlation"]), 1.0) and conf["confused"] == []
+
+
+def test_an_effect_of_one_axis_beside_a_larger_gap_is_selected_on_that_axis():
+    """The axis rule: the term explains x (its 1.3 Hz force is there) but a 3.1 Hz gap ten
+    times larger on z, which no term explains, keeps its pooled share under the 20 % step;
+    it passes on x alone, as the forward selection names it (napas_gpt.gap.forward)."""
+    noise = estimate_noise(
+        equivalent_force_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512
+    )
+    n = 8000
+    t = np.arange(n) / FS
+    parts = []
+    for seed, name in ((21, "train"), (22, "heldout")):
+        x = equivalent_force_noise(n, 0.01, 5e-9, seed)
+        x[:, 0] += 0.02 * np.sin(2 * np.pi * 1.3 * t)
+        x[:, 2] += 0.1 * np.sin(2 * np.pi * 3.1 * t + seed)
+        part = noise_part(x, noise)
+        part.name = name
+        parts.append(part)
+    train, heldout = parts
+    cand = _XAndZ()
+    v = heldout.noise_floor.whitened_variance(heldout.whitener.noise)
+    kwargs = dict(
+        z_critical=5.0, min_step_fraction=0.2, max_effects=4, block_s=0.5, n_resamples=20, seed=0
+    )
+    args = ([cand], {"x_and_z": {}}, {"x_and_z": True}, train, heldout, {})
+    assert selection_frequency(*args, noise_var=v, **kwargs)["x_and_z"] == 1.0
+    # The pooled step alone would not take it (a generic term gets no axis rule).
+    generic = type("Generic", (_XAndZ,), {"kind": "generic"})()
+    args = ([generic], *args[1:])
+    assert selection_frequency(*args, noise_var=v, **kwargs)["x_and_z"] == 0.0
 
 
 @pytest.mark.slow

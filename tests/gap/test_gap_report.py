@@ -40,4 +40,5 @@ def test_parameters_within_two_errors_are_flagged():
     text = format_parameters({"a": 1.0, "b": 0.1, "c": 2.0}, {"a": 0.1, "b": 0.2})
     assert text.startswith("a = 1 ± 0.1, b = 0.1 ± 0.2 (*not identified*)")
     assert text.endswith("c = 2")
-    assert "± inf (*not identified*)" in format_parameters({"d": 1.0}, {"d": float("inf")})
+    held = format_parameters({"d": -1.6e-11}, {"d": float("inf")})
+    assert held == "d = 0 (held at 0, *not identified*)"
