@@ -52,20 +52,41 @@ def _nan_report(log: ClosedLoopLog, gap: Gap) -> dict[str, Any]:
 
 
 def _alternatives(result: Attribution) -> list[dict[str, Any]]:
-    """Candidates nearly as good as the first selected one, alone: the data do not tell
-    them apart well (e.g. a gain error and a frame coupling with a constant pose, both a
-    constant z force). Reported, not asserted."""
+    """Candidates nearly as good alone as the first selected one on an axis where it is
+    named: the data do not tell them apart well there (e.g. a gain error and a frame
+    coupling with a constant pose, both a constant z force). Compared per axis, because a
+    pooled share weights the axes by their gap energy and would set an effect on x beside
+    a term on z. Reported, not asserted."""
     if not result.selected:
         return []
     first = next(r for r in result.ranking if r.effect == result.selected[0].name)
+    verdicts = result.verdicts
+    axes = [
+        a for a, v in (verdicts.per_axis.items() if verdicts else []) if first.effect in v.effects
+    ] or list(first.per_axis_explained_pct)
     chosen = {f.name for f in result.selected}
-    return [
-        {"effect": r.effect, "explained_heldout_pct": r.explained_heldout_pct}
-        for r in result.ranking
-        if r.effect not in chosen
-        and r.significant
-        and r.explained_heldout_pct >= ALTERNATIVE_SHARE * first.explained_heldout_pct
-    ]
+    out = []
+    for r in result.ranking:
+        if r.effect in chosen or not r.significant:
+            continue
+        close = [
+            a
+            for a in axes
+            if first.per_axis_explained_pct.get(a, 0.0) > 0
+            and r.per_axis_explained_pct.get(a, 0.0)
+            >= ALTERNATIVE_SHARE * first.per_axis_explained_pct[a]
+        ]
+        if close:
+            a = max(close, key=lambda x: r.per_axis_explained_pct[x])
+            out.append(
+                {
+                    "effect": r.effect,
+                    "explained_heldout_pct": r.per_axis_explained_pct[a],
+                    "axis": a,
+                    "first_explained_pct": first.per_axis_explained_pct[a],
+                }
+            )
+    return out
 
 
 def _remaining_force(part: PartData, fitted: list[Any]) -> NDArray[np.float64]:

@@ -295,9 +295,13 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
         )
     if d.get("alternatives"):
         lines.append(
-            "- also nearly as consistent with the held-out data (alone): "
+            f"- also nearly as consistent with the held-out data (alone) as `{report.selected[0]}`: "
             + ", ".join(
-                f"`{a['effect']}` ({a['explained_heldout_pct']:.0f} %)" for a in d["alternatives"]
+                f"`{a['effect']}` ({a['explained_heldout_pct']:.0f} % of the gap on "
+                f"{a['axis']}, against {a['first_explained_pct']:.0f} %)"
+                if "axis" in a
+                else f"`{a['effect']}` ({a['explained_heldout_pct']:.0f} %)"
+                for a in d["alternatives"]
             )
             + " -- these data separate them weakly"
         )
