@@ -333,12 +333,12 @@ class _Rules:
             left = max(float(np.sum(current_ssr - noise)), sigma)
             axes: tuple[int, ...] = every
             if not (z > zc and total > 0 and total >= self.min_step_fraction * left):
-                gate = self.named[i] and z > zc and total > 0
+                # The axis rule whatever the pooled z and gain (napas_gpt.gap.selection).
                 axes = (
                     _passing_axes(
                         gain, current_ssr - noise, noise, change_var, zc, self.min_step_fraction
                     )
-                    if gate
+                    if self.named[i]
                     else ()
                 )
                 if not axes:

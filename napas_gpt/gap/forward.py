@@ -134,7 +134,7 @@ def forward_select(
         if getattr(c, "zero", ()):
             step["held_at_zero"] = list(c.zero)
         step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
-        if not step["accepted"] and c.kind != GENERIC_KIND and z > z_crit and gain > 0:
+        if not step["accepted"] and c.kind != GENERIC_KIND:
             axis_step = _axis_step(pred, current_pred, heldout, ranking, z_crit, min_step)
             if axis_step is not None:
                 # Accepted on these axes only: elsewhere its columns would fit another

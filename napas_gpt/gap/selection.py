@@ -24,9 +24,11 @@ Held-out data decide. With ``SS`` the held-out whitened gap energy, ``N`` its no
   (2) ``D >= min_step_fraction max(SSR_old - N, z sigma_E)`` (default 20 %): it explains
   a real share of what is left, which is not known better than ``z sigma_E``; a named
   effect also passes (2) on one axis ``a`` alone, with ``D_a``, ``SSR_old,a``, ``N_a`` and
-  ``sigma_E,a = sqrt(2 N_a)`` of that axis and (1) on that axis' prediction change: pooled
-  over axes, a large gap on one axis (the learned map's error on z) would hide an effect
-  that explains most of another axis' gap (eddy drag on x and y). Such an effect enters on
+  ``sigma_E,a = sqrt(2 N_a)`` of that axis and (1) on that axis' prediction change,
+  whatever its pooled ``z`` and ``D``: pooled over axes, a large gap on one axis (the
+  learned map's error on z) would hide an effect that explains most of another axis' gap
+  (eddy drag on x and y), and its columns on that axis may even fit the training part's
+  remainder there with a held-out loss larger than its gain elsewhere. Such an effect enters on
   the axes where it passes only (:class:`~napas_gpt.gap.terms.OnAxes`): on the others its
   columns would fit that axis' remainder (the map's error, through the measured z
   velocity of an eddy z damping). Beside an effect already named, a named effect that

@@ -128,6 +128,33 @@ def test_an_effect_of_one_axis_beside_a_larger_gap_is_selected_on_that_axis():
     assert selection_frequency(*args, noise_var=v, **kwargs)["x_and_z"] == 0.0
 
 
+def test_an_effect_that_loses_pooled_is_still_tried_on_its_own_axis():
+    """The axis rule does not need a pooled gain: the term's z column fits the training
+    part's 0.7 Hz z force, which has the other sign on the held-out part, so pooled it
+    raises the held-out energy; on x alone (its 1.3 Hz force, the same on both parts) it
+    passes, and it is named there (napas_gpt.gap.forward applies the same rule)."""
+    noise = estimate_noise(
+        equivalent_force_noise(20000, 0.01, 5e-9, 3), [(2, 20000)], FS, (20.0, 0.45), 50.0, 512
+    )
+    n = 8000
+    t = np.arange(n) / FS
+    parts = []
+    for seed, name, sign in ((31, "train", 1.0), (32, "heldout", -1.0)):
+        x = equivalent_force_noise(n, 0.01, 5e-9, seed)
+        x[:, 0] += 0.02 * np.sin(2 * np.pi * 1.3 * t)
+        x[:, 2] += sign * 0.05 * np.sin(2 * np.pi * 0.7 * t)
+        part = noise_part(x, noise)
+        part.name = name
+        parts.append(part)
+    train, heldout = parts
+    v = heldout.noise_floor.whitened_variance(heldout.whitener.noise)
+    kwargs = dict(
+        z_critical=5.0, min_step_fraction=0.2, max_effects=4, block_s=0.5, n_resamples=20, seed=0
+    )
+    args = ([_XAndZ()], {"x_and_z": {}}, {"x_and_z": True}, train, heldout, {})
+    assert selection_frequency(*args, noise_var=v, **kwargs)["x_and_z"] == 1.0
+
+
 @pytest.mark.slow
 def test_bootstrap_interval_covers_the_population_share():
     """90 % CI coverage on a known answer: a gap of an offset (explained by the fitted
