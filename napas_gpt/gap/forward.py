@@ -56,9 +56,7 @@ def forward_select(
 ) -> Selection:
     """Greedy forward selection under rules (1)-(3) of the module docstring."""
     assert heldout.y is not None
-    z_crit, min_step = float(sig.z_critical), float(sig.min_step_fraction)
-    fit_t, fit_h = LinearFit(train), LinearFit(heldout)
-    n_h = float(ranking.stats_h.noise.sum())
+    search = _Search(train, heldout, ranking, sig, cache)
     out = Selection([], [], [])
     current_pred = np.zeros_like(heldout.y)
     current_ssr = float(ranking.stats_h.ss.sum())
@@ -67,29 +65,12 @@ def forward_select(
     rejected: set[str] = set()
     nl_now = dict(single_nl)
     while len(out.candidates) < int(sig.max_effects):
-        trials: dict[bool, tuple] = {}
         retry = _research_nonlinear(candidates, out, nl_now, ranking, train, cache)
-        for c in candidates:
-            # (3) a candidate must also explain held-out gap on its own (a named effect:
-            # beyond the generic terms): one that only mops up the misfit of an imperfectly
-            # modelled effect (negative alone) is not a second effect. A candidate whose
-            # nonlinear parameter could not be fitted alone (a delay hidden by a larger
-            # effect) is searched again beyond the selected terms and may enter then.
-            if c.name in {s.name for s in out.candidates} or c.name in rejected:
-                continue
-            if not (ranking.alone_ok[c.name] or c.name in retry):
-                continue
-            model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
-            th, _ = fit_t.solve(model.blocks(train, cache))
-            c, model, th = physical_fit(c, model, th, fit_t, train, cache)
-            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            key = c.kind == GENERIC_KIND
-            if key not in trials or ssr < trials[key][1]:
-                trials[key] = (c, ssr, th, model)
+        trials = search.trials(candidates, out, nl_now, retry, rejected)
         if not trials:
             break
         best, beat = _versus_nuisance(
-            trials, out, ranking.nuisance, single_nl, train, heldout, cache, z_crit
+            trials, out, ranking.nuisance, single_nl, train, heldout, cache, search.z_crit
         )
         if best is None:
             # The nuisance model explains significantly more than the best named effect:
@@ -98,33 +79,114 @@ def forward_select(
                 if c not in out.candidates:
                     out.candidates.append(c)
                     out.nonlinear.append(single_nl[c.name])
-            model = CandidateSet(out.candidates, out.nonlinear)
-            th, _ = fit_t.solve(model.blocks(train, cache))
-            pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-            ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
-            out.steps.append(
-                {
-                    "candidate": "+".join(c.name for c in ranking.nuisance),
-                    "heldout_gain": current_ssr - ssr,
-                    "z_score": float(
-                        z_score(current_ssr - ssr, noise_product_var(pred - current_pred, heldout))
-                    ),
-                    "fraction_of_remaining": math.nan,
-                    "nuisance": True,
-                    "accepted": True,
-                    **beat,
-                }
-            )
-            current_pred, current_ssr = pred, ssr
+            current_pred, current_ssr = search.nuisance_step(out, current_pred, current_ssr, beat)
             continue
+        c, step, pred, ssr = search.judge(best, beat, out, nl_now, (current_pred, current_ssr))
+        out.steps.append(step)
+        if not step["accepted"]:
+            # Another term may still pass: a small generic term rejected here must not end
+            # the search for a named effect (and the other way round).
+            rejected.add(c.name)
+            continue
+        out.candidates.append(c)
+        out.nonlinear.append(nl_now[c.name])
+        current_pred, current_ssr = pred, ssr
+    return out
+
+
+@dataclass
+class _Search:
+    """The parts, ranking and rules one forward selection works with."""
+
+    train: PartData
+    heldout: PartData
+    ranking: Ranking
+    sig: SignificanceSection
+    cache: dict
+
+    def __post_init__(self) -> None:
+        self.z_crit = float(self.sig.z_critical)
+        self.min_step = float(self.sig.min_step_fraction)
+        self.fit_t, self.fit_h = LinearFit(self.train), LinearFit(self.heldout)
+
+    def trials(
+        self,
+        candidates: Sequence[Candidate],
+        out: Selection,
+        nl_now: dict[str, dict[str, float]],
+        retry: set[str],
+        rejected: set[str],
+    ) -> dict[bool, tuple]:
+        """The best named (key False) and the best generic (key True) next term: each
+        remaining candidate fitted on the training part beside the selected ones, scored by
+        the held-out residual energy; ``(candidate, ssr, theta, model)``."""
+        trials: dict[bool, tuple] = {}
+        for c in candidates:
+            # (3) a candidate must also explain held-out gap on its own (a named effect:
+            # beyond the generic terms): one that only mops up the misfit of an imperfectly
+            # modelled effect (negative alone) is not a second effect. A candidate whose
+            # nonlinear parameter could not be fitted alone (a delay hidden by a larger
+            # effect) is searched again beyond the selected terms and may enter then.
+            if c.name in {s.name for s in out.candidates} or c.name in rejected:
+                continue
+            if not (self.ranking.alone_ok[c.name] or c.name in retry):
+                continue
+            model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
+            th, _ = self.fit_t.solve(model.blocks(self.train, self.cache))
+            c, model, th = physical_fit(c, model, th, self.fit_t, self.train, self.cache)
+            ssr = self.fit_h.evaluate(model.blocks(self.heldout, self.cache), th)
+            key = c.kind == GENERIC_KIND
+            if key not in trials or ssr < trials[key][1]:
+                trials[key] = (c, ssr, th, model)
+        return trials
+
+    def nuisance_step(
+        self, out: Selection, current_pred: FloatArray, current_ssr: float, beat: dict
+    ) -> tuple[FloatArray, float]:
+        """The step record of the nuisance block (already in ``out``); returns the held-out
+        prediction and residual energy with it."""
+        model = CandidateSet(out.candidates, out.nonlinear)
+        th, _ = self.fit_t.solve(model.blocks(self.train, self.cache))
+        pred = predict_blocks(model.blocks(self.heldout, self.cache), th, self.heldout.n)
+        ssr = self.fit_h.evaluate(model.blocks(self.heldout, self.cache), th)
+        out.steps.append(
+            {
+                "candidate": "+".join(c.name for c in self.ranking.nuisance),
+                "heldout_gain": current_ssr - ssr,
+                "z_score": float(
+                    z_score(current_ssr - ssr, noise_product_var(pred - current_pred, self.heldout))
+                ),
+                "fraction_of_remaining": math.nan,
+                "nuisance": True,
+                "accepted": True,
+                **beat,
+            }
+        )
+        return pred, ssr
+
+    def judge(
+        self,
+        best: tuple,
+        beat: dict[str, Any],
+        out: Selection,
+        nl_now: dict[str, dict[str, float]],
+        current: tuple[FloatArray, float],
+    ) -> tuple[Candidate, dict[str, Any], FloatArray, float]:
+        """Rules (1)-(2), the axis rule and rule (2') on the step's best term ``best``
+        (``beat``: how it compared with the nuisance model), against the held-out prediction
+        and residual energy ``current`` of the terms selected so far; returns the term (restricted to its axes where the axis rule took it), the step
+        record, and the held-out prediction and residual energy with it."""
         c, ssr, th, model = best
+        current_pred, current_ssr = current
+        train, heldout, cache, z_crit = self.train, self.heldout, self.cache, self.z_crit
         pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
         gain = current_ssr - ssr
         z = z_score(gain, noise_product_var(pred - current_pred, heldout))
         # What is left above the floor cannot be known better than z sigma_E: a step must
         # explain a share of at least that (a remainder "at the floor" is not free).
-        left = max(current_ssr - n_h, z_crit * ranking.sigma_h)
-        step = {
+        n_h = float(self.ranking.stats_h.noise.sum())
+        left = max(current_ssr - n_h, z_crit * self.ranking.sigma_h)
+        step: dict[str, Any] = {
             "candidate": c.name,
             "heldout_gain": gain,
             "z_score": float(z),
@@ -133,20 +195,20 @@ def forward_select(
         }
         if getattr(c, "zero", ()):
             step["held_at_zero"] = list(c.zero)
-        step["accepted"] = bool(z > z_crit and gain >= min_step * left and gain > 0)
+        step["accepted"] = bool(z > z_crit and gain >= self.min_step * left and gain > 0)
         if not step["accepted"] and c.kind != GENERIC_KIND:
-            axis_step = _axis_step(pred, current_pred, heldout, ranking, z_crit, min_step)
+            axis_step = _axis_step(pred, current_pred, heldout, self.ranking, z_crit, self.min_step)
             if axis_step is not None:
                 # Accepted on these axes only: elsewhere its columns would fit another
                 # axis' remainder (module docstring of napas_gpt.gap.selection).
                 c = OnAxes(c, [AXIS_NAMES.index(a) for a in axis_step["axes"]])
                 model = CandidateSet(out.candidates + [c], out.nonlinear + [nl_now[c.name]])
-                th, _ = fit_t.solve(model.blocks(train, cache))
-                c, model, th = physical_fit(c, model, th, fit_t, train, cache)
+                th, _ = self.fit_t.solve(model.blocks(train, cache))
+                c, model, th = physical_fit(c, model, th, self.fit_t, train, cache)
                 pred = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
-                ssr = fit_h.evaluate(model.blocks(heldout, cache), th)
+                ssr = self.fit_h.evaluate(model.blocks(heldout, cache), th)
                 step.update(axis_step, accepted=True, heldout_gain=current_ssr - ssr)
-        two_way = float(sig.min_step_two_way)
+        two_way = float(self.sig.min_step_two_way)
         # A second effect beside a named one: its share of what is left is small when the
         # first one's misfit is large (a drag of another form beside a lag).
         beside_named = any(s.kind != GENERIC_KIND for s in out.candidates)
@@ -158,22 +220,13 @@ def forward_select(
             and gain >= two_way * left
             and gain > 0
         ):
-            floor = float(ranking.stats_t.noise.sum())
+            floor = float(self.ranking.stats_t.noise.sum())
             reverse = _reverse_step(c, out, (train, heldout), floor, cache)
             step["reverse"] = reverse
             step["accepted"] = bool(
                 reverse["z_score"] > z_crit and reverse["fraction_of_remaining"] >= two_way
             )
-        out.steps.append(step)
-        if not step["accepted"]:
-            # Another term may still pass: a small generic term rejected here must not end
-            # the search for a named effect (and the other way round).
-            rejected.add(c.name)
-            continue
-        out.candidates.append(c)
-        out.nonlinear.append(nl_now[c.name])
-        current_pred, current_ssr = pred, ssr
-    return out
+        return c, step, pred, ssr
 
 
 def _reverse_step(
