@@ -40,8 +40,8 @@ from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, gap_config
-from napas_gpt.gap.details import discrepancy, report_arrays, report_details
-from napas_gpt.gap.detection import axis_limits, detection_limits
+from napas_gpt.gap.details import add_uncertainty, discrepancy, report_arrays, report_details
+from napas_gpt.gap.detection import detection_limits
 from napas_gpt.gap.fit import PartData, part_stats
 from napas_gpt.gap.generic_candidates import StaticMapError
 from napas_gpt.gap.localize import (
@@ -247,45 +247,7 @@ def diagnose(
     timing["total_s"] = time.perf_counter() - t_start
 
     details = report_details(parts, result, model, after, cfg)
-    unc = result.uncertainty
-    details["bootstrap"] = {
-        "shrink_ci": after.detail.get("ci_90"),
-        "explained_ci": unc.get("explained_ci"),
-        "selection_frequency": unc.get("selection_frequency", {}),
-        "n_resamples": unc.get("n_resamples", 0),
-        "block_s": unc.get("block_s"),
-        "level": "90 % (5-95 % percentiles of a moving-block bootstrap of the test part)",
-    }
-    details["confusion_pairs"] = unc.get("confusion", {}).get("confused", []) + [
-        {
-            # The share of its signature that survives the per-log nuisance is 1 - R^2 of
-            # its regression on it: the correlation with the nuisance is sqrt(R^2).
-            "a": s["candidate"],
-            "b": "static_map_per_log+offset",
-            "correlation": math.sqrt(max(0.0, 1.0 - float(s["surviving_share"]))),
-            "nuisance": True,
-        }
-        for s in result.steps
-        if "surviving_share" in s
-    ]
-    details["discrepancy"] = {
-        "relevance": {a: d["relevance"] for a, d in discrepancy_fits.items()},
-        "explained_pct": {a: d["explained_pct"] for a, d in discrepancy_fits.items()},
-        "fits": discrepancy_fits,
-        "model": "gpytorch exact GP, ARD RBF over the motion signals, per unexplained axis; "
-        "fitted on the training part, explained % on the test part",
-    }
-    details["signature_correlation"] = unc.get("confusion", {})
-    for axis, ci in unc.get("per_axis_explained_ci", {}).items():
-        details["per_axis"][axis]["explained_ci"] = ci
-    named = [c.name for c in library if c.kind != "generic"]
-    details["detection_limits"] = limits
-    for axis, limit in axis_limits(limits, named).items():
-        entry = details["per_axis"][axis]
-        entry["detection_limit"] = limit
-        if entry["verdict"] == "none" and limit is not None:
-            unit = "N" if axis in ("x", "y", "z") else "N m"
-            entry["note"] = f"nothing above {limit:.2g} {unit} rms on {axis}"
+    add_uncertainty(details, result, after, discrepancy_fits, limits, library)
     details["timing_s"] = timing
     return GapReport(
         top_effect=result.top_effect,

@@ -2,6 +2,8 @@ r"""The report's details: the data, the decision, the findings, the discrepancy 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -10,6 +12,7 @@ from numpy.typing import NDArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap.config import GapConfig
+from napas_gpt.gap.detection import axis_limits
 from napas_gpt.gap.discrepancy import fit_discrepancy, motion_features
 from napas_gpt.gap.equivalent_force import Gap, force_to_gap_domain
 from napas_gpt.gap.fit import PartData
@@ -24,9 +27,10 @@ from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.shrink import Shrink
 from napas_gpt.gap.signals import Signals, segments_mask
 from napas_gpt.gap.sim_model import SimModel
+from napas_gpt.gap.terms import Candidate
 from napas_gpt.gap.verdict import Verdicts
 
-__all__ = ["discrepancy", "generic_findings", "report_arrays", "report_details"]
+__all__ = ["add_uncertainty", "discrepancy", "generic_findings", "report_arrays", "report_details"]
 
 #: Alternatives: candidates explaining at least this share of the first selected one's
 #: held-out gap, alone.
@@ -245,6 +249,59 @@ def report_details(
             "force": "equivalent disturbance force, N / N m",
         },
     }
+
+
+def add_uncertainty(
+    details: dict[str, Any],
+    result: Attribution,
+    after: Shrink,
+    discrepancy_fits: dict[str, Any],
+    limits: dict[str, Any],
+    library: Sequence[Candidate],
+) -> None:
+    """The uncertainty and identifiability keys of ``details`` (in place): ``bootstrap`` (CIs and selection frequency),
+    ``confusion_pairs`` (confounded signatures, and the candidates the per-log map and offset
+    absorb), ``discrepancy``, ``signature_correlation``, ``detection_limits``, and per axis
+    ``explained_ci``, ``detection_limit`` and, on a ``none`` axis, the limit as a note."""
+    unc = result.uncertainty
+    details["bootstrap"] = {
+        "shrink_ci": after.detail.get("ci_90"),
+        "explained_ci": unc.get("explained_ci"),
+        "selection_frequency": unc.get("selection_frequency", {}),
+        "n_resamples": unc.get("n_resamples", 0),
+        "block_s": unc.get("block_s"),
+        "level": "90 % (5-95 % percentiles of a moving-block bootstrap of the test part)",
+    }
+    details["confusion_pairs"] = unc.get("confusion", {}).get("confused", []) + [
+        {
+            # The share of its signature that survives the per-log nuisance is 1 - R^2 of
+            # its regression on it: the correlation with the nuisance is sqrt(R^2).
+            "a": s["candidate"],
+            "b": "static_map_per_log+offset",
+            "correlation": math.sqrt(max(0.0, 1.0 - float(s["surviving_share"]))),
+            "nuisance": True,
+        }
+        for s in result.steps
+        if "surviving_share" in s
+    ]
+    details["discrepancy"] = {
+        "relevance": {a: d["relevance"] for a, d in discrepancy_fits.items()},
+        "explained_pct": {a: d["explained_pct"] for a, d in discrepancy_fits.items()},
+        "fits": discrepancy_fits,
+        "model": "gpytorch exact GP, ARD RBF over the motion signals, per unexplained axis; "
+        "fitted on the training part, explained % on the test part",
+    }
+    details["signature_correlation"] = unc.get("confusion", {})
+    for axis, ci in unc.get("per_axis_explained_ci", {}).items():
+        details["per_axis"][axis]["explained_ci"] = ci
+    named = [c.name for c in library if c.kind != "generic"]
+    details["detection_limits"] = limits
+    for axis, limit in axis_limits(limits, named).items():
+        entry = details["per_axis"][axis]
+        entry["detection_limit"] = limit
+        if entry["verdict"] == "none" and limit is not None:
+            unit = "N" if axis in ("x", "y", "z") else "N m"
+            entry["note"] = f"nothing above {limit:.2g} {unit} rms on {axis}"
 
 
 def report_arrays(
