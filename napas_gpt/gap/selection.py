@@ -356,20 +356,7 @@ def attribute(
     partial = [by_name[n] for n in verdicts.partial]
     # The re-simulation adds the named effects and the generic terms: what the sim would
     # have to gain to match the machine (the generic part is reported, not asserted).
-    final_res = (
-        stage2.test_residual
-        if stage2 is not None
-        else test.y
-        - np.asarray(
-            predict_blocks(
-                CandidateSet([f.candidate for f in fitted], [f.nonlinear for f in fitted]).blocks(
-                    test, cache
-                ),
-                np.concatenate([f.theta for f in fitted]) if fitted else np.zeros(0),
-                test.n,
-            )
-        )
-    )
+    final_res = stage2.test_residual if stage2 is not None else _residual(fitted, test, cache)
     uncertainty = _uncertainty(
         candidates,
         single_nl,
@@ -402,22 +389,7 @@ def attribute(
         final_heldout_residual=final_res,
         heldout_gap_energy=verdicts.gap_energy,
         heldout_selected_gain=float(np.maximum(contrib.gain, 0.0).sum()),
-        settings={
-            "z_critical": z_crit,
-            "min_step_fraction": float(sig.min_step_fraction),
-            "min_step_two_way": float(sig.min_step_two_way),
-            "min_explained": float(sig.min_explained),
-            "min_axis_share": float(sig.min_axis_share),
-            "local_map": {
-                "enabled": bool(cfg.local_map.enabled),
-                "axes": list(cfg.local_map.axes),
-                "knot_spacing_m": float(cfg.local_map.knot_spacing_m),
-            },
-            "gap_excess_min": excess_min,
-            "max_effects": int(sig.max_effects),
-            "noise_band_hz": list(noise.band_hz),
-            "weight_corner_hz": float(cfg.noise.weight_corner_hz),
-        },
+        settings=_settings(cfg, noise),
         verdicts=verdicts,
         accepted=fitted,
         test_stats=stats_test,
@@ -428,6 +400,35 @@ def attribute(
         contributions=contrib,
         verdict_rules=rules,
     )
+
+
+def _residual(fitted: Sequence[FittedCandidate], part: PartData, cache: dict) -> FloatArray:
+    """What the fitted terms leave of ``part``'s gap (whitened)."""
+    assert part.y is not None
+    model = CandidateSet([f.candidate for f in fitted], [f.nonlinear for f in fitted])
+    theta = np.concatenate([f.theta for f in fitted]) if fitted else np.zeros(0)
+    return part.y - np.asarray(predict_blocks(model.blocks(part, cache), theta, part.n))
+
+
+def _settings(cfg: AttributionSection, noise: NoiseModel) -> dict[str, Any]:
+    """The rules and their thresholds, as the report states them."""
+    sig = cfg.significance
+    return {
+        "z_critical": float(sig.z_critical),
+        "min_step_fraction": float(sig.min_step_fraction),
+        "min_step_two_way": float(sig.min_step_two_way),
+        "min_explained": float(sig.min_explained),
+        "min_axis_share": float(sig.min_axis_share),
+        "local_map": {
+            "enabled": bool(cfg.local_map.enabled),
+            "axes": list(cfg.local_map.axes),
+            "knot_spacing_m": float(cfg.local_map.knot_spacing_m),
+        },
+        "gap_excess_min": float(sig.gap_excess_min),
+        "max_effects": int(sig.max_effects),
+        "noise_band_hz": list(noise.band_hz),
+        "weight_corner_hz": float(cfg.noise.weight_corner_hz),
+    }
 
 
 def rejudge(
