@@ -159,6 +159,77 @@ def _plant_of(plant: Twin | RigidBodyPlant, noise: bool, where: str) -> RigidBod
     raise NapasError(f"{where}: plant must be a Twin or RigidBodyPlant, got {type(plant).__name__}")
 
 
+def _batch_specs(
+    feedforward: Any, compensation: Any, ref: Reference, batch: int | None, where: str
+) -> list[Any]:
+    """One feedforward spec per experiment: the batch size B from the reference, the
+    feedforward and compensation lists and ``batch``, which must agree (1 broadcasts)."""
+    specs = list(feedforward) if isinstance(feedforward, (list, tuple)) else None
+    sizes = {len(specs)} if specs is not None else set()
+    if isinstance(compensation, (list, tuple)):
+        sizes.add(len(compensation))
+    if ref.pos.ndim == 3:
+        sizes.add(ref.pos.shape[0])
+    if batch is not None:
+        if int(batch) < 1:
+            raise NapasError(f"{where}: batch must be >= 1, got {batch}")
+        sizes.add(int(batch))
+    sizes.discard(1)
+    if len(sizes) > 1:
+        raise NapasError(
+            f"{where}: batch sizes disagree (reference / feedforward / compensation / batch):"
+            f" {sizes}"
+        )
+    n_batch = sizes.pop() if sizes else 1
+    if specs is None:
+        return [feedforward] * n_batch
+    return specs * n_batch if len(specs) == 1 else specs
+
+
+def _feedforward(
+    specs: list[Any],
+    compensation: Any,
+    ref: Reference,
+    exogenous: _Exogenous,
+    controller: StageController,
+    plant_model: RigidBodyPlant,
+    rigid_body: bool,
+    where: str,
+) -> tuple[Tensor, list[dict[str, Any]], list[Any]]:
+    """The feedforward wrench ``u_ff`` (B x T x 6) [N, N m]: the rigid-body one with the
+    design masses (``m a_ref + m g``, if ``rigid_body``), the static z disturbance of each
+    spec and the compensation; with the feedforward and compensation records."""
+    gravity = gravity_wrench(plant_model)
+    if rigid_body:
+        u_ff = rigid_body_feedforward(exogenous.acc, controller.masses, plant_model, gravity)
+    else:
+        u_ff = torch.zeros_like(exogenous.acc)
+    cache: dict[int, tuple[StaticDisturbance, Any]] = {}
+    ff_info = []
+    ff_z = []
+    for b, spec in enumerate(specs):
+        f_z, info = feedforward_z(
+            spec,
+            exogenous.ref[b, :, :2],
+            exogenous.q_cm_true[b],
+            exogenous.q_cm_meas[b],
+            plant_model,
+            cache,
+            where,
+        )
+        ff_z.append(f_z)
+        ff_info.append(info)
+    u_ff = u_ff.index_add(-1, torch.tensor([Z]), torch.stack(ff_z).unsqueeze(-1))
+    signals = np.broadcast_to(ref.signals(), (len(specs), len(ref), 4 * N_AXES))
+    u_comp, comp_info = feedforward_compensation(compensation, specs, signals, where)
+    if u_comp is not None:
+        u_ff = u_ff + u_comp
+        for i, c in zip(ff_info, comp_info):
+            if c:
+                i["compensation"] = c
+    return u_ff, ff_info, comp_info
+
+
 def simulate(
     reference: Trajectory | Reference,
     controller: StageController,
@@ -220,33 +291,13 @@ def simulate(
             f"{where}: reference sampled at {1 / ref.ts:g} Hz but the controller runs at "
             f"{controller.fs:g} Hz"
         )
-    specs = list(feedforward) if isinstance(feedforward, (list, tuple)) else None
-    sizes = {len(specs)} if specs is not None else set()
-    if isinstance(compensation, (list, tuple)):
-        sizes.add(len(compensation))
-    if ref.pos.ndim == 3:
-        sizes.add(ref.pos.shape[0])
-    if batch is not None:
-        if int(batch) < 1:
-            raise NapasError(f"{where}: batch must be >= 1, got {batch}")
-        sizes.add(int(batch))
-    sizes.discard(1)
-    if len(sizes) > 1:
-        raise NapasError(
-            f"{where}: batch sizes disagree (reference / feedforward / compensation / batch):"
-            f" {sizes}"
-        )
-    n_batch = sizes.pop() if sizes else 1
-    if specs is None:
-        specs = [feedforward] * n_batch
-    elif len(specs) == 1:
-        specs = specs * n_batch
+    specs = _batch_specs(feedforward, compensation, ref, batch, where)
     specs = preload_predictors(specs)
 
     exogenous = _exogenous(
         ref,
         plant_model,
-        n_batch,
+        len(specs),
         seed,
         shared_noise=shared_noise,
         pose_offset=pose_offset,
@@ -254,33 +305,9 @@ def simulate(
         where=where,
     )
     gravity = gravity_wrench(plant_model)
-    if rigid_body:
-        u_ff = rigid_body_feedforward(exogenous.acc, controller.masses, plant_model, gravity)
-    else:
-        u_ff = torch.zeros_like(exogenous.acc)
-    cache: dict[int, tuple[StaticDisturbance, Any]] = {}
-    ff_info = []
-    ff_z = []
-    for b, spec in enumerate(specs):
-        f_z, info = feedforward_z(
-            spec,
-            exogenous.ref[b, :, :2],
-            exogenous.q_cm_true[b],
-            exogenous.q_cm_meas[b],
-            plant_model,
-            cache,
-            where,
-        )
-        ff_z.append(f_z)
-        ff_info.append(info)
-    u_ff = u_ff.index_add(-1, torch.tensor([Z]), torch.stack(ff_z).unsqueeze(-1))
-    signals = np.broadcast_to(ref.signals(), (n_batch, len(ref), 4 * N_AXES))
-    u_comp, comp_info = feedforward_compensation(compensation, specs, signals, where)
-    if u_comp is not None:
-        u_ff = u_ff + u_comp
-        for i, c in zip(ff_info, comp_info):
-            if c:
-                i["compensation"] = c
+    u_ff, ff_info, comp_info = _feedforward(
+        specs, compensation, ref, exogenous, controller, plant_model, rigid_body, where
+    )
     problem = LoopProblem(
         loop=loop,
         plant=plant_model,
