@@ -361,6 +361,113 @@ def _check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     return tuple(f for f in FORMATS if f in fmts)
 
 
+def _source(
+    spec_or_path: PredictorSpec | str | os.PathLike[str], source_kind: str, clamp_factor: float
+) -> tuple[PredictorSpec, dict[str, Any]]:
+    """The spec to export and the manifest's record of where it came from."""
+    source: dict[str, Any]
+    if isinstance(spec_or_path, PredictorSpec):
+        spec, source = resolve_source(spec=spec_or_path), {"kind": "object"}
+    else:
+        src = Path(spec_or_path)
+        kind = source_kind if source_kind != "auto" else ("run" if src.is_dir() else "spec")
+        if kind == "run":
+            spec = resolve_source(run=src, clamp_factor=clamp_factor)
+            source = {"kind": "run", "path": str(src)}
+        else:
+            spec = resolve_source(spec=src)
+            source = {"kind": "spec", "path": str(src), "sha256": _sha256(src)}
+    return spec, source
+
+
+def _write_artifacts(
+    spec: PredictorSpec, out: Path, fmts: Sequence[str], compile_c: bool, c_flags: Sequence[str]
+) -> ExportResult:
+    """Write the spec and each format of ``fmts`` into ``out`` (the C library only where a
+    compiler exists and ``compile_c``); what is not verified says why."""
+    result = ExportResult()
+    result["spec"] = save_spec(spec, out / SPEC_NAME)
+    if "torchscript" in fmts:
+        result["torchscript"] = save_torchscript(spec, out / FILE_NAMES["torchscript"])
+    if "torch_export" in fmts:
+        result["torch_export"] = save_torch_export(spec, out / FILE_NAMES["torch_export"])
+    if "c" in fmts:
+        h_path, c_path = write_c_predictor(spec, out)
+        result["c_header"], result["c_source"] = h_path, c_path
+        if not compile_c:
+            result.unverified["c_source"] = "not compiled (compile_c=False)"
+        elif find_c_compiler() is None:
+            result.unverified["c_source"] = "no C compiler found (set $CC or install cc/gcc)"
+            warnings.warn(
+                f"no C compiler: {c_path} was written but not compiled or checked",
+                UserWarning,
+                stacklevel=3,
+            )
+        else:
+            lib = compile_c_predictor(c_path, out / FILE_NAMES["c_library"], extra_flags=c_flags)
+            result["c_library"] = lib
+
+    return result
+
+
+def _manifest(
+    spec: PredictorSpec,
+    source: dict[str, Any],
+    result: ExportResult,
+    checks: dict[str, dict[str, Any]],
+    fmts: Sequence[str],
+    c_flags: Sequence[str],
+    parity: tuple[int, int, float],
+) -> dict[str, Any]:
+    """The export manifest: the source, the spec's summary, each artifact's size, hash and
+    parity check (``parity``: the number of check inputs, their seed, the bound)."""
+    artifacts: dict[str, Any] = {}
+    for key, path in result.items():
+        entry: dict[str, Any] = {
+            "path": path.name,
+            "bytes": path.stat().st_size,
+            "sha256": _sha256(path),
+            "verified": key in checks,
+        }
+        if key in checks:
+            entry.update(checks[key])
+        if key in result.unverified:
+            entry["reason"] = result.unverified[key]
+        artifacts[key] = entry
+    n_check, seed, rtol = parity
+    return {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "created": now_utc(),
+        "package_version": __version__,
+        "torch_version": torch.__version__,
+        "source": source,
+        "spec": {
+            "kernel": spec.kernel,
+            "n_inducing": spec.n_inducing,
+            "model": spec.metadata.get("model", "unknown"),
+            "dataset_sha256": spec.metadata.get("dataset_sha256", "unknown"),
+            "clamp": spec.clamp,
+            "has_variance": spec.has_variance,
+            "has_compensation": spec.has_compensation,
+            "compensation_terms": (
+                [t.label() for t in spec.compensation.terms] if spec.compensation else []
+            ),
+            "not_compensable": spec.compensation.not_compensable if spec.compensation else [],
+        },
+        "formats": list(fmts),
+        "c_flags": list(c_flags),
+        "parity": {
+            "criterion": "max|y - y_ref| <= rtol * max|y_ref|, y_ref = reference_predict (clamped)",
+            "inputs": "uniform in [domain_low, domain_high]",
+            "n_check": int(n_check),
+            "seed": int(seed),
+            "rtol": float(rtol),
+        },
+        "artifacts": artifacts,
+    }
+
+
 def export_all(
     spec_or_path: PredictorSpec | str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -393,46 +500,14 @@ def export_all(
     fmts = _check_formats(formats)
     if source_kind not in ("auto", "spec", "run"):
         raise NapasError(f"source_kind must be 'auto', 'spec' or 'run', got {source_kind!r}")
-    source: dict[str, Any]
-    if isinstance(spec_or_path, PredictorSpec):
-        spec, source = resolve_source(spec=spec_or_path), {"kind": "object"}
-    else:
-        src = Path(spec_or_path)
-        kind = source_kind if source_kind != "auto" else ("run" if src.is_dir() else "spec")
-        if kind == "run":
-            spec = resolve_source(run=src, clamp_factor=clamp_factor)
-            source = {"kind": "run", "path": str(src)}
-        else:
-            spec = resolve_source(spec=src)
-            source = {"kind": "spec", "path": str(src), "sha256": _sha256(src)}
+    spec, source = _source(spec_or_path, source_kind, clamp_factor)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / MANIFEST_NAME
     if manifest_path.exists():
         manifest_path.unlink()
 
-    result = ExportResult()
-    result["spec"] = save_spec(spec, out / SPEC_NAME)
-    if "torchscript" in fmts:
-        result["torchscript"] = save_torchscript(spec, out / FILE_NAMES["torchscript"])
-    if "torch_export" in fmts:
-        result["torch_export"] = save_torch_export(spec, out / FILE_NAMES["torch_export"])
-    if "c" in fmts:
-        h_path, c_path = write_c_predictor(spec, out)
-        result["c_header"], result["c_source"] = h_path, c_path
-        if not compile_c:
-            result.unverified["c_source"] = "not compiled (compile_c=False)"
-        elif find_c_compiler() is None:
-            result.unverified["c_source"] = "no C compiler found (set $CC or install cc/gcc)"
-            warnings.warn(
-                f"no C compiler: {c_path} was written but not compiled or checked",
-                UserWarning,
-                stacklevel=2,
-            )
-        else:
-            lib = compile_c_predictor(c_path, out / FILE_NAMES["c_library"], extra_flags=c_flags)
-            result["c_library"] = lib
-
+    result = _write_artifacts(spec, out, fmts, compile_c, c_flags)
     w = parity_inputs(spec, n_check, seed=seed)
     checks: dict[str, dict[str, Any]] = {}
     for key in ("spec", "torchscript", "torch_export", "c_library"):
@@ -443,50 +518,7 @@ def export_all(
         result.parity["c_source"] = result.parity["c_library"]
         checks["c_source"] = {**checks["c_library"], "verified_via": FILE_NAMES["c_library"]}
 
-    artifacts: dict[str, Any] = {}
-    for key, path in result.items():
-        entry: dict[str, Any] = {
-            "path": path.name,
-            "bytes": path.stat().st_size,
-            "sha256": _sha256(path),
-            "verified": key in checks,
-        }
-        if key in checks:
-            entry.update(checks[key])
-        if key in result.unverified:
-            entry["reason"] = result.unverified[key]
-        artifacts[key] = entry
-    manifest: dict[str, Any] = {
-        "format": MANIFEST_FORMAT,
-        "format_version": MANIFEST_VERSION,
-        "created": now_utc(),
-        "package_version": __version__,
-        "torch_version": torch.__version__,
-        "source": source,
-        "spec": {
-            "kernel": spec.kernel,
-            "n_inducing": spec.n_inducing,
-            "model": spec.metadata.get("model", "unknown"),
-            "dataset_sha256": spec.metadata.get("dataset_sha256", "unknown"),
-            "clamp": spec.clamp,
-            "has_variance": spec.has_variance,
-            "has_compensation": spec.has_compensation,
-            "compensation_terms": (
-                [t.label() for t in spec.compensation.terms] if spec.compensation else []
-            ),
-            "not_compensable": spec.compensation.not_compensable if spec.compensation else [],
-        },
-        "formats": list(fmts),
-        "c_flags": list(c_flags),
-        "parity": {
-            "criterion": "max|y - y_ref| <= rtol * max|y_ref|, y_ref = reference_predict (clamped)",
-            "inputs": "uniform in [domain_low, domain_high]",
-            "n_check": int(len(w)),
-            "seed": int(seed),
-            "rtol": float(rtol),
-        },
-        "artifacts": artifacts,
-    }
+    manifest = _manifest(spec, source, result, checks, fmts, c_flags, (len(w), seed, rtol))
     manifest = json_safe(manifest)
     result["manifest"] = atomic_write_json(manifest_path, manifest)
     result.manifest = manifest
