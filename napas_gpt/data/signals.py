@@ -3,20 +3,22 @@
 One home each, so that the generating model (twin), the engine (sim) and the fitting
 bases (gap) cannot drift apart:
 
-* :func:`mask_to_runs`: the half-open index runs ``[start, stop)`` of a boolean mask;
+* :func:`mask_to_runs`: the half-open index runs ``[start, stop)`` of a boolean mask, and
+  :func:`runs_to_mask` its inverse;
 * :func:`fractional_delay`: a signal delayed by a fractional number of samples.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TypeVar
 
 import numpy as np
 import torch
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["fractional_delay", "mask_to_runs"]
+__all__ = ["fractional_delay", "mask_to_runs", "runs_to_mask"]
 
 Signal = TypeVar("Signal", np.ndarray, torch.Tensor)
 
@@ -27,6 +29,15 @@ def mask_to_runs(mask: ArrayLike, min_length: int = 1) -> list[tuple[int, int]]:
     starts = np.flatnonzero(edges == 1)
     stops = np.flatnonzero(edges == -1)
     return [(int(a), int(b)) for a, b in zip(starts, stops) if b - a >= min_length]
+
+
+def runs_to_mask(runs: Sequence[tuple[int, int]], n: int) -> NDArray[np.bool_]:
+    """Boolean mask (n,) that is true on the half-open ``runs`` (the inverse of
+    :func:`mask_to_runs`)."""
+    mask = np.zeros(n, dtype=bool)
+    for a, b in runs:
+        mask[int(a) : int(b)] = True
+    return mask
 
 
 def fractional_delay(x: Signal, delay_samples: float, dim: int = 0) -> Signal:

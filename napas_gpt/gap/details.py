@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.gap.config import GapConfig
 from napas_gpt.gap.detection import axis_limits
 from napas_gpt.gap.discrepancy import fit_discrepancy, motion_features
@@ -25,7 +26,7 @@ from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.parts import Parts
 from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.shrink import Shrink
-from napas_gpt.gap.signals import Signals, segments_mask
+from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.sim_model import SimModel
 from napas_gpt.gap.terms import Candidate
 from napas_gpt.gap.verdict import Verdicts
@@ -116,7 +117,7 @@ def discrepancy(parts: Parts, result: Attribution, seed: int = 0) -> dict[str, A
     rows = {}
     for part in (parts.train, test):
         features, names = motion_features(part.signals)
-        mask = segments_mask(part.kept, len(part.signals))
+        mask = runs_to_mask(part.kept, len(part.signals))
         rows[part.name] = (features[mask], _remaining_force(part, result.accepted)[mask])
     (f_tr, r_tr), (f_te, r_te) = rows[parts.train.name], rows[test.name]
     for axis in axes:

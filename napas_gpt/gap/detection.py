@@ -35,9 +35,9 @@ from numpy.typing import NDArray
 
 from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.gap.equivalent_force import to_gap_domain
 from napas_gpt.gap.fit import CandidateSet, PartData
-from napas_gpt.gap.signals import segments_mask
 from napas_gpt.gap.terms import Candidate
 
 __all__ = ["UNOBSERVABLE_FACTOR", "axis_limits", "detection_limits"]
@@ -106,7 +106,7 @@ def detection_limits(
     prepared part (whitened; the test part of the diagnosis).
     """
     signals = part.signals
-    mask = segments_mask(part.segments, len(signals))
+    mask = runs_to_mask(part.segments, len(signals))
     gap_rms = [_rms(part.target[:, a], mask) for a in range(6)]
     cache: dict = {}
     psd: dict = {}

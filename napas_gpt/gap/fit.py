@@ -22,10 +22,11 @@ import scipy.optimize
 from numpy.typing import NDArray
 
 from napas_gpt.arrays import FloatArray
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.equivalent_force import force_to_gap_domain, to_gap_domain
 from napas_gpt.gap.noise import NoiseModel, Whitener
-from napas_gpt.gap.signals import Signals, segments_mask
+from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.terms import Candidate
 
 __all__ = [
@@ -490,7 +491,7 @@ def _lower_per_axis(
     on all axes with one delay, fitted where the gap is), and the floor is then estimated
     from the raw gap of that axis.
     """
-    mask = segments_mask(segments, len(raw))
+    mask = runs_to_mask(segments, len(raw))
     keep = np.sum(residual[mask] ** 2, axis=0) <= np.sum(raw[mask] ** 2, axis=0)
     return np.where(keep[None, :], residual, raw)
 

@@ -31,9 +31,10 @@ from numpy.typing import NDArray
 from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.geometry import translator_in_coil_frame
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.gap.config import LocalizeSection, section
 from napas_gpt.gap.noise import NoiseModel
-from napas_gpt.gap.signals import Signals, segments_mask
+from napas_gpt.gap.signals import Signals
 
 __all__ = [
     "PHASE_NAMES",
@@ -112,7 +113,7 @@ def by_axis(
     present: Sequence[str],
 ) -> dict[str, dict[str, float]]:
     """Per axis: error-gap rms [m / rad], display-band force rms [N / N m], excess."""
-    mask = segments_mask(segments, len(error_gap))
+    mask = runs_to_mask(segments, len(error_gap))
     out = {}
     for i, a in enumerate(AXIS_NAMES):
         out[a] = {
@@ -132,7 +133,7 @@ def by_phase(
     segments: Sequence[tuple[int, int]],
 ) -> dict[str, dict[str, Any]]:
     """Per phase: share of samples, error-gap rms and display-band force rms per axis."""
-    mask = segments_mask(segments, len(phase))
+    mask = runs_to_mask(segments, len(phase))
     total = int(mask.sum())
     out: dict[str, dict[str, Any]] = {}
     for label, name in PHASE_NAMES.items():
@@ -232,7 +233,7 @@ def by_space(
     axis: int = 2,
 ) -> dict[str, Any]:
     """Binned x-y map (measured in-plane position) of one axis' display-band force gap."""
-    mask = segments_mask(segments, len(signals)) & np.isfinite(force_display[:, axis])
+    mask = runs_to_mask(segments, len(signals)) & np.isfinite(force_display[:, axis])
     xy = signals.q[:, :2]
     if not mask.any():
         return {
@@ -323,7 +324,7 @@ def coherence(
     through the same display low-pass; ``r`` is Pearson's correlation on valid samples.
     """
     n = len(signals)
-    mask = segments_mask(segments, n) & np.all(np.isfinite(force_display), axis=1)
+    mask = runs_to_mask(segments, n) & np.all(np.isfinite(force_display), axis=1)
     pitch, r2_pitch = estimate_pitch(signals, force_display[:, 2], mask, pitch_range)
     speed2 = (signals.ref_vel[:, 0] ** 2 + signals.ref_vel[:, 1] ** 2)[:, None]
     regs = {

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from napas_gpt.constants import AXIS_NAMES
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.errors import LoopDiverged
 from napas_gpt.gap.bootstrap import BlockResampler, energy_interval
 from napas_gpt.gap.config import GapConfig
@@ -23,7 +24,6 @@ from napas_gpt.gap.localize import (
 from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.parts import LogPart, Parts
 from napas_gpt.gap.selection import Attribution
-from napas_gpt.gap.signals import segments_mask
 from napas_gpt.gap.sim_model import SimModel, resimulate
 from napas_gpt.gap.terms import FittedCandidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import GENERIC_KIND
@@ -36,7 +36,7 @@ __all__ = ["Shrink", "shrink"]
 
 
 def _rms_axes(x: NDArray[np.float64], segments: list[tuple[int, int]]) -> dict[str, float]:
-    mask = segments_mask(segments, len(x))
+    mask = runs_to_mask(segments, len(x))
     return {a: float(np.sqrt(np.nanmean(x[mask, i] ** 2))) for i, a in enumerate(AXIS_NAMES)}
 
 

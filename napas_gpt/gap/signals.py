@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.signal
-from numpy.typing import NDArray
 
 from napas_gpt.arrays import FloatArray
 from napas_gpt.data.log import ClosedLoopLog
@@ -26,7 +25,6 @@ __all__ = [
     "VELOCITY_LOWPASS_HZ",
     "Signals",
     "hold_nan",
-    "segments_mask",
     "signals_from_log",
     "zero_phase_lowpass",
 ]
@@ -175,12 +173,3 @@ def signals_from_log(
         masses=np.asarray(masses, dtype=np.float64),
         source=log.source,
     )
-
-
-def segments_mask(segments: Sequence[tuple[int, int]], n: int) -> NDArray[np.bool_]:
-    """Boolean mask (n,) that is true on the half-open ``segments`` (the inverse of
-    :func:`napas_gpt.data.signals.mask_to_runs`)."""
-    mask = np.zeros(n, dtype=bool)
-    for a, b in segments:
-        mask[a:b] = True
-    return mask

@@ -14,9 +14,11 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.effects import DTYPE, DynamicEffect, SensorEffect
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import StageController, controller_meta
@@ -31,6 +33,33 @@ __all__ = ["replay"]
 
 N_AXES = len(AXIS_NAMES)
 Z = AXIS_NAMES.index("z")
+
+
+def _replay_feedforward(
+    feedforward: Any,
+    log: ClosedLoopLog,
+    controller: StageController,
+    model: RigidBodyPlant,
+    ref: Tensor,
+    q_cm: Tensor,
+) -> tuple[Tensor, dict[str, Any]]:
+    """The replay's feedforward wrench (1 x T x 6) [N, N m] and its record: the logged one,
+    or ``m a_ref + m g`` from the logged reference's second difference (the design
+    masses), with a predictor's learned z feedforward on top (``ref``, ``q_cm``: the log's
+    reference and pose estimate, 1 x T x 6)."""
+    if isinstance(feedforward, str) and feedforward == "logged":
+        return torch.as_tensor(log.f_ff, dtype=DTYPE).unsqueeze(0), {"type": "logged"}
+    ts = 1.0 / log.sample_rate
+    acc = np.zeros_like(log.ref)
+    acc[1:-1] = (log.ref[2:] - 2.0 * log.ref[1:-1] + log.ref[:-2]) / ts**2
+    acc_t = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0)
+    u_ff = rigid_body_feedforward(acc_t, controller.masses, model, gravity_wrench(model))
+    if isinstance(feedforward, str) and feedforward == "rigid_body":
+        return u_ff, {"type": "rigid_body"}
+    mean, _ = predictor_function(feedforward)
+    f_hat = evaluate_static(mean, gp_inputs(ref[0, :, :2], q_cm[0]))
+    u_ff = u_ff.index_add(-1, torch.tensor([Z]), -f_hat.reshape(1, len(log), 1))
+    return u_ff, {"type": "rigid_body+gp"}
 
 
 def replay(
@@ -79,24 +108,10 @@ def replay(
     ts = 1.0 / fs
     n = len(log)
     t = np.arange(n) * ts
-    acc = np.zeros_like(log.ref)
-    acc[1:-1] = (log.ref[2:] - 2.0 * log.ref[1:-1] + log.ref[:-2]) / ts**2
     ref = torch.as_tensor(log.ref, dtype=DTYPE).unsqueeze(0)
     q_cm = torch.as_tensor(log.q_cm, dtype=DTYPE).unsqueeze(0)
     gravity = gravity_wrench(model)
-    ff_info: dict[str, Any]
-    if isinstance(feedforward, str) and feedforward == "logged":
-        u_ff = torch.as_tensor(log.f_ff, dtype=DTYPE).unsqueeze(0)
-        ff_info = {"type": "logged"}
-    else:
-        acc_t = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0)
-        u_ff = rigid_body_feedforward(acc_t, controller.masses, model, gravity)
-        ff_info = {"type": "rigid_body"}
-        if not (isinstance(feedforward, str) and feedforward == "rigid_body"):
-            mean, _ = predictor_function(feedforward)
-            f_hat = evaluate_static(mean, gp_inputs(ref[0, :, :2], q_cm[0]))
-            u_ff = u_ff.index_add(-1, torch.tensor([Z]), -f_hat.reshape(1, n, 1))
-            ff_info = {"type": "rigid_body+gp"}
+    u_ff, ff_info = _replay_feedforward(feedforward, log, controller, model, ref, q_cm)
     problem = LoopProblem(
         loop=loop,
         plant=model,
@@ -110,10 +125,7 @@ def replay(
     )
     solution = solve(problem, options, where)
     phase = log.meta.get("constant_velocity")
-    mask = np.zeros(n, dtype=bool)
-    if isinstance(phase, list):
-        for start, stop in phase:
-            mask[int(start) : int(stop)] = True
+    mask = runs_to_mask(phase if isinstance(phase, list) else [], n)
     return SimResult(
         t=t,
         ref=ref,

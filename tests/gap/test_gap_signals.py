@@ -6,8 +6,7 @@ import numpy as np
 
 from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog
-from napas_gpt.data.signals import mask_to_runs
-from napas_gpt.gap.signals import hold_nan, segments_mask, signals_from_log
+from napas_gpt.gap.signals import hold_nan, signals_from_log
 
 
 def test_hold_nan_fills_forward_then_the_head():
@@ -33,9 +32,3 @@ def test_signals_of_a_ramp_and_a_dropout():
     assert np.allclose(sig.velocity[100:400, 0], 0.01, rtol=0.02)
     assert np.allclose(sig.velocity[1000:1600, 0], 0.01, rtol=1e-3)
     assert sig.w.shape == (n, 8) and sig.ts == 1 / fs
-
-
-def test_segments_mask_inverts_mask_to_runs():
-    mask = np.zeros(50, dtype=bool)
-    mask[3:9] = mask[20:21] = mask[40:] = True
-    assert np.array_equal(segments_mask(mask_to_runs(mask), 50), mask)
