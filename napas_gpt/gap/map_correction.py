@@ -40,6 +40,7 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.errors import NapasError
 from napas_gpt.export.compensation_table import CompensationTable
+from napas_gpt.gap.equivalent_force import to_gap_domain, zoh_average
 
 __all__ = ["MAP_CORRECTION_EFFECT", "fit_map_correction", "missed_force"]
 
@@ -50,12 +51,10 @@ MAP_CORRECTION_EFFECT = "static_map_per_log"
 def missed_force(log: ClosedLoopLog, axis: int, mass: float) -> np.ndarray:
     """``A M`` (T,) [N]: the force the feedforward missed on ``axis`` (module docstring);
     NaN for the first two samples."""
-    ts = 1.0 / log.sample_rate
     e = log.q[:, axis] - log.ref[:, axis]
-    f = log.f_fb[:, axis]
-    out = np.full(len(log), np.nan)
-    out[2:] = mass * (e[2:] - 2.0 * e[1:-1] + e[:-2]) / ts**2 - 0.5 * (f[1:-1] + f[:-2])
-    return out
+    return to_gap_domain(e, "measurement", mass, 1.0 / log.sample_rate) - zoh_average(
+        log.f_fb[:, axis]
+    )
 
 
 def _bilinear(s1: np.ndarray, s2: np.ndarray, grid: dict[str, Any]) -> csr_matrix:
