@@ -186,6 +186,32 @@ def _plant(twin: Twin, sim: SimConfig) -> RigidBodyPlant:
     return plant_from_twin(twin, noise=sim.noise, rotation_noise=sim.rotation_noise)
 
 
+def _error_metrics(per_run: Mapping[str, dict[str, float]], extra: list[str]) -> dict[str, Any]:
+    """The z-error figures of each variant [m] and their reductions against ``none`` [%]
+    (:func:`run_validation`'s keys; the gp ones None where gp did not run)."""
+    metrics: dict[str, Any] = {}
+    for name in ("l2", "linf", "l2cv", "linfcv"):
+        for v in VARIANTS:
+            metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
+    for name in ("l2", "linf", "l2cv", "linfcv"):
+        metrics[f"reduction_{name}_pct"] = reduction_pct(
+            metrics[f"{name}_none"], metrics[f"{name}_gp"]
+        )
+        metrics[f"oracle_reduction_{name}_pct"] = reduction_pct(
+            metrics[f"{name}_none"], metrics[f"{name}_oracle"]
+        )
+        for v in extra:
+            metrics[f"{name}_{v}"] = per_run[v][name]
+            metrics[f"reduction_{name}_{v}_pct"] = reduction_pct(
+                metrics[f"{name}_none"], metrics[f"{name}_{v}"]
+            )
+    gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
+    metrics["gp_share_of_oracle_pct"] = (
+        100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
+    )
+    return metrics
+
+
 def run_validation(
     cfg: Mapping[str, Any],
     out_dir: str | Path,
@@ -249,26 +275,7 @@ def run_validation(
         )
         result.labels = list(variants)  # two predictors would both be labelled "gp"
         per_run = {v: z_error_metrics(result, i) for i, v in enumerate(variants)}
-        metrics: dict[str, Any] = {}
-        for name in ("l2", "linf", "l2cv", "linfcv"):
-            for v in VARIANTS:
-                metrics[f"{name}_{v}"] = per_run[v][name] if v in per_run else None
-        for name in ("l2", "linf", "l2cv", "linfcv"):
-            metrics[f"reduction_{name}_pct"] = reduction_pct(
-                metrics[f"{name}_none"], metrics[f"{name}_gp"]
-            )
-            metrics[f"oracle_reduction_{name}_pct"] = reduction_pct(
-                metrics[f"{name}_none"], metrics[f"{name}_oracle"]
-            )
-            for v in extra:
-                metrics[f"{name}_{v}"] = per_run[v][name]
-                metrics[f"reduction_{name}_{v}_pct"] = reduction_pct(
-                    metrics[f"{name}_none"], metrics[f"{name}_{v}"]
-                )
-        gp_red, oracle_red = metrics["reduction_l2_pct"], metrics["oracle_reduction_l2_pct"]
-        metrics["gp_share_of_oracle_pct"] = (
-            100.0 * gp_red / oracle_red if gp_red is not None and oracle_red else None
-        )
+        metrics = _error_metrics(per_run, list(extra))
         metrics.update(
             {
                 "units": "m (errors), % (reductions)",
