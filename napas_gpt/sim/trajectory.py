@@ -176,6 +176,38 @@ def _dwell_samples(duration: float, ts: float, name: str) -> int:
     return round_up_to_samples(nonnegative_number(duration, name, "xy_path"), ts)
 
 
+def _checked_waypoints(
+    waypoints: ArrayLike,
+    stage_range: tuple[tuple[float, float], tuple[float, float]],
+    where: str,
+) -> np.ndarray:
+    """``waypoints`` as a finite (K x 2) array [m], K >= 2, each inside ``stage_range``
+    ``((xmin, xmax), (ymin, ymax))``; else a NapasError naming the first bad one."""
+    points = np.asarray(waypoints, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise NapasError(f"{where}: waypoints must be a (K x 2) array, got shape {points.shape}")
+    if points.shape[0] < 2:
+        raise NapasError(f"{where}: need at least 2 waypoints, got {points.shape[0]}")
+    if not np.all(np.isfinite(points)):
+        bad = int(np.argwhere(~np.isfinite(points))[0, 0])
+        raise NapasError(f"{where}: waypoint {bad} is not finite: {points[bad].tolist()}")
+    try:
+        (xmin, xmax), (ymin, ymax) = ((float(lo), float(hi)) for lo, hi in stage_range)
+    except (TypeError, ValueError):
+        raise NapasError(
+            f"{where}: stage_range must be ((xmin, xmax), (ymin, ymax)), got {stage_range!r}"
+        ) from None
+    if not (xmin < xmax and ymin < ymax):
+        raise NapasError(f"{where}: stage_range must have min < max per axis, got {stage_range!r}")
+    for i, (x, y) in enumerate(points):
+        if not (xmin <= x <= xmax and ymin <= y <= ymax):
+            raise NapasError(
+                f"{where}: waypoint {i} ({x:g}, {y:g}) m is outside the stage range "
+                f"x in [{xmin:g}, {xmax:g}], y in [{ymin:g}, {ymax:g}] m"
+            )
+    return points
+
+
 def xy_path(
     waypoints: ArrayLike,
     vmax: float,
@@ -206,28 +238,7 @@ def xy_path(
             negative dwell.
     """
     where = "xy_path"
-    points = np.asarray(waypoints, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 2:
-        raise NapasError(f"{where}: waypoints must be a (K x 2) array, got shape {points.shape}")
-    if points.shape[0] < 2:
-        raise NapasError(f"{where}: need at least 2 waypoints, got {points.shape[0]}")
-    if not np.all(np.isfinite(points)):
-        bad = int(np.argwhere(~np.isfinite(points))[0, 0])
-        raise NapasError(f"{where}: waypoint {bad} is not finite: {points[bad].tolist()}")
-    try:
-        (xmin, xmax), (ymin, ymax) = ((float(lo), float(hi)) for lo, hi in stage_range)
-    except (TypeError, ValueError):
-        raise NapasError(
-            f"{where}: stage_range must be ((xmin, xmax), (ymin, ymax)), got {stage_range!r}"
-        ) from None
-    if not (xmin < xmax and ymin < ymax):
-        raise NapasError(f"{where}: stage_range must have min < max per axis, got {stage_range!r}")
-    for i, (x, y) in enumerate(points):
-        if not (xmin <= x <= xmax and ymin <= y <= ymax):
-            raise NapasError(
-                f"{where}: waypoint {i} ({x:g}, {y:g}) m is outside the stage range "
-                f"x in [{xmin:g}, {xmax:g}], y in [{ymin:g}, {ymax:g}] m"
-            )
+    points = _checked_waypoints(waypoints, stage_range, where)
     ts = nonnegative_number(ts, "ts (sampling time)", where)
     if ts == 0.0:
         raise NapasError(f"{where}: ts (sampling time) must be > 0 for a sampled trajectory")
