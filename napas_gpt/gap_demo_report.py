@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from napas_gpt.data.log import save_log
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.spec import load_spec
-from napas_gpt.gap import diagnose, write_report
+from napas_gpt.gap import GapReport, diagnose, write_report
 from napas_gpt.gap.compensation import compensation_from_report, log_reference_signals
 from napas_gpt.gap.report import format_parameters, verdict_markdown
 from napas_gpt.io import atomic_write_json
@@ -77,6 +77,58 @@ def close_the_loop(
     return lines, metrics
 
 
+def _axis_lines(per_axis: dict[str, Any], present: list[str]) -> list[str]:
+    """Per axis with a gap: its held-out equivalent force and error before and after, and
+    the axes where less than half is explained."""
+    lines: list[str] = []
+    for axis in present:
+        row = per_axis.get(axis)
+        if row is None:
+            continue
+        unit, scale = ("um", 1e6) if axis in ("x", "y", "z") else ("urad", 1e6)
+        lines.append(
+            f"- held-out gap on `{axis}`: equivalent force {row['force_rms_before']:.3g} -> "
+            f"{row['force_rms_after']:.3g} {'N' if unit == 'um' else 'N m'} rms, error "
+            f"{scale * row['error_rms_before']:.3g} -> {scale * row['error_rms_after']:.3g} {unit} rms"
+        )
+    left = [
+        a for a in present if a in per_axis and per_axis[a].get("excess_shrink_pct", 0.0) < 50.0
+    ]
+    if left:
+        lines.append(
+            f"- left on `{', '.join(left)}` (less than half of that axis' gap explained): no library "
+            "candidate explains it on held-out data, so the diagnosis names none for it. On the "
+            "twin this is mostly the learned static model's own residual along the path (the twin has "
+            "nothing else there but the small z part of the withheld effect), which only a better GP "
+            "removes."
+        )
+    return lines
+
+
+def _parameter_lines(result: GapReport, cfg: DictConfig, withheld: list[str]) -> list[str]:
+    """The fitted parameters with their errors, beside the twin's own (which the diagnosis
+    never saw)."""
+    lines: list[str] = []
+    fit = result.details.get("selected_params", {})
+    stds = result.details.get("selected_params_std", {})
+    for name, params in fit.items():
+        lines.append(
+            f"- fitted `{name}` (SI units): {format_parameters(params, stds.get(name, {}))}"
+        )
+    for name in withheld:
+        # The twin's own parameters, for the reader to compare (the diagnosis never saw them).
+        truth = OmegaConf.to_container(cfg.twin.effects[name], resolve=True)
+        shown = {k: v for k, v in truth.items() if k not in ("_target_", "enabled")}
+        lines.append(f"- twin truth of `{name}` (its own parameterisation): `{shown}`")
+    if fit:
+        lines.append(
+            "- errors: the larger of the classical and a block-robust (0.5 s blocks) "
+            "estimate, so a term confounded with a structured residual (on z, the learned "
+            "model's own error along the path) gets a wide error, not a false precision"
+        )
+    return lines
+
+
 def gap_section(
     report: Report, cfg: DictConfig, predictor: Path, out: Path, spec_path: Path | None = None
 ) -> dict[str, Any]:
@@ -113,7 +165,6 @@ def gap_section(
         f"| {r['effect']} | {r['explained_heldout_pct']:.1f} | {'yes' if r.get('significant') else 'no'} |"
         for r in result.ranking
     )
-    fit = result.details.get("selected_params", {})
     per_axis = result.details.get("shrink", {}).get("per_axis", {})
     present = result.details.get("gap_present_axes", [])
     lines = [
@@ -139,27 +190,7 @@ def gap_section(
             else ""
         ),
     ]
-    for axis in present:
-        row = per_axis.get(axis)
-        if row is None:
-            continue
-        unit, scale = ("um", 1e6) if axis in ("x", "y", "z") else ("urad", 1e6)
-        lines.append(
-            f"- held-out gap on `{axis}`: equivalent force {row['force_rms_before']:.3g} -> "
-            f"{row['force_rms_after']:.3g} {'N' if unit == 'um' else 'N m'} rms, error "
-            f"{scale * row['error_rms_before']:.3g} -> {scale * row['error_rms_after']:.3g} {unit} rms"
-        )
-    left = [
-        a for a in present if a in per_axis and per_axis[a].get("excess_shrink_pct", 0.0) < 50.0
-    ]
-    if left:
-        lines.append(
-            f"- left on `{', '.join(left)}` (less than half of that axis' gap explained): no library "
-            "candidate explains it on held-out data, so the diagnosis names none for it. On the "
-            "twin this is mostly the learned static model's own residual along the path (the twin has "
-            "nothing else there but the small z part of the withheld effect), which only a better GP "
-            "removes."
-        )
+    lines += _axis_lines(per_axis, present)
     closed: dict[str, Any] = {}
     if spec_path is not None and (result.selected or result.details.get("partial")):
         more, closed = close_the_loop(
@@ -174,22 +205,7 @@ def gap_section(
             int(demo.seed),
         )
         lines += more
-    stds = result.details.get("selected_params_std", {})
-    for name, params in fit.items():
-        lines.append(
-            f"- fitted `{name}` (SI units): {format_parameters(params, stds.get(name, {}))}"
-        )
-    for name in withheld:
-        # The twin's own parameters, for the reader to compare (the diagnosis never saw them).
-        truth = OmegaConf.to_container(cfg.twin.effects[name], resolve=True)
-        shown = {k: v for k, v in truth.items() if k not in ("_target_", "enabled")}
-        lines.append(f"- twin truth of `{name}` (its own parameterisation): `{shown}`")
-    if fit:
-        lines.append(
-            "- errors: the larger of the classical and a block-robust (0.5 s blocks) "
-            "estimate, so a term confounded with a structured residual (on z, the learned "
-            "model's own error along the path) gets a wide error, not a false precision"
-        )
+    lines += _parameter_lines(result, cfg, withheld)
     text = (
         "\n".join(lines)
         + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"
