@@ -188,7 +188,9 @@ def _solve(g: FloatArray, r: FloatArray, idx: list[int]) -> FloatArray:
 _Term = tuple[int, tuple[int, ...]]
 
 
-def _axis_masks(terms: Sequence[_Term], index: Sequence[Sequence[int]], p: int, n_axes: int):
+def _axis_masks(
+    terms: Sequence[_Term], index: Sequence[Sequence[int]], p: int, n_axes: int
+) -> FloatArray:
     """(n_axes, p) 0/1 masks of the columns each axis' model uses."""
     mask = np.zeros((n_axes, p))
     for i, axes in terms:
@@ -223,6 +225,8 @@ def _axis_ssr(g: FloatArray, r: FloatArray, yy: FloatArray, theta: FloatArray) -
 
 
 def _quadratic(g: FloatArray, d: FloatArray) -> FloatArray:
+    """Per-axis ``d_a^T G_a d_a`` (n_axes,): the energy of a prediction change ``d``; times
+    the whitened noise variance, the variance of its product with the noise."""
     return np.einsum("ai,aij,aj->a", d, g, d)
 
 
