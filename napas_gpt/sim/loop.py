@@ -193,13 +193,14 @@ def _feedforward(
     exogenous: _Exogenous,
     controller: StageController,
     plant_model: RigidBodyPlant,
+    gravity: Tensor,
     rigid_body: bool,
     where: str,
 ) -> tuple[Tensor, list[dict[str, Any]], list[Any]]:
     """The feedforward wrench ``u_ff`` (B x T x 6) [N, N m]: the rigid-body one with the
     design masses (``m a_ref + m g``, if ``rigid_body``), the static z disturbance of each
-    spec and the compensation; with the feedforward and compensation records."""
-    gravity = gravity_wrench(plant_model)
+    spec and the compensation; with the feedforward and compensation records (``gravity``:
+    the plant's gravity wrench)."""
     if rigid_body:
         u_ff = rigid_body_feedforward(exogenous.acc, controller.masses, plant_model, gravity)
     else:
@@ -306,7 +307,7 @@ def simulate(
     )
     gravity = gravity_wrench(plant_model)
     u_ff, ff_info, comp_info = _feedforward(
-        specs, compensation, ref, exogenous, controller, plant_model, rigid_body, where
+        specs, compensation, ref, exogenous, controller, plant_model, gravity, rigid_body, where
     )
     problem = LoopProblem(
         loop=loop,

@@ -42,18 +42,19 @@ def _replay_feedforward(
     model: RigidBodyPlant,
     ref: Tensor,
     q_cm: Tensor,
+    gravity: Tensor,
 ) -> tuple[Tensor, dict[str, Any]]:
     """The replay's feedforward wrench (1 x T x 6) [N, N m] and its record: the logged one,
     or ``m a_ref + m g`` from the logged reference's second difference (the design
     masses), with a predictor's learned z feedforward on top (``ref``, ``q_cm``: the log's
-    reference and pose estimate, 1 x T x 6)."""
+    reference and pose estimate, 1 x T x 6; ``gravity``: the model's gravity wrench)."""
     if isinstance(feedforward, str) and feedforward == "logged":
         return torch.as_tensor(log.f_ff, dtype=DTYPE).unsqueeze(0), {"type": "logged"}
     ts = 1.0 / log.sample_rate
     acc = np.zeros_like(log.ref)
     acc[1:-1] = (log.ref[2:] - 2.0 * log.ref[1:-1] + log.ref[:-2]) / ts**2
     acc_t = torch.as_tensor(acc, dtype=DTYPE).unsqueeze(0)
-    u_ff = rigid_body_feedforward(acc_t, controller.masses, model, gravity_wrench(model))
+    u_ff = rigid_body_feedforward(acc_t, controller.masses, model, gravity)
     if isinstance(feedforward, str) and feedforward == "rigid_body":
         return u_ff, {"type": "rigid_body"}
     mean, _ = predictor_function(feedforward)
@@ -111,7 +112,7 @@ def replay(
     ref = torch.as_tensor(log.ref, dtype=DTYPE).unsqueeze(0)
     q_cm = torch.as_tensor(log.q_cm, dtype=DTYPE).unsqueeze(0)
     gravity = gravity_wrench(model)
-    u_ff, ff_info = _replay_feedforward(feedforward, log, controller, model, ref, q_cm)
+    u_ff, ff_info = _replay_feedforward(feedforward, log, controller, model, ref, q_cm, gravity)
     problem = LoopProblem(
         loop=loop,
         plant=model,
