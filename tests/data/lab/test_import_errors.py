@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_import_layouts import random_grid, random_log, simulink_tree
+from lab_helpers import random_grid, random_log, simulink_tree
 
 from napas_gpt.data.lab import read_grid, read_log
 from napas_gpt.data.lab.writers import save_csv, save_mat
 from napas_gpt.errors import NapasError
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _error(path, mapping, read=read_log) -> str:
@@ -85,7 +85,7 @@ def test_wrong_dimensions(tmp_path, sl, change, expect):
 
 def test_wrong_dimensions_of_a_grid(tmp_path):
     ds = random_grid()
-    from test_import_layouts import lab_grid_tree
+    from lab_helpers import lab_grid_tree
 
     tree = lab_grid_tree(ds)
     tree["Fz_cmd"] = tree["Fz_cmd"][:-1]
@@ -130,7 +130,7 @@ def test_non_monotonic_time(tmp_path, sl):
 
 def test_time_column_of_csv_not_monotonic(tmp_path):
     log = random_log()
-    from test_import_layouts import csv_columns
+    from lab_helpers import csv_columns
 
     cols = csv_columns(log)
     cols["time"] = cols["time"].copy()
@@ -213,7 +213,7 @@ def test_bad_regex_ambiguous_and_csv_text(tmp_path, sl):
     )
     assert "bad regular expression" in _error(path, {"q": {"source": "re:("}})
     log = random_log()
-    from test_import_layouts import csv_columns
+    from lab_helpers import csv_columns
 
     p = save_csv(tmp_path / "a.csv", csv_columns(log))
     lines = p.read_text().splitlines()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_import_layouts import (
+from lab_helpers import (
     LAYOUTS,
     assert_same_grid,
     assert_same_log,
@@ -30,7 +30,7 @@ from napas_gpt.data.lab.writers import save_mat
 from napas_gpt.data.log import load_log
 from napas_gpt.io import json_safe
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _run(monkeypatch, script: str, *args: str) -> None:
@@ -102,7 +102,7 @@ def test_import_data_script_grid_and_summary_ranges(tmp_path, monkeypatch, capsy
 
 
 def test_import_data_defaults_and_resampling_are_printed(tmp_path, monkeypatch, capsys):
-    from test_import_layouts import dspace_tree
+    from lab_helpers import dspace_tree
 
     log = random_log(n=241)
     tree = dspace_tree(log, cm_time=log.t[::10], cm=log.q_cm[::10])

@@ -19,7 +19,7 @@ from napas_gpt.data.lab.mapping import (
 from napas_gpt.data.lab.units import column_factors, parse_unit
 from napas_gpt.errors import NapasError
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 CONF = ROOT / "conf"
 
 

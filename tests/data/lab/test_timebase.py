@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_import_layouts import (
+from lab_helpers import (
     assert_same_log,
     dspace_tree,
     random_log,
