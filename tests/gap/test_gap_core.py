@@ -1,4 +1,4 @@
-"""End to end on twin logs (a reduced withheld-effect benchmark) and bad input."""
+"""napas_gpt.gap.core (diagnose) end to end on twin logs (a reduced withheld-effect benchmark) and bad input."""
 
 from __future__ import annotations
 

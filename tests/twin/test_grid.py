@@ -1,5 +1,6 @@
-"""The full-stroke grid (``grid=full_stroke``, issue 13) and the twin's static fields on it;
-the paper grid stays the one the main job uses."""
+"""napas_gpt.twin.grid: the paper's grid experiment (46 x 46 points, six repetitions), its
+calibration against the paper, seeds and per-repetition pose offsets;
+the full-stroke grid (``grid=full_stroke``) and the static fields on it."""
 
 from __future__ import annotations
 
@@ -7,9 +8,44 @@ import numpy as np
 import pytest
 import torch
 
+from napas_gpt.data.statistics import repeat_deviation
 from napas_gpt.twin.config import twin_config
-from napas_gpt.twin.grid import GridSpec
+from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
+
+
+def test_paper_grid_has_46_points_per_axis():
+    pts = GridSpec().points()
+    assert pts.shape == (46 * 46, 2)
+    assert pts.min() == pytest.approx(0.01) and pts.max() == pytest.approx(0.1)
+
+
+def test_calibration_matches_paper(twin):
+    """Full paper grid: repeat deviation ~0.46 N (0.5 % of m g), disturbance std ~3 N."""
+    ds = grid_experiment(twin, GridSpec(), seed=0)
+    assert len(ds) == 6 * 2116
+    mads = [repeat_deviation(ds, 0, k) for k in range(1, 6)]
+    assert 0.35 < np.mean(mads) < 0.6
+    assert 2.3 < ds.y.std() < 4.0
+    assert np.mean(ds.fz_ff) == pytest.approx(9.4 * 9.81)
+    # BFR ceiling 1 - sigma_e/sigma_y must leave room for the paper's 85.77 %
+    assert 1 - twin.sensors.force_noise / ds.y.std() > 0.86
+
+
+def test_grid_is_reproducible(twin, small_grid):
+    a = grid_experiment(twin, small_grid, seed=3)
+    b = grid_experiment(twin, small_grid, seed=3)
+    c = grid_experiment(twin, small_grid, seed=4)
+    assert np.array_equal(a.fz, b.fz) and np.array_equal(a.w, b.w)
+    assert not np.array_equal(a.fz, c.fz)
+
+
+def test_repetitions_have_own_pose_offsets(small_dataset):
+    means = [
+        small_dataset.w[small_dataset.experiment == e, 4].mean() for e in small_dataset.experiments
+    ]
+    assert np.std(means) > 0.5e-6  # um-scale air-mount offsets between repetitions
+    assert np.abs(small_dataset.w[:, 2:]).max() < 1e-4
 
 
 def test_full_stroke_grid_has_the_issue_s_size(compose_config):
@@ -24,7 +60,7 @@ def test_full_stroke_grid_has_the_issue_s_size(compose_config):
     assert (spec.step, spec.repetitions, spec.dwell) == (0.002, 6, 1.5)
 
 
-def test_paper_grid_is_unchanged(compose_config):
+def test_paper_grid_is_unchanged_beside_the_full_stroke(compose_config):
     spec = GridSpec(**compose_config("generate").grid)
     assert spec == GridSpec()
     xy = spec.points()
