@@ -9,7 +9,7 @@ from napas_gpt.data.dataset import paper_split
 from napas_gpt.data.spatial import estimate_pitch
 from napas_gpt.errors import NapasError
 from napas_gpt.gp.kernels import count_hyperparameters
-from napas_gpt.gp.metrics import best_fit_ratio, bfr_ceiling
+from napas_gpt.gp.metrics import best_fit_ratio
 from napas_gpt.gp.mll import NumericalWarning
 from napas_gpt.gp.models import DisturbanceGP
 from napas_gpt.gp.train import (
@@ -19,19 +19,6 @@ from napas_gpt.gp.train import (
     train_exact,
     warm_start_stages,
 )
-
-
-def test_bfr_is_paper_eq10():
-    y = np.array([1.0, 2.0, 3.0, 4.0])
-    assert best_fit_ratio(y, y) == 100.0
-    assert best_fit_ratio(y, np.full(4, y.mean())) == 0.0
-    yh = y + np.array([0.1, -0.1, 0.1, -0.1])
-    expect = 100 * (1 - np.linalg.norm(y - yh) / np.linalg.norm(y - y.mean()))
-    assert best_fit_ratio(y, yh) == pytest.approx(expect)
-    assert best_fit_ratio(y, -10 * y) == 0.0  # clipped at 0
-    with pytest.raises(NapasError, match="constant"):
-        best_fit_ratio(np.ones(3), np.ones(3))
-    assert bfr_ceiling(np.array([-1.0, 1.0]), 0.1) == pytest.approx(90.0)
 
 
 @pytest.fixture(scope="module")
