@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.io
 
 from napas_gpt.errors import NapasError
 from napas_gpt.io import atomic_path
@@ -160,8 +161,6 @@ def validate_arrays(
 
 
 def _read_mat(path: Path) -> dict[str, Any]:
-    import scipy.io
-
     try:
         raw = scipy.io.loadmat(str(path), squeeze_me=False, chars_as_strings=True)
     except NotImplementedError:
@@ -260,8 +259,6 @@ def write_arrays(path: str | Path, arrays: dict[str, Any]) -> Path:
         raise NapasError(f"{path}: unsupported file type '{suffix}' (use .npz or .mat)")
     with atomic_path(path) as tmp:
         if suffix == ".mat":
-            import scipy.io
-
             scipy.io.savemat(str(tmp), arrays)
         else:
             with open(tmp, "wb") as fh:

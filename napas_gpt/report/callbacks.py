@@ -8,6 +8,9 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
+from napas_gpt.report.figures import plot_ablation
+from napas_gpt.report.tables import collect_metrics, write_tables
+
 SWEEP_COLUMNS = (
     "kernel",
     "model",
@@ -26,9 +29,6 @@ SWEEP_COLUMNS = (
 
 def summarize_sweep(sweep_dir: str | Path) -> tuple[Path, Path, Path]:
     """Write ``summary.md``, ``summary.csv`` and ``summary_bfr.png`` into ``sweep_dir``."""
-    from napas_gpt.report.figures import plot_ablation
-    from napas_gpt.report.tables import collect_metrics, write_tables
-
     sweep_dir = Path(sweep_dir)
     rows = collect_metrics(sweep_dir)
     md, cs = write_tables(rows, SWEEP_COLUMNS, sweep_dir / "summary")

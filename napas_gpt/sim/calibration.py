@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.optimize
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
@@ -268,8 +269,6 @@ def fit_scales(
 ) -> dict[str, float]:
     """Scales in the box of the searched effects minimising :func:`calibration_loss` of the
     superposed metrics: the best of a ``grid_points``-per-axis log grid, then L-BFGS-B."""
-    import scipy.optimize
-
     bounds = [e.bounds for e in _searched(effects)]
     if [e.name for e in _searched(effects)] != basis.names:
         raise NapasError("fit_scales: the basis was computed for other effects")

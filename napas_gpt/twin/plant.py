@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import scipy.signal
 import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
 from napas_gpt.constants import GRAVITY, NAPAS_INERTIAS, NAPAS_MASS
@@ -153,9 +155,6 @@ class Twin:
 
 def build_twin(cfg: Mapping[str, Any]) -> Twin:
     """Instantiate a :class:`Twin` from the ``twin`` config group (see ``conf/twin``)."""
-    from hydra.utils import instantiate
-    from omegaconf import DictConfig, OmegaConf
-
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.create(dict(cfg))
     effects: dict[str, Effect] = {}

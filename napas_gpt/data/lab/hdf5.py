@@ -133,7 +133,7 @@ def read_mat73(path: Path) -> tuple[dict[str, Any], Any]:
     """``(tree, open h5py.File)`` of a v7.3 file; numeric arrays are read from the file when
     used, so close it only after that."""
     try:
-        import h5py
+        import h5py  # optional dependency (the lab extra): only v7.3 files need it
     except ImportError:
         raise NapasError(
             f"{path}: is a MATLAB v7.3 (HDF5) file; reading it needs h5py "

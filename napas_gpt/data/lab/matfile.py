@@ -14,7 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.io
+from scipy.io.matlab import MatlabFunction, MatlabObject, MatlabOpaque
 
+from napas_gpt.data.lab.hdf5 import read_mat73
 from napas_gpt.data.lab.tree import ObjectNode
 from napas_gpt.errors import NapasError
 
@@ -47,8 +50,6 @@ def _opaque_class(value: Any) -> tuple[str | None, str]:
 
 
 def _node(value: Any) -> Any:
-    from scipy.io.matlab import MatlabFunction, MatlabObject, MatlabOpaque
-
     if isinstance(value, MatlabOpaque):
         return ObjectNode(_opaque_class(value)[1])
     if isinstance(value, MatlabObject):
@@ -77,13 +78,9 @@ V73_LABEL = "MATLAB v7.3 (HDF5)"
 def read_mat(path: Path) -> tuple[dict[str, Any], str, Any]:
     """``(tree, reader label, open file or None)`` of a ``.mat`` file of any version (a v7.3
     file stays open for its lazily read arrays: close it when done)."""
-    from napas_gpt.data.lab.hdf5 import read_mat73
-
     if is_mat73(path):
         tree, handle = read_mat73(path)
         return tree, V73_LABEL, handle
-    import scipy.io
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # scipy warns on objects it cannot decode
@@ -95,8 +92,6 @@ def read_mat(path: Path) -> tuple[dict[str, Any], str, Any]:
         return tree, V73_LABEL, handle
     except Exception as err:
         raise NapasError(f"{path}: cannot read MATLAB file ({type(err).__name__}: {err})") from None
-    from scipy.io.matlab import MatlabOpaque
-
     tree: dict[str, Any] = {}
     for name, value in raw.items():
         if isinstance(value, MatlabOpaque):

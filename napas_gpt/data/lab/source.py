@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 
 from napas_gpt.data.dataset import read_arrays
+from napas_gpt.data.lab.csvfile import read_csv, strip_unit
+from napas_gpt.data.lab.matfile import read_mat
 from napas_gpt.data.lab.tree import ObjectNode, is_numeric, materialize, shape_of
 from napas_gpt.errors import NapasError
 
@@ -323,17 +325,11 @@ def open_source(path: str | Path) -> SourceFile:
     if suffix == ".npz":
         return SourceFile(path, "flat .npz", _read_npz(path))
     if suffix == ".mat":
-        from napas_gpt.data.lab.matfile import read_mat
-
         tree, reader, handle = read_mat(path)
         return SourceFile(path, reader, tree, handle=handle)
     if suffix in (".csv", ".tsv", ".txt"):
-        from napas_gpt.data.lab.csvfile import read_csv
-
         tree, reader = read_csv(path)
         src = SourceFile(path, reader, tree)
-        from napas_gpt.data.lab.csvfile import strip_unit
-
         for name in list(src.signals):
             src._alias(strip_unit(name), src.signals[name])
         return src

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.io
 
 from napas_gpt.data.lab.matfile import V73_HEADER
 from napas_gpt.io import atomic_path
@@ -191,7 +192,7 @@ class _H5Writer:
 
 
 def _mat73(path: Path, tree: Mapping[str, Any]) -> None:
-    import h5py
+    import h5py  # optional dependency (the lab extra): only v7.3 files need it
 
     with h5py.File(path, "w", userblock_size=512) as f:
         writer = _H5Writer(f, h5py)
@@ -210,8 +211,6 @@ def save_mat(path: str | Path, tree: Mapping[str, Any], version: str = "7") -> P
         if version == "7.3":
             _mat73(tmp, tree)
         elif version == "7":
-            import scipy.io
-
             data = {k: _to_scipy(v) for k, v in tree.items()}
             scipy.io.savemat(str(tmp), data, oned_as="column", long_field_names=True)
         else:
