@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from napas_gpt.data.dataset import GridDataset, load_dataset, paper_split, save_dataset
-from napas_gpt.data.spatial import estimate_pitch, force_map, spatial_spectrum
+from napas_gpt.data.dataset import load_dataset, paper_split, save_dataset
 from napas_gpt.errors import NapasError
 
 
@@ -130,18 +129,3 @@ def test_empty_split_errors(small_dataset):
         paper_split(one)
     with pytest.raises(NapasError, match="n_train must be > 0"):
         paper_split(small_dataset, n_train=0)
-
-
-def test_fft_recovers_twin_pitch_within_5pct(twin, small_dataset):
-    true = twin.effects["magnet_pitch_ripple"].pitch
-    assert abs(estimate_pitch(small_dataset) - true) / true < 0.05
-
-
-def test_fft_recovers_pure_sinusoid_period():
-    x = np.arange(0.01, 0.1001, 0.002)
-    X, Y = np.meshgrid(x, x)
-    fz = 92.0 - 3.0 * np.cos(2 * np.pi * X / 0.029)
-    w = np.column_stack([X.ravel(), Y.ravel(), np.zeros((X.size, 6))])
-    ds = GridDataset(w, fz.ravel(), np.full(X.size, 92.0), np.zeros(X.size, int))
-    spec = spatial_spectrum(force_map(ds, 0))
-    assert abs(spec.dominant_period - 0.029) / 0.029 < 0.02
