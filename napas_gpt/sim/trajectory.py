@@ -208,6 +208,57 @@ def _checked_waypoints(
     return points
 
 
+def _laid_out_moves(
+    points: FloatArray,
+    bounds: tuple[float, float, float, float],
+    ts: float,
+    n_lead_in: int,
+    n_dwell: int,
+) -> list[PathSegment]:
+    """The moves ``points[i] -> points[i+1]`` on the timeline in whole samples of ``ts``:
+    ``n_lead_in``, move 0, ``n_dwell``, move 1, ... A move of n samples occupies
+    ``k = k0 .. k0+n-1`` and its end (at rest) is the first sample of whatever follows."""
+    segments: list[PathSegment] = []
+    cursor = n_lead_in
+    for i in range(points.shape[0] - 1):
+        start, end = points[i].copy(), points[i + 1].copy()
+        length = float(np.hypot(*(end - start)))
+        direction = (end - start) / length if length > 0.0 else np.zeros(2)
+        profile = fourth_order_profile(length, *bounds, ts)
+        segments.append(PathSegment(i, start, end, direction, length, profile, cursor * ts, cursor))
+        cursor += profile.n_samples + (n_dwell if i < points.shape[0] - 2 else 0)
+    return segments
+
+
+def _sampled_moves(segments: list[PathSegment], t: FloatArray) -> dict[str, np.ndarray]:
+    """The :class:`Trajectory` signals at ``t``: ``pos`` .. ``snap`` (T x 2), ``segment``,
+    ``constant_velocity`` and ``phase`` (T,); between moves each sample rests at the last
+    waypoint reached (before the first move at its start)."""
+    n_samples = len(t)
+    signals = {k: np.zeros((n_samples, 2)) for k in ("pos", "vel", "acc", "jerk", "snap")}
+    segment = np.full(n_samples, -1, dtype=np.int64)
+    constant_velocity = np.zeros(n_samples, dtype=bool)
+    phase = np.full(n_samples, int(Phase.STANDSTILL), dtype=np.int8)
+    signals["pos"][:] = segments[0].start
+    for seg in segments:
+        signals["pos"][seg.start_sample + seg.profile.n_samples :] = seg.end
+    for seg in segments:
+        n = seg.profile.n_samples
+        if n == 0:
+            continue
+        _, s, ds, dds, ddds, dddds, profile_segment = seg.profile.sample()
+        # Drop the profile's final rest sample: it belongs to the following block.
+        window = slice(seg.start_sample, seg.start_sample + n)
+        point = seg._to_plane(t[window], s[:n], ds[:n], dds[:n], ddds[:n], dddds[:n])
+        for key, values in signals.items():
+            values[window] = getattr(point, key)
+        segment[window] = seg.index
+        cruising = profile_segment[:n] == CONSTANT_VELOCITY_SEGMENT
+        constant_velocity[window] = cruising
+        phase[window] = np.where(cruising, Phase.CONSTANT_VELOCITY, Phase.ACCELERATING)
+    return {**signals, "segment": segment, "constant_velocity": constant_velocity, "phase": phase}
+
+
 def xy_path(
     waypoints: ArrayLike,
     vmax: float,
@@ -247,66 +298,12 @@ def xy_path(
     n_dwell = _dwell_samples(dwell, ts, "dwell")
     n_lead_in = _dwell_samples(lead_in, ts, "lead_in")
     n_lead_out = _dwell_samples(lead_out, ts, "lead_out")
-
-    # Lay out the timeline in whole samples; a move of n samples occupies k = k0..k0+n-1
-    # and its end (at rest) is the first sample of whatever follows.
-    segments: list[PathSegment] = []
-    cursor = n_lead_in
-    for i in range(points.shape[0] - 1):
-        start, end = points[i].copy(), points[i + 1].copy()
-        length = float(np.hypot(*(end - start)))
-        direction = (end - start) / length if length > 0.0 else np.zeros(2)
-        profile = fourth_order_profile(length, vmax, amax, jmax, dmax, ts)
-        segments.append(
-            PathSegment(
-                index=i,
-                start=start,
-                end=end,
-                direction=direction,
-                length=length,
-                profile=profile,
-                start_time=cursor * ts,
-                start_sample=cursor,
-            )
-        )
-        cursor += profile.n_samples
-        if i < points.shape[0] - 2:
-            cursor += n_dwell
-    n_samples = cursor + n_lead_out + 1
-
-    t = np.arange(n_samples) * ts
-    signals = {k: np.zeros((n_samples, 2)) for k in ("pos", "vel", "acc", "jerk", "snap")}
-    pos = signals["pos"]
-    segment = np.full(n_samples, -1, dtype=np.int64)
-    constant_velocity = np.zeros(n_samples, dtype=bool)
-    phase = np.full(n_samples, int(Phase.STANDSTILL), dtype=np.int8)
-
-    # Standstill everywhere first: each sample rests at the last waypoint reached.
-    pos[:] = points[0]
-    for seg in segments:
-        pos[seg.start_sample + seg.profile.n_samples :] = seg.end
-
-    for seg in segments:
-        n = seg.profile.n_samples
-        if n == 0:
-            continue
-        _, s, ds, dds, ddds, dddds, profile_segment = seg.profile.sample()
-        # Drop the profile's final rest sample: it belongs to the following block.
-        window = slice(seg.start_sample, seg.start_sample + n)
-        point = seg._to_plane(t[window], s[:n], ds[:n], dds[:n], ddds[:n], dddds[:n])
-        for key, values in signals.items():
-            values[window] = getattr(point, key)
-        segment[window] = seg.index
-        cruising = profile_segment[:n] == CONSTANT_VELOCITY_SEGMENT
-        constant_velocity[window] = cruising
-        phase[window] = np.where(cruising, Phase.CONSTANT_VELOCITY, Phase.ACCELERATING)
-
+    segments = _laid_out_moves(points, (vmax, amax, jmax, dmax), ts, n_lead_in, n_dwell)
+    last = segments[-1]
+    t = np.arange(last.start_sample + last.profile.n_samples + n_lead_out + 1) * ts
     return Trajectory(
         t=t,
-        **signals,
-        segment=segment,
-        constant_velocity=constant_velocity,
-        phase=phase,
+        **_sampled_moves(segments, t),
         ts=ts,
         waypoints=points.copy(),
         segments=tuple(segments),
