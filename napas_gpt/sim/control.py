@@ -43,7 +43,7 @@ design at 2 kHz has only ~27.5 deg phase margin and a 7 dB sensitivity peak; 8 g
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -498,6 +498,65 @@ class LoopMargins:
         )
 
 
+def _phase_margin(
+    open_loop: Callable[[Any], Any], grid: FloatArray, response: ComplexArray
+) -> tuple[list[float], float, float]:
+    """The 0 dB crossings of ``|L|`` [Hz] (bracketed on ``grid``, where L is ``response``,
+    refined by ``brentq``), the phase margin [deg] and the bandwidth [Hz] (:class:`LoopMargins`)."""
+    brackets = np.nonzero(np.diff(np.sign(np.abs(response) - 1.0)))[0]
+    crossovers = [
+        scipy.optimize.brentq(lambda f: float(abs(open_loop(f)) - 1.0), grid[i], grid[i + 1])
+        for i in brackets
+    ]
+    if not crossovers:
+        return crossovers, math.inf, math.nan
+    pm = np.remainder(np.angle(open_loop(np.array(crossovers)), deg=True), 360.0) - 180.0
+    return crossovers, float(pm[np.argmin(np.abs(pm))]), float(crossovers[0])
+
+
+def _gain_margins(
+    open_loop: Callable[[Any], Any], grid: FloatArray, response: ComplexArray
+) -> tuple[float, float, float]:
+    """Gain margin [dB], its frequency [Hz] and the lower gain margin [dB]
+    (:class:`LoopMargins`) from the -180 deg crossings of L, refined by ``brentq``."""
+    # -180 deg crossings: angle(-L) changes sign where L is on the negative real axis;
+    # the Re(L) <= 0 filter drops the +-180 deg wrap of angle(-L) at the positive axis.
+    angle_brackets = np.nonzero(np.diff(np.sign(np.angle(-response))))[0]
+    angle_brackets = angle_brackets[np.real(response[angle_brackets]) <= 0.0]
+    upper, lower = [], []
+    for i in angle_brackets:
+        f180 = scipy.optimize.brentq(lambda f: float(np.angle(-open_loop(f))), grid[i], grid[i + 1])
+        value = open_loop(f180)
+        if np.real(value) > 0.0:
+            continue
+        gain_margin = -20.0 * math.log10(abs(value)) if abs(value) > 0 else math.inf
+        (upper if abs(value) < 1.0 else lower).append((gain_margin, f180))
+    gm_db, gm_f = min(upper) if upper else (math.inf, math.nan)
+    return float(gm_db), float(gm_f), float(max(lower)[0] if lower else -math.inf)
+
+
+def _modulus_margin(
+    open_loop: Callable[[Any], Any], grid: FloatArray, response: ComplexArray
+) -> tuple[float, float]:
+    """``min |1 + L|`` and its frequency [Hz]: the grid minimum, refined by a bounded
+    scalar minimisation around each local minimum on ``grid``."""
+    distance = np.abs(1.0 + response)
+    candidates = (
+        np.nonzero((distance[1:-1] <= distance[:-2]) & (distance[1:-1] <= distance[2:]))[0] + 1
+    )
+    best_distance, best_f = float(distance.min()), float(grid[np.argmin(distance)])
+    for i in candidates:
+        result = scipy.optimize.minimize_scalar(
+            lambda f: float(abs(1.0 + open_loop(f))),
+            bounds=(grid[i - 1], grid[i + 1]),
+            method="bounded",
+            options={"xatol": grid[i] * 1e-10},
+        )
+        if result.fun < best_distance:
+            best_distance, best_f = float(result.fun), float(result.x)
+    return best_distance, best_f
+
+
 def loop_analysis(
     axis: AxisController,
     mass: float | None = None,
@@ -520,69 +579,21 @@ def loop_analysis(
 
     grid = frequency_grid(axis, n_freq, f_min_hz)
     response = open_loop(grid)
-
-    def magnitude_minus_one(f: float) -> float:
-        return float(abs(open_loop(f)) - 1.0)
-
-    def angle_from_minus_180(f: float) -> float:
-        return float(np.angle(-open_loop(f)))
-
-    def distance_to_minus_one(f: float) -> float:
-        return float(abs(1.0 + open_loop(f)))
-
-    brackets = np.nonzero(np.diff(np.sign(np.abs(response) - 1.0)))[0]
-    crossovers = [
-        scipy.optimize.brentq(magnitude_minus_one, grid[i], grid[i + 1]) for i in brackets
-    ]
-    if crossovers:
-        pm = np.remainder(np.angle(open_loop(np.array(crossovers)), deg=True), 360.0) - 180.0
-        phase_margin = float(pm[np.argmin(np.abs(pm))])
-        bandwidth = float(crossovers[0])
-    else:
-        phase_margin, bandwidth = math.inf, math.nan
-
-    # -180 deg crossings: angle(-L) changes sign where L is on the negative real axis;
-    # the Re(L) <= 0 filter drops the +-180 deg wrap of angle(-L) at the positive axis.
-    angle_brackets = np.nonzero(np.diff(np.sign(np.angle(-response))))[0]
-    angle_brackets = angle_brackets[np.real(response[angle_brackets]) <= 0.0]
-    upper, lower = [], []
-    for i in angle_brackets:
-        f180 = scipy.optimize.brentq(angle_from_minus_180, grid[i], grid[i + 1])
-        value = open_loop(f180)
-        if np.real(value) > 0.0:
-            continue
-        gain_margin = -20.0 * math.log10(abs(value)) if abs(value) > 0 else math.inf
-        (upper if abs(value) < 1.0 else lower).append((gain_margin, f180))
-    gm_db, gm_f = min(upper) if upper else (math.inf, math.nan)
-    lower_gm_db = max(lower)[0] if lower else -math.inf
-
-    distance = np.abs(1.0 + response)
-    candidates = (
-        np.nonzero((distance[1:-1] <= distance[:-2]) & (distance[1:-1] <= distance[2:]))[0] + 1
-    )
-    best_distance, best_f = float(distance.min()), float(grid[np.argmin(distance)])
-    for i in candidates:
-        result = scipy.optimize.minimize_scalar(
-            distance_to_minus_one,
-            bounds=(grid[i - 1], grid[i + 1]),
-            method="bounded",
-            options={"xatol": grid[i] * 1e-10},
-        )
-        if result.fun < best_distance:
-            best_distance, best_f = float(result.fun), float(result.x)
-
+    crossovers, phase_margin, bandwidth = _phase_margin(open_loop, grid, response)
+    gm_db, gm_f, lower_gm_db = _gain_margins(open_loop, grid, response)
+    modulus, modulus_f = _modulus_margin(open_loop, grid, response)
     poles = closed_loop_poles(axis, m)
     radius = float(np.max(np.abs(poles))) if poles.size else 0.0
     return LoopMargins(
         bandwidth_hz=bandwidth,
         crossover_frequencies_hz=tuple(float(f) for f in crossovers),
         phase_margin_deg=phase_margin,
-        gain_margin_db=float(gm_db),
-        gain_margin_frequency_hz=float(gm_f),
-        lower_gain_margin_db=float(lower_gm_db),
-        modulus_margin=best_distance,
-        modulus_margin_frequency_hz=best_f,
-        peak_sensitivity_db=-20.0 * math.log10(best_distance) if best_distance > 0 else math.inf,
+        gain_margin_db=gm_db,
+        gain_margin_frequency_hz=gm_f,
+        lower_gain_margin_db=lower_gm_db,
+        modulus_margin=modulus,
+        modulus_margin_frequency_hz=modulus_f,
+        peak_sensitivity_db=-20.0 * math.log10(modulus) if modulus > 0 else math.inf,
         stable=radius < 1.0,
         spectral_radius=radius,
     )
