@@ -25,7 +25,7 @@ from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant
-from napas_gpt.sim.problem import LoopProblem, gravity_wrench, rigid_body_feedforward
+from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 
@@ -63,6 +63,63 @@ def _replay_feedforward(
     return u_ff, {"type": "rigid_body+gp"}
 
 
+def _checked_where(log: ClosedLoopLog, controller: StageController, plant_model: Any) -> str:
+    """The replay's name in messages; NapasError unless ``log`` is a gap-free log at the
+    controller's rate and ``plant_model`` a :class:`RigidBodyPlant`."""
+    if not isinstance(log, ClosedLoopLog):
+        raise NapasError(f"replay: expected a ClosedLoopLog, got {type(log).__name__}")
+    where = f"replay({log.source})"
+    if not isinstance(plant_model, RigidBodyPlant):
+        raise NapasError(
+            f"{where}: plant_model must be a RigidBodyPlant (see RigidBodyPlant.nominal)"
+        )
+    fs = log.sample_rate
+    if abs(fs - controller.fs) > 1e-9 * fs:
+        raise NapasError(
+            f"{where}: log sampled at {fs:g} Hz but the controller runs at {controller.fs:g} Hz"
+        )
+    for name in ("ref", "q_cm", "f_ff"):
+        if not np.all(np.isfinite(getattr(log, name))):
+            raise NapasError(f"{where}: '{name}' has NaN samples; replay needs a gap-free log")
+    return where
+
+
+def _replay_result(
+    log: ClosedLoopLog,
+    controller: StageController,
+    problem: LoopProblem,
+    solution: LoopSolution,
+    t: np.ndarray,
+    ff_info: dict[str, Any],
+) -> SimResult:
+    """The replay as a :class:`SimResult`: noise-free, so the measured pose is the position
+    plus the sensor effects, and the log's pose estimate is the true one."""
+    phase = log.meta.get("constant_velocity")
+    return SimResult(
+        t=t,
+        ref=problem.setpoint,
+        q=solution.q,
+        q_meas=solution.q + solution.measurement_error,
+        q_cm=problem.q_cm_true,
+        q_cm_true=problem.q_cm_true,
+        f_fb=solution.f_fb,
+        f_ff=problem.feedforward,
+        f_dist=solution.f_dist,
+        f_effects=solution.f_effects,
+        measurement_error=solution.measurement_error,
+        constant_velocity=runs_to_mask(phase if isinstance(phase, list) else [], len(t)),
+        labels=["replay"],
+        sample_rate=log.sample_rate,
+        info=dict(solution.info),
+        meta={
+            "controller": controller_meta(controller).to_dict(),
+            "feedforward": [ff_info],
+            "replay_of": log.source,
+            "twin_ground_truth": problem.plant.ground_truth,
+        },
+    )
+
+
 def replay(
     log: ClosedLoopLog,
     controller: StageController,
@@ -83,21 +140,7 @@ def replay(
     term); ``extra_effects`` are candidate effects added to it. Compare ``result.error``
     with ``log.error``; with trainable effect parameters the comparison is differentiable.
     """
-    if not isinstance(log, ClosedLoopLog):
-        raise NapasError(f"replay: expected a ClosedLoopLog, got {type(log).__name__}")
-    where = f"replay({log.source})"
-    if not isinstance(plant_model, RigidBodyPlant):
-        raise NapasError(
-            f"{where}: plant_model must be a RigidBodyPlant (see RigidBodyPlant.nominal)"
-        )
-    fs = log.sample_rate
-    if abs(fs - controller.fs) > 1e-9 * fs:
-        raise NapasError(
-            f"{where}: log sampled at {fs:g} Hz but the controller runs at {controller.fs:g} Hz"
-        )
-    for name in ("ref", "q_cm", "f_ff"):
-        if not np.all(np.isfinite(getattr(log, name))):
-            raise NapasError(f"{where}: '{name}' has NaN samples; replay needs a gap-free log")
+    where = _checked_where(log, controller, plant_model)
     model = RigidBodyPlant(
         masses=plant_model.masses,
         gravity=plant_model.gravity,
@@ -106,9 +149,7 @@ def replay(
         ground_truth=plant_model.ground_truth,
     )
     loop = lifted_loop(controller, model.masses, options.block_length, where)
-    ts = 1.0 / fs
-    n = len(log)
-    t = np.arange(n) * ts
+    t = np.arange(len(log)) * (1.0 / log.sample_rate)
     ref = torch.as_tensor(log.ref, dtype=DTYPE).unsqueeze(0)
     q_cm = torch.as_tensor(log.q_cm, dtype=DTYPE).unsqueeze(0)
     gravity = gravity_wrench(model)
@@ -124,29 +165,4 @@ def replay(
         initial_state=options.initial_state,
         reference0=ref[:, 0],
     )
-    solution = solve(problem, options, where)
-    phase = log.meta.get("constant_velocity")
-    mask = runs_to_mask(phase if isinstance(phase, list) else [], n)
-    return SimResult(
-        t=t,
-        ref=ref,
-        q=solution.q,
-        q_meas=solution.q + solution.measurement_error,
-        q_cm=q_cm,
-        q_cm_true=q_cm,
-        f_fb=solution.f_fb,
-        f_ff=u_ff,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
-        constant_velocity=mask,
-        labels=["replay"],
-        sample_rate=fs,
-        info=dict(solution.info),
-        meta={
-            "controller": controller_meta(controller).to_dict(),
-            "feedforward": [ff_info],
-            "replay_of": log.source,
-            "twin_ground_truth": model.ground_truth,
-        },
-    )
+    return _replay_result(log, controller, problem, solve(problem, options, where), t, ff_info)
