@@ -56,7 +56,7 @@ from napas_gpt.sim.feedforward import (
 )
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
-from napas_gpt.sim.problem import LoopProblem, gravity_wrench, rigid_body_feedforward
+from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
 from napas_gpt.sim.reference import Reference, as_reference
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
@@ -231,6 +231,64 @@ def _feedforward(
     return u_ff, ff_info, comp_info
 
 
+def _run_info(
+    solution: LoopSolution,
+    seed: int,
+    options: LoopOptions,
+    ff_info: list[dict[str, Any]],
+    comp_info: list[Any],
+) -> dict[str, Any]:
+    """The solver's record with the run's settings and the largest out-of-domain fraction
+    of the GP feedforward and of the compensation over the batch (where there are any)."""
+    info = dict(solution.info)
+    info.update(
+        {"seed": seed, "initial_state": options.initial_state, "block_length": options.block_length}
+    )
+    ood = [i.get("out_of_domain_fraction") for i in ff_info if "out_of_domain_fraction" in i]
+    if ood:
+        info["gp_out_of_domain_fraction"] = max(ood)
+    comp_ood = [c["out_of_domain_fraction"] for c in comp_info if c]
+    if comp_ood:
+        info["compensation_out_of_domain_fraction"] = max(comp_ood)
+    return info
+
+
+def _simulation_result(
+    ref: Reference,
+    controller: StageController,
+    exogenous: _Exogenous,
+    problem: LoopProblem,
+    solution: LoopSolution,
+    labels: list[str],
+    info: dict[str, Any],
+    ff_info: list[dict[str, Any]],
+) -> SimResult:
+    """The run as a :class:`SimResult`: the measured pose is the position plus the
+    interferometer noise and the sensor effects (module docstring)."""
+    return SimResult(
+        t=ref.t.copy(),
+        ref=exogenous.ref,
+        q=solution.q,
+        q_meas=solution.q + exogenous.noise + solution.measurement_error,
+        q_cm=exogenous.q_cm_meas,
+        q_cm_true=exogenous.q_cm_true,
+        f_fb=solution.f_fb,
+        f_ff=problem.feedforward,
+        f_dist=solution.f_dist,
+        f_effects=solution.f_effects,
+        measurement_error=solution.measurement_error,
+        constant_velocity=ref.constant_velocity.copy(),
+        labels=labels,
+        sample_rate=controller.fs,
+        info=info,
+        meta={
+            "controller": controller_meta(controller).to_dict(),
+            "feedforward": ff_info,
+            "twin_ground_truth": problem.plant.ground_truth,
+        },
+    )
+
+
 def simulate(
     reference: Trajectory | Reference,
     controller: StageController,
@@ -292,9 +350,7 @@ def simulate(
             f"{where}: reference sampled at {1 / ref.ts:g} Hz but the controller runs at "
             f"{controller.fs:g} Hz"
         )
-    specs = _batch_specs(feedforward, compensation, ref, batch, where)
-    specs = preload_predictors(specs)
-
+    specs = preload_predictors(_batch_specs(feedforward, compensation, ref, batch, where))
     exogenous = _exogenous(
         ref,
         plant_model,
@@ -321,39 +377,6 @@ def simulate(
         reference0=exogenous.ref[:, 0],
     )
     solution = solve(problem, options, where)
-    ood = [i.get("out_of_domain_fraction") for i in ff_info if "out_of_domain_fraction" in i]
-    info = dict(solution.info)
-    info.update(
-        {
-            "seed": int(seed),
-            "initial_state": options.initial_state,
-            "block_length": options.block_length,
-        }
-    )
-    if ood:
-        info["gp_out_of_domain_fraction"] = max(ood)
-    comp_ood = [c["out_of_domain_fraction"] for c in comp_info if c]
-    if comp_ood:
-        info["compensation_out_of_domain_fraction"] = max(comp_ood)
-    return SimResult(
-        t=ref.t.copy(),
-        ref=exogenous.ref,
-        q=solution.q,
-        q_meas=solution.q + exogenous.noise + solution.measurement_error,
-        q_cm=exogenous.q_cm_meas,
-        q_cm_true=exogenous.q_cm_true,
-        f_fb=solution.f_fb,
-        f_ff=u_ff,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
-        constant_velocity=ref.constant_velocity.copy(),
-        labels=[feedforward_label(s) for s in specs],
-        sample_rate=controller.fs,
-        info=info,
-        meta={
-            "controller": controller_meta(controller).to_dict(),
-            "feedforward": ff_info,
-            "twin_ground_truth": plant_model.ground_truth,
-        },
-    )
+    info = _run_info(solution, int(seed), options, ff_info, comp_info)
+    labels = [feedforward_label(s) for s in specs]
+    return _simulation_result(ref, controller, exogenous, problem, solution, labels, info, ff_info)
