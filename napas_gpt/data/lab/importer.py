@@ -132,6 +132,10 @@ class _Part:
         )
 
 
+#: Each mapped key's parts (None: absent from the file).
+_Parts = dict[str, list[_Part] | None]
+
+
 # ------------------------------------------------------------------------ columns
 def _select(values: np.ndarray, columns: list[int] | None, where: str) -> np.ndarray:
     if columns is None:
@@ -275,7 +279,14 @@ def _meta(src: SourceFile, cfg: Any, report: ImportReport, base: dict[str, Any])
     return meta
 
 
-def _default(report: ImportReport, key: str, spec: SignalMapping, why: str) -> float:
+def _default(
+    report: ImportReport, key: str, spec: SignalMapping, shape: tuple[int, int]
+) -> np.ndarray:
+    """``key``'s default as a ``shape`` array when the file lacks it (a warning and the
+    report's source); a NapasError when the mapping gives no default."""
+    why = (
+        "no source in the mapping" if spec.source is None else f"'{spec.source}' is not in the file"
+    )
     if spec.default is None:
         raise NapasError(
             f"{report.path}: {key}: {why} and it has no default (missing signal; map it with "
@@ -285,13 +296,24 @@ def _default(report: ImportReport, key: str, spec: SignalMapping, why: str) -> f
         report.defaulted,
         f"{key}: {why}; filled with its default {spec.default:g} ({key}.default)",
     )
-    return float(spec.default)
+    report.sources[key] = f"default {spec.default:g}"
+    return np.full(shape, float(spec.default))
+
+
+def _mapped(
+    report: ImportReport, key: KeySpec, spec: SignalMapping, parts: list[_Part], values: np.ndarray
+) -> np.ndarray:
+    """``key`` from its parts' ``values`` side by side (:func:`_arrange`); the report
+    records its source and layouts."""
+    where = f"{report.path}: signal {', '.join(repr(p.source) for p in parts)} for {key.name}"
+    values = _arrange(values, spec, key, where)
+    report.sources[key.name] = _describe(parts, spec)
+    report.layouts = sorted(set(report.layouts) | {p.layout for p in parts})
+    return values
 
 
 # ------------------------------------------------------------------------ logs
-def _time_base(
-    src: SourceFile, cfg: Any, parts: dict[str, list[_Part] | None], t_factor: float
-) -> tuple[np.ndarray, str]:
+def _time_base(src: SourceFile, cfg: Any, parts: _Parts, t_factor: float) -> tuple[np.ndarray, str]:
     if cfg.t.source is not None:
         names = _sources(cfg.t, f"{src.path}: t")
         assert names is not None
@@ -323,20 +345,17 @@ def _time_base(
     return best.time, f"the time vector of '{best.source}'"
 
 
-def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
-    path = src.path
-    t_factor = _time_factor(cfg, path)
-    keys = KEYS["log"][1:]
-    parts = {k.name: _parts(src, k.name, getattr(cfg, k.name), t_factor) for k in keys}
-    base_raw, base_name = _time_base(src, cfg, parts, t_factor)
-    report.sources["t"] = base_name
-    check_time(base_raw, f"{path}: time base {base_name}", float(cfg.max_gap_samples))
+def _put_on_time_base(
+    report: ImportReport, parts: _Parts, base_raw: np.ndarray, base_name: str, max_gap: float
+) -> None:
+    """Check each part's own time vector; a part without one must have the time base's
+    length (one stored transposed is turned) and takes the base as its time."""
     n_raw = len(base_raw)
     for key, ps in parts.items():
         for p in ps or []:
-            where = f"{path}: signal '{p.source}' for {key}"
+            where = f"{report.path}: signal '{p.source}' for {key}"
             if p.time is not None:
-                check_time(p.time, f"{where} (its time)", float(cfg.max_gap_samples))
+                check_time(p.time, f"{where} (its time)", max_gap)
                 continue
             if p.values.shape[0] != n_raw and p.values.shape[1] == n_raw:
                 p.values = p.values.T
@@ -349,16 +368,20 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
                     f"{n_raw} (wrong dimensions; give it its own time vector with {key}.time)"
                 )
             p.time, p.on_base = base_raw, True
-    file_meta = _file_meta(src, cfg.meta_source)
-    rate = cfg.sample_rate if cfg.sample_rate is not None else file_meta.get("sample_rate")
-    fs = median_rate(base_raw) if rate is None else positive_number(rate, "sample_rate", str(path))
+
+
+def _common_base(
+    report: ImportReport, parts: _Parts, base_raw: np.ndarray, base_name: str, fs: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The uniform ``fs`` time base [s] over the span every signal covers and the mask of
+    the raw base's samples in it; trimming or a non-uniform raw base is warned."""
     timed = [p for ps in parts.values() for p in ps or []]
     lo = max([base_raw[0]] + [p.time[0] for p in timed])
     hi = min([base_raw[-1]] + [p.time[-1] for p in timed])
     tol = 1e-6 / fs
     if hi - lo < 1.0 / fs:
         raise NapasError(
-            f"{path}: the mapped signals' time vectors do not overlap ({lo:g} to {hi:g} s)"
+            f"{report.path}: the mapped signals' time vectors do not overlap ({lo:g} to {hi:g} s)"
         )
     keep = (base_raw >= lo - tol) & (base_raw <= hi + tol)
     if is_uniform(base_raw, fs):
@@ -371,7 +394,7 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
             f"t: {base_name} is not uniformly sampled at {fs:.9g} Hz (steps {steps.min():.6g} to "
             f"{steps.max():.6g} s); every signal interpolated onto a uniform {fs:.9g} Hz base",
         )
-    dropped = int(n_raw - keep.sum())
+    dropped = int(len(base_raw) - keep.sum())
     if dropped:
         report.warn(
             report.notes,
@@ -379,41 +402,62 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
             f"{int((base_raw < lo - tol).sum())} sample(s) dropped at the start, "
             f"{int((base_raw > hi + tol).sum())} at the end",
         )
+    return base, keep
+
+
+def _columns_on_base(
+    report: ImportReport,
+    key: str,
+    parts: list[_Part],
+    base: np.ndarray,
+    base_raw: np.ndarray,
+    keep: np.ndarray,
+    fs: float,
+) -> list[np.ndarray]:
+    """Each part's values on ``base``: as they are, trimmed to ``keep``, or linearly
+    interpolated (warned for parts on their own time vector)."""
+    columns, moved = [], []
+    for p in parts:
+        if same_time(p.time, base, fs):
+            columns.append(p.values)
+        elif is_uniform(base_raw, fs) and same_time(p.time, base_raw, fs):
+            columns.append(p.values[keep])
+        else:
+            columns.append(interpolate(p.values, p.time, base))
+            if not p.on_base and not same_time(p.time, base_raw, fs):  # else: warned above
+                moved.append(p)
+    if moved:
+        rates = sorted({(len(p.time), median_rate(p.time)) for p in moved})
+        grids = "; ".join(f"{n} samples, {r:.9g} Hz" for n, r in rates)
+        report.warn(
+            report.resampled,
+            f"{key}: {', '.join(p.label for p in moved)} on its own time vector ({grids}); "
+            f"linearly interpolated onto the {fs:.9g} Hz base",
+        )
+    return columns
+
+
+def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
+    path = src.path
+    t_factor = _time_factor(cfg, path)
+    keys = KEYS["log"][1:]
+    parts = {k.name: _parts(src, k.name, getattr(cfg, k.name), t_factor) for k in keys}
+    base_raw, base_name = _time_base(src, cfg, parts, t_factor)
+    report.sources["t"] = base_name
+    check_time(base_raw, f"{path}: time base {base_name}", float(cfg.max_gap_samples))
+    _put_on_time_base(report, parts, base_raw, base_name, float(cfg.max_gap_samples))
+    file_meta = _file_meta(src, cfg.meta_source)
+    rate = cfg.sample_rate if cfg.sample_rate is not None else file_meta.get("sample_rate")
+    fs = median_rate(base_raw) if rate is None else positive_number(rate, "sample_rate", str(path))
+    base, keep = _common_base(report, parts, base_raw, base_name, fs)
     arrays: dict[str, np.ndarray] = {}
-    for spec_key in keys:
-        key, spec = spec_key.name, getattr(cfg, spec_key.name)
-        ps = parts[key]
+    for key in keys:
+        spec, ps = getattr(cfg, key.name), parts[key.name]
         if ps is None:
-            why = (
-                "no source in the mapping"
-                if spec.source is None
-                else f"'{spec.source}' is not in the file"
-            )
-            arrays[key] = np.full((len(base), spec_key.width), _default(report, key, spec, why))
-            report.sources[key] = f"default {spec.default:g}"
-            continue
-        columns, moved = [], []
-        for p in ps:
-            if same_time(p.time, base, fs):
-                columns.append(p.values)
-            elif is_uniform(base_raw, fs) and same_time(p.time, base_raw, fs):
-                columns.append(p.values[keep])
-            else:
-                columns.append(interpolate(p.values, p.time, base))
-                if not p.on_base and not same_time(p.time, base_raw, fs):  # else: warned above
-                    moved.append(p)
-        if moved:
-            rates = sorted({(len(p.time), median_rate(p.time)) for p in moved})
-            grids = "; ".join(f"{n} samples, {r:.9g} Hz" for n, r in rates)
-            report.warn(
-                report.resampled,
-                f"{key}: {', '.join(p.label for p in moved)} on its own time vector ({grids}); "
-                f"linearly interpolated onto the {fs:.9g} Hz base",
-            )
-        where = f"{path}: signal {', '.join(repr(p.source) for p in ps)} for {key}"
-        arrays[key] = _arrange(np.concatenate(columns, axis=1), spec, spec_key, where)
-        report.sources[key] = _describe(ps, spec)
-        report.layouts = sorted(set(report.layouts) | {p.layout for p in ps})
+            arrays[key.name] = _default(report, key.name, spec, (len(base), key.width))
+        else:
+            columns = _columns_on_base(report, key.name, ps, base, base_raw, keep, fs)
+            arrays[key.name] = _mapped(report, key, spec, ps, np.concatenate(columns, axis=1))
     base_meta = dict(file_meta)
     base_meta["sample_rate"] = fs
     base_meta.setdefault("units", {"t": "s", "pose": "m, rad", "wrench": "N, N m"})
@@ -438,13 +482,7 @@ def _read_grid(src: SourceFile, cfg: Any, report: ImportReport) -> GridDataset:
     for key, spec_key in specs.items():
         spec, ps = getattr(cfg, key), parts[key]
         if ps is None:
-            why = (
-                "no source in the mapping"
-                if spec.source is None
-                else f"'{spec.source}' is not in the file"
-            )
-            arrays[key] = np.full((n, spec_key.width), _default(report, key, spec, why))
-            report.sources[key] = f"default {spec.default:g}"
+            arrays[key] = _default(report, key, spec, (n, spec_key.width))
             continue
         for p in ps:
             if p.values.shape[0] != n and p.values.shape[1] == n:
@@ -455,11 +493,9 @@ def _read_grid(src: SourceFile, cfg: Any, report: ImportReport) -> GridDataset:
                     f"{path}: signal '{p.source}' for {key} has {p.values.shape[0]} rows but "
                     f"'{parts[ref_key][0].source}' for {ref_key} has {n} (wrong dimensions)"  # type: ignore[index]
                 )
-        where = f"{path}: signal {', '.join(repr(p.source) for p in ps)} for {key}"
-        values = np.concatenate([p.values for p in ps], axis=1)
-        arrays[key] = _arrange(values, spec, spec_key, where)
-        report.sources[key] = _describe(ps, spec)
-        report.layouts = sorted(set(report.layouts) | {p.layout for p in ps})
+        arrays[key] = _mapped(
+            report, spec_key, spec, ps, np.concatenate([p.values for p in ps], axis=1)
+        )
     meta = _meta(src, cfg, report, _file_meta(src, cfg.meta_source))
     return GridDataset(
         w=arrays["w"],
