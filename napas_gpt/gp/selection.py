@@ -124,18 +124,6 @@ def select_inducing(
         )
     model.eval()
     t0 = time.perf_counter()
-    with torch.no_grad():
-        if method == "random_best_of":
-            assert sel is not None
-            result = _random_best_of(
-                model, M, seed, sel[0], sel[1], n_candidates, progress, top_k, batch_size
-            )
-        elif method == "greedy":
-            idx = _pivoted_cholesky(model, M)
-            result = SelectionResult(model.train_z[idx].clone(), method, 0.0, indices=idx)
-        elif method == "kmeans":
-            idx = _kmeans_snap(model, M, seed, kmeans_iter)
-            result = SelectionResult(model.train_z[idx].clone(), method, 0.0, indices=idx)
     if method == "sgpr":
         if sgpr_init == "sgpr":
             raise NapasError("sgpr_init must be a non-sgpr selection method")
@@ -152,27 +140,53 @@ def select_inducing(
             batch_size=batch_size,
             kmeans_iter=kmeans_iter,
         )
-        sgpr = SparseGPR.from_exact(model, init.points)
-        torch.manual_seed(seed)
-        history, _ = fit_sgpr(sgpr, sgpr_iter, sgpr_lr, progress=progress)
-        result = SelectionResult(
-            sgpr.inducing_z.detach().clone(),
-            method,
-            0.0,
-            sgpr=sgpr,
-            info={
-                "init": sgpr_init,
-                "init_score": init.score,
-                "bound_history": history,
-                "loss_first": history[0] if history else None,
-                "loss_last": history[-1] if history else None,
-                "sgpr_iter": sgpr_iter,
-            },
-        )
+        result = _trained_sgpr(model, init, seed, sgpr_iter, sgpr_lr, progress)
+    else:
+        with torch.no_grad():
+            if method == "random_best_of":
+                assert sel is not None
+                result = _random_best_of(
+                    model, M, seed, sel[0], sel[1], n_candidates, progress, top_k, batch_size
+                )
+            else:
+                if method == "greedy":
+                    idx = _pivoted_cholesky(model, M)
+                else:
+                    idx = _kmeans_snap(model, M, seed, kmeans_iter)
+                result = SelectionResult(model.train_z[idx].clone(), method, 0.0, indices=idx)
     result.seconds = time.perf_counter() - t0
     if result.score is None and sel is not None:
         result.score = sr_score(model, result.points, *sel)
     return result
+
+
+def _trained_sgpr(
+    model: DisturbanceGP,
+    init: SelectionResult,
+    seed: int,
+    sgpr_iter: int,
+    sgpr_lr: float,
+    progress: bool,
+) -> SelectionResult:
+    """SGPR started at ``init``'s points with ``model``'s hyperparameters, ``sgpr_iter``
+    Adam steps at rate ``sgpr_lr`` on Titsias' bound (seeded with ``seed``)."""
+    sgpr = SparseGPR.from_exact(model, init.points)
+    torch.manual_seed(seed)
+    history, _ = fit_sgpr(sgpr, sgpr_iter, sgpr_lr, progress=progress)
+    return SelectionResult(
+        sgpr.inducing_z.detach().clone(),
+        "sgpr",
+        0.0,
+        sgpr=sgpr,
+        info={
+            "init": init.method,
+            "init_score": init.score,
+            "bound_history": history,
+            "loss_first": history[0] if history else None,
+            "loss_last": history[-1] if history else None,
+            "sgpr_iter": sgpr_iter,
+        },
+    )
 
 
 def _selection_split(
@@ -222,72 +236,20 @@ def _random_best_of(
 ) -> SelectionResult:
     if n_candidates < 1:
         raise NapasError(f"n_candidates must be >= 1, got {n_candidates}")
-    x, y = model.train_z, model.train_y_centered
-    n = x.shape[0]
-    s2 = model.noise_variance()
-    K = model.kernel_matrix(x)
-    Ky = K @ y
-    # The whole normal matrix K_XX^2 + s^2 K_XX once (O(N^3)), so each candidate is one
-    # M x M gather + Cholesky (O(M^3)).
-    normal = (K @ K).add_(K, alpha=float(s2))
-    del K
-    flat = normal.view(-1)
-    # Rows = training points, so a candidate gathers an M x B block by one index.
-    K_xs = model.kernel_matrix(x, model.standardize(sel_w))
-    ys = torch.as_tensor(sel_y, dtype=DTYPE) - model.output_mean
-    denom = float((ys - ys.mean()).norm())
+    n = model.train_z.shape[0]
     # Candidates are drawn up front, one randperm each, so they do not depend on batch_size.
     g = torch.Generator().manual_seed(int(seed))
     cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
-    scores = torch.full((n_candidates,), -torch.inf, dtype=DTYPE)
-    scale = float(normal.diagonal().mean())
-    with _single_thread():  # screen every candidate by its SR BFR on the selection split
-        bar = progress_bar(
-            range(0, n_candidates, batch_size), desc=f"random_best_of M={M}", enabled=progress
-        )
-        for start in bar:
-            idx = cand[start : start + batch_size]
-            # take() on linear indices is ~2x faster than 2-D advanced indexing.
-            G = flat.take(idx[:, :, None] * n + idx[:, None, :])
-            b = Ky[idx].unsqueeze(-1)
-            w = torch.empty_like(b)
-            todo = torch.ones(idx.shape[0], dtype=torch.bool)
-            eye = torch.eye(M, dtype=DTYPE)
-            # A failed factorisation (a candidate with near-duplicate points) gets a little
-            # relative jitter; the final choice is re-fitted stably anyway.
-            for jitter in _SCREEN_JITTER:
-                L, info = torch.linalg.cholesky_ex(G[todo] + jitter * scale * eye)
-                ok = info == 0
-                sub = torch.nonzero(todo).squeeze(-1)
-                if bool(ok.any()):
-                    w[sub[ok]] = torch.cholesky_solve(b[todo][ok], L[ok])
-                todo[sub[ok]] = False
-                if not bool(todo.any()):
-                    break
-            pred = torch.einsum("bms,bm->bs", K_xs[idx], w.squeeze(-1))
-            resid = (ys - pred).norm(dim=-1)
-            sc = 100.0 * (1.0 - resid / denom)
-            sc[todo] = -torch.inf
-            sc[~torch.isfinite(sc)] = -torch.inf
-            scores[start : start + idx.shape[0]] = sc
-        bar.close()
+    scores = _screened_scores(model, cand, sel_w, sel_y, progress, batch_size)
     if not bool(torch.isfinite(scores).any()):
         raise NapasError(
             "random_best_of: no candidate subset gave a solvable SR system; check the "
             "hyperparameters and the data for duplicated rows"
         )
-    order = torch.argsort(scores, descending=True)[: max(1, int(top_k))]
-    best_idx, best_score, refit = None, -np.inf, []
-    for c in order.tolist():
-        ids = cand[c].sort().values
-        stable = sr_score(model, x[ids], sel_w, sel_y)
-        refit.append({"candidate": c, "screened": float(scores[c]), "stable": stable})
-        if stable > best_score:
-            best_idx, best_score = ids, stable
-    assert best_idx is not None
+    best_idx, best_score, refit = _stable_refit(model, cand, scores, top_k, sel_w, sel_y)
     finite = scores[torch.isfinite(scores)]
     return SelectionResult(
-        x[best_idx].clone(),
+        model.train_z[best_idx].clone(),
         "random_best_of",
         0.0,
         score=float(best_score),
@@ -301,6 +263,94 @@ def _random_best_of(
             "refit": refit,
         },
     )
+
+
+def _screened_scores(
+    model: DisturbanceGP,
+    cand: Tensor,
+    sel_w: np.ndarray,
+    sel_y: np.ndarray,
+    progress: bool,
+    batch_size: int,
+) -> Tensor:
+    """BFR (%) on the selection split of the SR predictor of each candidate subset (the
+    rows of ``cand``), from the normal equations (module docstring) ``batch_size`` at a
+    time; -inf where the system could not be solved."""
+    x, y = model.train_z, model.train_y_centered
+    n, M = x.shape[0], cand.shape[1]
+    s2 = model.noise_variance()
+    K = model.kernel_matrix(x)
+    Ky = K @ y
+    # The whole normal matrix K_XX^2 + s^2 K_XX once (O(N^3)), so each candidate is one
+    # M x M gather + Cholesky (O(M^3)).
+    normal = (K @ K).add_(K, alpha=float(s2))
+    del K
+    flat = normal.view(-1)
+    # Rows = training points, so a candidate gathers an M x B block by one index.
+    K_xs = model.kernel_matrix(x, model.standardize(sel_w))
+    ys = torch.as_tensor(sel_y, dtype=DTYPE) - model.output_mean
+    denom = float((ys - ys.mean()).norm())
+    scores = torch.full((cand.shape[0],), -torch.inf, dtype=DTYPE)
+    scale = float(normal.diagonal().mean())
+    with _single_thread():
+        bar = progress_bar(
+            range(0, cand.shape[0], batch_size), desc=f"random_best_of M={M}", enabled=progress
+        )
+        for start in bar:
+            idx = cand[start : start + batch_size]
+            # take() on linear indices is ~2x faster than 2-D advanced indexing.
+            G = flat.take(idx[:, :, None] * n + idx[:, None, :])
+            w, failed = _jittered_cholesky_solve(G, Ky[idx].unsqueeze(-1), scale)
+            pred = torch.einsum("bms,bm->bs", K_xs[idx], w.squeeze(-1))
+            resid = (ys - pred).norm(dim=-1)
+            sc = 100.0 * (1.0 - resid / denom)
+            sc[failed] = -torch.inf
+            sc[~torch.isfinite(sc)] = -torch.inf
+            scores[start : start + idx.shape[0]] = sc
+        bar.close()
+    return scores
+
+
+def _jittered_cholesky_solve(G: Tensor, b: Tensor, scale: float) -> tuple[Tensor, Tensor]:
+    """Solve the batched SPD systems ``G w = b`` by Cholesky; returns ``w`` and the mask of
+    the systems no factorisation succeeded for."""
+    w = torch.empty_like(b)
+    todo = torch.ones(G.shape[0], dtype=torch.bool)
+    eye = torch.eye(G.shape[-1], dtype=DTYPE)
+    # A failed factorisation (a candidate with near-duplicate points) gets a little
+    # relative jitter; the final choice is re-fitted stably anyway.
+    for jitter in _SCREEN_JITTER:
+        L, info = torch.linalg.cholesky_ex(G[todo] + jitter * scale * eye)
+        ok = info == 0
+        sub = torch.nonzero(todo).squeeze(-1)
+        if bool(ok.any()):
+            w[sub[ok]] = torch.cholesky_solve(b[todo][ok], L[ok])
+        todo[sub[ok]] = False
+        if not bool(todo.any()):
+            break
+    return w, todo
+
+
+def _stable_refit(
+    model: DisturbanceGP,
+    cand: Tensor,
+    scores: Tensor,
+    top_k: int,
+    sel_w: np.ndarray,
+    sel_y: np.ndarray,
+) -> tuple[Tensor, float, list[dict[str, Any]]]:
+    """The ``top_k`` best screened candidates re-fitted with the stable SR factorisation
+    (:func:`sr_score`): the best one's sorted indices, its score and the re-fit records."""
+    order = torch.argsort(scores, descending=True)[: max(1, int(top_k))]
+    best_idx, best_score, refit = None, -np.inf, []
+    for c in order.tolist():
+        ids = cand[c].sort().values
+        stable = sr_score(model, model.train_z[ids], sel_w, sel_y)
+        refit.append({"candidate": c, "screened": float(scores[c]), "stable": stable})
+        if stable > best_score:
+            best_idx, best_score = ids, stable
+    assert best_idx is not None
+    return best_idx, best_score, refit
 
 
 # ---------------------------------------------------------------------- greedy
