@@ -252,8 +252,11 @@ def _sparse_base(
     return base.to(device)
 
 
-def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig) -> TrainingRun:
-    split = _split(cfg, ds)
+def _selection_data(
+    cfg: DictConfig, ds: GridDataset, split: Split, mc: ModelConfig
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The selection split (module docstring): its indices, inputs and targets (None with
+    fewer than 2 points, which ``random_best_of`` refuses)."""
     sel_idx = selection_split(ds, split, int(mc.selection_points), seed=int(cfg.data.seed) + 1)
     if mc.selection == "random_best_of" and len(sel_idx) < 2:
         raise NapasError(
@@ -261,21 +264,33 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
             f"repetitions have no points left beyond data.n_train={cfg.data.n_train}; "
             "lower data.n_train or use another selection"
         )
-    sel_w = ds.w[sel_idx] if len(sel_idx) >= 2 else None
-    sel_y = ds.y[sel_idx] if len(sel_idx) >= 2 else None
-    train_w, train_y = ds.w[split.train], ds.y[split.train]
+    if len(sel_idx) < 2:
+        return sel_idx, None, None
+    return sel_idx, ds.w[sel_idx], ds.y[sel_idx]
 
+
+def _exact_for_sparse(
+    cfg: DictConfig, ds: GridDataset, split: Split, mc: ModelConfig, out_dir: Path
+) -> tuple[DisturbanceGP, float | None, float, str]:
+    """The exact model a sparse run starts from, in eval mode (``model.exact_checkpoint``,
+    else trained here into ``exact_model.pt``), its training seconds (None when loaded),
+    negative log marginal likelihood and source."""
     if mc.exact_checkpoint:
-        exact = _loaded_exact(mc.exact_checkpoint, str(cfg.kernel.name), train_w)
-        exact_fit_s, exact_source = None, str(mc.exact_checkpoint)
+        exact = _loaded_exact(mc.exact_checkpoint, str(cfg.kernel.name), ds.w[split.train])
         exact.eval()
         with torch.no_grad():
-            exact_nll = float(-exact.marginal_log_likelihood())
-    else:
-        path = out_dir / "exact_model.pt"
-        exact, result, _ = _train_here(cfg, ds, split, path)
-        exact_fit_s, exact_nll, exact_source = result.fit_seconds, result.nll, str(path)
-        exact.eval()
+            return exact, None, float(-exact.marginal_log_likelihood()), str(mc.exact_checkpoint)
+    path = out_dir / "exact_model.pt"
+    exact, result, _ = _train_here(cfg, ds, split, path)
+    exact.eval()
+    return exact, result.fit_seconds, result.nll, str(path)
+
+
+def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig) -> TrainingRun:
+    split = _split(cfg, ds)
+    sel_idx, sel_w, sel_y = _selection_data(cfg, ds, split, mc)
+    train_w, train_y = ds.w[split.train], ds.y[split.train]
+    exact, exact_fit_s, exact_nll, exact_source = _exact_for_sparse(cfg, ds, split, mc, out_dir)
     progress = bool(cfg.train.get("progress", True))
     M, method = int(mc.num_inducing), str(mc.selection)
     sp_idx = None
@@ -303,9 +318,8 @@ def _run_sparse(cfg: DictConfig, out_dir: Path, ds: GridDataset, mc: ModelConfig
     sr, sgpr, sparse_history, nll = _sparse_model(mc, base, sel, progress)
     posterior = sr.posterior_mean()
     fit_seconds = time.perf_counter() - t_fit
-    companion = _companion_metrics(mc, base, sel, ds.w[split.val], ds.y[split.val])
-
     w_val, y_val = ds.w[split.val], ds.y[split.val]
+    companion = _companion_metrics(mc, base, sel, w_val, y_val)
     pred = sr.predict(w_val)
     pred_exact = exact.predict_mean(w_val)
     bfr_sel = None if sel_w is None else best_fit_ratio(sel_y, sr.predict(sel_w))
