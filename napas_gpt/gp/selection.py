@@ -161,18 +161,13 @@ def select_inducing(
 
 
 def _trained_sgpr(
-    model: DisturbanceGP,
-    init: SelectionResult,
-    seed: int,
-    sgpr_iter: int,
-    sgpr_lr: float,
-    progress: bool,
+    model: DisturbanceGP, init: SelectionResult, seed: int, iters: int, lr: float, progress: bool
 ) -> SelectionResult:
-    """SGPR started at ``init``'s points with ``model``'s hyperparameters, ``sgpr_iter``
-    Adam steps at rate ``sgpr_lr`` on Titsias' bound (seeded with ``seed``)."""
+    """SGPR started at ``init``'s points with ``model``'s hyperparameters, ``iters`` Adam
+    steps at rate ``lr`` on Titsias' bound (seeded with ``seed``)."""
     sgpr = SparseGPR.from_exact(model, init.points)
     torch.manual_seed(seed)
-    history, _ = fit_sgpr(sgpr, sgpr_iter, sgpr_lr, progress=progress)
+    history, _ = fit_sgpr(sgpr, iters, lr, progress=progress)
     return SelectionResult(
         sgpr.inducing_z.detach().clone(),
         "sgpr",
@@ -184,7 +179,7 @@ def _trained_sgpr(
             "bound_history": history,
             "loss_first": history[0] if history else None,
             "loss_last": history[-1] if history else None,
-            "sgpr_iter": sgpr_iter,
+            "sgpr_iter": iters,
         },
     )
 

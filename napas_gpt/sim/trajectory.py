@@ -209,13 +209,10 @@ def _checked_waypoints(
 
 
 def _laid_out_moves(
-    points: FloatArray,
-    bounds: tuple[float, float, float, float],
-    ts: float,
-    n_lead_in: int,
-    n_dwell: int,
+    points: FloatArray, bounds: tuple[float, ...], ts: float, n_lead_in: int, n_dwell: int
 ) -> list[PathSegment]:
-    """The moves ``points[i] -> points[i+1]`` on the timeline in whole samples of ``ts``:
+    """The moves ``points[i] -> points[i+1]`` (``bounds``: vmax, amax, jmax, dmax of
+    :func:`fourth_order_profile`) on the timeline in whole samples of ``ts``:
     ``n_lead_in``, move 0, ``n_dwell``, move 1, ... A move of n samples occupies
     ``k = k0 .. k0+n-1`` and its end (at rest) is the first sample of whatever follows."""
     segments: list[PathSegment] = []
