@@ -55,6 +55,8 @@ from napas_gpt.progress import progress_bar
 __all__ = ["SELECTION_METHODS", "SelectionResult", "select_inducing", "sr_score"]
 
 SELECTION_METHODS: tuple[str, ...] = ("random_best_of", "greedy", "kmeans", "sgpr")
+#: A selection split: physical inputs (B x 8) and targets (B,).
+_SplitData = tuple[np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -146,7 +148,7 @@ def select_inducing(
             if method == "random_best_of":
                 assert sel is not None
                 result = _random_best_of(
-                    model, M, seed, sel[0], sel[1], n_candidates, progress, top_k, batch_size
+                    model, M, seed, sel, n_candidates, progress, top_k, batch_size
                 )
             else:
                 if method == "greedy":
@@ -186,7 +188,7 @@ def _trained_sgpr(
 
 def _selection_split(
     w: np.ndarray | Tensor | None, y: np.ndarray | Tensor | None
-) -> tuple[np.ndarray, np.ndarray] | None:
+) -> _SplitData | None:
     if w is None and y is None:
         return None
     if w is None or y is None:
@@ -222,8 +224,7 @@ def _random_best_of(
     model: DisturbanceGP,
     M: int,
     seed: int,
-    sel_w: np.ndarray,
-    sel_y: np.ndarray,
+    sel: _SplitData,
     n_candidates: int,
     progress: bool,
     top_k: int,
@@ -235,13 +236,13 @@ def _random_best_of(
     # Candidates are drawn up front, one randperm each, so they do not depend on batch_size.
     g = torch.Generator().manual_seed(int(seed))
     cand = torch.stack([torch.randperm(n, generator=g)[:M] for _ in range(n_candidates)])
-    scores = _screened_scores(model, cand, sel_w, sel_y, progress, batch_size)
+    scores = _screened_scores(model, cand, sel, progress, batch_size)
     if not bool(torch.isfinite(scores).any()):
         raise NapasError(
             "random_best_of: no candidate subset gave a solvable SR system; check the "
             "hyperparameters and the data for duplicated rows"
         )
-    best_idx, best_score, refit = _stable_refit(model, cand, scores, top_k, sel_w, sel_y)
+    best_idx, best_score, refit = _stable_refit(model, cand, scores, top_k, sel)
     finite = scores[torch.isfinite(scores)]
     return SelectionResult(
         model.train_z[best_idx].clone(),
@@ -261,18 +262,14 @@ def _random_best_of(
 
 
 def _screened_scores(
-    model: DisturbanceGP,
-    cand: Tensor,
-    sel_w: np.ndarray,
-    sel_y: np.ndarray,
-    progress: bool,
-    batch_size: int,
+    model: DisturbanceGP, cand: Tensor, sel: _SplitData, progress: bool, batch_size: int
 ) -> Tensor:
     """BFR (%) on the selection split of the SR predictor of each candidate subset (the
     rows of ``cand``), from the normal equations (module docstring) ``batch_size`` at a
     time; -inf where the system could not be solved."""
     x, y = model.train_z, model.train_y_centered
     n, M = x.shape[0], cand.shape[1]
+    sel_w, sel_y = sel
     s2 = model.noise_variance()
     K = model.kernel_matrix(x)
     Ky = K @ y
@@ -327,12 +324,7 @@ def _jittered_cholesky_solve(G: Tensor, b: Tensor, scale: float) -> tuple[Tensor
 
 
 def _stable_refit(
-    model: DisturbanceGP,
-    cand: Tensor,
-    scores: Tensor,
-    top_k: int,
-    sel_w: np.ndarray,
-    sel_y: np.ndarray,
+    model: DisturbanceGP, cand: Tensor, scores: Tensor, top_k: int, sel: _SplitData
 ) -> tuple[Tensor, float, list[dict[str, Any]]]:
     """The ``top_k`` best screened candidates re-fitted with the stable SR factorisation
     (:func:`sr_score`): the best one's sorted indices, its score and the re-fit records."""
@@ -340,7 +332,7 @@ def _stable_refit(
     best_idx, best_score, refit = None, -np.inf, []
     for c in order.tolist():
         ids = cand[c].sort().values
-        stable = sr_score(model, model.train_z[ids], sel_w, sel_y)
+        stable = sr_score(model, model.train_z[ids], *sel)
         refit.append({"candidate": c, "screened": float(scores[c]), "stable": stable})
         if stable > best_score:
             best_idx, best_score = ids, stable
