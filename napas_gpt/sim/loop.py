@@ -56,7 +56,13 @@ from napas_gpt.sim.feedforward import (
 )
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
-from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
+from napas_gpt.sim.problem import (
+    LoopProblem,
+    LoopSolution,
+    gravity_wrench,
+    loop_result,
+    rigid_body_feedforward,
+)
 from napas_gpt.sim.reference import Reference, as_reference
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
@@ -265,18 +271,13 @@ def _simulation_result(
 ) -> SimResult:
     """The run as a :class:`SimResult`: the measured pose is the position plus the
     interferometer noise and the sensor effects (module docstring)."""
-    return SimResult(
+    return loop_result(
+        problem,
+        solution,
         t=ref.t.copy(),
         ref=exogenous.ref,
-        q=solution.q,
-        q_meas=solution.q + exogenous.noise + solution.measurement_error,
+        sensor_noise=exogenous.noise,
         q_cm=exogenous.q_cm_meas,
-        q_cm_true=exogenous.q_cm_true,
-        f_fb=solution.f_fb,
-        f_ff=problem.feedforward,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
         constant_velocity=ref.constant_velocity.copy(),
         labels=labels,
         sample_rate=controller.fs,

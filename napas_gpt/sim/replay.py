@@ -25,7 +25,13 @@ from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant
-from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
+from napas_gpt.sim.problem import (
+    LoopProblem,
+    LoopSolution,
+    gravity_wrench,
+    loop_result,
+    rigid_body_feedforward,
+)
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 
@@ -95,18 +101,13 @@ def _replay_result(
     """The replay as a :class:`SimResult`: noise-free, so the measured pose is the position
     plus the sensor effects, and the log's pose estimate is the true one."""
     phase = log.meta.get("constant_velocity")
-    return SimResult(
+    return loop_result(
+        problem,
+        solution,
         t=t,
         ref=problem.setpoint,
-        q=solution.q,
-        q_meas=solution.q + solution.measurement_error,
+        sensor_noise=None,
         q_cm=problem.q_cm_true,
-        q_cm_true=problem.q_cm_true,
-        f_fb=solution.f_fb,
-        f_ff=problem.feedforward,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
         constant_velocity=runs_to_mask(phase if isinstance(phase, list) else [], len(t)),
         labels=["replay"],
         sample_rate=log.sample_rate,
