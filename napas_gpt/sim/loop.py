@@ -56,15 +56,9 @@ from napas_gpt.sim.feedforward import (
 )
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
-from napas_gpt.sim.problem import (
-    LoopProblem,
-    LoopSolution,
-    gravity_wrench,
-    loop_result,
-    rigid_body_feedforward,
-)
+from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
 from napas_gpt.sim.reference import Reference, as_reference
-from napas_gpt.sim.result import SimResult
+from napas_gpt.sim.result import SimResult, loop_result
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 from napas_gpt.sim.trajectory import Trajectory
 from napas_gpt.sim.twin_plant import plant_from_twin

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -14,7 +13,6 @@ from napas_gpt.effects import DTYPE, LoopState
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs
 from napas_gpt.sim.lifted import LiftedLoop
 from napas_gpt.sim.plant import RigidBodyPlant, StaticDisturbance
-from napas_gpt.sim.result import SimResult
 
 __all__ = [
     "LoopProblem",
@@ -22,7 +20,6 @@ __all__ = [
     "StaticCache",
     "effect_terms",
     "gravity_wrench",
-    "loop_result",
     "loop_state",
     "rigid_body_feedforward",
 ]
@@ -54,44 +51,6 @@ class LoopSolution:
     f_effects: Tensor
     measurement_error: Tensor
     info: dict[str, Any]
-
-
-def loop_result(
-    problem: LoopProblem,
-    solution: LoopSolution,
-    *,
-    t: np.ndarray,
-    ref: Tensor,
-    sensor_noise: Tensor | None,
-    q_cm: Tensor,
-    constant_velocity: np.ndarray,
-    labels: list[str],
-    sample_rate: float,
-    info: dict[str, Any],
-    meta: dict[str, Any],
-) -> SimResult:
-    """The solved loop as a :class:`SimResult`: the measured pose is ``q + n + g``, the
-    position plus the interferometer noise ``n`` (none in a replay) and the sensor effects
-    ``g``; ``q_cm`` is the logged coil/metrology pose estimate."""
-    q_meas = solution.q if sensor_noise is None else solution.q + sensor_noise
-    return SimResult(
-        t=t,
-        ref=ref,
-        q=solution.q,
-        q_meas=q_meas + solution.measurement_error,
-        q_cm=q_cm,
-        q_cm_true=problem.q_cm_true,
-        f_fb=solution.f_fb,
-        f_ff=problem.feedforward,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
-        constant_velocity=constant_velocity,
-        labels=labels,
-        sample_rate=sample_rate,
-        info=info,
-        meta=meta,
-    )
 
 
 def loop_state(problem: LoopProblem, q: Tensor, v: Tensor, f_fb: Tensor) -> LoopState:

@@ -25,14 +25,8 @@ from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import evaluate_static, gp_inputs, predictor_function
 from napas_gpt.sim.lifted import lifted_loop
 from napas_gpt.sim.plant import RigidBodyPlant
-from napas_gpt.sim.problem import (
-    LoopProblem,
-    LoopSolution,
-    gravity_wrench,
-    loop_result,
-    rigid_body_feedforward,
-)
-from napas_gpt.sim.result import SimResult
+from napas_gpt.sim.problem import LoopProblem, LoopSolution, gravity_wrench, rigid_body_feedforward
+from napas_gpt.sim.result import SimResult, loop_result
 from napas_gpt.sim.solver import DEFAULT_OPTIONS, LoopOptions, solve
 
 __all__ = ["replay"]

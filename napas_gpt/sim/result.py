@@ -1,9 +1,10 @@
-"""One batch of closed-loop runs (torch signals) and its conversion to a log file."""
+"""One batch of closed-loop runs (torch signals), built from a solved loop, and its conversion
+to a log file."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,7 +14,10 @@ from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 
-__all__ = ["SimResult"]
+if TYPE_CHECKING:  # annotations only: the solver's types import nothing from here
+    from napas_gpt.sim.problem import LoopProblem, LoopSolution
+
+__all__ = ["SimResult", "loop_result"]
 
 
 @dataclass
@@ -110,3 +114,41 @@ class SimResult:
 
 def _jsonable(value: Any) -> bool:
     return isinstance(value, (int, float, str, bool, list, dict, type(None)))
+
+
+def loop_result(
+    problem: LoopProblem,
+    solution: LoopSolution,
+    *,
+    t: np.ndarray,
+    ref: Tensor,
+    sensor_noise: Tensor | None,
+    q_cm: Tensor,
+    constant_velocity: np.ndarray,
+    labels: list[str],
+    sample_rate: float,
+    info: dict[str, Any],
+    meta: dict[str, Any],
+) -> SimResult:
+    """The solved loop as a :class:`SimResult`: the measured pose is ``q + n + g``, the
+    position plus the interferometer noise ``n`` (none in a replay) and the sensor effects
+    ``g``; ``q_cm`` is the logged coil/metrology pose estimate."""
+    q_meas = solution.q if sensor_noise is None else solution.q + sensor_noise
+    return SimResult(
+        t=t,
+        ref=ref,
+        q=solution.q,
+        q_meas=q_meas + solution.measurement_error,
+        q_cm=q_cm,
+        q_cm_true=problem.q_cm_true,
+        f_fb=solution.f_fb,
+        f_ff=problem.feedforward,
+        f_dist=solution.f_dist,
+        f_effects=solution.f_effects,
+        measurement_error=solution.measurement_error,
+        constant_velocity=constant_velocity,
+        labels=labels,
+        sample_rate=sample_rate,
+        info=info,
+        meta=meta,
+    )

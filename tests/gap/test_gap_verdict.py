@@ -36,7 +36,7 @@ def _contrib(rows: list[tuple[str, str, int, float]]) -> Contributions:
     )
 
 
-def _verdicts(contrib: Contributions, stats: PartStats, unidentified=()):
+def _verdicts(contrib: Contributions, stats: PartStats, unidentified=(), off_axes=None):
     sig = SignificanceSection()
     return axis_verdicts(
         contrib,
@@ -46,6 +46,7 @@ def _verdicts(contrib: Contributions, stats: PartStats, unidentified=()):
         min_axis_share=sig.min_axis_share,
         min_explained=sig.min_explained,
         unidentified=unidentified,
+        off_axes=off_axes,
     )
 
 
@@ -114,17 +115,7 @@ def test_an_effect_taken_off_an_axis_is_not_named_there():
     rows = [("eddy_damping", "dynamic", 0, 300.0), ("eddy_damping_z", "dynamic", 2, 800.0)]
     stats = _stats()
     stats.ss[0] += 300.0
-    contrib = _contrib(rows)
-    sig = SignificanceSection()
-    v = axis_verdicts(
-        contrib,
-        stats,
-        z_critical=sig.z_critical,
-        gap_excess_min=sig.gap_excess_min,
-        min_axis_share=sig.min_axis_share,
-        min_explained=sig.min_explained,
-        off_axes={"eddy_damping_z": ["z"]},
-    )
+    v = _verdicts(_contrib(rows), stats, off_axes={"eddy_damping_z": ["z"]})
     assert v.per_axis["x"].effects == ["eddy_damping"]
     assert v.per_axis["z"].verdict == "unexplained" and v.per_axis["z"].effects == []
     assert v.partial == ["eddy_damping_z"]
