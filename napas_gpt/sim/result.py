@@ -134,21 +134,18 @@ def loop_result(
     position plus the interferometer noise ``n`` (none in a replay) and the sensor effects
     ``g``; ``q_cm`` is the logged coil/metrology pose estimate."""
     q_meas = solution.q if sensor_noise is None else solution.q + sensor_noise
+    solved = ("q", "f_fb", "f_dist", "f_effects", "measurement_error")
     return SimResult(
         t=t,
         ref=ref,
-        q=solution.q,
         q_meas=q_meas + solution.measurement_error,
         q_cm=q_cm,
-        q_cm_true=problem.q_cm_true,
-        f_fb=solution.f_fb,
-        f_ff=problem.feedforward,
-        f_dist=solution.f_dist,
-        f_effects=solution.f_effects,
-        measurement_error=solution.measurement_error,
         constant_velocity=constant_velocity,
+        q_cm_true=problem.q_cm_true,
         labels=labels,
         sample_rate=sample_rate,
+        f_ff=problem.feedforward,
         info=info,
         meta=meta,
+        **{name: getattr(solution, name) for name in solved},
     )

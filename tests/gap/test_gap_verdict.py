@@ -38,13 +38,11 @@ def _contrib(rows: list[tuple[str, str, int, float]]) -> Contributions:
 
 def _verdicts(contrib: Contributions, stats: PartStats, unidentified=(), off_axes=None):
     sig = SignificanceSection()
+    rules = ("z_critical", "gap_excess_min", "min_axis_share", "min_explained")
     return axis_verdicts(
         contrib,
         stats,
-        z_critical=sig.z_critical,
-        gap_excess_min=sig.gap_excess_min,
-        min_axis_share=sig.min_axis_share,
-        min_explained=sig.min_explained,
+        **{name: getattr(sig, name) for name in rules},
         unidentified=unidentified,
         off_axes=off_axes,
     )
