@@ -117,10 +117,6 @@ class NoiseModel:
             out.append((np.array([math.sqrt(2.0 / self.fs) / gain]), h))
         return out
 
-    def whitening(self, f: FloatArray) -> FloatArray:
-        """|W(f)| (F, 6): unit-variance output for white S_eff."""
-        return np.sqrt(2.0 / (self.fs * self.effective_psd(f)))
-
     def whitened_psd(self, f: FloatArray, weights: NoiseModel | None = None) -> FloatArray:
         """PSD (F, 6) of this noise after the whitening of ``weights`` (default: itself).
 
