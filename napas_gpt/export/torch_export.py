@@ -117,7 +117,7 @@ class GPMeanPredictor(nn.Module):
 
     i.e. 11 ops for the periodic kernel (the others: ``a = [x, x*x] @ GT + b``). ``x`` is
     formed by one subtraction first (exact for inputs near the centre), so the expanded
-    square keeps the cancellation error of :func:`~napas_gpt.export.spec.fold_constants`.
+    square keeps the cancellation error of :func:`~napas_gpt.export.folded.fold_constants`.
     For batches the ``(B, M)`` block is exponentiated in place: no bias broadcast copy and
     no second ``(B, M)`` allocation (5x less CPU time at B = 10k than ``exp(addmm(...))``).
     """
