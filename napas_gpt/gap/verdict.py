@@ -194,6 +194,60 @@ def unidentified_effects(fitted: Sequence[FittedCandidate]) -> list[str]:
     return out
 
 
+def _left_before_each_term(
+    contrib: Contributions, stats: PartStats, z_critical: float
+) -> FloatArray:
+    r"""``L_{k,a} = max(SSR_{k-1,a} - N_a, z \sigma_{E,a})`` (K, 6): what was left of each
+    axis' gap when term ``k`` entered (the axis' gap minus the earlier terms)."""
+    before = stats.ss[None, :] - np.vstack([np.zeros(6), np.cumsum(contrib.gain, axis=0)[:-1]])
+    return np.maximum(before - stats.noise[None, :], z_critical * stats.noise_std[None, :])
+
+
+def _significant_on_axis(
+    contrib: Contributions, a: int, left: FloatArray, z_critical: float, min_axis_share: float
+) -> list[int]:
+    """Indices of the terms significant on axis ``a``: ``z_{k,a} > z_critical`` and
+    ``g_{k,a} >= min_axis_share L_{k,a}`` (``left``: :func:`_left_before_each_term`)."""
+    return [
+        i
+        for i in range(len(contrib.names))
+        if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
+    ]
+
+
+def _top_level(
+    contrib: Contributions, per_axis: dict[str, AxisVerdict], gains: FloatArray, energy: FloatArray
+) -> Verdicts:
+    """What the per-axis verdicts derive at the top level (module docstring); ``gains``:
+    the contributions clipped at 0, ``energy``: each axis' gap ``E_a``."""
+    named = {e for v in per_axis.values() for e in v.effects}
+    selected = [n for n in contrib.names if n in named]
+    partial = [
+        n for n, k in zip(contrib.names, contrib.kinds) if k != GENERIC_KIND and n not in named
+    ]
+    generic = [n for n, k in zip(contrib.names, contrib.kinds) if k == GENERIC_KIND]
+    if selected:
+        top = max(selected, key=lambda n: float(gains[contrib.names.index(n)].sum()))
+    elif any(v.verdict == "unexplained" for v in per_axis.values()):
+        top = "unexplained"
+    else:
+        top = "none"
+    # Pooled over the axes that have something to explain (an axis with neither a gap nor
+    # a term would only add its z sigma floor to the denominator).
+    judged = [a for a, axis in enumerate(AXIS_NAMES) if per_axis[axis].verdict != "none"]
+    total_energy = max(float(sum(energy[a] for a in judged)), 1e-300)
+    return Verdicts(
+        per_axis=per_axis,
+        selected=selected,
+        partial=partial,
+        generic=generic,
+        top_effect=top,
+        explained_pct=float(100.0 * sum(gains[:, a].sum() for a in judged) / total_energy),
+        gap_energy=total_energy,
+        decision=_decision(per_axis, top),
+    )
+
+
 def axis_verdicts(
     contrib: Contributions,
     stats: PartStats,
@@ -214,16 +268,10 @@ def axis_verdicts(
     energy = np.maximum.reduce(
         [stats.excess(), gains.sum(axis=0), z_critical * stats.noise_std, np.full(6, 1e-300)]
     )
+    left = _left_before_each_term(contrib, stats, z_critical)
     per_axis: dict[str, AxisVerdict] = {}
-    # What was left on each axis before each term: the axis' gap minus the earlier terms.
-    before = stats.ss[None, :] - np.vstack([np.zeros(6), np.cumsum(contrib.gain, axis=0)[:-1]])
-    left = np.maximum(before - stats.noise[None, :], z_critical * stats.noise_std[None, :])
     for a, axis in enumerate(AXIS_NAMES):
-        significant = [
-            i
-            for i in range(len(contrib.names))
-            if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
-        ]
+        significant = _significant_on_axis(contrib, a, left, z_critical, min_axis_share)
         effects = [
             contrib.names[i]
             for i in significant
@@ -231,7 +279,6 @@ def axis_verdicts(
             and contrib.names[i] not in unidentified
             and axis not in off_axes.get(contrib.names[i], ())
         ]
-        generic = [contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND]
         explained = float(gains[:, a].sum() / energy[a])
         if effects and explained >= min_explained:
             verdict = "effect"
@@ -243,7 +290,7 @@ def axis_verdicts(
             axis=axis,
             verdict=verdict,
             effects=effects if verdict == "effect" else [],
-            generic=generic,
+            generic=[contrib.names[i] for i in significant if contrib.kinds[i] == GENERIC_KIND],
             explained_pct=100.0 * explained,
             shares_pct={
                 n: float(100.0 * gains[i, a] / energy[a])
@@ -253,38 +300,4 @@ def axis_verdicts(
             gap_present=bool(present[a]),
             gap_energy=float(energy[a]),
         )
-    named = {e for v in per_axis.values() for e in v.effects}
-    selected = [n for n in contrib.names if n in named]
-    partial = [
-        n for n, k in zip(contrib.names, contrib.kinds) if k != GENERIC_KIND and n not in named
-    ]
-    generic = [n for n, k in zip(contrib.names, contrib.kinds) if k == GENERIC_KIND]
-    if selected:
-        totals = {n: float(gains[contrib.names.index(n)].sum()) for n in selected}
-        top = max(selected, key=lambda n: totals[n])
-    elif any(v.verdict == "unexplained" for v in per_axis.values()):
-        top = "unexplained"
-    else:
-        top = "none"
-    # Pooled over the axes that have something to explain (an axis with neither a gap nor
-    # a term would only add its z sigma floor to the denominator).
-    total_energy = float(
-        sum(energy[a] for a, axis in enumerate(AXIS_NAMES) if per_axis[axis].verdict != "none")
-    )
-    total_energy = max(total_energy, 1e-300)
-    return Verdicts(
-        per_axis=per_axis,
-        selected=selected,
-        partial=partial,
-        generic=generic,
-        top_effect=top,
-        explained_pct=float(
-            100.0
-            * sum(
-                gains[:, a].sum() for a, x in enumerate(AXIS_NAMES) if per_axis[x].verdict != "none"
-            )
-            / total_energy
-        ),
-        gap_energy=total_energy,
-        decision=_decision(per_axis, top),
-    )
+    return _top_level(contrib, per_axis, gains, energy)
