@@ -13,9 +13,9 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.signals import runs_to_mask
 from napas_gpt.errors import LoopDiverged
 from napas_gpt.gap.bootstrap import BlockResampler, energy_interval
-from napas_gpt.gap.config import GapConfig
+from napas_gpt.gap.config import BootstrapSection, GapConfig
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
-from napas_gpt.gap.fit import PartData, part_stats
+from napas_gpt.gap.fit import PartData, PartStats, part_stats
 from napas_gpt.gap.localize import (
     by_band,
     by_phase,
@@ -140,19 +140,73 @@ def _last_named_on(accepted: list[FittedCandidate], axes: list[int]) -> int | No
     return None
 
 
-def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -> Shrink:
-    """Re-simulate the held-out log with the selected effects; the gap before and after
-    (on the test part)."""
-    held = parts.held
-    segments = (parts.test or parts.heldout).segments
-    # Every accepted term: the named effects were fitted jointly with the generic ones.
-    gap_after, terms, dropped, diverged, accepted = _resimulate_stable(held, result, model)
+def _whitened_after(
+    held: LogPart, gap_after: Gap, segments: list[tuple[int, int]], result: Attribution
+) -> tuple[PartData, PartStats]:
+    """The re-simulated held-out gap as a part, whitened like the held-out one and with its
+    noise floor (the same log's sensor noise), and its energies."""
     after = PartData("heldout_after", held.signals, gap_after.force, segments)
     after.prepare(result.noise)
     after.floor = result.heldout_noise
     assert after.y is not None
-    stats_after = part_stats(after.y, after)
-    stats_before = result.heldout_stats
+    return after, part_stats(after.y, after)
+
+
+def _per_axis_shrink(
+    energies: tuple[PartStats, PartStats],
+    rms: tuple[dict[str, float], dict[str, float]],
+    displayed: tuple[NDArray[np.float64], NDArray[np.float64]],
+    has_after: bool,
+) -> dict[str, dict[str, float]]:
+    """Per axis, before and after: the tracking-error gap rms [m, rad], the display-band
+    equivalent force rms [N, N m], and the shrinks (%) of the error rms and of the excess
+    energy ``100 (1 - sqrt(E_after,a / E_before,a))``."""
+    out = {}
+    for i, a in enumerate(AXIS_NAMES):
+        eb, ea = float(energies[0].excess()[i]), float(max(energies[1].excess()[i], 0.0))
+        rb, ra = rms[0][a], rms[1][a]
+        out[a] = {
+            "error_rms_before": rb,
+            "error_rms_after": ra,
+            "error_shrink_pct": 100.0 * (1.0 - ra / rb) if rb > 0 else 0.0,
+            "force_rms_before": _display_rms(displayed[0], i),
+            "force_rms_after": _display_rms(displayed[1], i),
+            "excess_shrink_pct": 100.0 * (1.0 - math.sqrt(ea / eb))
+            if eb > 0 and has_after
+            else 0.0,
+        }
+    return out
+
+
+def _shrink_interval(
+    test: PartData, after: PartData, result: Attribution, boot: BootstrapSection, has_after: bool
+) -> list[float] | None:
+    """Block-bootstrap 90 % interval of the shrink on the test part, over the axes with a
+    gap (:func:`~napas_gpt.gap.bootstrap.energy_interval`); None without terms or draws."""
+    if not has_after or int(boot.n_resamples) <= 0 or test.y is None or after.whitener is None:
+        return None
+    assert after.y is not None
+    weights = after.whitener.noise
+    return energy_interval(
+        BlockResampler.of(after, float(boot.block_s)),
+        test.y,
+        after.y,
+        after.noise_floor.whitened_variance(weights),
+        after.noise_floor.whitened_energy_std_per_sample(weights),
+        [i for i in range(6) if result.heldout_stats.excess()[i] > 0],
+        float(result.settings["z_critical"]),
+        int(boot.n_resamples),
+        int(boot.seed) + 2,
+    )["shrink_ci"]
+
+
+def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -> Shrink:
+    """Re-simulate the held-out log with the selected effects; the gap before and after
+    (on the test part)."""
+    held, test = parts.held, parts.test or parts.heldout
+    # Every accepted term: the named effects were fitted jointly with the generic ones.
+    gap_after, terms, dropped, diverged, accepted = _resimulate_stable(held, result, model)
+    after, stats_after = _whitened_after(held, gap_after, test.segments, result)
     excess_after = float(max(stats_after.excess().sum(), 0.0))
     # What "100 %" can mean: a remaining gap of 2 sigma of the noise energy is not
     # measurable, so shrinks above this cannot be told apart.
@@ -163,43 +217,13 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
     if diverged is not None:
         pct = math.nan
     fs, cutoff = held.log.sample_rate, float(cfg.localize.display_lowpass_hz)
-    fd_before = display_band(np.nan_to_num(held.gap.force), segments, fs, cutoff)
-    fd_after = display_band(np.nan_to_num(gap_after.force), segments, fs, cutoff)
-    rms_before = _rms_axes(held.gap.error, segments)
-    rms_after = _rms_axes(gap_after.error, segments)
-    per_axis = {}
-    for i, a in enumerate(AXIS_NAMES):
-        eb, ea = float(stats_before.excess()[i]), float(max(stats_after.excess()[i], 0.0))
-        per_axis[a] = {
-            "error_rms_before": rms_before[a],
-            "error_rms_after": rms_after[a],
-            "error_shrink_pct": 100.0 * (1.0 - rms_after[a] / rms_before[a])
-            if rms_before[a] > 0
-            else 0.0,
-            "force_rms_before": _display_rms(fd_before, i),
-            "force_rms_after": _display_rms(fd_after, i),
-            "excess_shrink_pct": 100.0 * (1.0 - math.sqrt(ea / eb)) if eb > 0 and terms else 0.0,
-        }
-    shrink_ci = None
-    boot = cfg.attribution.bootstrap
-    test = parts.test or parts.heldout
-    if terms and int(boot.n_resamples) > 0 and test.y is not None and after.whitener is not None:
-        weights = after.whitener.noise
-        axes = [i for i in range(6) if stats_before.excess()[i] > 0]
-        shrink_ci = energy_interval(
-            BlockResampler.of(after, float(boot.block_s)),
-            test.y,
-            after.y,
-            after.noise_floor.whitened_variance(weights),
-            after.noise_floor.whitened_energy_std_per_sample(weights),
-            axes,
-            float(result.settings["z_critical"]),
-            int(boot.n_resamples),
-            int(boot.seed) + 2,
-        )["shrink_ci"]
+    fd_before = display_band(np.nan_to_num(held.gap.force), test.segments, fs, cutoff)
+    fd_after = display_band(np.nan_to_num(gap_after.force), test.segments, fs, cutoff)
+    rms_before = _rms_axes(held.gap.error, test.segments)
+    rms_after = _rms_axes(gap_after.error, test.segments)
     detail = {
         "on": held.log.source + ("" if parts.heldout_given else " (held-out part)"),
-        "ci_90": shrink_ci,
+        "ci_90": _shrink_interval(test, after, result, cfg.attribution.bootstrap, bool(terms)),
         "definition": "100 (1 - sqrt(E_after / E_before)), E = held-out whitened gap energy "
         "above the noise floor (the gap itself, not the sensor noise); E_before is at least "
         "what the selected effects remove in the fit (a gap near the detection limit)",
@@ -208,12 +232,17 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
         "heldout_gap_energy_after": excess_after,
         "not_computable": diverged,
         "dropped_unstable": dropped,
-        "per_axis": per_axis,
+        "per_axis": _per_axis_shrink(
+            (result.heldout_stats, stats_after),
+            (rms_before, rms_after),
+            (fd_before, fd_after),
+            bool(terms),
+        ),
         **_shrink_by(
             held,
             gap_after,
             (fd_before, fd_after),
-            segments,
+            test.segments,
             result.noise,
             [float(b) for b in cfg.localize.bands],
         ),
