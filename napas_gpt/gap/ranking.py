@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.config import SignificanceSection
 from napas_gpt.gap.fit import (
@@ -139,6 +140,54 @@ class Ranking:
     nuisance: list[Candidate] = field(default_factory=list)
 
 
+def _heldout_gain(
+    pred: FloatArray, ref: FloatArray, heldout: PartData
+) -> tuple[float, FloatArray, float]:
+    """What the held-out prediction ``pred`` removes beyond ``ref``: the energy drop ``D``,
+    its per-axis drops ``D_a`` (6,) and its ``z`` (rule (1))."""
+    assert heldout.y is not None
+    ref_axes = np.sum((heldout.y - ref) ** 2, axis=0)
+    ssr_axes = np.sum((heldout.y - pred) ** 2, axis=0)
+    gain = float(ref_axes.sum() - ssr_axes.sum())
+    return gain, ref_axes - ssr_axes, z_score(gain, noise_product_var(pred - ref, heldout))
+
+
+def _significant_alone(
+    c: Candidate,
+    nl: dict[str, float],
+    fit_t: LinearFit,
+    heldout: PartData,
+    cache: dict,
+    *,
+    ss_h: float,
+    z_crit: float,
+) -> bool:
+    """Whether ``c`` fitted alone (from nothing) lowers the held-out energy by rule (1)."""
+    assert heldout.y is not None
+    plain = CandidateSet([c], [nl])
+    theta, _ = fit_t.solve(plain.blocks(fit_t.part, cache))
+    pred = predict_blocks(plain.blocks(heldout, cache), theta, heldout.n)
+    gain = ss_h - float(np.sum((heldout.y - pred) ** 2))
+    return bool(gain > 0 and z_score(gain, noise_product_var(pred, heldout)) > z_crit)
+
+
+def _per_axis_explained(
+    gain_axes: FloatArray,
+    delta: FloatArray,
+    gap_axes: FloatArray,
+    noise_std: FloatArray,
+    z_crit: float,
+) -> dict[str, float]:
+    """Per axis the candidate acts on (``delta``: its held-out prediction change), the
+    share ``100 D_a / max(E_a, D_a, z sigma_E,a)`` (%) of that axis' gap it removes."""
+    active = np.any(delta != 0, axis=0)
+    return {
+        a: _pct(gain_axes[i], max(gap_axes[i], gain_axes[i], z_crit * noise_std[i], 1e-300))
+        for i, a in enumerate(AXIS_NAMES)
+        if active[i]
+    }
+
+
 def rank_candidates(
     candidates: Sequence[Candidate],
     single_nl: dict[str, dict[str, float]],
@@ -173,23 +222,16 @@ def rank_candidates(
         th, ssr_t = fit_t.solve(model.blocks(train, cache))
         pred_h = predict_blocks(model.blocks(heldout, cache), th, heldout.n)
         ref_h = np.zeros_like(pred_h) if is_generic else pred0_h
-        ref_axes = np.sum((heldout.y - ref_h) ** 2, axis=0)
-        ssr_h_axes = np.sum((heldout.y - pred_h) ** 2, axis=0)
-        gain = float(ref_axes.sum() - ssr_h_axes.sum())
-        z = z_score(gain, noise_product_var(pred_h - ref_h, heldout))
+        gain, gain_axes, z = _heldout_gain(pred_h, ref_h, heldout)
         if not is_generic:
             # Also significant on its own (from nothing) qualifies it for the selection,
             # where it may replace the generic terms it explains with fewer parameters.
-            plain = CandidateSet([c], [nl])
-            th1, _ = fit_t.solve(plain.blocks(train, cache))
-            p1 = predict_blocks(plain.blocks(heldout, cache), th1, heldout.n)
-            gain1 = ss_h - float(np.sum((heldout.y - p1) ** 2))
-            plain_ok[c.name] = bool(
-                gain1 > 0 and z_score(gain1, noise_product_var(p1, heldout)) > z_crit
+            plain_ok[c.name] = _significant_alone(
+                c, nl, fit_t, heldout, cache, ss_h=ss_h, z_crit=z_crit
             )
             th = split_theta(th, model.blocks(train, cache))[-1]
             ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
-        singles.append((c, nl, th, ssr_t, gain, z, ref_axes - ssr_h_axes, pred_h - ref_h))
+        singles.append((c, nl, th, ssr_t, gain, z, gain_axes, pred_h - ref_h))
     # The held-out gap above the floor: the excess energy, but at least what the best
     # candidate removes (below the omnibus detection limit the excess estimate is noisier
     # than a good candidate's gain).
@@ -197,28 +239,23 @@ def rank_candidates(
     sigma_h = float(np.sqrt(np.sum(stats_h.noise_std**2)))
     gap_energy = max(ss_h - n_h, best_gain, z_crit * sigma_h, 1e-300)
     gap_axes = np.maximum(stats_h.excess(), 0.0)
-    rows = []
-    for c, nl, th, ssr_t, gain, z, gain_axes, pred_h in singles:
-        active = np.any(pred_h != 0, axis=0)
-        per_axis = {}
-        for i, a in enumerate(AXIS_NAMES):
-            if active[i]:
-                den = max(gap_axes[i], gain_axes[i], z_crit * stats_h.noise_std[i], 1e-300)
-                per_axis[a] = _pct(gain_axes[i], den)
-        rows.append(
-            RankRow(
-                effect=c.name,
-                kind=c.kind,
-                explained_heldout_pct=_pct(gain, gap_energy),
-                explained_heldout_total_pct=_pct(gain, ss_h),
-                explained_train_pct=_pct(ss_t - ssr_t, ss_t),
-                z_score=float(z),
-                significant=bool(z > z_crit),
-                params=c.parameters(th, nl),
-                per_axis_explained_pct=per_axis,
-                on_bound=nonlinear_on_bound(c, nl),
-            )
+    rows = [
+        RankRow(
+            effect=c.name,
+            kind=c.kind,
+            explained_heldout_pct=_pct(gain, gap_energy),
+            explained_heldout_total_pct=_pct(gain, ss_h),
+            explained_train_pct=_pct(ss_t - ssr_t, ss_t),
+            z_score=float(z),
+            significant=bool(z > z_crit),
+            params=c.parameters(th, nl),
+            per_axis_explained_pct=_per_axis_explained(
+                gain_axes, delta, gap_axes, stats_h.noise_std, z_crit
+            ),
+            on_bound=nonlinear_on_bound(c, nl),
         )
+        for c, nl, th, ssr_t, gain, z, gain_axes, delta in singles
+    ]
     rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
     bounded = {r.effect for r in rows if r.on_bound}
     alone_ok = {
