@@ -121,11 +121,6 @@ def generic_blocks(
     return CandidateSet(generic, [single_nl.get(c.name, {}) for c in generic]).blocks(part, cache)
 
 
-# --------------------------------------------------------------------------------------
-# Stage 2: every candidate alone, ranked on held-out data
-# --------------------------------------------------------------------------------------
-
-
 @dataclass
 class Ranking:
     """The single fits: ranking rows and the held-out energies they are measured against."""
@@ -172,17 +167,14 @@ def _significant_alone(
 
 
 def _per_axis_explained(
-    gain_axes: FloatArray,
-    delta: FloatArray,
-    gap_axes: FloatArray,
-    noise_std: FloatArray,
-    z_crit: float,
+    gain_axes: FloatArray, delta: FloatArray, stats_h: PartStats, z_crit: float
 ) -> dict[str, float]:
     """Per axis the candidate acts on (``delta``: its held-out prediction change), the
-    share ``100 D_a / max(E_a, D_a, z sigma_E,a)`` (%) of that axis' gap it removes."""
+    share ``100 D_a / max(E_a, D_a, z sigma_E,a)`` (%) of that axis' held-out gap."""
     active = np.any(delta != 0, axis=0)
+    gap_axes = np.maximum(stats_h.excess(), 0.0)
     return {
-        a: _pct(gain_axes[i], max(gap_axes[i], gain_axes[i], z_crit * noise_std[i], 1e-300))
+        a: _pct(gain_axes[i], max(gap_axes[i], gain_axes[i], z_crit * stats_h.noise_std[i], 1e-300))
         for i, a in enumerate(AXIS_NAMES)
         if active[i]
     }
@@ -238,7 +230,6 @@ def rank_candidates(
     best_gain = max((s[4] for s in singles if s[5] > z_crit), default=0.0)
     sigma_h = float(np.sqrt(np.sum(stats_h.noise_std**2)))
     gap_energy = max(ss_h - n_h, best_gain, z_crit * sigma_h, 1e-300)
-    gap_axes = np.maximum(stats_h.excess(), 0.0)
     rows = [
         RankRow(
             effect=c.name,
@@ -249,9 +240,7 @@ def rank_candidates(
             z_score=float(z),
             significant=bool(z > z_crit),
             params=c.parameters(th, nl),
-            per_axis_explained_pct=_per_axis_explained(
-                gain_axes, delta, gap_axes, stats_h.noise_std, z_crit
-            ),
+            per_axis_explained_pct=_per_axis_explained(gain_axes, delta, stats_h, z_crit),
             on_bound=nonlinear_on_bound(c, nl),
         )
         for c, nl, th, ssr_t, gain, z, gain_axes, delta in singles
