@@ -86,7 +86,7 @@ from napas_gpt.gap.bootstrap import (
     energy_interval,
     selection_frequency,
 )
-from napas_gpt.gap.config import AttributionSection, NoiseSection, section
+from napas_gpt.gap.config import AttributionSection, NoiseSection, SignificanceSection, section
 from napas_gpt.gap.fit import (
     CandidateSet,
     LinearFit,
@@ -331,58 +331,40 @@ def attribute(
     cache: dict = {}
     noise, single_nl = estimate_floors(candidates, train, heldout, cfg.noise, cache, test)
     test = heldout if test is None else test
+    parts = (train, heldout, test)
     ranking = rank_candidates(candidates, single_nl, train, heldout, sig, cache)
     selection = forward_select(candidates, single_nl, train, heldout, ranking, sig, cache)
     fitted, _ = final_fit(selection, train, heldout, cache)
     assert test.y is not None
-    z_crit, excess_min = float(sig.z_critical), float(sig.gap_excess_min)
     stats_test = part_stats(test.y, test)
     contrib = contributions(fitted, train, test, cache)
-    stage2 = _stage2(candidates, single_nl, fitted, contrib, (train, heldout, test), cfg, cache)
+    stage2 = _stage2(candidates, single_nl, fitted, contrib, parts, cfg, cache)
     if stage2 is not None:
         contrib = stage2.contributions
         fitted = fitted + stage2.fitted
-    rules = {
-        "z_critical": z_crit,
-        "gap_excess_min": excess_min,
-        "min_axis_share": float(sig.min_axis_share),
-        "min_explained": float(sig.min_explained),
-    }
+    rules = _verdict_rules(sig)
     verdicts = axis_verdicts(
         contrib, stats_test, **rules, unidentified=unidentified_effects(fitted)
     )
     by_name = {f.name: f for f in fitted}
-    selected = [by_name[n] for n in verdicts.selected]
-    partial = [by_name[n] for n in verdicts.partial]
     # The re-simulation adds the named effects and the generic terms: what the sim would
     # have to gain to match the machine (the generic part is reported, not asserted).
     final_res = stage2.test_residual if stage2 is not None else _residual(fitted, test, cache)
     uncertainty = _uncertainty(
-        candidates,
-        single_nl,
-        ranking,
-        selection,
-        verdicts,
-        train,
-        heldout,
-        test,
-        final_res,
-        cfg,
-        cache,
+        candidates, single_nl, ranking, selection, verdicts, parts, final_res, cfg, cache
     )
-    stats_t = ranking.stats_t
-    present_h = stats_test.present(z_crit, excess_min)
-    present_t = stats_t.present(z_crit, excess_min)
+    present_h = stats_test.present(rules["z_critical"], rules["gap_excess_min"])
+    present_t = ranking.stats_t.present(rules["z_critical"], rules["gap_excess_min"])
     return Attribution(
         top_effect=verdicts.top_effect,
-        selected=selected,
-        partial=partial,
+        selected=[by_name[n] for n in verdicts.selected],
+        partial=[by_name[n] for n in verdicts.partial],
         ranking=ranking.rows,
         steps=selection.steps + ([] if stage2 is None else stage2.steps),
         noise=noise,
         heldout_noise=test.noise_floor,
         heldout_stats=stats_test,
-        train_stats=stats_t,
+        train_stats=ranking.stats_t,
         gap_present_axes=[a for a, p, q in zip(AXIS_NAMES, present_h, present_t) if p or q],
         explained_pct=verdicts.explained_pct,
         decision=verdicts.decision,
@@ -400,6 +382,16 @@ def attribute(
         contributions=contrib,
         verdict_rules=rules,
     )
+
+
+def _verdict_rules(sig: SignificanceSection) -> dict[str, float]:
+    """The thresholds of the per-axis verdicts (:func:`axis_verdicts`' keywords)."""
+    return {
+        "z_critical": float(sig.z_critical),
+        "gap_excess_min": float(sig.gap_excess_min),
+        "min_axis_share": float(sig.min_axis_share),
+        "min_explained": float(sig.min_explained),
+    }
 
 
 def _residual(fitted: Sequence[FittedCandidate], part: PartData, cache: dict) -> FloatArray:
@@ -517,15 +509,14 @@ def _uncertainty(
     ranking: Ranking,
     selection: Selection,
     verdicts: Verdicts,
-    train: PartData,
-    heldout: PartData,
-    test: PartData,
+    parts: tuple[PartData, PartData, PartData],
     final_res: FloatArray,
     cfg: AttributionSection,
     cache: dict,
 ) -> dict[str, Any]:
     """Explained-share intervals, selection frequency and confusion pairs (module
-    :mod:`napas_gpt.gap.bootstrap`)."""
+    :mod:`napas_gpt.gap.bootstrap`) of the (training, held-out, test) ``parts``."""
+    train, heldout, test = parts
     boot, sig = cfg.bootstrap, cfg.significance
     accepted = [c.name for c in selection.candidates]
     runners = [
