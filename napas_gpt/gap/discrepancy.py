@@ -85,6 +85,7 @@ from dataclasses import asdict, dataclass
 import gpytorch
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from napas_gpt.arrays import FloatArray
 from napas_gpt.errors import NapasError
@@ -285,6 +286,56 @@ def _check(
     return u, r, u_test, r_test
 
 
+def _nested_subsample(
+    n: int, max_points: int, fit_points: int, seed: int
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The rows the posterior conditions on and, as indices into those, the rows the
+    hyperparameters are fitted on: one seeded permutation of ``n`` rows, its first
+    ``max_points`` and the first ``fit_points`` of those (nested; both in time order)."""
+    order = np.random.default_rng(seed).permutation(n)[:max_points]
+    keep = np.sort(order)
+    return keep, np.searchsorted(keep, np.sort(order[:fit_points]))
+
+
+def _fit_gp(
+    z: torch.Tensor,
+    y: torch.Tensor,
+    fit_rows: NDArray[np.intp],
+    z_test: torch.Tensor,
+    iterations: int,
+    label: str,
+) -> tuple[FloatArray, FloatArray, float]:
+    """Hyperparameters by Adam on the ``fit_rows``, posterior conditioned on all rows: its
+    mean at ``z_test``, the ARD lengthscales and the noise variance (standardised units).
+    A failed fit raises one line starting with ``label``."""
+    model = _DiscrepancyGP(z[fit_rows], y[fit_rows])
+    try:
+        with _single_thread():  # module docstring, "Threads"
+            _adam_loop(model, model.loss, iterations, LEARNING_RATE, label=label, progress=False)
+            model.z, model.y = z, y  # condition on all max_points rows
+            pred = model.predict(z_test).numpy()
+    except NapasError as err:
+        msg = str(err)
+        raise NapasError(msg if msg.startswith(label) else f"{label}: {msg}") from None
+    with torch.no_grad():
+        ell = model.covar_module.lengthscale.reshape(-1).numpy().copy()
+        return pred, ell, float(model.noise_variance())
+
+
+def _relevance(
+    ell: FloatArray, scale: FloatArray, active: NDArray[np.bool_], names: list[str]
+) -> tuple[dict[str, float], dict[str, float]]:
+    r"""Per feature, the relevance :math:`\rho_j = (1/\ell_j) / \sum_k (1/\ell_k)` and the
+    lengthscale in its own units :math:`\ell_j s_j` (``ell``: of the ``active`` features,
+    standardised); 0 and ``inf`` for the others (module docstring, "Relevance")."""
+    inv = 1.0 / ell
+    relevance, lengthscale = dict.fromkeys(names, 0.0), dict.fromkeys(names, math.inf)
+    for k, j in enumerate(np.flatnonzero(active)):
+        relevance[names[j]] = float(inv[k] / inv.sum())
+        lengthscale[names[j]] = float(ell[k] * scale[j])
+    return relevance, lengthscale
+
+
 def fit_discrepancy(
     features_train: np.ndarray,
     residual_train: np.ndarray,
@@ -329,20 +380,15 @@ def fit_discrepancy(
         axis, features_train, residual_train, features_test, residual_test, names,
         max_points, fit_points, iterations,
     )  # fmt: skip
-    # One seeded permutation: its first max_points rows are the subsample, the first
-    # fit_points of those the hyperparameter part (nested; both kept in time order).
-    order = np.random.default_rng(seed).permutation(len(u))[:max_points]
-    keep = np.sort(order)
-    fit_rows = np.searchsorted(keep, np.sort(order[:fit_points]))
+    keep, fit_rows = _nested_subsample(len(u), max_points, fit_points, seed)
     u, r = u[keep], r[keep]
     n = len(u)
     mu, s = u.mean(axis=0), u.std(axis=0)
     # Constant up to rounding (np.std of a constant column can be ~1e-18, not 0).
     active = s > 1e-10 * np.maximum(np.abs(mu), np.finfo(np.float64).tiny)
     r_mean, r_std = float(r.mean()), float(r.std())
-    zero = {k: 0.0 for k in names}
-    inf = {k: math.inf for k in names}
     if not active.any() or not r_std > 1e-12 * max(abs(r_mean), np.finfo(np.float64).tiny):
+        zero, inf = dict.fromkeys(names, 0.0), dict.fromkeys(names, math.inf)
         return DiscrepancyFit(
             axis, names, zero, inf, 0.0, n, 0, len(u_test), r_std, time.perf_counter() - t0
         )
@@ -350,28 +396,13 @@ def fit_discrepancy(
     def to_z(a: FloatArray) -> torch.Tensor:
         return torch.as_tensor((a[:, active] - mu[active]) / s[active], dtype=DTYPE)
 
-    z, y = to_z(u), torch.as_tensor((r - r_mean) / r_std, dtype=DTYPE)
-    model = _DiscrepancyGP(z[fit_rows], y[fit_rows])
+    y = torch.as_tensor((r - r_mean) / r_std, dtype=DTYPE)
     label = f"discrepancy model ({axis})"
-    try:
-        with _single_thread():  # module docstring, "Threads"
-            _adam_loop(model, model.loss, iterations, LEARNING_RATE, label=label, progress=False)
-            model.z, model.y = z, y  # condition on all max_points rows
-            pred = model.predict(to_z(u_test)).numpy() * r_std + r_mean
-    except NapasError as err:
-        msg = str(err)
-        raise NapasError(msg if msg.startswith(label) else f"{label}: {msg}") from None
-
+    pred, ell, noise_var = _fit_gp(to_z(u), y, fit_rows, to_z(u_test), iterations, label)
+    pred = pred * r_std + r_mean
     ss = float(np.sum((r_test - r_test.mean()) ** 2))
     explained = 100.0 * (1.0 - float(np.sum((r_test - pred) ** 2)) / ss) if ss > 0 else 0.0
-    with torch.no_grad():
-        ell = model.covar_module.lengthscale.reshape(-1).numpy().copy()
-        noise_std = math.sqrt(float(model.noise_variance())) * r_std
-    inv = 1.0 / ell
-    relevance, lengthscale = dict(zero), dict(inf)
-    for k, j in enumerate(np.flatnonzero(active)):
-        relevance[names[j]] = float(inv[k] / inv.sum())
-        lengthscale[names[j]] = float(ell[k] * s[j])
+    relevance, lengthscale = _relevance(ell, s, active, names)
     return DiscrepancyFit(
         axis=axis,
         features=names,
@@ -381,7 +412,7 @@ def fit_discrepancy(
         n_train=n,
         n_fit=len(fit_rows),
         n_test=len(u_test),
-        noise_std=noise_std,
+        noise_std=math.sqrt(noise_var) * r_std,
         seconds=time.perf_counter() - t0,
     )
 
