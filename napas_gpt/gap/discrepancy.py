@@ -37,23 +37,15 @@ Subsets
     samples are strongly autocorrelated, and a contiguous block would cover one motion
     only (one position range, one time range), so neither relevance nor the test score
     would mean anything. The hyperparameters are fitted on a random ``fit_points``-row
-    part of that subsample (default 500) and the posterior mean then conditions on all
-    ``max_points`` rows with them. An Adam step (Cholesky plus inverse, :math:`O(N^3)`)
-    took 0.013, 0.05 and 0.3 s of CPU at 500, 1000 and 2000 rows (one core of the
-    development host), and the whole default fit (60 steps, 2000-row posterior, 6000 test
-    rows) 1.2 s of CPU against 3.8 s with ``fit_points=1000`` and 23 s with 2000. The
-    likelihood's optimum moves little with the subset size (the warm start of
-    :class:`napas_gpt.gp.train.TrainConfig` rests on the same observation): on synthetic
-    residuals the 2000-row test score with 500-row hyperparameters was within 0.1 point
-    of the all-2000 fit for an x-dependent one and 7 points higher for a t-dependent one,
-    with the same top feature.
+    part of that subsample (default 500, a 64th of the cost per step of 2000 rows) and
+    the posterior mean then conditions on all ``max_points`` rows with them: the
+    likelihood's optimum and the top feature move little with the subset size (the warm
+    start of :class:`napas_gpt.gp.train.TrainConfig` rests on the same observation).
 
 Threads
     The fit runs on one torch thread (restored afterwards), as the inducing-point screen
-    of :mod:`napas_gpt.gp.selection` does: on the shared 2-core development host (load
-    ~6) a fit with ``fit_points=1000`` took 7.3 s wall on one thread against 21-60 s on
-    two, whose threads wait on each other (an idle machine may gain from a second
-    thread: not measured).
+    of :mod:`napas_gpt.gp.selection` does: on a shared, loaded machine the threads of
+    these small products wait on each other more than they gain.
 
 Relevance
     In standardised units the inverse lengthscale :math:`1/\ell_j` is the sensitivity

@@ -147,21 +147,10 @@ def _heldout_gain(
     return gain, ref_axes - ssr_axes, z_score(gain, noise_product_var(pred - ref, heldout))
 
 
-def _significant_alone(
-    c: Candidate,
-    nl: dict[str, float],
-    fit_t: LinearFit,
-    heldout: PartData,
-    cache: dict,
-    *,
-    ss_h: float,
-    z_crit: float,
-) -> bool:
-    """Whether ``c`` fitted alone (from nothing) lowers the held-out energy by rule (1)."""
+def _significant_alone(pred: FloatArray, heldout: PartData, ss_h: float, z_crit: float) -> bool:
+    """Whether the held-out prediction ``pred`` of a candidate fitted alone (from nothing)
+    lowers the held-out energy ``ss_h`` by rule (1)."""
     assert heldout.y is not None
-    plain = CandidateSet([c], [nl])
-    theta, _ = fit_t.solve(plain.blocks(fit_t.part, cache))
-    pred = predict_blocks(plain.blocks(heldout, cache), theta, heldout.n)
     gain = ss_h - float(np.sum((heldout.y - pred) ** 2))
     return bool(gain > 0 and z_score(gain, noise_product_var(pred, heldout)) > z_crit)
 
@@ -218,9 +207,10 @@ def rank_candidates(
         if not is_generic:
             # Also significant on its own (from nothing) qualifies it for the selection,
             # where it may replace the generic terms it explains with fewer parameters.
-            plain_ok[c.name] = _significant_alone(
-                c, nl, fit_t, heldout, cache, ss_h=ss_h, z_crit=z_crit
-            )
+            plain = CandidateSet([c], [nl])
+            th1, _ = fit_t.solve(plain.blocks(train, cache))
+            p1 = predict_blocks(plain.blocks(heldout, cache), th1, heldout.n)
+            plain_ok[c.name] = _significant_alone(p1, heldout, ss_h, z_crit)
             th = split_theta(th, model.blocks(train, cache))[-1]
             ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
         singles.append((c, nl, th, ssr_t, gain, z, gain_axes, pred_h - ref_h))

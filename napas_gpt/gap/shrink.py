@@ -28,10 +28,6 @@ from napas_gpt.gap.sim_model import SimModel, resimulate
 from napas_gpt.gap.terms import FittedCandidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import GENERIC_KIND
 
-# --------------------------------------------------------------------------------------
-# Stage 4: how far the gap shrinks on the held-out log
-# --------------------------------------------------------------------------------------
-
 __all__ = ["Shrink", "shrink"]
 
 

@@ -203,18 +203,6 @@ def _left_before_each_term(
     return np.maximum(before - stats.noise[None, :], z_critical * stats.noise_std[None, :])
 
 
-def _significant_on_axis(
-    contrib: Contributions, a: int, left: FloatArray, z_critical: float, min_axis_share: float
-) -> list[int]:
-    """Indices of the terms significant on axis ``a``: ``z_{k,a} > z_critical`` and
-    ``g_{k,a} >= min_axis_share L_{k,a}`` (``left``: :func:`_left_before_each_term`)."""
-    return [
-        i
-        for i in range(len(contrib.names))
-        if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
-    ]
-
-
 def _top_level(
     contrib: Contributions, per_axis: dict[str, AxisVerdict], gains: FloatArray, energy: FloatArray
 ) -> Verdicts:
@@ -271,7 +259,11 @@ def axis_verdicts(
     left = _left_before_each_term(contrib, stats, z_critical)
     per_axis: dict[str, AxisVerdict] = {}
     for a, axis in enumerate(AXIS_NAMES):
-        significant = _significant_on_axis(contrib, a, left, z_critical, min_axis_share)
+        significant = [
+            i
+            for i in range(len(contrib.names))
+            if contrib.z[i, a] > z_critical and contrib.gain[i, a] >= min_axis_share * left[i, a]
+        ]
         effects = [
             contrib.names[i]
             for i in significant
