@@ -179,7 +179,8 @@ def _local_map_finding(axis: str, result: Attribution, share: float) -> dict[str
 def _per_axis(verdicts: Verdicts) -> dict[str, dict[str, Any]]:
     """The per-axis verdicts, each with ``gap_share_pct``: its share of the gap energy that
     the pooled figures are weighted by (the axes whose verdict is not ``none``)."""
-    pooled = {a for a, v in verdicts.per_axis.items() if v.verdict != "none"}
+    # A list, in axis order: a set would sum in hash order, which changes between processes.
+    pooled = [a for a, v in verdicts.per_axis.items() if v.verdict != "none"]
     total = max(sum(verdicts.per_axis[a].gap_energy for a in pooled), 1e-300)
     return {
         a: v.to_dict() | {"gap_share_pct": 100.0 * v.gap_energy / total if a in pooled else 0.0}

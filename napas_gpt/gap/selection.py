@@ -142,23 +142,18 @@ class Attribution:
     ranking: list[RankRow]
     steps: list[dict[str, Any]]
     noise: NoiseModel
+    #: The test part's noise floor and stats (the reported figures' data).
     heldout_noise: NoiseModel
     heldout_stats: PartStats
-    train_stats: PartStats
     gap_present_axes: list[str]
     explained_pct: float
     decision: str
-    final_heldout_residual: FloatArray
     heldout_gap_energy: float = 0.0
-    heldout_selected_gain: float = 0.0
     settings: dict[str, Any] = field(default_factory=dict)
     #: Per-axis verdicts on the test part (:mod:`napas_gpt.gap.verdict`).
     verdicts: Verdicts | None = None
     #: Every term the selection accepted (named and generic), fitted, in order.
     accepted: list[FittedCandidate] = field(default_factory=list)
-    #: The test part's stats and noise floor (the reported figures' data).
-    test_stats: PartStats | None = None
-    test_noise: NoiseModel | None = None
     #: Every candidate's nonlinear parameters fitted alone (training part).
     single_nonlinear: dict[str, dict[str, float]] = field(default_factory=dict)
     #: Block-bootstrap intervals, selection frequency, confusion pairs (:mod:`.bootstrap`).
@@ -364,18 +359,13 @@ def attribute(
         noise=noise,
         heldout_noise=test.noise_floor,
         heldout_stats=stats_test,
-        train_stats=ranking.stats_t,
         gap_present_axes=[a for a, p, q in zip(AXIS_NAMES, present_h, present_t) if p or q],
         explained_pct=verdicts.explained_pct,
         decision=verdicts.decision,
-        final_heldout_residual=final_res,
         heldout_gap_energy=verdicts.gap_energy,
-        heldout_selected_gain=float(np.maximum(contrib.gain, 0.0).sum()),
         settings=_settings(cfg, noise),
         verdicts=verdicts,
         accepted=fitted,
-        test_stats=stats_test,
-        test_noise=test.noise_floor,
         single_nonlinear=single_nl,
         uncertainty=uncertainty,
         local_map={} if stage2 is None else stage2.findings,
@@ -435,10 +425,9 @@ def rejudge(
     from them are judged again on the same test-part contributions."""
     if not rejected or result.verdicts is None or result.contributions is None:
         return result
-    assert result.test_stats is not None
     verdicts = axis_verdicts(
         result.contributions,
-        result.test_stats,
+        result.heldout_stats,
         **result.verdict_rules,
         unidentified=unidentified_effects(result.accepted),
         off_axes=rejected,
