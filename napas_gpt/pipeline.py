@@ -112,55 +112,54 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
     }
 
 
-def ablation_section(
-    report: Report, cfg: DictConfig, data_path: Path, out: Path, ds: GridDataset
-) -> list[dict[str, Any]]:
-    def exact_run(kernel: str, n_train: int | None = None) -> dict[str, Any]:
-        data = {"path": str(data_path)}
-        name = f"kernel={kernel}"
-        if n_train is not None:
-            data["n_train"] = int(n_train)
-            name += f",n_train={n_train}"
-        run_cfg = OmegaConf.merge(
-            cfg, {"kernel": {"name": kernel}, "data": data, "model": {"name": "exact"}}
-        )
-        return train_and_export(run_cfg, out / "ablation" / name)
+KERNEL_TABLE_COLUMNS = (
+    "kernel",
+    "n_hyper",
+    "bfr_val",
+    "paper_bfr",
+    "rmse_val",
+    "nll",
+    "fit_seconds",
+    "iterations",
+    "converged",
+)
 
-    rows = [exact_run(kernel) for kernel in cfg.ablation.kernels]
-    # The same kernels on fewer training points (same split, validation repetition).
-    small_rows = [
-        exact_run(kernel, n_train)
-        for n_train in cfg.ablation.get("data_sizes") or []
-        for kernel in cfg.ablation.kernels
-    ]
-    write_tables(rows + small_rows, ABLATION_COLUMNS, out / "ablation_summary")
-    truth = _twin_truth(ds)
-    true_ceiling = None
-    if truth.get("force_noise"):
-        val = ds.y[ds.experiment == rows[0]["val_experiment"]]
-        true_ceiling = 100.0 * (1.0 - float(truth["force_noise"]) / float(np.std(val)))
-    figures.plot_ablation(
-        rows,
-        out / "fig_ablation.png",
-        ceiling=true_ceiling if true_ceiling else rows[0]["bfr_ceiling"],
+
+def _exact_run(
+    cfg: DictConfig, data_path: Path, out: Path, kernel: str, n_train: int | None = None
+) -> dict[str, Any]:
+    """One exact GP of ``kernel`` (on ``n_train`` training points, default all), trained
+    and exported into ``out/ablation/kernel=<kernel>[,n_train=<n>]``: its metrics row."""
+    data = {"path": str(data_path)}
+    name = f"kernel={kernel}"
+    if n_train is not None:
+        data["n_train"] = int(n_train)
+        name += f",n_train={n_train}"
+    run_cfg = OmegaConf.merge(
+        cfg, {"kernel": {"name": kernel}, "data": data, "model": {"name": "exact"}}
     )
+    return train_and_export(run_cfg, out / "ablation" / name)
+
+
+def _true_ceiling(ds: GridDataset, val_experiment: Any) -> float | None:
+    """The BFR ceiling 100 (1 - sigma_e / sigma_y) [%] on the held-out repetition with the
+    twin's true measurement noise sigma_e (ground truth; None without it)."""
+    truth = _twin_truth(ds)
+    if not truth.get("force_noise"):
+        return None
+    val = ds.y[ds.experiment == val_experiment]
+    return 100.0 * (1.0 - float(truth["force_noise"]) / float(np.std(val)))
+
+
+def _kernel_comparison(
+    rows: list[dict[str, Any]], true_ceiling: float | None, true_noise: Any
+) -> str:
+    """Report text: the full-size ablation beside paper Table 1, its noise ceilings, the
+    best kernel and its margin over the plain RBF."""
     best = max(rows, key=lambda r: r["bfr_val"])
     by_kernel = {r["kernel"]: r for r in rows}
     table_rows = [{**r, "paper_bfr": PAPER_TABLE1_BFR.get(r["kernel"])} for r in rows]
-    text = markdown_table(
-        table_rows,
-        (
-            "kernel",
-            "n_hyper",
-            "bfr_val",
-            "paper_bfr",
-            "rmse_val",
-            "nll",
-            "fit_seconds",
-            "iterations",
-            "converged",
-        ),
-    )
+    text = markdown_table(table_rows, KERNEL_TABLE_COLUMNS)
     text += (
         f"\nBFR ceiling 100 (1 - sigma_e / sigma_y) on the held-out repetition: "
         f"{rows[0]['bfr_ceiling']:.2f} % with sigma_e estimated from repetition differences "
@@ -168,7 +167,7 @@ def ablation_section(
         f"repetitions, so it under-states the ceiling)"
     )
     if true_ceiling:
-        text += f", {true_ceiling:.2f} % with the twin's true measurement noise {truth['force_noise']} N"
+        text += f", {true_ceiling:.2f} % with the twin's true measurement noise {true_noise} N"
     text += (
         f".\n\nBest kernel: **{best['kernel']}** at {best['bfr_val']:.2f} % "
         f"(N={best['n_train']}). The held-out repetition has its own air-mount offsets, so a "
@@ -180,24 +179,32 @@ def ablation_section(
             f" Margin over the plain RBF: {margin:.2f} points at N={best['n_train']} "
             "(paper: 8.2 points on the machine)."
         )
-    if small_rows:
-        figures.plot_bfr_vs_training_size(rows + small_rows, out / "fig_ablation_size.png")
-        sizes = sorted({r["n_train"] for r in small_rows} | {r["n_train"] for r in rows})
-        table = {
-            k: {r["n_train"]: r["bfr_val"] for r in rows + small_rows if r["kernel"] == k}
-            for k in by_kernel
-        }
-        text += "\n\n| kernel | " + " | ".join(f"BFR % at N={n}" for n in sizes) + " |\n"
-        text += "|---|" + "---:|" * len(sizes) + "\n"
-        for k, vals in table.items():
-            text += (
-                f"| {k} | "
-                + " | ".join(f"{vals[n]:.2f}" if n in vals else "-" for n in sizes)
-                + " |\n"
-            )
+    return text
+
+
+def _bfr_by_size_table(rows: list[dict[str, Any]], small_rows: list[dict[str, Any]]) -> str:
+    """Markdown: the held-out BFR [%] of each kernel of the full-size ``rows`` (a row) at
+    each training-set size N of them and ``small_rows`` (a column; ``-``: not run)."""
+    kernels = dict.fromkeys(r["kernel"] for r in rows)
+    rows = rows + small_rows
+    sizes = sorted({r["n_train"] for r in rows})
+    table = {k: {r["n_train"]: r["bfr_val"] for r in rows if r["kernel"] == k} for k in kernels}
+    text = "\n\n| kernel | " + " | ".join(f"BFR % at N={n}" for n in sizes) + " |\n"
+    text += "|---|" + "---:|" * len(sizes) + "\n"
+    for k, vals in table.items():
+        text += (
+            f"| {k} | " + " | ".join(f"{vals[n]:.2f}" if n in vals else "-" for n in sizes) + " |\n"
+        )
+    return text
+
+
+def _why_the_kernels_differ(rows: list[dict[str, Any]]) -> str:
+    """Report text: why the periodic kernel leads on the twin where the data are sparse,
+    with the plain RBF's fitted lengthscales [mm] beside the FFT pitch [mm] where known."""
+    by_kernel = {r["kernel"]: r for r in rows}
     rbf_scale = by_kernel.get("rbf", {}).get("hyperparameters", {}).get("rbf_lengthscale_physical")
     pitch = rows[0].get("pitch_fft_m")
-    text += (
+    text = (
         "\nWhat makes the difference on the twin: its disturbance is dominated by the magnet-pitch "
         "ripple, whose amplitude the smooth magnet-inconsistency field modulates. RBF x Periodic "
         "describes exactly that (a periodic shape with a slowly varying amplitude) and shares the "
@@ -209,7 +216,7 @@ def ablation_section(
             f" (here {1e3 * rbf_scale[0]:.1f} / {1e3 * rbf_scale[1]:.1f} mm in x / y against a "
             f"{1e3 * pitch:.1f} mm pitch)"
         )
-    text += (
+    return text + (
         ". On the paper's dense grid (2 mm step, ~13 points per pitch, five repetitions) it can, so at "
         "full size the kernels end up close; the periodic structure pays where the data are sparse "
         "(the table above: fewer training points). The twin is calibrated to the physics (pitch, "
@@ -218,6 +225,30 @@ def ablation_section(
         "The linear term adds little because the tilt trend is small and an RBF also fits a linear "
         "trend over the stroke (as the paper observes)."
     )
+
+
+def ablation_section(
+    report: Report, cfg: DictConfig, data_path: Path, out: Path, ds: GridDataset
+) -> list[dict[str, Any]]:
+    """Paper Table 1 on the twin: an exact GP per ``ablation.kernels`` on the full training
+    set and on each ``ablation.data_sizes`` N, then the ablation from gpytorch's default
+    start (:func:`_init_sensitivity`): the report section, and the full-size rows."""
+    rows = [_exact_run(cfg, data_path, out, kernel) for kernel in cfg.ablation.kernels]
+    # The same kernels on fewer training points (same split, validation repetition).
+    small_rows = [
+        _exact_run(cfg, data_path, out, kernel, n_train)
+        for n_train in cfg.ablation.get("data_sizes") or []
+        for kernel in cfg.ablation.kernels
+    ]
+    write_tables(rows + small_rows, ABLATION_COLUMNS, out / "ablation_summary")
+    true_ceiling = _true_ceiling(ds, rows[0]["val_experiment"])
+    ceiling = true_ceiling or rows[0]["bfr_ceiling"]
+    figures.plot_ablation(rows, out / "fig_ablation.png", ceiling=ceiling)
+    text = _kernel_comparison(rows, true_ceiling, _twin_truth(ds).get("force_noise"))
+    if small_rows:
+        figures.plot_bfr_vs_training_size(rows + small_rows, out / "fig_ablation_size.png")
+        text += _bfr_by_size_table(rows, small_rows)
+    text += _why_the_kernels_differ(rows)
     text += _init_sensitivity(cfg, data_path, out, rows + small_rows)
     report.section("3. Kernel ablation (paper Table 1)", text)
     report.figure(out / "fig_ablation.png", "Held-out BFR per kernel (dashed: noise ceiling)")
