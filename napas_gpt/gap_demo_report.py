@@ -129,6 +129,64 @@ def _parameter_lines(result: GapReport, cfg: DictConfig, withheld: list[str]) ->
     return lines
 
 
+GAP_FIGURES = (
+    ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
+    ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
+    ("gap_discrepancy.png", "Discrepancy GP: the motion signals the unexplained gap depends on"),
+)
+
+
+def _judge(result: GapReport, withheld: list[str]) -> tuple[str, bool, list[str]]:
+    """The diagnosis against what was withheld: the expected answer (the withheld effects
+    joined by ``+``), whether the top effect is right (several withheld: all of them
+    selected) and the selected effects that were not withheld."""
+    expected = "+".join(withheld) if withheld else "none"
+    top_correct = result.top_effect == (withheld[0] if len(withheld) == 1 else expected) or (
+        len(withheld) > 1 and set(withheld) <= set(result.selected)
+    )
+    return expected, top_correct, [e for e in result.selected if e not in withheld]
+
+
+def _diagnosis_lines(
+    result: GapReport,
+    logs: dict[str, Any],
+    trajectories: dict[str, TrajectoryConfig],
+    withheld: list[str],
+) -> list[str]:
+    """The "real" logs and the sim, what was withheld beside what the diagnosis found, and
+    the held-out gap shrink (with its bootstrap interval where there is one)."""
+    expected, top_correct, extra = _judge(result, withheld)
+    found = "+".join(result.selected) if result.selected else result.top_effect
+    ci = result.details.get("bootstrap", {}).get("shrink_ci")
+    return [
+        f'- "real" logs: the twin with `{", ".join(withheld) or "nothing"}` switched on '
+        f"(the grid experiments, being quasi-static, could not show it), flying the exported GP "
+        f"feedforward; training trajectory {logs['train'].t[-1]:.1f} s at "
+        f"{1e3 * trajectories['train'].vmax:.0f} mm/s, held-out trajectory (another path) "
+        f"{logs['heldout'].t[-1]:.1f} s at {1e3 * trajectories['heldout'].vmax:.0f} mm/s",
+        "- sim: nominal rigid body and controller, the exported predictor as its learned static model; "
+        "the diagnosis reads only the logs and the predictor file",
+        f"- withheld: `{expected}`; diagnosis: top effect `{result.top_effect}` "
+        f"({'correct' if top_correct else 'NOT the withheld effect'}), selected `{found}`"
+        + (
+            f"; the extra `{', '.join(extra)}` is a gap of the sim's own learned model (the "
+            "GP's residual), which the diagnosis rightly reports: it is there in these logs"
+            if top_correct and extra
+            else ""
+        ),
+        f"- held-out gap shrink after adding the accepted terms: {result.shrink_text}"
+        + (f" (90 % CI {ci[0]:.1f} - {ci[1]:.1f} %)" if ci else ""),
+    ]
+
+
+def _ranking_table(result: GapReport) -> str:
+    """Markdown: each candidate's share of the held-out gap [%] and its significance."""
+    return "| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n" + "\n".join(
+        f"| {r['effect']} | {r['explained_heldout_pct']:.1f} | {'yes' if r.get('significant') else 'no'} |"
+        for r in result.ranking
+    )
+
+
 def gap_section(
     report: Report, cfg: DictConfig, predictor: Path, out: Path, spec_path: Path | None = None
 ) -> dict[str, Any]:
@@ -155,42 +213,9 @@ def gap_section(
     gap_cfg = OmegaConf.merge(cfg.gap, {"sim": {"predictor": str(predictor)}})
     result = diagnose(logs["train"], logs["heldout"], gap_cfg)
     write_report(result, gap_out)
-    expected = "+".join(withheld) if withheld else "none"
-    found = "+".join(result.selected) if result.selected else result.top_effect
-    top_correct = result.top_effect == (withheld[0] if len(withheld) == 1 else expected) or (
-        len(withheld) > 1 and set(withheld) <= set(result.selected)
-    )
-    extra = [e for e in result.selected if e not in withheld]
-    ranking = "\n".join(
-        f"| {r['effect']} | {r['explained_heldout_pct']:.1f} | {'yes' if r.get('significant') else 'no'} |"
-        for r in result.ranking
-    )
     per_axis = result.details.get("shrink", {}).get("per_axis", {})
-    present = result.details.get("gap_present_axes", [])
-    lines = [
-        f'- "real" logs: the twin with `{", ".join(withheld) or "nothing"}` switched on '
-        f"(the grid experiments, being quasi-static, could not show it), flying the exported GP "
-        f"feedforward; training trajectory {logs['train'].t[-1]:.1f} s at "
-        f"{1e3 * trajectories['train'].vmax:.0f} mm/s, held-out trajectory (another path) "
-        f"{logs['heldout'].t[-1]:.1f} s at {1e3 * trajectories['heldout'].vmax:.0f} mm/s",
-        "- sim: nominal rigid body and controller, the exported predictor as its learned static model; "
-        "the diagnosis reads only the logs and the predictor file",
-        f"- withheld: `{expected}`; diagnosis: top effect `{result.top_effect}` "
-        f"({'correct' if top_correct else 'NOT the withheld effect'}), selected `{found}`"
-        + (
-            f"; the extra `{', '.join(extra)}` is a gap of the sim's own learned model (the "
-            "GP's residual), which the diagnosis rightly reports: it is there in these logs"
-            if top_correct and extra
-            else ""
-        ),
-        f"- held-out gap shrink after adding the accepted terms: {result.shrink_text}"
-        + (
-            f" (90 % CI {ci[0]:.1f} - {ci[1]:.1f} %)"
-            if (ci := result.details.get("bootstrap", {}).get("shrink_ci"))
-            else ""
-        ),
-    ]
-    lines += _axis_lines(per_axis, present)
+    lines = _diagnosis_lines(result, logs, trajectories, withheld)
+    lines += _axis_lines(per_axis, result.details.get("gap_present_axes", []))
     closed: dict[str, Any] = {}
     if spec_path is not None and (result.selected or result.details.get("partial")):
         more, closed = close_the_loop(
@@ -208,8 +233,8 @@ def gap_section(
     lines += _parameter_lines(result, cfg, withheld)
     text = (
         "\n".join(lines)
-        + "\n\n| candidate | held-out gap explained % | significant |\n|---|---:|:-:|\n"
-        + ranking
+        + "\n\n"
+        + _ranking_table(result)
         + "\n"
         + verdict_markdown(result)
         + "\n\nFull diagnosis: [gap/gap_report.md](gap/gap_report.md); logs `gap/log_train.npz`, "
@@ -218,16 +243,10 @@ def gap_section(
         f"sim.predictor={Path(predictor).resolve()}` repeats it."
     )
     report.section("7. Sim-to-real gap diagnosis", text)
-    for name, caption in (
-        ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
-        ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
-        (
-            "gap_discrepancy.png",
-            "Discrepancy GP: the motion signals the unexplained gap depends on",
-        ),
-    ):
+    for name, caption in GAP_FIGURES:
         if (gap_out / name).is_file():
             report.figure(gap_out / name, caption)
+    expected, top_correct, extra = _judge(result, withheld)
     return {
         "expected": expected,
         "top_effect": result.top_effect,
