@@ -27,7 +27,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.constants import AXIS_NAMES, PAPER_FLOWN_BFR
 from napas_gpt.data.log import ClosedLoopLog, load_log, save_log
-from napas_gpt.export.compensation import CompensationTable, reference_compensation
+from napas_gpt.export.compensation import (
+    CompensationSpec,
+    CompensationTable,
+    reference_compensation,
+)
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.export.spec import load_spec
 from napas_gpt.gap import diagnose, write_report
@@ -143,6 +147,33 @@ def simulation_section(
     return metrics
 
 
+def _logs_line(
+    variant: str,
+    flown: ClosedLoopLog,
+    real: ClosedLoopLog,
+    heldout: ClosedLoopLog,
+    heldout_vmax: float,
+    predictor: Path,
+    loop_effects: list[str],
+) -> str:
+    """The report line on what the diagnosis read: the validation's own run of ``variant``
+    (``real``: all of ``flown`` or its window), the held-out flight at ``heldout_vmax``
+    [m/s], the sim's learned static model and the machine's loop effects."""
+    return (
+        f"- real log: this validation's own `{variant}` run (`sim/log_{variant}.npz`, "
+        + (
+            f"{real.t[-1] - real.t[0]:.0f} s"
+            if real is flown
+            else f"its {real.t[0]:.0f}..{real.t[-1]:.0f} s: `validation.diagnosis.window_s`"
+        )
+        + "); held-out: another path on the same machine and GP "
+        f"(`sim/gap/log_heldout.npz`, {heldout.t[-1]:.0f} s at "
+        f"{1e3 * heldout_vmax:.1f} mm/s); sim: the nominal rigid body and controller "
+        f"with `{predictor.name}` as its learned static model. The machine's loop effects: "
+        f"{', '.join(loop_effects)}."
+    )
+
+
 def validation_diagnosis(
     report: Report,
     cfg: DictConfig,
@@ -161,9 +192,8 @@ def validation_diagnosis(
     vcfg = machine_config(cfg)
     gap_out = out / "sim" / "gap"
     flown = load_log(out / "sim" / f"log_{variant}.npz")
-    real = flown
-    if dcfg.get("window_s") is not None:
-        real = flown.window(*(float(t) for t in dcfg.window_s))
+    window = dcfg.get("window_s")
+    real = flown if window is None else flown.window(*(float(t) for t in window))
     heldout_traj = config_section(dcfg, "heldout", TrajectoryConfig, "validation.diagnosis.heldout")
     heldout = simulate_logs(vcfg, {"heldout": heldout_traj}, predictor, seed=int(dcfg.seed))[
         "heldout"
@@ -172,18 +202,9 @@ def validation_diagnosis(
     gap_cfg = OmegaConf.merge(cfg.gap, {"sim": {"predictor": str(predictor)}})
     result = diagnose(real, heldout, gap_cfg)
     write_report(result, gap_out)
+    loop_effects = validation["enabled_loop_effects"]
     lines = [
-        f"- real log: this validation's own `{variant}` run (`sim/log_{variant}.npz`, "
-        + (
-            f"{real.t[-1] - real.t[0]:.0f} s"
-            if real is flown
-            else f"its {real.t[0]:.0f}..{real.t[-1]:.0f} s: `validation.diagnosis.window_s`"
-        )
-        + "); held-out: another path on the same machine and GP "
-        f"(`sim/gap/log_heldout.npz`, {heldout.t[-1]:.0f} s at "
-        f"{1e3 * heldout_traj.vmax:.1f} mm/s); sim: the nominal rigid body and controller "
-        f"with `{predictor.name}` as its learned static model. The machine's loop effects: "
-        f"{', '.join(validation['enabled_loop_effects'])}.",
+        _logs_line(variant, flown, real, heldout, heldout_traj.vmax, predictor, loop_effects),
         f"- diagnosis: top effect `{result.top_effect}`, selected "
         f"`{'+'.join(result.selected) or 'none'}`, held-out gap shrink {result.shrink_text}",
     ]
@@ -345,6 +366,45 @@ def _table_lines(fits: dict[str, Any], heldout_ood: float | None) -> list[str]:
     return lines
 
 
+def _nothing_compensable_line(comp: CompensationSpec) -> str:
+    """The report line where the diagnosis names no effect a feedforward compensates."""
+    return (
+        "- compensation: the diagnosis names no effect a feedforward can compensate"
+        + (
+            " (not compensable: "
+            + ", ".join(f"{n['effect']} ({n['reason']})" for n in comp.not_compensable)
+            + ")"
+            if comp.not_compensable
+            else ""
+        )
+        + ", so GP + compensation is the GP alone; what is left on z is the flown "
+        "predictor's own map error, which only a better map removes (the deployed GP above)."
+    )
+
+
+def _compensated_line(comp: CompensationSpec, flown: dict[str, Any], share: float | None) -> str:
+    """The report line of the compensated flight: the z error of none, the GP alone, GP +
+    compensation and the oracle [um] with their reductions [%], the share of the oracle's
+    reduction that GP + compensation reaches [%], and the in-plane x / y errors [um]."""
+    return (
+        f"- compensation ({len(comp.terms)} terms, {len(comp.tables)} tables, "
+        "`sim/gap/compensated/predictor.pt`; in C `napas_ff_compensation()` in "
+        "`sim/gap/compensated/napas_ff.h`), flown again on the validation trajectory with "
+        f"its noise and air-mount motion: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
+        f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
+        f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "
+        f"(the true map and every true loop effect compensated) {_um(flown['l2_oracle'])} "
+        f"({flown['reduction_l2_oracle_pct']:.1f} %). GP + compensation reaches "
+        + ("-" if share is None else f"{share:.0f} %")
+        + " of the oracle's reduction (target >= 80 %), "
+        f"{flown['reduction_l2_comp_pct'] - flown['reduction_l2_gp_pct']:+.1f} points on the "
+        "GP alone (target >= +20). In-plane error l2/sqrt(N) x / y: GP alone "
+        f"{_um(flown['l2_x_gp'])} / {_um(flown['l2_y_gp'])}, GP + compensation "
+        f"{_um(flown['l2_x_comp'])} / {_um(flown['l2_y_comp'])}, oracle "
+        f"{_um(flown['l2_x_oracle'])} / {_um(flown['l2_y_oracle'])}."
+    )
+
+
 def _compensate(
     cfg: DictConfig,
     vcfg: DictConfig,
@@ -367,7 +427,6 @@ def _compensate(
     shared noise).
     """
     dcfg = cfg.validation.diagnosis
-    variant = str(dcfg.variant)
     flown_log, heldout = logs
     signals = log_reference_signals(flown_log)
     trajectory = config_section(cfg, "trajectory", TrajectoryConfig)
@@ -391,18 +450,7 @@ def _compensate(
         out["heldout_out_of_domain_fraction"] = float(ood.double().mean())
         table_lines = _table_lines(fits, out["heldout_out_of_domain_fraction"])
     if not comp.terms and not comp.tables:
-        out["lines"] = [
-            "- compensation: the diagnosis names no effect a feedforward can compensate"
-            + (
-                " (not compensable: "
-                + ", ".join(f"{n['effect']} ({n['reason']})" for n in comp.not_compensable)
-                + ")"
-                if comp.not_compensable
-                else ""
-            )
-            + ", so GP + compensation is the GP alone; what is left on z is the flown "
-            "predictor's own map error, which only a better map removes (the deployed GP above)."
-        ]
+        out["lines"] = [_nothing_compensable_line(comp)]
         atomic_write_json(gap_out / "compensation_metrics.json", out)
         return out
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
@@ -417,10 +465,10 @@ def _compensate(
         seed=int(cfg.get("seed", 0) or 0),
         variants=("comp", "oracle"),
     )
-    flown.update(_flown_before(validation, gap_out.parent, variant))
+    flown.update(_flown_before(validation, gap_out.parent, str(dcfg.variant)))
     for v in ("gp", "comp", "oracle"):
         flown[f"reduction_l2_{v}_pct"] = reduction_pct(flown["l2_none"], flown[f"l2_{v}"])
-    out.update({f"{k}": v for k, v in flown.items()})
+    out.update(flown)
     validation.update(_comp_keys(out))
     atomic_write_json(gap_out.parent / "metrics.json", validation)
     share = (
@@ -429,23 +477,7 @@ def _compensate(
         else None
     )
     out["comp_share_of_oracle_pct"] = share
-    out["lines"] = table_lines + [
-        f"- compensation ({len(comp.terms)} terms, {len(comp.tables)} tables, "
-        "`sim/gap/compensated/predictor.pt`; in C `napas_ff_compensation()` in "
-        "`sim/gap/compensated/napas_ff.h`), flown again on the validation trajectory with "
-        f"its noise and air-mount motion: z error l2/sqrt(N) none {_um(flown['l2_none'])}; "
-        f"GP alone {_um(flown['l2_gp'])} ({flown['reduction_l2_gp_pct']:.1f} %); GP + "
-        f"compensation {_um(flown['l2_comp'])} ({flown['reduction_l2_comp_pct']:.1f} %); oracle "
-        f"(the true map and every true loop effect compensated) {_um(flown['l2_oracle'])} "
-        f"({flown['reduction_l2_oracle_pct']:.1f} %). GP + compensation reaches "
-        + ("-" if share is None else f"{share:.0f} %")
-        + " of the oracle's reduction (target >= 80 %), "
-        f"{flown['reduction_l2_comp_pct'] - flown['reduction_l2_gp_pct']:+.1f} points on the "
-        "GP alone (target >= +20). In-plane error l2/sqrt(N) x / y: GP alone "
-        f"{_um(flown['l2_x_gp'])} / {_um(flown['l2_y_gp'])}, GP + compensation "
-        f"{_um(flown['l2_x_comp'])} / {_um(flown['l2_y_comp'])}, oracle "
-        f"{_um(flown['l2_x_oracle'])} / {_um(flown['l2_y_oracle'])}."
-    ]
+    out["lines"] = table_lines + [_compensated_line(comp, flown, share)]
     atomic_write_json(
         gap_out / "compensation_metrics.json", {k: v for k, v in out.items() if k != "lines"}
     )
