@@ -212,6 +212,52 @@ def _error_metrics(per_run: Mapping[str, dict[str, float]], extra: list[str]) ->
     return metrics
 
 
+def _batch_feedforward(
+    predictor: Any, extra_predictors: Mapping[str, str | Path]
+) -> tuple[list[str], list[Any]]:
+    """The variants of one validation batch in their order (none, gp where there is a
+    predictor, the extra ones, oracle) and the feedforward of each."""
+    spec = {"none": None, "gp": predictor, "oracle": "oracle"}
+    spec.update({v: load_feedforward_predictor(p) for v, p in extra_predictors.items()})
+    variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra_predictors)
+    variants.append("oracle")
+    return variants, [spec[v] for v in variants]
+
+
+def _flight_info(
+    result: SimResult,
+    plant: RigidBodyPlant,
+    trajectory: Trajectory,
+    traj_cfg: TrajectoryConfig,
+    ctrl_cfg: ControlConfig,
+    seed: int,
+) -> dict[str, Any]:
+    """What :func:`run_validation` flew, for its metrics: the trajectory, the controller,
+    the loop settings, the seed and the plant's loop effects."""
+    return {
+        "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
+        "n_samples": len(trajectory),
+        "n_constant_velocity": int(trajectory.constant_velocity.sum()),
+        "duration_s": trajectory.duration,
+        "trajectory": asdict(traj_cfg),
+        "control": asdict(ctrl_cfg),
+        "simulation": {k: v for k, v in result.info.items() if isinstance(v, (int, float, str))},
+        "seed": seed,
+        "enabled_loop_effects": [e.name for e in plant.dynamic_effects + plant.sensor_effects],
+    }
+
+
+def _save_flights(
+    result: SimResult, trajectory: Trajectory, traj_cfg: TrajectoryConfig, out: Path
+) -> None:
+    """Each variant's closed-loop log (``log_<variant>.npz``) and the Fig. 5 analogue."""
+    out.mkdir(parents=True, exist_ok=True)
+    for i, v in enumerate(result.labels):
+        log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
+        save_log(log, out / f"log_{v}.npz")
+    plot_validation(result, trajectory, out / "fig_validation.png")
+
+
 def run_validation(
     cfg: Mapping[str, Any],
     out_dir: str | Path,
@@ -260,14 +306,12 @@ def run_validation(
         )
     with _torch_threads(sim_cfg.threads):
         plant = _plant(twin, sim_cfg)
-        spec = {"none": None, "gp": predictor, "oracle": "oracle"}
-        spec.update({v: load_feedforward_predictor(p) for v, p in extra.items()})
-        variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra) + ["oracle"]
+        variants, feedforward = _batch_feedforward(predictor, extra)
         result = simulate(
             trajectory,
             controller,
             plant,
-            feedforward=[spec[v] for v in variants],
+            feedforward=feedforward,
             seed=seed,
             shared_noise=True,
             z_reference=traj_cfg.z_reference,
@@ -284,28 +328,12 @@ def run_validation(
                 "predictor": None if predictor_path is None else str(predictor_path),
                 "extra_predictors": {v: str(p) for v, p in extra.items()},
                 "twin": twin_name,
-                "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
-                "n_samples": len(trajectory),
-                "n_constant_velocity": int(trajectory.constant_velocity.sum()),
-                "duration_s": trajectory.duration,
-                "trajectory": asdict(traj_cfg),
-                "control": asdict(ctrl_cfg),
-                "simulation": {
-                    k: v for k, v in result.info.items() if isinstance(v, (int, float, str))
-                },
-                "seed": seed,
-                "enabled_loop_effects": [
-                    e.name for e in plant.dynamic_effects + plant.sensor_effects
-                ],
+                **_flight_info(result, plant, trajectory, traj_cfg, ctrl_cfg, seed),
             }
         )
         if predictor is None:
             metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
-        out.mkdir(parents=True, exist_ok=True)
-        for i, v in enumerate(variants):
-            log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
-            save_log(log, out / f"log_{v}.npz")
-        plot_validation(result, trajectory, out / "fig_validation.png")
+        _save_flights(result, trajectory, traj_cfg, out)
         if sim_cfg.speed_sweep:
             rows = speed_sweep(
                 twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg
