@@ -77,19 +77,21 @@ def close_the_loop(
     return lines, metrics
 
 
-def _axis_lines(per_axis: dict[str, Any], present: list[str]) -> list[str]:
+def _axis_lines(result: GapReport) -> list[str]:
     """Per axis with a gap: its held-out equivalent force and error before and after, and
     the axes where less than half is explained."""
+    per_axis = result.details.get("shrink", {}).get("per_axis", {})
+    present = result.details.get("gap_present_axes", [])
     lines: list[str] = []
     for axis in present:
         row = per_axis.get(axis)
         if row is None:
             continue
-        unit, scale = ("um", 1e6) if axis in ("x", "y", "z") else ("urad", 1e6)
+        unit = "um" if axis in ("x", "y", "z") else "urad"
         lines.append(
             f"- held-out gap on `{axis}`: equivalent force {row['force_rms_before']:.3g} -> "
             f"{row['force_rms_after']:.3g} {'N' if unit == 'um' else 'N m'} rms, error "
-            f"{scale * row['error_rms_before']:.3g} -> {scale * row['error_rms_after']:.3g} {unit} rms"
+            f"{1e6 * row['error_rms_before']:.3g} -> {1e6 * row['error_rms_after']:.3g} {unit} rms"
         )
     left = [
         a for a in present if a in per_axis and per_axis[a].get("excess_shrink_pct", 0.0) < 50.0
@@ -116,7 +118,6 @@ def _parameter_lines(result: GapReport, cfg: DictConfig, withheld: list[str]) ->
             f"- fitted `{name}` (SI units): {format_parameters(params, stds.get(name, {}))}"
         )
     for name in withheld:
-        # The twin's own parameters, for the reader to compare (the diagnosis never saw them).
         truth = OmegaConf.to_container(cfg.twin.effects[name], resolve=True)
         shown = {k: v for k, v in truth.items() if k not in ("_target_", "enabled")}
         lines.append(f"- twin truth of `{name}` (its own parameterisation): `{shown}`")
@@ -213,9 +214,7 @@ def gap_section(
     gap_cfg = OmegaConf.merge(cfg.gap, {"sim": {"predictor": str(predictor)}})
     result = diagnose(logs["train"], logs["heldout"], gap_cfg)
     write_report(result, gap_out)
-    per_axis = result.details.get("shrink", {}).get("per_axis", {})
-    lines = _diagnosis_lines(result, logs, trajectories, withheld)
-    lines += _axis_lines(per_axis, result.details.get("gap_present_axes", []))
+    lines = _diagnosis_lines(result, logs, trajectories, withheld) + _axis_lines(result)
     closed: dict[str, Any] = {}
     if spec_path is not None and (result.selected or result.details.get("partial")):
         more, closed = close_the_loop(

@@ -90,10 +90,8 @@ def data_section(report: Report, ds: GridDataset, out: Path) -> dict[str, Any]:
     spec = spatial_spectrum(maps[0])
     periods = [spatial_spectrum(force_map(ds, e)).dominant_period for e in exps]
     figures.plot_spectrum(spec, out / "fig_spectrum.png")
-    true_pitch = None
     eff = truth.get("effects", {}).get("magnet_pitch_ripple") if truth else None
-    if eff and eff.get("enabled"):
-        true_pitch = float(eff["pitch"])
+    true_pitch = float(eff["pitch"]) if eff and eff.get("enabled") else None
     text = (
         f"Dominant spatial period from the 2D FFT (plane-detrended, Hann window, 16x zero padding): "
         f"**{np.median(periods) * 1e3:.2f} mm** (median over repetitions; per repetition "
@@ -372,13 +370,12 @@ def sparse_section(
     report: Report, cfg: DictConfig, data_path: Path, out: Path, exact_run: Path
 ) -> dict[str, Any]:
     """Paper Section 4's real-time approximation: SR on M points, four ways to choose them."""
-    rows = []
     method_sizes = cfg.sparse.get("method_sizes") or {}
-    for method in cfg.sparse.methods:
-        for m in method_sizes.get(method, cfg.sparse.sizes):
-            rows.append(
-                _sr_run(cfg, data_path, out / "sparse" / f"{method}_M{m}", exact_run, method, m)
-            )
+    rows = [
+        _sr_run(cfg, data_path, out / "sparse" / f"{method}_M{m}", exact_run, method, m)
+        for method in cfg.sparse.methods
+        for m in method_sizes.get(method, cfg.sparse.sizes)
+    ]
     write_tables(rows, ("model",) + SPARSE_COLUMNS, out / "sparse_summary")
     figures.plot_bfr_vs_inducing(rows, out / "fig_sparse_bfr.png")
     chosen = [

@@ -347,23 +347,21 @@ def _map_correction(
 
 
 def _table_lines(fits: dict[str, Any], heldout_ood: float | None) -> list[str]:
-    lines = []
-    for axis, fit in fits.items():
-        lines.append(
-            f"- the learned map's error on {axis} is compensated along this path: a "
-            f"{1e3 * fit['spacing_m']:g} mm table over the reference x-y ({fit['supported_nodes']}"
-            f" of {fit['nodes']} nodes with data), fitted to the force the feedforward missed "
-            "along a second flight of the path with its own noise and air-mount motion (seed "
-            f"{fit['seed']}, `sim/gap/log_map_learning.npz`: {fit['missed_rms']:.3g} N rms, "
-            f"wideband noise included; the table supplies {fit['table_rms']:.3g} N rms along "
-            "it). It holds on the path it was learned on only: "
-            + (
-                f"{100 * heldout_ood:.0f} % of the held-out path lies outside its domain."
-                if heldout_ood is not None
-                else "elsewhere it is out of its domain."
-            )
+    return [
+        f"- the learned map's error on {axis} is compensated along this path: a "
+        f"{1e3 * fit['spacing_m']:g} mm table over the reference x-y ({fit['supported_nodes']}"
+        f" of {fit['nodes']} nodes with data), fitted to the force the feedforward missed "
+        "along a second flight of the path with its own noise and air-mount motion (seed "
+        f"{fit['seed']}, `sim/gap/log_map_learning.npz`: {fit['missed_rms']:.3g} N rms, "
+        f"wideband noise included; the table supplies {fit['table_rms']:.3g} N rms along "
+        "it). It holds on the path it was learned on only: "
+        + (
+            f"{100 * heldout_ood:.0f} % of the held-out path lies outside its domain."
+            if heldout_ood is not None
+            else "elsewhere it is out of its domain."
         )
-    return lines
+        for axis, fit in fits.items()
+    ]
 
 
 def _nothing_compensable_line(comp: CompensationSpec) -> str:

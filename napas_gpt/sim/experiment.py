@@ -293,14 +293,12 @@ def run_validation(
     twin = build_twin(cfg["twin"])
     controller = build_controller(ctrl_cfg)
     trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
-    predictor = None
     extra = dict(extra_predictors or {})
     clash = sorted(set(extra) & {*VARIANTS, "comp"})
     if clash:
         raise NapasError(f"run_validation: extra_predictors may not be named {clash}")
-    if predictor_path is not None:
-        predictor = load_feedforward_predictor(predictor_path)
-    elif verbose:
+    predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
+    if predictor_path is None and verbose:
         print(
             "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
         )
