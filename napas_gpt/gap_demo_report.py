@@ -130,13 +130,6 @@ def _parameter_lines(result: GapReport, cfg: DictConfig, withheld: list[str]) ->
     return lines
 
 
-GAP_FIGURES = (
-    ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
-    ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
-    ("gap_discrepancy.png", "Discrepancy GP: the motion signals the unexplained gap depends on"),
-)
-
-
 def _judge(result: GapReport, withheld: list[str]) -> tuple[str, bool, list[str]]:
     """The diagnosis against what was withheld: the expected answer (the withheld effects
     joined by ``+``), whether the top effect is right (several withheld: all of them
@@ -186,6 +179,13 @@ def _ranking_table(result: GapReport) -> str:
         f"| {r['effect']} | {r['explained_heldout_pct']:.1f} | {'yes' if r.get('significant') else 'no'} |"
         for r in result.ranking
     )
+
+
+GAP_FIGURES = (
+    ("gap_time.png", "Gap (real - sim) as an equivalent force against time, phases marked"),
+    ("gap_ranking.png", "Candidate effects ranked by the held-out gap they explain"),
+    ("gap_discrepancy.png", "Discrepancy GP: the motion signals the unexplained gap depends on"),
+)
 
 
 def gap_section(

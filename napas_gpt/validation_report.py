@@ -175,11 +175,7 @@ def _logs_line(
 
 
 def validation_diagnosis(
-    report: Report,
-    cfg: DictConfig,
-    out: Path,
-    validation: dict[str, Any],
-    specs: dict[str, Path],
+    report: Report, cfg: DictConfig, out: Path, validation: dict[str, Any], specs: dict[str, Path]
 ) -> dict[str, Any]:
     """Section 6b: the gap diagnosis of the validation's own feedforward-on log (variant
     ``validation.diagnosis.variant``) against a second trajectory on the same machine, with

@@ -163,10 +163,7 @@ def error_norms(error: np.ndarray, constant_velocity: np.ndarray) -> dict[str, f
     constant-velocity mask."""
     error = np.asarray(error, dtype=np.float64)
     cv = np.asarray(constant_velocity, dtype=bool)
-    out = {
-        "l2": float(np.sqrt(np.mean(error**2))),
-        "linf": float(np.max(np.abs(error))),
-    }
+    out = {"l2": float(np.sqrt(np.mean(error**2))), "linf": float(np.max(np.abs(error)))}
     if cv.any():
         out["l2cv"] = float(np.sqrt(np.mean(error[cv] ** 2)))
         out["linfcv"] = float(np.max(np.abs(error[cv])))
@@ -213,14 +210,13 @@ def _error_metrics(per_run: Mapping[str, dict[str, float]], extra: list[str]) ->
 
 
 def _batch_feedforward(
-    predictor: Any, extra_predictors: Mapping[str, str | Path]
+    predictor: Any, extra: Mapping[str, str | Path]
 ) -> tuple[list[str], list[Any]]:
     """The variants of one validation batch in their order (none, gp where there is a
-    predictor, the extra ones, oracle) and the feedforward of each."""
+    predictor, the ``extra`` predictor files, oracle) and the feedforward of each."""
     spec = {"none": None, "gp": predictor, "oracle": "oracle"}
-    spec.update({v: load_feedforward_predictor(p) for v, p in extra_predictors.items()})
-    variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra_predictors)
-    variants.append("oracle")
+    spec.update({v: load_feedforward_predictor(p) for v, p in extra.items()})
+    variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra) + ["oracle"]
     return variants, [spec[v] for v in variants]
 
 
