@@ -163,10 +163,7 @@ def error_norms(error: np.ndarray, constant_velocity: np.ndarray) -> dict[str, f
     constant-velocity mask."""
     error = np.asarray(error, dtype=np.float64)
     cv = np.asarray(constant_velocity, dtype=bool)
-    out = {
-        "l2": float(np.sqrt(np.mean(error**2))),
-        "linf": float(np.max(np.abs(error))),
-    }
+    out = {"l2": float(np.sqrt(np.mean(error**2))), "linf": float(np.max(np.abs(error)))}
     if cv.any():
         out["l2cv"] = float(np.sqrt(np.mean(error[cv] ** 2)))
         out["linfcv"] = float(np.max(np.abs(error[cv])))
@@ -212,6 +209,51 @@ def _error_metrics(per_run: Mapping[str, dict[str, float]], extra: list[str]) ->
     return metrics
 
 
+def _batch_feedforward(
+    predictor: Any, extra: Mapping[str, str | Path]
+) -> tuple[list[str], list[Any]]:
+    """The variants of one validation batch in their order (none, gp where there is a
+    predictor, the ``extra`` predictor files, oracle) and the feedforward of each."""
+    spec = {"none": None, "gp": predictor, "oracle": "oracle"}
+    spec.update({v: load_feedforward_predictor(p) for v, p in extra.items()})
+    variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra) + ["oracle"]
+    return variants, [spec[v] for v in variants]
+
+
+def _flight_info(
+    result: SimResult,
+    plant: RigidBodyPlant,
+    trajectory: Trajectory,
+    traj_cfg: TrajectoryConfig,
+    ctrl_cfg: ControlConfig,
+    seed: int,
+) -> dict[str, Any]:
+    """What :func:`run_validation` flew, for its metrics: the trajectory, the controller,
+    the loop settings, the seed and the plant's loop effects."""
+    return {
+        "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
+        "n_samples": len(trajectory),
+        "n_constant_velocity": int(trajectory.constant_velocity.sum()),
+        "duration_s": trajectory.duration,
+        "trajectory": asdict(traj_cfg),
+        "control": asdict(ctrl_cfg),
+        "simulation": {k: v for k, v in result.info.items() if isinstance(v, (int, float, str))},
+        "seed": seed,
+        "enabled_loop_effects": [e.name for e in plant.dynamic_effects + plant.sensor_effects],
+    }
+
+
+def _save_flights(
+    result: SimResult, trajectory: Trajectory, traj_cfg: TrajectoryConfig, out: Path
+) -> None:
+    """Each variant's closed-loop log (``log_<variant>.npz``) and the Fig. 5 analogue."""
+    out.mkdir(parents=True, exist_ok=True)
+    for i, v in enumerate(result.labels):
+        log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
+        save_log(log, out / f"log_{v}.npz")
+    plot_validation(result, trajectory, out / "fig_validation.png")
+
+
 def run_validation(
     cfg: Mapping[str, Any],
     out_dir: str | Path,
@@ -247,27 +289,23 @@ def run_validation(
     twin = build_twin(cfg["twin"])
     controller = build_controller(ctrl_cfg)
     trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
-    predictor = None
     extra = dict(extra_predictors or {})
     clash = sorted(set(extra) & {*VARIANTS, "comp"})
     if clash:
         raise NapasError(f"run_validation: extra_predictors may not be named {clash}")
-    if predictor_path is not None:
-        predictor = load_feedforward_predictor(predictor_path)
-    elif verbose:
+    predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
+    if predictor_path is None and verbose:
         print(
             "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
         )
     with _torch_threads(sim_cfg.threads):
         plant = _plant(twin, sim_cfg)
-        spec = {"none": None, "gp": predictor, "oracle": "oracle"}
-        spec.update({v: load_feedforward_predictor(p) for v, p in extra.items()})
-        variants = ["none"] + (["gp"] if predictor is not None else []) + list(extra) + ["oracle"]
+        variants, feedforward = _batch_feedforward(predictor, extra)
         result = simulate(
             trajectory,
             controller,
             plant,
-            feedforward=[spec[v] for v in variants],
+            feedforward=feedforward,
             seed=seed,
             shared_noise=True,
             z_reference=traj_cfg.z_reference,
@@ -284,28 +322,12 @@ def run_validation(
                 "predictor": None if predictor_path is None else str(predictor_path),
                 "extra_predictors": {v: str(p) for v, p in extra.items()},
                 "twin": twin_name,
-                "gp_out_of_domain_fraction": result.info.get("gp_out_of_domain_fraction"),
-                "n_samples": len(trajectory),
-                "n_constant_velocity": int(trajectory.constant_velocity.sum()),
-                "duration_s": trajectory.duration,
-                "trajectory": asdict(traj_cfg),
-                "control": asdict(ctrl_cfg),
-                "simulation": {
-                    k: v for k, v in result.info.items() if isinstance(v, (int, float, str))
-                },
-                "seed": seed,
-                "enabled_loop_effects": [
-                    e.name for e in plant.dynamic_effects + plant.sensor_effects
-                ],
+                **_flight_info(result, plant, trajectory, traj_cfg, ctrl_cfg, seed),
             }
         )
         if predictor is None:
             metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
-        out.mkdir(parents=True, exist_ok=True)
-        for i, v in enumerate(variants):
-            log = result.to_log({"trajectory": asdict(traj_cfg), "variant": v}, index=i)
-            save_log(log, out / f"log_{v}.npz")
-        plot_validation(result, trajectory, out / "fig_validation.png")
+        _save_flights(result, trajectory, traj_cfg, out)
         if sim_cfg.speed_sweep:
             rows = speed_sweep(
                 twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg
