@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from napas_gpt.arrays import FloatArray
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
+from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.control import StageController
 from napas_gpt.sim.lti_controller import (
@@ -110,8 +111,12 @@ class AxisFit:
         )
 
 
-def _single_threaded_blas() -> contextlib.AbstractContextManager[Any]:
-    """One BLAS thread for the small least-squares problems (threadpoolctl is optional)."""
+def single_threaded_blas() -> contextlib.AbstractContextManager[Any]:
+    """One BLAS thread for the many small products of the fits and least-squares problems.
+
+    OpenBLAS threads cost more to wake than a (12000 x 16) product takes on a loaded
+    machine. threadpoolctl is optional.
+    """
     try:
         from threadpoolctl import threadpool_limits  # optional dependency
     except ImportError:  # pragma: no cover - optional
@@ -121,12 +126,6 @@ def _single_threaded_blas() -> contextlib.AbstractContextManager[Any]:
 
 def _valid(e: FloatArray, u: FloatArray) -> NDArray[np.bool_]:
     return np.isfinite(e) & np.isfinite(u)
-
-
-def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
-    padded = np.concatenate([[False], mask, [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
 def _tail_start(n: int) -> int:
@@ -146,7 +145,7 @@ def tail_vaf(
     start = _tail_start(len(u)) if start is None else int(start)
     valid = _valid(e, u)
     residual, target = [], []
-    for s, t in _runs(valid[start:]):
+    for s, t in mask_to_runs(valid[start:]):
         s, t = s + start, t + start
         if s < n or not valid[s - n : s].all():
             s += n  # no logged history before the stretch: its head is the history
@@ -292,7 +291,7 @@ def identify_controller(
                 f"{design_fit:.4g} % < {DESIGN_MATCH_VAF} %); give meta.controller or "
                 "gap.sim.controller_mismatch=use_log"
             )
-        with _single_threaded_blas():
+        with single_threaded_blas():
             axis, fit, n, reason = _identify_axis(e, u, log.sample_rate, masses[i], order)
         if axis is None or fit < design_fit:
             if design_fit >= min_vaf:

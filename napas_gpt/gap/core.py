@@ -23,7 +23,6 @@ a user's own logs.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Mapping
@@ -40,6 +39,7 @@ from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.candidates import build_candidates, build_generic
 from napas_gpt.gap.config import GapConfig, gap_config
+from napas_gpt.gap.controller_id import single_threaded_blas
 from napas_gpt.gap.details import add_uncertainty, discrepancy, report_arrays, report_details
 from napas_gpt.gap.detection import detection_limits
 from napas_gpt.gap.fit import PartData, part_stats
@@ -103,19 +103,6 @@ class GapReport:
             "localization": self.localization,
             **self.details,
         }
-
-
-def _single_threaded_blas() -> contextlib.AbstractContextManager[Any]:
-    """One BLAS thread for the many small products of the fits.
-
-    OpenBLAS threads cost more to wake than a (12000 x 16) product takes on a loaded
-    machine. threadpoolctl is optional.
-    """
-    try:
-        from threadpoolctl import threadpool_limits  # optional dependency
-    except ImportError:  # pragma: no cover - optional
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 # --------------------------------------------------------------------------------------
@@ -217,7 +204,7 @@ def diagnose(
     parts = replay_parts(real_log, heldout_log, model, cfg)
     timing["replay_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    with _single_threaded_blas():
+    with single_threaded_blas():
         result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
     timing["attribution_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -84,8 +84,8 @@ from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gp.kernels import build_kernel
 from napas_gpt.gp.mll import cholesky_with_jitter, exact_mll
-from napas_gpt.gp.selection import _single_thread
-from napas_gpt.gp.sparse import _adam_loop
+from napas_gpt.gp.selection import single_thread
+from napas_gpt.gp.sparse import adam_loop
 
 DTYPE = torch.float64
 
@@ -302,8 +302,8 @@ def _fit_gp(
     A failed fit raises one line starting with ``label``."""
     model = _DiscrepancyGP(z[fit_rows], y[fit_rows])
     try:
-        with _single_thread():  # module docstring, "Threads"
-            _adam_loop(model, model.loss, iterations, LEARNING_RATE, label=label, progress=False)
+        with single_thread():  # module docstring, "Threads"
+            adam_loop(model, model.loss, iterations, LEARNING_RATE, label=label, progress=False)
             model.z, model.y = z, y  # condition on all max_points rows
             pred = model.predict(z_test).numpy()
     except NapasError as err:

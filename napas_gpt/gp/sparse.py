@@ -76,6 +76,7 @@ from napas_gpt.progress import progress_bar
 __all__ = [
     "SparseGPR",
     "SubsetOfRegressors",
+    "adam_loop",
     "check_finite_params",
     "check_num_inducing",
     "fit_sgpr",
@@ -288,7 +289,7 @@ class SubsetOfRegressors(StandardisedModel, torch.nn.Module):
         )
 
 
-def _adam_loop(
+def adam_loop(
     state_of: torch.nn.Module, loss_fn: Any, steps: int, lr: float, *, label: str, progress: bool
 ) -> list[float]:
     """Adam on ``loss_fn`` over the trainable parameters of ``state_of``; a non-finite loss
@@ -334,10 +335,10 @@ def _adam_loop(
 def _maximise(
     model: Any, objective: Any, steps: int, lr: float, name: str, progress: bool
 ) -> list[float]:
-    """:func:`_adam_loop` on ``-objective()`` of a sparse model, labelled ``name`` and its
+    """:func:`adam_loop` on ``-objective()`` of a sparse model, labelled ``name`` and its
     number of inducing points M."""
     label = f"{name} (M={model.num_inducing})"
-    return _adam_loop(model, lambda: -objective(), steps, lr, label=label, progress=progress)
+    return adam_loop(model, lambda: -objective(), steps, lr, label=label, progress=progress)
 
 
 def fit_sr_hyperparameters(

@@ -38,6 +38,9 @@ from napas_gpt.data.log import ClosedLoopLog, save_log
 from napas_gpt.errors import NapasError
 from napas_gpt.export.compensation import CompensationSpec, reference_compensation
 from napas_gpt.io import atomic_write_json
+
+# pyplot through the figures module, which selects the file-only Agg backend first.
+from napas_gpt.report.figures import plt, save_figure
 from napas_gpt.sim.compensation import oracle_compensation
 from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
 from napas_gpt.sim.control import StageController, design_controller
@@ -519,13 +522,6 @@ def validation_table(metrics: Mapping[str, Any]) -> str:
 def plot_validation(result: SimResult, trajectory: Trajectory, path: str | Path) -> Path:
     """Paper Fig. 5 analogue: x and y reference (position, velocity, 10 x acceleration) and
     the z error per feedforward, constant-velocity intervals shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from napas_gpt.report.figures import save_figure
-
     t = result.t
     fig, axes = plt.subplots(3, 1, figsize=(9.0, 7.5), sharex=True)
     cv = trajectory.constant_velocity
