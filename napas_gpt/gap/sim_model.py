@@ -46,6 +46,7 @@ from napas_gpt.constants import AXIS_NAMES, GRAVITY, NAPAS_MASSES
 from napas_gpt.data.controller_meta import ControllerMeta
 from napas_gpt.data.log import LOG_CHANNELS, ClosedLoopLog, nan_segments
 from napas_gpt.errors import NapasError
+from napas_gpt.export.torch_export import load_predictor
 from napas_gpt.gap.config import SimSection, section
 from napas_gpt.gap.controller_id import controller_fit, identify_controller
 from napas_gpt.gap.signals import Signals, hold_nan, signals_from_log
@@ -122,8 +123,6 @@ class SimModel:
 
 def static_model_from_predictor(path: str) -> StaticModel:
     """Wrap an exported GP predictor file (any :func:`load_predictor` format)."""
-    from napas_gpt.export.torch_export import load_predictor  # loaded only when one is named
-
     predictor = load_predictor(path)
 
     def model(w: FloatArray) -> FloatArray:

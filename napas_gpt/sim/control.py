@@ -51,6 +51,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
+import torch
 from numpy.typing import ArrayLike, NDArray
 
 from napas_gpt.arrays import FloatArray
@@ -652,9 +653,6 @@ def rigid_body_feedforward(
     offset = np.zeros(len(AXIS_NAMES))
     offset[2] = masses_array[2] * float(gravity)
     if type(acc).__module__.startswith("torch"):
-        # torch only for torch input: the design tools stay numpy-only.
-        import torch
-
         m_t = torch.as_tensor(masses_array, dtype=acc.dtype, device=acc.device)
         return acc * m_t + torch.as_tensor(offset, dtype=acc.dtype, device=acc.device)
     return np.asarray(acc, dtype=np.float64) * masses_array + offset
