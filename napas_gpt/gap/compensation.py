@@ -41,7 +41,6 @@ from napas_gpt.gap.core import GapReport
 from napas_gpt.gap.loop_candidates import ActuatorDelay, EddyDamping, ForceCrosstalk, GainError
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.static_candidates import FrameCoupling, MagnetPitchRipple, TiltTrend
-from napas_gpt.gap.terms import FittedCandidate
 from napas_gpt.gap.verdict import IDENTIFIED_T
 from napas_gpt.sim.compensation import (
     SENSOR_REASON,
@@ -54,7 +53,6 @@ from napas_gpt.sim.compensation import (
 
 __all__ = [
     "STATIC_REASON",
-    "compensation_from_fitted",
     "compensation_from_report",
     "effect_compensation",
     "log_reference_signals",
@@ -135,30 +133,6 @@ def _spec(
     return compensation_spec(
         terms, reference_signals, not_compensable=left, metadata=meta, tables=tables
     )
-
-
-def compensation_from_fitted(
-    fitted: Sequence[FittedCandidate],
-    masses: Sequence[float],
-    reference_signals: Any,
-    metadata: Mapping[str, Any] | None = None,
-) -> CompensationSpec:
-    """The compensation of a diagnosis' accepted terms (``Attribution.accepted``).
-
-    The candidate's class decides the model (a renamed built-in keeps its physics); an
-    actuator delay acts on the candidate's own axes. ``masses``: the feedforward's design
-    masses; ``reference_signals`` (T, 24) (:func:`log_reference_signals`).
-    """
-    effects = []
-    for f in fitted:
-        cand = f.candidate
-        if cand.kind == "generic":
-            effects.append(("generic", f.name, {}, ()))
-            continue
-        axes = [AXIS_NAMES[a] for a in getattr(cand, "axes", range(len(AXIS_NAMES)))]
-        effects.append((type(cand).name, f.name, f.parameters(), axes))
-    meta = {"source": "gap diagnosis", **(metadata or {})}
-    return _spec(effects, masses, reference_signals, meta)
 
 
 def identified_parameters(
