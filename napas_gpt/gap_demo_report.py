@@ -24,7 +24,8 @@ from napas_gpt.gap.report import format_parameters, verdict_markdown
 from napas_gpt.io import atomic_write_json
 from napas_gpt.report.markdown import Report
 from napas_gpt.sim.config import TrajectoryConfig
-from napas_gpt.sim.experiment import config_section, fly_compensated, simulate_logs
+from napas_gpt.sim.experiment import config_section
+from napas_gpt.sim.flights import fly_compensated, simulate_logs
 
 __all__ = ["close_the_loop", "gap_section"]
 
@@ -41,7 +42,7 @@ def close_the_loop(
     seed: int,
 ) -> tuple[list[str], dict[str, Any]]:
     """The diagnosed effects as an exported compensation next to the GP, flown again on the
-    "real" twin: report lines and the metrics (:func:`~napas_gpt.sim.experiment.fly_compensated`)."""
+    "real" twin: report lines and the metrics (:func:`~napas_gpt.sim.flights.fly_compensated`)."""
     comp = compensation_from_report(result, log_reference_signals(log))
     spec = dataclasses.replace(load_spec(spec_path), compensation=comp)
     exported = export_all(spec, out / "compensated", formats=["torchscript"])

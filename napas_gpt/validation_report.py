@@ -48,13 +48,11 @@ from napas_gpt.sim.calibration import paper_comparison_table
 from napas_gpt.sim.config import TrajectoryConfig
 from napas_gpt.sim.experiment import (
     config_section,
-    fly_compensated,
     reduction_pct,
     run_validation,
-    simulate_logs,
-    true_loop_forces,
     validation_table,
 )
+from napas_gpt.sim.flights import fly_compensated, simulate_logs, true_loop_forces
 
 __all__ = ["machine_config", "simulation_section", "validation_diagnosis"]
 
@@ -277,7 +275,7 @@ def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
 
 
 def _flown_before(validation: dict[str, Any], sim_dir: Path, variant: str) -> dict[str, Any]:
-    """``none`` and ``gp`` of :func:`~napas_gpt.sim.experiment.fly_compensated` from the
+    """``none`` and ``gp`` of :func:`~napas_gpt.sim.flights.fly_compensated` from the
     validation run of ``variant`` (its metrics, and the x / y error of its logs)."""
     out: dict[str, Any] = {}
     for v, flown in (("none", "none"), ("gp", variant)):
