@@ -84,8 +84,8 @@ from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gp.kernels import build_kernel
 from napas_gpt.gp.mll import cholesky_with_jitter, exact_mll
-from napas_gpt.gp.selection import single_thread
 from napas_gpt.gp.sparse import adam_loop
+from napas_gpt.threads import torch_threads
 
 DTYPE = torch.float64
 
@@ -302,7 +302,7 @@ def _fit_gp(
     A failed fit raises one line starting with ``label``."""
     model = _DiscrepancyGP(z[fit_rows], y[fit_rows])
     try:
-        with single_thread():  # module docstring, "Threads"
+        with torch_threads(1):  # module docstring, "Threads"
             adam_loop(model, model.loss, iterations, LEARNING_RATE, label=label, progress=False)
             model.z, model.y = z, y  # condition on all max_points rows
             pred = model.predict(z_test).numpy()

@@ -36,9 +36,7 @@ points:
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,8 +49,9 @@ from napas_gpt.gp.metrics import best_fit_ratio
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.gp.sparse import SparseGPR, SubsetOfRegressors, check_num_inducing, fit_sgpr
 from napas_gpt.progress import progress_bar
+from napas_gpt.threads import torch_threads
 
-__all__ = ["SELECTION_METHODS", "SelectionResult", "select_inducing", "single_thread", "sr_score"]
+__all__ = ["SELECTION_METHODS", "SelectionResult", "select_inducing", "sr_score"]
 
 SELECTION_METHODS: tuple[str, ...] = ("random_best_of", "greedy", "kmeans", "sgpr")
 #: A selection split: physical inputs (B x 8) and targets (B,).
@@ -208,18 +207,6 @@ def _selection_split(
 _SCREEN_JITTER: tuple[float, ...] = (0.0, 1e-12, 1e-10, 1e-8)
 
 
-@contextlib.contextmanager
-def single_thread() -> Iterator[None]:
-    """Run batched small-matrix work on one thread: batched 200 x 200 Cholesky
-    factorisations are slower with 2 threads (they wait on each other) and too small to gain."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _random_best_of(
     model: DisturbanceGP,
     M: int,
@@ -284,7 +271,7 @@ def _screened_scores(
     denom = float((ys - ys.mean()).norm())
     scores = torch.full((cand.shape[0],), -torch.inf, dtype=DTYPE)
     scale = float(normal.diagonal().mean())
-    with single_thread():
+    with torch_threads(1):  # batched small Cholesky factorisations
         bar = progress_bar(
             range(0, cand.shape[0], batch_size), desc=f"random_best_of M={M}", enabled=progress
         )

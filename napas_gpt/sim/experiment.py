@@ -22,15 +22,13 @@ in-plane forces (``m a`` < 0.2 N) small, as in a scanning test.
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.data.log import save_log
@@ -47,6 +45,7 @@ from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.result import SimResult
 from napas_gpt.sim.trajectory import Trajectory, paper_validation_waypoints, xy_path
 from napas_gpt.sim.twin_plant import plant_from_twin
+from napas_gpt.threads import torch_threads
 from napas_gpt.twin.plant import Twin, build_twin
 
 __all__ = [
@@ -61,24 +60,11 @@ __all__ = [
     "run_validation",
     "sim_plant",
     "speed_sweep",
-    "torch_threads",
     "validation_table",
     "z_error_metrics",
 ]
 
 VARIANTS = ("none", "gp", "oracle")
-
-
-@contextlib.contextmanager
-def torch_threads(count: int) -> Iterator[None]:
-    """Run with ``count`` torch intra-op threads (0: unchanged), restoring the setting."""
-    previous = torch.get_num_threads()
-    if count > 0:
-        torch.set_num_threads(int(count))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def config_section(

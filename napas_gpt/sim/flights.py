@@ -34,13 +34,13 @@ from napas_gpt.sim.experiment import (
     fly_trajectory,
     reduction_pct,
     sim_plant,
-    torch_threads,
     z_error_metrics,
 )
 from napas_gpt.sim.feedforward import load_feedforward_predictor
 from napas_gpt.sim.loop import simulate
 from napas_gpt.sim.plant import RigidBodyPlant
 from napas_gpt.sim.reference import Reference
+from napas_gpt.threads import torch_threads
 from napas_gpt.twin.plant import build_twin
 
 __all__ = ["COMPENSATED_VARIANTS", "fly_compensated", "simulate_logs", "true_loop_forces"]
