@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from napas_gpt.arrays import FloatArray
 from napas_gpt.gap.fit import Block, CandidateSet, LinearFit, PartData, predict_blocks
-from napas_gpt.gap.terms import Candidate
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate
 
 __all__ = [
     "CONFUSED",
@@ -266,7 +266,7 @@ def selection_frequency(
             nonnegative[j] = n in c.nonnegative
     rules = _Rules(
         index=gt.index,
-        named=[c.kind != "generic" for c in candidates],
+        named=[c.kind != GENERIC_KIND for c in candidates],
         allowed=[bool(alone_ok.get(c.name, False)) for c in candidates],
         nonnegative=nonnegative,
         z_critical=float(z_critical),

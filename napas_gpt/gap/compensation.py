@@ -41,6 +41,7 @@ from napas_gpt.gap.core import GapReport
 from napas_gpt.gap.loop_candidates import ActuatorDelay, EddyDamping, ForceCrosstalk, GainError
 from napas_gpt.gap.signals import signals_from_log
 from napas_gpt.gap.static_candidates import FrameCoupling, MagnetPitchRipple, TiltTrend
+from napas_gpt.gap.terms import GENERIC_KIND
 from napas_gpt.gap.verdict import IDENTIFIED_T
 from napas_gpt.sim.compensation import (
     SENSOR_REASON,
@@ -110,7 +111,7 @@ def effect_compensation(
         return [], SENSOR_REASON
     if kind in _STATIC:
         return [], STATIC_REASON
-    if kind == "generic":
+    if kind == GENERIC_KIND:
         return [], GENERIC_REASON
     return [], f"no compensation model for candidate {kind!r}"
 

@@ -28,7 +28,7 @@ from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.shrink import Shrink
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.sim_model import SimModel
-from napas_gpt.gap.terms import Candidate
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate
 from napas_gpt.gap.verdict import Verdicts
 
 __all__ = ["add_uncertainty", "discrepancy", "generic_findings", "report_arrays", "report_details"]
@@ -296,7 +296,7 @@ def add_uncertainty(
     details["signature_correlation"] = unc.get("confusion", {})
     for axis, ci in unc.get("per_axis_explained_ci", {}).items():
         details["per_axis"][axis]["explained_ci"] = ci
-    named = [c.name for c in library if c.kind != "generic"]
+    named = [c.name for c in library if c.kind != GENERIC_KIND]
     details["detection_limits"] = limits
     for axis, limit in axis_limits(limits, named).items():
         entry = details["per_axis"][axis]

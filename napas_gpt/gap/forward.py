@@ -25,8 +25,7 @@ from napas_gpt.gap.fit import (
     search_nonlinear,
 )
 from napas_gpt.gap.ranking import Ranking, z_score
-from napas_gpt.gap.terms import Candidate, OnAxes, acting_axes
-from napas_gpt.gap.verdict import GENERIC_KIND
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate, OnAxes, acting_axes
 
 __all__ = ["Selection", "forward_select", "physical_fit"]
 

@@ -45,7 +45,7 @@ from napas_gpt.data.geometry import translator_in_coil_frame
 from napas_gpt.effects import parse_axes, parse_axis
 from napas_gpt.errors import NapasError, positive_number
 from napas_gpt.gap.signals import Signals
-from napas_gpt.gap.terms import Basis, Candidate, place_columns
+from napas_gpt.gap.terms import GENERIC_KIND, Basis, Candidate, place_columns
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE
 
 __all__ = [
@@ -67,7 +67,7 @@ class GenericCandidate(Candidate):
     generic finding of one axis.
     """
 
-    kind = "generic"
+    kind = GENERIC_KIND
     enters = "force"
     exogenous = True
     #: What the finding is called in a report.

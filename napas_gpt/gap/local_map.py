@@ -56,8 +56,8 @@ from napas_gpt.gap.fit import (
     predict_blocks,
 )
 from napas_gpt.gap.signals import Signals
-from napas_gpt.gap.terms import Candidate, FittedCandidate
-from napas_gpt.gap.verdict import GENERIC_KIND, Contributions, contributions
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate, FittedCandidate
+from napas_gpt.gap.verdict import Contributions, contributions
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE
 
 __all__ = [

@@ -31,8 +31,7 @@ from napas_gpt.gap.fit import (
     predict_blocks,
     split_theta,
 )
-from napas_gpt.gap.terms import Candidate
-from napas_gpt.gap.verdict import GENERIC_KIND
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate
 
 __all__ = ["RankRow", "Ranking", "generic_blocks", "nuisance_model", "rank_candidates"]
 

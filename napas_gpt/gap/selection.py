@@ -102,9 +102,8 @@ from napas_gpt.gap.forward import Selection, forward_select
 from napas_gpt.gap.local_map import LocalMap, beyond_local_map
 from napas_gpt.gap.noise import NoiseModel, estimate_noise
 from napas_gpt.gap.ranking import Ranking, RankRow, generic_blocks, rank_candidates
-from napas_gpt.gap.terms import Candidate, FittedCandidate, OnAxes, acting_axes
+from napas_gpt.gap.terms import GENERIC_KIND, Candidate, FittedCandidate, OnAxes, acting_axes
 from napas_gpt.gap.verdict import (
-    GENERIC_KIND,
     IDENTIFIED_T,
     Contributions,
     Verdicts,
@@ -511,7 +510,7 @@ def _uncertainty(
     runners = [
         r.effect
         for r in ranking.rows
-        if r.effect not in accepted and r.kind != "generic" and r.significant
+        if r.effect not in accepted and r.kind != GENERIC_KIND and r.significant
     ][:3]
     out: dict[str, Any] = {
         "confusion": confusion_pairs(

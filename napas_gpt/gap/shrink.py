@@ -25,8 +25,7 @@ from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.parts import LogPart, Parts
 from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.sim_model import SimModel, resimulate
-from napas_gpt.gap.terms import FittedCandidate, OnAxes, acting_axes
-from napas_gpt.gap.verdict import GENERIC_KIND
+from napas_gpt.gap.terms import GENERIC_KIND, FittedCandidate, OnAxes, acting_axes
 
 __all__ = ["Shrink", "shrink"]
 

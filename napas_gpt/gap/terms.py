@@ -73,6 +73,7 @@ Array = TypeVar("Array", np.ndarray, Tensor)
 
 __all__ = [
     "ENTRY_POINTS",
+    "GENERIC_KIND",
     "acting_axes",
     "Basis",
     "Candidate",
@@ -87,6 +88,9 @@ __all__ = [
     "period_search",
     "value_range",
 ]
+
+#: The kind of the generic (nuisance) terms: reported as findings, never as effects.
+GENERIC_KIND = "generic"
 
 #: Where a term enters the loop: plant input force, or error on the measured pose.
 ENTRY_POINTS = ("force", "measurement")

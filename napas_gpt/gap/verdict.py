@@ -49,7 +49,7 @@ from napas_gpt.gap.fit import (
     noise_product_var,
     predict_blocks,
 )
-from napas_gpt.gap.terms import FittedCandidate
+from napas_gpt.gap.terms import GENERIC_KIND, FittedCandidate
 
 FloatArray = NDArray[np.float64]
 
@@ -61,8 +61,6 @@ __all__ = [
     "contributions",
     "unidentified_effects",
 ]
-
-GENERIC_KIND = "generic"
 
 
 @dataclass
