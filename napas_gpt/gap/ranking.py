@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -168,6 +168,19 @@ def _per_axis_explained(
     }
 
 
+class _Scored(NamedTuple):
+    """One candidate fitted on the training part and scored on the held-out part."""
+
+    candidate: Candidate
+    nonlinear: dict[str, float]
+    theta: FloatArray
+    ssr_train: float
+    gain: float
+    z: float
+    gain_axes: FloatArray
+    delta: FloatArray
+
+
 def rank_candidates(
     candidates: Sequence[Candidate],
     single_nl: dict[str, dict[str, float]],
@@ -189,7 +202,7 @@ def rank_candidates(
     base = CandidateSet(generic, [single_nl[c.name] for c in generic])
     th0, ssr0_t = fit_t.solve(base.blocks(train, cache))
     pred0_h = predict_blocks(base.blocks(heldout, cache), th0, heldout.n)
-    singles = []
+    singles: list[_Scored] = []
     plain_ok: dict[str, bool] = {}
     for c in candidates:
         nl = single_nl[c.name]
@@ -212,11 +225,11 @@ def rank_candidates(
             plain_ok[c.name] = _significant_alone(p1, heldout, ss_h, z_crit)
             th = split_theta(th, model.blocks(train, cache))[-1]
             ssr_t = ssr_t - ssr0_t + ss_t  # its training share beyond the generic terms
-        singles.append((c, nl, th, ssr_t, gain, z, gain_axes, pred_h - ref_h))
+        singles.append(_Scored(c, nl, th, ssr_t, gain, z, gain_axes, pred_h - ref_h))
     # The held-out gap above the floor: the excess energy, but at least what the best
     # candidate removes (below the omnibus detection limit the excess estimate is noisier
     # than a good candidate's gain).
-    best_gain = max((s[4] for s in singles if s[5] > z_crit), default=0.0)
+    best_gain = max((s.gain for s in singles if s.z > z_crit), default=0.0)
     sigma_h = float(np.sqrt(np.sum(stats_h.noise_std**2)))
     gap_energy = max(ss_h - n_h, best_gain, z_crit * sigma_h, 1e-300)
     rows = [
@@ -237,9 +250,9 @@ def rank_candidates(
     rows.sort(key=lambda r: r.explained_heldout_pct, reverse=True)
     bounded = {r.effect for r in rows if r.on_bound}
     alone_ok = {
-        s[0].name: bool(
-            ((s[5] > z_crit and s[4] > 0) or plain_ok.get(s[0].name, False))
-            and s[0].name not in bounded
+        s.candidate.name: bool(
+            ((s.z > z_crit and s.gain > 0) or plain_ok.get(s.candidate.name, False))
+            and s.candidate.name not in bounded
         )
         for s in singles
     }
