@@ -93,83 +93,114 @@ def _make4_timing(
     be violated: t1 from the snap bound and (in turn) the v, a and j bounds, t2 from the
     jerk bound reduced by the v and a bounds, t3 from the a bound reduced by the v bound,
     t4 from the remaining distance at peak velocity. For ``ts > 0`` each time is
-    rounded up to whole samples and the snap ``dd`` lowered so the already fixed
-    quantities still reach the distance. Returns ``(t1, t2, t3, t4, dd)``.
+    rounded up to whole samples and the snap lowered so the already fixed quantities
+    still reach the distance; each phase hands the next the snap it fixed. Returns
+    ``(t1, t2, t3, t4, snap)``.
     """
+    t1, d = _snap_phase(p, v, a, j, d, ts)
+    t2, d = _jerk_phase(p, v, a, t1, d, ts)
+    t3, d = _acceleration_phase(p, v, t1, t2, d, ts)
+    # t4: constant-velocity phase covers the remaining distance at the velocity bound.
+    t4 = _clean((p - d * _ramp_distance_coefficient(t1, t2, t3)) / v, t1, ts > 0.0)
+    if ts > 0.0:
+        t4 = _fix(t4, ts)
+    # Final snap so that the (possibly rounded) durations give exactly the distance;
+    # in continuous time this only removes the rounding of the closed-form roots.
+    return t1, t2, t3, t4, p / _distance_coefficient(t1, t2, t3, t4)
+
+
+def _ramp_coefficients(t1: float, t2: float) -> tuple[float, float, float]:
+    """make4's ``(c1, c2, c3)``: distance per unit snap of the moves without a
+    constant-velocity phase is ``c1 t3^2 + c2 t3 + c3``."""
+    c1 = t1**2 + t1 * t2
+    c2 = 6.0 * t1**3 + 9.0 * t1**2 * t2 + 3.0 * t1 * t2**2
+    c3 = 8.0 * t1**4 + 16.0 * t1**3 * t2 + 10.0 * t1**2 * t2**2 + 2.0 * t1 * t2**3
+    return c1, c2, c3
+
+
+def _ramp_distance_coefficient(t1: float, t2: float, t3: float) -> float:
+    """``c1 t3^2 + c2 t3 + c3``: distance per unit snap with ``t4 = 0``."""
+    c1, c2, c3 = _ramp_coefficients(t1, t2)
+    return c1 * t3**2 + c2 * t3 + c3
+
+
+def _fix(duration: float, ts: float) -> float:
+    """``duration`` rounded up to whole samples of ``ts`` (unchanged for ``ts`` = 0)."""
+    return round_up_to_samples(duration, ts) * ts if ts > 0.0 else duration
+
+
+def _snap_phase(p: float, v: float, a: float, j: float, d: float, ts: float) -> tuple[float, float]:
+    """``(t1, snap)``: the constant-snap time, largest with the snap bound alone, then
+    reduced in turn by the velocity, acceleration and jerk bounds."""
     discrete = ts > 0.0
     dd = d
-
-    def fix(duration: float) -> float:
-        return round_up_to_samples(duration, ts) * ts if discrete else duration
-
-    # t1: constant-snap phase, largest value with the snap bound alone.
-    t1 = fix((p / (8.0 * d)) ** 0.25)
+    t1 = _fix((p / (8.0 * d)) ** 0.25, ts)
     if discrete:
         dd = p / (8.0 * t1**4)
     if v < 2.0 * dd * t1**3:  # velocity bound violated
-        t1 = fix((v / (2.0 * d)) ** (1.0 / 3.0))
+        t1 = _fix((v / (2.0 * d)) ** (1.0 / 3.0), ts)
         if discrete:
             dd = v / (2.0 * t1**3)
     if a < dd * t1**2:  # acceleration bound violated
-        t1 = fix(math.sqrt(a / d))
+        t1 = _fix(math.sqrt(a / d), ts)
         if discrete:
             dd = a / t1**2
     if j < dd * t1:  # jerk bound violated
-        t1 = fix(j / d)
+        t1 = _fix(j / d, ts)
         if discrete:
             dd = j / t1
-    d = dd  # t1 is fixed; dd is the new snap bound
+    return t1, dd
 
-    # t2: constant-jerk phase, positive real root of the cubic
-    # p = d (8 t1^4 + 16 t1^3 t2 + 10 t1^2 t2^2 + 2 t1 t2^3) via Cardano.
+
+def _jerk_phase(
+    p: float, v: float, a: float, t1: float, d: float, ts: float
+) -> tuple[float, float]:
+    """``(t2, snap)``: the constant-jerk time, the positive real root of
+    ``p = d (8 t1^4 + 16 t1^3 t2 + 10 t1^2 t2^2 + 2 t1 t2^3)`` (Cardano), then reduced
+    by the velocity and acceleration bounds."""
+    discrete = ts > 0.0
+    dd = d
     cardano_p = -(t1**2) / 9.0
     cardano_q = -(t1**3) / 27.0 - p / (4.0 * d * t1)
     discriminant = cardano_p**3 + cardano_q**2
     root = (-cardano_q + math.sqrt(max(discriminant, 0.0))) ** (1.0 / 3.0)
-    t2 = root - cardano_p / root - 5.0 / 3.0 * t1
-    t2 = _clean(t2, t1, discrete)
+    t2 = _clean(root - cardano_p / root - 5.0 / 3.0 * t1, t1, discrete)
     if discrete:
-        t2 = fix(t2)
+        t2 = _fix(t2, ts)
         dd = p / _distance_coefficient(t1, t2, 0.0, 0.0)
     if v < dd * _velocity_coefficient(t1, t2, 0.0):  # velocity bound violated
         t2 = _clean(math.sqrt(t1**2 / 4.0 + v / d / t1) - 1.5 * t1, t1, discrete)
         if discrete:
-            t2 = fix(t2)
+            t2 = _fix(t2, ts)
             dd = v / _velocity_coefficient(t1, t2, 0.0)
     if a < dd * (t1**2 + t1 * t2):  # acceleration bound violated
         t2 = _clean(a / (d * t1) - t1, t1, discrete)
         if discrete:
-            t2 = fix(t2)
+            t2 = _fix(t2, ts)
             dd = a / (t1**2 + t1 * t2)
-    d = dd  # t2 is fixed
+    return t2, dd
 
-    # t3: constant-acceleration phase, positive root of
-    # p = d (c1 t3^2 + c2 t3 + c3).
-    c1 = t1**2 + t1 * t2
-    c2 = 6.0 * t1**3 + 9.0 * t1**2 * t2 + 3.0 * t1 * t2**2
-    c3 = 8.0 * t1**4 + 16.0 * t1**3 * t2 + 10.0 * t1**2 * t2**2 + 2.0 * t1 * t2**3
+
+def _acceleration_phase(
+    p: float, v: float, t1: float, t2: float, d: float, ts: float
+) -> tuple[float, float]:
+    """``(t3, snap)``: the constant-acceleration time, the positive root of
+    ``p = d (c1 t3^2 + c2 t3 + c3)``, then reduced by the velocity bound."""
+    discrete = ts > 0.0
+    dd = d
+    c1, c2, c3 = _ramp_coefficients(t1, t2)
     t3 = (-c2 + math.sqrt(max(c2**2 - 4.0 * c1 * (c3 - p / d), 0.0))) / (2.0 * c1)
     t3 = _clean(t3, t1, discrete)
     if discrete:
-        t3 = fix(t3)
-        dd = p / (c1 * t3**2 + c2 * t3 + c3)
+        t3 = _fix(t3, ts)
+        dd = p / _ramp_distance_coefficient(t1, t2, t3)
     if v < dd * _velocity_coefficient(t1, t2, t3):  # velocity bound violated
         velocity_no_t3 = _velocity_coefficient(t1, t2, 0.0)
         t3 = _clean((v / d - velocity_no_t3) / c1, t1, discrete)
         if discrete:
-            t3 = fix(t3)
+            t3 = _fix(t3, ts)
             dd = v / _velocity_coefficient(t1, t2, t3)
-    d = dd  # t3 is fixed
-
-    # t4: constant-velocity phase covers the remaining distance at the velocity bound.
-    t4 = (p - d * (c1 * t3**2 + c2 * t3 + c3)) / v
-    t4 = _clean(t4, t1, discrete)
-    if discrete:
-        t4 = fix(t4)
-    # Final snap so that the (possibly rounded) durations give exactly the distance;
-    # in continuous time this only removes the rounding of the closed-form roots.
-    dd = p / _distance_coefficient(t1, t2, t3, t4)
-    return t1, t2, t3, t4, dd
+    return t3, dd
 
 
 def _clean(duration: float, t1: float, discrete: bool) -> float:
