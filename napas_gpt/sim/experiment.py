@@ -274,15 +274,7 @@ def run_validation(
     twin = build_twin(cfg["twin"])
     controller = build_controller(ctrl_cfg)
     trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
-    extra = dict(extra_predictors or {})
-    clash = sorted(set(extra) & {*VARIANTS, "comp"})
-    if clash:
-        raise NapasError(f"run_validation: extra_predictors may not be named {clash}")
-    predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
-    if predictor_path is None and verbose:
-        print(
-            "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
-        )
+    predictor, extra = _load_predictors(predictor_path, extra_predictors, verbose)
     with torch_threads(sim_cfg.threads):
         plant = sim_plant(twin, sim_cfg)
         variants, feedforward = _batch_feedforward(predictor, extra)
@@ -314,15 +306,47 @@ def run_validation(
             metrics["gp_skipped_reason"] = "no predictor file given (predictor=null)"
         _save_flights(result, trajectory, traj_cfg, out)
         if sim_cfg.speed_sweep:
-            rows = speed_sweep(
-                twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg
+            metrics["speed_sweep"] = _write_speed_sweep(
+                twin, controller, traj_cfg, sim_cfg, seed, out
             )
-            atomic_write_json(out / "speed_sweep.json", rows)
-            metrics["speed_sweep"] = rows
         atomic_write_json(out / "metrics.json", metrics)
         if verbose:
             print(validation_table(metrics))
         return metrics
+
+
+def _load_predictors(
+    predictor_path: str | Path | None,
+    extra_predictors: Mapping[str, str | Path] | None,
+    verbose: bool,
+) -> tuple[Any, dict[str, str | Path]]:
+    """The validation's feedforward predictor (None without a path) and its extra ones,
+    whose names must not clash with the fixed variants."""
+    extra = dict(extra_predictors or {})
+    clash = sorted(set(extra) & {*VARIANTS, "comp"})
+    if clash:
+        raise NapasError(f"run_validation: extra_predictors may not be named {clash}")
+    predictor = None if predictor_path is None else load_feedforward_predictor(predictor_path)
+    if predictor_path is None and verbose:
+        print(
+            "simulate: no predictor given (predictor=null): running feedforward none and oracle only"
+        )
+    return predictor, extra
+
+
+def _write_speed_sweep(
+    twin: Twin,
+    controller: StageController,
+    traj_cfg: TrajectoryConfig,
+    sim_cfg: SimConfig,
+    seed: int,
+    out: Path,
+) -> list[dict[str, float]]:
+    """The uncompensated z error at each of ``sim.speed_sweep``'s speeds, written to
+    ``speed_sweep.json``."""
+    rows = speed_sweep(twin, controller, traj_cfg, sim_cfg.speed_sweep, seed=seed, sim=sim_cfg)
+    atomic_write_json(out / "speed_sweep.json", rows)
+    return rows
 
 
 def validation_table(metrics: Mapping[str, Any]) -> str:
