@@ -56,6 +56,7 @@ from napas_gpt.gap.selection import Attribution, attribute, rejudge
 from napas_gpt.gap.shrink import shrink
 from napas_gpt.gap.sim_model import StaticModel, build_sim_model, check_log
 from napas_gpt.gap.terms import Candidate
+from napas_gpt.timing import timed
 
 __all__ = [
     "GapReport",
@@ -200,37 +201,30 @@ def diagnose(
         for cand in library:
             if isinstance(cand, StaticMapError):
                 cand.attach(model.static_model)
-    t0 = time.perf_counter()
-    parts = replay_parts(real_log, heldout_log, model, cfg)
-    timing["replay_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with single_threaded_blas():
+    with timed(timing, "replay_s"):
+        parts = replay_parts(real_log, heldout_log, model, cfg)
+    with timed(timing, "attribution_s"), single_threaded_blas():
         result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
-    timing["attribution_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    after = shrink(parts, result, model, cfg)
-    result = rejudge(
-        result,
-        after.dropped,
-        "the sim's closed loop diverges with it on these axes (fitted values that no stable "
-        "machine has)",
-        after.accepted,
-    )
-    timing["resimulation_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    limits = detection_limits(
-        library,
-        result.single_nonlinear,
-        parts.test or parts.heldout,
-        float(result.settings["z_critical"]),
-    )
-    timing["detection_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    loc, force_display_real, real_segments = localize_real(parts, result, cfg)
-    timing["localization_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    discrepancy_fits = discrepancy(parts, result, int(cfg.attribution.bootstrap.seed))
-    timing["discrepancy_s"] = time.perf_counter() - t0
+    with timed(timing, "resimulation_s"):
+        after = shrink(parts, result, model, cfg)
+        result = rejudge(
+            result,
+            after.dropped,
+            "the sim's closed loop diverges with it on these axes (fitted values that no "
+            "stable machine has)",
+            after.accepted,
+        )
+    with timed(timing, "detection_s"):
+        limits = detection_limits(
+            library,
+            result.single_nonlinear,
+            parts.test or parts.heldout,
+            float(result.settings["z_critical"]),
+        )
+    with timed(timing, "localization_s"):
+        loc, force_display_real, real_segments = localize_real(parts, result, cfg)
+    with timed(timing, "discrepancy_s"):
+        discrepancy_fits = discrepancy(parts, result, int(cfg.attribution.bootstrap.seed))
     timing["total_s"] = time.perf_counter() - t_start
 
     details = report_details(parts, result, model, after, cfg)
