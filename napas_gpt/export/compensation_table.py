@@ -172,9 +172,13 @@ def _cell(g: Tensor, n: int) -> tuple[Tensor, Tensor]:
 
 def table_value(table: CompensationTable, s1: Tensor, s2: Tensor) -> tuple[Tensor, Tensor]:
     """Literal ``(T(s) (B,), unsupported (B,))`` of one table (module docstring), float64;
-    the parity reference of the fast evaluators. Non-finite inputs give NaN (the caller
-    zeroes such rows)."""
+    the parity reference of the fast evaluators. Non-finite inputs give NaN and count as
+    unsupported (the caller zeroes such rows); they are set to 0 before the cell lookup,
+    since ``floor(NaN)`` has no integer index and an infinite input would clamp to an edge."""
     n1, n2 = table.shape
+    finite = torch.isfinite(s1) & torch.isfinite(s2)
+    s1 = torch.where(finite, s1, torch.zeros_like(s1))
+    s2 = torch.where(finite, s2, torch.zeros_like(s2))
     i1, f1 = _cell((s1 - float(table.origin[0])) / float(table.step[0]), n1)
     i2, f2 = _cell((s2 - float(table.origin[1])) / float(table.step[1]), n2)
     v = torch.as_tensor(table.values, dtype=torch.float64)
@@ -189,7 +193,8 @@ def table_value(table: CompensationTable, s1: Tensor, s2: Tensor) -> tuple[Tenso
     ):
         value = value + w * v[j1, j2]
         unsupported = unsupported + w * missing[j1, j2]
-    return value, unsupported > UNSUPPORTED_WEIGHT
+    value = torch.where(finite, value, torch.full_like(value, float("nan")))
+    return value, (unsupported > UNSUPPORTED_WEIGHT) | ~finite
 
 
 def flat_tables(tables: list[CompensationTable], ref_signals: tuple[str, ...]) -> dict[str, Any]:
