@@ -129,24 +129,31 @@ def _fix(duration: float, ts: float) -> float:
     return round_up_to_samples(duration, ts) * ts if ts > 0.0 else duration
 
 
+def _fix_snap_time(duration: float, ts: float) -> float:
+    """Like :func:`_fix`, but at least one sample: the profile divides by ``t1``, and a
+    snap bound far above ``jmax / ts`` (no snap limit) gives a ``t1`` of a tiny fraction
+    of a sample that the rounding slack would take to zero."""
+    return max(_fix(duration, ts), ts) if ts > 0.0 else duration
+
+
 def _snap_phase(p: float, v: float, a: float, j: float, d: float, ts: float) -> tuple[float, float]:
     """``(t1, snap)``: the constant-snap time, largest with the snap bound alone, then
     reduced in turn by the velocity, acceleration and jerk bounds."""
     discrete = ts > 0.0
     dd = d
-    t1 = _fix((p / (8.0 * d)) ** 0.25, ts)
+    t1 = _fix_snap_time((p / (8.0 * d)) ** 0.25, ts)
     if discrete:
         dd = p / (8.0 * t1**4)
     if v < 2.0 * dd * t1**3:  # velocity bound violated
-        t1 = _fix((v / (2.0 * d)) ** (1.0 / 3.0), ts)
+        t1 = _fix_snap_time((v / (2.0 * d)) ** (1.0 / 3.0), ts)
         if discrete:
             dd = v / (2.0 * t1**3)
     if a < dd * t1**2:  # acceleration bound violated
-        t1 = _fix(math.sqrt(a / d), ts)
+        t1 = _fix_snap_time(math.sqrt(a / d), ts)
         if discrete:
             dd = a / t1**2
     if j < dd * t1:  # jerk bound violated
-        t1 = _fix(j / d, ts)
+        t1 = _fix_snap_time(j / d, ts)
         if discrete:
             dd = j / t1
     return t1, dd
@@ -268,7 +275,8 @@ class FourthOrderProfile:
         mirrored = times > half
         tau = np.where(mirrored, total - times, times)
         index = _half_index(self._segment_starts, tau, mirrored)
-        return self._from_first_half(times, tau, index, mirrored)
+        opens_second_half = (times == half) & (self.durations[3] == 0.0)
+        return self._from_first_half(times, tau, index, mirrored, opens_second_half)
 
     def sample(self) -> tuple[FloatArray, ...]:
         """Samples at ``t_k = k ts``, ``k = 0 .. n_samples`` (includes the rest sample at T).
@@ -294,7 +302,10 @@ class FourthOrderProfile:
         index = _half_index(half_starts, 2 * k_tau, mirrored)
         times = k * self.ts
         tau = k_tau * self.ts
-        pos, vel, acc, jerk, snap = self._from_first_half(times, tau, index, mirrored)
+        opens_second_half = (2 * k == n_total) & (n4 == 0)
+        pos, vel, acc, jerk, snap = self._from_first_half(
+            times, tau, index, mirrored, opens_second_half
+        )
         return times, pos, vel, acc, jerk, snap, segment
 
     def _from_first_half(
@@ -303,7 +314,13 @@ class FourthOrderProfile:
         tau: FloatArray,
         index: NDArray[np.intp],
         mirrored: NDArray[np.bool_],
+        opens_second_half: NDArray[np.bool_],
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The profile at ``times`` from the first half's segment ``index`` at ``tau``.
+
+        ``opens_second_half`` marks ``t = T/2`` without a constant-velocity phase: there
+        segment 8 (snap ``-d``) begins, although the state is the first half's end.
+        """
         direction = math.copysign(1.0, self.distance)
         magnitude = abs(self.distance)
         starts = self._segment_starts
@@ -320,6 +337,7 @@ class FourthOrderProfile:
         pos = np.where(mirrored, magnitude - pos, pos)
         acc = np.where(mirrored, -acc, acc)
         snap = np.where(mirrored, -snap, snap)
+        snap = np.where(opens_second_half, self.snap * _SNAP_SIGNS[8], snap)
         before = times < 0.0
         after = times >= self.total_time
         rest = before | after
