@@ -11,6 +11,7 @@ the nonlinear parameters by bounded 1-D searches, and :func:`part_stats` /
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -46,6 +47,9 @@ __all__ = [
 ]
 
 
+_BLOCK_SERIALS = itertools.count()
+
+
 @dataclass
 class Block:
     """A candidate's whitened signature on one part, stored per active axis.
@@ -57,6 +61,10 @@ class Block:
     free: dict[int, FloatArray]
     offset: dict[int, FloatArray]
     p: int
+    # The key of this block's Gram products in its part's cache. A serial number, not
+    # ``id()``: the id of a freed block is reused by the next one, whose products would
+    # then be read from the stale entries.
+    serial: int = field(default_factory=lambda: next(_BLOCK_SERIALS), compare=False, repr=False)
 
 
 @dataclass
@@ -212,7 +220,7 @@ class LinearFit:
 
     def normal_equations(self, blocks: Sequence[Block]) -> tuple[FloatArray, FloatArray, float]:
         """``(F'F, F'(y - o), |y - o|^2)`` of the stacked blocks."""
-        ids = [id(b) for b in blocks]
+        ids = [b.serial for b in blocks]
         total = int(sum(b.p for b in blocks))
         g = np.zeros((total, total))
         r = np.zeros(total)
@@ -439,11 +447,11 @@ def search_nonlinear(
     # Drop cached trial blocks of the training part for this candidate except the winner
     # and, within GRID_CACHE_BYTES, the coarse grid's points (a later search of the same
     # candidate on this part, with other terms beside it, evaluates the same grid): the
-    # cache (and the Gram products keyed by block id) would otherwise grow by every trial.
+    # cache (and the Gram products keyed by block serial) would otherwise grow by every trial.
     keep = {(train.name, cand.cache_key, tuple(sorted(nl.items())))}
     keep |= _keep_grid(grid_keys, train, cache)
     mine = [k for k in cache if k[0] == train.name and k[1] == cand.cache_key and k not in keep]
-    dropped = {id(cache[k]) for k in mine}
+    dropped = {cache[k].serial for k in mine}
     for key in mine:
         del cache[key]
     if dropped:

@@ -260,6 +260,8 @@ class SensorPeriodicError(Candidate):
         self.source_lowpass_hz = float(source_lowpass_hz)
         try:
             self.pairs = [(parse_axis(m, where), parse_axis(src, where)) for m, src in pairs]
+        except NapasError:  # a well-formed pair with a bad axis: parse_axis names it
+            raise
         except (TypeError, ValueError):
             raise NapasError(
                 f"{where}: pairs must be [[measured_axis, source_axis], ...], got {pairs!r}"

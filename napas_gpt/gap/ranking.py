@@ -134,12 +134,26 @@ class Ranking:
     nuisance: list[Candidate] = field(default_factory=list)
 
 
+ROUNDING_REL = 1e-9
+"""Relative size of a held-out prediction change taken as rounding (of a refit with one
+more, collinear, term), not as an effect."""
+
+
 def _heldout_gain(
     pred: FloatArray, ref: FloatArray, heldout: PartData
 ) -> tuple[float, FloatArray, float]:
     """What the held-out prediction ``pred`` removes beyond ``ref``: the energy drop ``D``,
-    its per-axis drops ``D_a`` (6,) and its ``z`` (rule (1))."""
+    its per-axis drops ``D_a`` (6,) and its ``z`` (rule (1)).
+
+    A change below :data:`ROUNDING_REL` of the predictions' norm is no change: a named
+    effect exactly in the span of the generic terms (a frame coupling with a constant
+    pose is a z offset) changes the prediction by rounding only, and its ``z``, rounding
+    over rounding, would be arbitrary (|z| ~ 50 seen) and could read as significant.
+    """
     assert heldout.y is not None
+    change = float(np.linalg.norm(pred - ref))
+    if change <= ROUNDING_REL * max(float(np.linalg.norm(pred)), float(np.linalg.norm(ref))):
+        return 0.0, np.zeros(pred.shape[1]), 0.0
     ref_axes = np.sum((heldout.y - ref) ** 2, axis=0)
     ssr_axes = np.sum((heldout.y - pred) ** 2, axis=0)
     gain = float(ref_axes.sum() - ssr_axes.sum())

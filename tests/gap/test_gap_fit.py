@@ -59,6 +59,27 @@ def test_gram_fit_equals_stacked_least_squares():
     assert LinearFit(part).evaluate([b1, b2], theta) == pytest.approx(ssr, rel=1e-9)
 
 
+def test_gram_products_of_a_new_block_are_its_own_not_a_freed_blocks():
+    """The part's cached Gram products belong to one block each. Blocks built, fitted and
+    freed in a loop (a search's trials) must each get their own products: keyed by
+    ``id()``, a new block at a freed one's address read the old one's sums."""
+    rng = np.random.default_rng(9)
+    n = 300
+    y = np.zeros((n, 6))
+    y[:, 2] = rng.standard_normal(n)
+    part = _stub_part(y)
+    serials = set()
+    for trial in range(200):
+        column = rng.standard_normal((n, 1))
+        block = Block({2: column}, {}, 1)
+        serials.add(block.serial)
+        theta, _ = LinearFit(part).solve([block])
+        expected = float(column[:, 0] @ y[:, 2]) / float(column[:, 0] @ column[:, 0])
+        assert theta[0] == pytest.approx(expected, rel=1e-9), trial
+        del block, column
+    assert len(serials) == 200
+
+
 def _stub_part(y):
     class _P:
         pass
