@@ -13,7 +13,7 @@ from napas_gpt.constants import CONTROL_RATE_HZ, NAPAS_MASSES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.gap.equivalent_force import mass_second_difference, zoh_average
 from napas_gpt.gap.fit import PartData
-from napas_gpt.gap.signals import signals_from_log
+from napas_gpt.gap.signals import Signals, signals_from_log
 from napas_gpt.gap.sim_model import SimModel, resimulate
 from napas_gpt.gap.terms import exogenous_term
 from napas_gpt.sim.control import rigid_body_feedforward
@@ -89,6 +89,15 @@ def equivalent_force_noise(n, sigma_w, sigma_n, seed):
     x = zoh_average(w) + mass_second_difference(s, MASSES, 1 / FS)
     x[:2] = 0.0
     return x
+
+
+def make_signals(t, fs=FS, **fields):
+    """:class:`Signals` at times ``t`` [s] sampled at ``fs`` [Hz], with NAPAS masses; every
+    pose, derivative and command not given is zero (T x 6)."""
+    z = np.zeros((len(t), 6))
+    for name in ("ref", "ref_vel", "ref_acc", "ref_jerk", "q", "q_cm", "f_cmd"):
+        fields.setdefault(name, z)
+    return Signals(t=t, fs=fs, masses=MASSES.copy(), **fields)
 
 
 def _still_signals(n):

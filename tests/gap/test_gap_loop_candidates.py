@@ -10,17 +10,12 @@ import numpy as np
 import pytest
 import scipy.signal
 import torch
+from gap_helpers import make_signals
 
-from napas_gpt.constants import AXIS_NAMES, NAPAS_MASSES
+from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.effects import LoopState
 from napas_gpt.errors import NapasError
-from napas_gpt.gap.loop_candidates import (
-    ActuatorDelay,
-    EddyDamping,
-    ForceCrosstalk,
-    GainError,
-    SensorPeriodicError,
-)
+from napas_gpt.gap import loop_candidates as gap
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.terms import LoopSignals
 from napas_gpt.twin import loop_effects as twin
@@ -41,18 +36,12 @@ def _signals(seed: int = 0) -> Signals:
     q[:, 2:] = 1e-6 * rng.standard_normal((T, 4))
     vel = 0.05 * rng.standard_normal((T, 6))
     f_cmd = rng.standard_normal((T, 6)) * np.array([3.0, 2.0, 40.0, 0.1, 0.2, 0.05])
-    z = np.zeros((T, 6))
-    return Signals(
-        t=t,
-        fs=FS,
+    return make_signals(
+        t,
         ref=q + 1e-4,
         ref_vel=vel + 1.0,  # never the velocity a candidate is fitted with
-        ref_acc=z,
-        ref_jerk=z,
         q=q,
-        q_cm=z,
         f_cmd=f_cmd,
-        masses=np.asarray(NAPAS_MASSES),
         vel=vel,
     )
 
@@ -95,7 +84,7 @@ def _lstsq(columns: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
 def test_eddy_damping_columns_are_the_documented_drag_cubic_and_lift(signals):
     """F_a = -(c_a + c_3,a s^2) v_a, F_z += c_L s^2 with s^2 = v_x^2 + v_y^2 of the measured
     pose's velocity (``Signals.vel``), one column per parameter on its own axis."""
-    cand = EddyDamping()
+    cand = gap.EddyDamping()
     basis = cand.basis(signals, {})
     names = ["damping_x", "damping_y", "damping_z", "cubic_x", "cubic_y", "lift_z"]
     assert basis.names == names and basis.offset is None
@@ -116,7 +105,7 @@ def test_eddy_damping_fit_recovers_the_twin_drag_damping_and_lift(signals):
     the fit is exact and returns the twin's constants with positive (dissipative) signs."""
     eff = twin.EddyDamping(damping=40.0, drag=20.0, characteristic_speed=2.0)
     force = eff(_state(signals))[0].numpy()
-    cand = EddyDamping()
+    cand = gap.EddyDamping()
     theta, rel = _lstsq(cand.basis(signals, {}).columns, force)
     assert rel < 1e-10
     params = cand.parameters(theta, {})
@@ -130,17 +119,17 @@ def test_eddy_damping_fit_recovers_the_twin_drag_damping_and_lift(signals):
 def test_eddy_damping_options_select_axes_cubic_and_lift(signals):
     """Cubic terms only on damped axes; no lift column without ``lift``; the physical sign
     constraints cover every damping and the lift, not the (either-sign) cubic drag."""
-    only_z = EddyDamping(axes=("z",), lift=False)  # cubic x, y dropped: not damped axes
+    only_z = gap.EddyDamping(axes=("z",), lift=False)  # cubic x, y dropped: not damped axes
     assert only_z.basis_names({}) == ["damping_z"]
     basis = only_z.basis(signals, {})
     assert basis.columns.shape == (T, 6, 1)
     assert np.array_equal(basis.columns[:, Z, 0], -signals.vel[:, Z])
     assert not np.any(np.delete(basis.columns, Z, axis=1))
-    rz = EddyDamping(axes=("x", "rz"), cubic=(), lift=True)
+    rz = gap.EddyDamping(axes=("x", "rz"), cubic=(), lift=True)
     assert rz.basis_names({}) == ["damping_x", "damping_rz", "lift_z"]
-    full = EddyDamping().basis_names({})
-    assert set(full) - set(EddyDamping.optional) <= set(EddyDamping.nonnegative)
-    assert not set(EddyDamping.optional) & set(EddyDamping.nonnegative)
+    full = gap.EddyDamping().basis_names({})
+    assert set(full) - set(gap.EddyDamping.optional) <= set(gap.EddyDamping.nonnegative)
+    assert not set(gap.EddyDamping.optional) & set(gap.EddyDamping.nonnegative)
 
 
 # --------------------------------------------------------------------------------------
@@ -150,7 +139,7 @@ def test_eddy_damping_options_select_axes_cubic_and_lift(signals):
 
 def test_force_crosstalk_columns_are_the_commanded_sources_on_the_targets(signals):
     """Column (t, s) is the commanded F_s on axis t, target-major order, zero elsewhere."""
-    cand = ForceCrosstalk(targets=("z", "rx"), sources=("x", "y"))
+    cand = gap.ForceCrosstalk(targets=("z", "rx"), sources=("x", "y"))
     basis = cand.basis(signals, {})
     assert basis.names == ["z_from_x", "z_from_y", "rx_from_x", "rx_from_y"]
     u = signals.f_cmd
@@ -165,7 +154,7 @@ def test_force_crosstalk_fit_recovers_the_twin_gains(signals):
     recovers k_x, k_y (dimensionless, with their signs)."""
     eff = twin.ForceCrosstalk(x_to_z=0.02, y_to_z=-0.015)
     force = eff(_state(signals))[0].numpy()
-    cand = ForceCrosstalk()
+    cand = gap.ForceCrosstalk()
     theta, rel = _lstsq(cand.basis(signals, {}).columns, force)
     assert rel < 1e-12
     params = cand.parameters(theta, {})
@@ -174,7 +163,7 @@ def test_force_crosstalk_fit_recovers_the_twin_gains(signals):
 
 def test_force_crosstalk_rejects_a_source_that_is_also_a_target():
     with pytest.raises(NapasError, match="targets and sources must differ"):
-        ForceCrosstalk(targets=("z",), sources=("x", "z"))
+        gap.ForceCrosstalk(targets=("z",), sources=("x", "z"))
 
 
 # --------------------------------------------------------------------------------------
@@ -185,7 +174,7 @@ def test_force_crosstalk_rejects_a_source_that_is_also_a_target():
 def test_actuator_delay_whole_samples_hold_the_first_command_and_mask_axes(signals):
     """tau = 3 Ts on x, z: offset u[k - 3] - u[k] (u[0] - u[k] before the record started),
     zero on the other axes; no free column (its gain is physically 1)."""
-    cand = ActuatorDelay(axes=("x", "z"))
+    cand = gap.ActuatorDelay(axes=("x", "z"))
     basis = cand.basis(signals, {"delay": 3.0 / FS})
     assert basis.columns.shape == (T, 6, 0) and basis.names == []
     u = signals.f_cmd
@@ -199,14 +188,14 @@ def test_actuator_delay_whole_samples_hold_the_first_command_and_mask_axes(signa
 def test_actuator_delay_offset_is_the_twin_delay_force(signals, delay):
     """The twin's late wrench minus the command, for whole and fractional delays [s]."""
     force = twin.ActuatorDelay(delay=delay)(_state(signals))[0].numpy()
-    offset = ActuatorDelay().basis(signals, {"delay": delay}).offset
+    offset = gap.ActuatorDelay().basis(signals, {"delay": delay}).offset
     np.testing.assert_allclose(offset, force, rtol=0.0, atol=1e-12)
 
 
 def test_actuator_delay_grid_search_finds_the_twin_delay(signals):
     """The documented search range (0 to 5 ms, 41 points): the grid point of least misfit
     to the twin's 1 ms delay force is 1 ms (the delay is found, not the range's edge)."""
-    cand = ActuatorDelay()
+    cand = gap.ActuatorDelay()
     assert cand.nonlinear_bounds() == {"delay": (0.0, 0.005)}
     grid = cand.nonlinear_grid("delay")
     assert len(grid) == 41 and grid[0] == 0.0 and grid[-1] == pytest.approx(0.005)
@@ -219,12 +208,12 @@ def test_actuator_delay_grid_search_finds_the_twin_delay(signals):
 def test_actuator_delay_range_and_history():
     """A custom range is the search bound; a negative delay is refused; the causal window
     covers the delayed sample and the one before it (floor(tau fs) + 2)."""
-    assert ActuatorDelay(delay_range=(1e-4, 2e-3)).nonlinear_bounds() == {"delay": (1e-4, 2e-3)}
+    assert gap.ActuatorDelay(delay_range=(1e-4, 2e-3)).nonlinear_bounds() == {"delay": (1e-4, 2e-3)}
     with pytest.raises(NapasError, match=">= 0 s"):
-        ActuatorDelay(delay_range=(-1e-3, 1e-3))
+        gap.ActuatorDelay(delay_range=(-1e-3, 1e-3))
     with pytest.raises(NapasError, match="low < high"):
-        ActuatorDelay(delay_range=(2e-3, 1e-3))
-    cand = ActuatorDelay()
+        gap.ActuatorDelay(delay_range=(2e-3, 1e-3))
+    cand = gap.ActuatorDelay()
     assert cand.history_samples({"delay": 1.25e-3}, FS) == 4  # 2.5 samples: k-2, k-3 ... k
     assert cand.history_samples({"delay": 0.0}, FS) == 2
 
@@ -235,20 +224,20 @@ def test_actuator_delay_range_and_history():
 
 
 def test_gain_error_column_is_the_command_of_its_axes(signals):
-    cand = GainError(axes=("x", "z"))
+    cand = gap.GainError(axes=("x", "z"))
     basis = cand.basis(signals, {})
     assert basis.names == ["gain_error_x", "gain_error_z"]
     expected = np.zeros((T, 6, 2))
     expected[:, 0, 0], expected[:, 2, 1] = signals.f_cmd[:, 0], signals.f_cmd[:, 2]
     assert np.array_equal(basis.columns, expected)
-    assert GainError().basis_names({}) == ["gain_error_z"]  # default: z only
+    assert gap.GainError().basis_names({}) == ["gain_error_z"]  # default: z only
 
 
 @pytest.mark.parametrize("error, axes", [(0.01, ("z",)), (-0.02, ("x", "z"))])
 def test_gain_error_fit_recovers_the_twin_error(signals, error, axes):
     """applied = (1 + eps) cmd: the fit returns eps on each axis (sign included)."""
     force = twin.GainError(error=error, axes=list(axes))(_state(signals))[0].numpy()
-    cand = GainError(axes=axes)
+    cand = gap.GainError(axes=axes)
     theta, rel = _lstsq(cand.basis(signals, {}).columns, force)
     assert rel < 1e-12
     np.testing.assert_allclose(theta, error, rtol=1e-10)
@@ -262,10 +251,10 @@ def test_gain_error_fit_recovers_the_twin_error(signals, error, axes):
 @pytest.mark.parametrize(
     "cand, nl",
     [
-        (EddyDamping(axes=("x", "z", "rz"), cubic=("x",), lift=False), {}),
-        (ForceCrosstalk(targets=("z", "rx"), sources=("x", "y")), {}),
-        (ActuatorDelay(axes=("z", "ry")), {"delay": 1.6e-3}),
-        (GainError(axes=("x", "z")), {}),
+        (gap.EddyDamping(axes=("x", "z", "rz"), cubic=("x",), lift=False), {}),
+        (gap.ForceCrosstalk(targets=("z", "rx"), sources=("x", "y")), {}),
+        (gap.ActuatorDelay(axes=("z", "ry")), {"delay": 1.6e-3}),
+        (gap.GainError(axes=("x", "z")), {}),
     ],
     ids=["eddy", "crosstalk", "delay", "gain"],
 )
@@ -298,18 +287,17 @@ def test_sensor_error_columns_are_harmonics_of_the_measured_source_position(sign
     """Without the source low-pass: cos/sin(2 pi h q_b / lambda) on the measured axis a,
     per pair and harmonic in the documented order; a measurement, not a force."""
     period = 316.4e-9
-    cand = SensorPeriodicError(pairs=(("z", "x"), ("rx", "y")), harmonics=2, source_lowpass_hz=0)
+    cand = gap.SensorPeriodicError(
+        pairs=(("z", "x"), ("rx", "y")), harmonics=2, source_lowpass_hz=0
+    )
     assert (cand.kind, cand.enters, cand.exogenous) == ("sensor", "measurement", True)
     basis = cand.basis(signals, {})
+    # Pair-major, then harmonic, then cos before sin.
     assert basis.names == [
-        "cos_1_z_from_x",
-        "sin_1_z_from_x",
-        "cos_2_z_from_x",
-        "sin_2_z_from_x",
-        "cos_1_rx_from_y",
-        "sin_1_rx_from_y",
-        "cos_2_rx_from_y",
-        "sin_2_rx_from_y",
+        f"{f}_{h}_{a}_from_{b}"
+        for a, b in (("z", "x"), ("rx", "y"))
+        for h in (1, 2)
+        for f in ("cos", "sin")
     ]
     expected = np.zeros((T, 6, 8))
     i = 0
@@ -327,14 +315,14 @@ def test_sensor_error_source_is_the_zero_phase_lowpassed_measured_position():
     sig = _signals(3)
     sig.q[:, 1] += 20e-9 * np.random.default_rng(4).standard_normal(T)  # sensor noise [m]
     period = 316.4e-9
-    cand = SensorPeriodicError(pairs=(("z", "y"),), period=period, harmonics=1)
+    cand = gap.SensorPeriodicError(pairs=(("z", "y"),), period=period, harmonics=1)
     basis = cand.basis(sig, {})
     sos = scipy.signal.butter(4, 100.0, fs=FS, output="sos")
     source = scipy.signal.sosfiltfilt(sos, sig.q[:, 1], padtype="even")
     phase = 2 * np.pi * source / period
     np.testing.assert_allclose(basis.columns[:, 2, 0], np.cos(phase), atol=1e-9)
     np.testing.assert_allclose(basis.columns[:, 2, 1], np.sin(phase), atol=1e-9)
-    raw = SensorPeriodicError(pairs=(("z", "y"),), harmonics=1, source_lowpass_hz=0)
+    raw = gap.SensorPeriodicError(pairs=(("z", "y"),), harmonics=1, source_lowpass_hz=0)
     assert np.max(np.abs(raw.basis(sig, {}).columns - basis.columns)) > 0.1  # the noise cut
 
 
@@ -344,7 +332,7 @@ def test_sensor_error_fit_recovers_the_twin_amplitude_and_phase(signals):
     amplitude, phi = 5e-9, 0.4
     eff = twin.SensorPeriodicError(amplitude=amplitude, period=316.4e-9, phase=phi)
     error = eff(_state(signals))[0].numpy()
-    cand = SensorPeriodicError(pairs=(("z", "y"),), source_lowpass_hz=0)
+    cand = gap.SensorPeriodicError(pairs=(("z", "y"),), source_lowpass_hz=0)
     theta, rel = _lstsq(cand.basis(signals, {}).columns, error)
     assert rel < 1e-6
     params = cand.parameters(theta, {})
@@ -358,9 +346,9 @@ def test_sensor_error_fit_recovers_the_twin_amplitude_and_phase(signals):
 def test_sensor_error_period_is_fixed_or_searched_on_a_log_grid():
     """A known period is not searched; ``period: None`` searches ``period_range`` on a
     49-point geometric grid, and the searched value is reported."""
-    fixed = SensorPeriodicError()
+    fixed = gap.SensorPeriodicError()
     assert fixed.nonlinear_bounds() == {}
-    searched = SensorPeriodicError(period=None, period_range=(0.5e-3, 5e-3))
+    searched = gap.SensorPeriodicError(period=None, period_range=(0.5e-3, 5e-3))
     assert searched.nonlinear_bounds() == {"period": (0.5e-3, 5e-3)}
     grid = searched.nonlinear_grid("period")
     assert len(grid) == 49
@@ -384,11 +372,11 @@ def test_sensor_error_period_is_fixed_or_searched_on_a_log_grid():
 )
 def test_sensor_error_bad_settings(kwargs, match):
     with pytest.raises(NapasError, match=match):
-        SensorPeriodicError(**kwargs)
+        gap.SensorPeriodicError(**kwargs)
 
 
 def test_sensor_error_names_an_unknown_axis_in_a_pair():
     """A misspelt axis in a well-formed pair is reported as such, like every other
     candidate's axes (``gain_error: axes: [w]`` -> "unknown axis 'w'")."""
     with pytest.raises(NapasError, match="unknown axis 'w'"):
-        SensorPeriodicError(pairs=(("z", "w"),))
+        gap.SensorPeriodicError(pairs=(("z", "w"),))

@@ -13,8 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from gap_helpers import make_signals
 
-from napas_gpt.constants import AXIS_NAMES, NAPAS_MASSES
+from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.gap.config import SignificanceSection
 from napas_gpt.gap.equivalent_force import to_gap_domain
 from napas_gpt.gap.fit import PartData, noise_product_var
@@ -87,19 +88,7 @@ def _noise_model() -> NoiseModel:
 
 
 def _signals() -> Signals:
-    z = np.zeros((T, 6))
-    return Signals(
-        t=TIME,
-        fs=FS,
-        ref=z,
-        ref_vel=z,
-        ref_acc=z,
-        ref_jerk=z,
-        q=z,
-        q_cm=z,
-        f_cmd=z,
-        masses=np.asarray(NAPAS_MASSES),
-    )
+    return make_signals(TIME)
 
 
 def _parts(force: np.ndarray, noise: float = SIGMA, seed: int = 0) -> tuple[PartData, PartData]:

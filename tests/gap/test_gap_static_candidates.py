@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import scipy.optimize
 import torch
+from gap_helpers import make_signals
 
-from napas_gpt.constants import NAPAS_MASSES
 from napas_gpt.errors import NapasError
 from napas_gpt.gap.signals import Signals
 from napas_gpt.gap.static_candidates import FrameCoupling, MagnetPitchRipple, TiltTrend
@@ -32,19 +32,7 @@ def _signals(seed: int = 0) -> Signals:
     q_cm = np.zeros((T, 6))
     q_cm[:, :3] = 5e-6 * rng.standard_normal((T, 3))  # x, y, z offsets [m]
     q_cm[:, 3:] = 2e-5 * rng.standard_normal((T, 3))  # chi, psi, zeta [rad]
-    z = np.zeros((T, 6))
-    return Signals(
-        t=np.arange(T) / FS,
-        fs=FS,
-        ref=q + 1e-3,
-        ref_vel=z,
-        ref_acc=z,
-        ref_jerk=z,
-        q=q,
-        q_cm=q_cm,
-        f_cmd=z,
-        masses=np.asarray(NAPAS_MASSES),
-    )
+    return make_signals(np.arange(T) / FS, ref=q + 1e-3, q=q, q_cm=q_cm)
 
 
 @pytest.fixture(scope="module")

@@ -95,6 +95,15 @@ def hand_over(kernel, **kw) -> tuple[PosteriorMean, torch.Tensor, torch.Tensor]:
 
 
 # ---------------------------------------------------------------------- the fields
+def assert_mean_matches_kernel(post, kernel, z_inducing, weights, w):
+    """numpy eq. 9 from ``post``'s fields at physical inputs ``w`` equals
+    ``0.4 + kernel(z, Z) @ weights`` (the output mean 0.4 of :func:`hand_over`)."""
+    z = (torch.as_tensor(w) - torch.as_tensor(MEAN)) / torch.as_tensor(SCALE)
+    with torch.no_grad():
+        expected = 0.4 + kernel(z, z_inducing).to_dense() @ weights
+    np.testing.assert_allclose(mean_from_fields(post, w), expected.numpy(), rtol=1e-11, atol=1e-12)
+
+
 @pytest.mark.parametrize("name", KERNEL_NAMES)
 def test_fields_give_the_kernels_posterior_mean(name):
     """numpy eq. 9 from the fields == ``output_mean + kernel(z, Z) @ weights`` evaluated by
@@ -105,11 +114,7 @@ def test_fields_give_the_kernels_posterior_mean(name):
     assert post.kernel == name and post.n_inducing == 15
     assert (post.period is None) == (name != "linear_rbf_periodic")
     assert post.linear_dims == ((0, 1) if name != "rbf" else ())
-    w = physical(40, seed=3)
-    z = (torch.as_tensor(w) - torch.as_tensor(MEAN)) / torch.as_tensor(SCALE)
-    with torch.no_grad():
-        expected = 0.4 + kernel(z, z_inducing).to_dense() @ weights
-    np.testing.assert_allclose(mean_from_fields(post, w), expected.numpy(), rtol=1e-11, atol=1e-12)
+    assert_mean_matches_kernel(post, kernel, z_inducing, weights, physical(40, seed=3))
 
 
 def test_linear_term_on_other_dims():
@@ -118,11 +123,7 @@ def test_linear_term_on_other_dims():
     configure(kernel, seed=4)
     post, z_inducing, weights = hand_over(kernel, name="linear_rbf")
     assert post.linear_dims == (2, 5) and post.linear_variance.shape == (2,)
-    w = physical(30, seed=5)
-    z = (torch.as_tensor(w) - torch.as_tensor(MEAN)) / torch.as_tensor(SCALE)
-    with torch.no_grad():
-        expected = 0.4 + kernel(z, z_inducing).to_dense() @ weights
-    np.testing.assert_allclose(mean_from_fields(post, w), expected.numpy(), rtol=1e-11, atol=1e-12)
+    assert_mean_matches_kernel(post, kernel, z_inducing, weights, physical(30, seed=5))
 
 
 def test_a_shared_linear_variance_and_offset_are_expanded_per_dim():
