@@ -23,7 +23,6 @@ candidate terms, so none of them depends on another to share it.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -85,10 +84,8 @@ class Effect(nn.Module):
 
     def __init__(self, *, enabled: bool = True, scale: float = 1.0, **values: Any) -> None:
         super().__init__()
-        if not math.isfinite(float(scale)):
-            raise NapasError(f"{self.where}: scale must be finite, got {scale}")
+        self.scale = finite_number(scale, "scale", self.where)
         self.enabled = bool(enabled)
-        self.scale = float(scale)
         unknown = [key for key in values if key not in self.defaults]
         if unknown:
             raise TypeError(f"Effect.__init__() got an unexpected keyword argument {unknown[0]!r}")

@@ -92,7 +92,7 @@ class StaticCache:
         unique = sorted(set(first))
         values = evaluate_static(self.model, w[unique])
         self._value = values[[unique.index(a) for a in first]]
-        self._xy = xy
+        self._xy = xy.clone()  # a view would follow an in-place change of the caller's q
         self.evaluations += 1
         return self._value
 
