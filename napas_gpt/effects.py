@@ -151,7 +151,11 @@ def parse_axes(axes: str | Iterable[str] | Iterable[int], where: str) -> tuple[i
             if item not in AXIS_NAMES:
                 raise NapasError(f"{where}: unknown axis {item!r}, expected one of {AXIS_NAMES}")
             out.append(AXIS_NAMES.index(item))
-        elif isinstance(item, (int, np.integer)) and 0 <= int(item) < len(AXIS_NAMES):
+        elif (
+            isinstance(item, (int, np.integer))
+            and not isinstance(item, (bool, np.bool_))  # True is 1 to Python, not "y"
+            and 0 <= int(item) < len(AXIS_NAMES)
+        ):
             out.append(int(item))
         else:
             raise NapasError(f"{where}: bad axis {item!r}, expected a name of {AXIS_NAMES}")

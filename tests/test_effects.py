@@ -467,6 +467,7 @@ def test_parse_axes_accepts_all_names_and_indices():
         ([6], "here: bad axis 6"),
         ([-1], "here: bad axis -1"),
         ([2.0], "here: bad axis 2.0"),
+        ([True], "here: bad axis True"),  # a YAML 'yes' is not axis 1 (y)
         ([], "here: no axes selected"),
         (3, "here: axes must be 'all', a name or a list, got 3"),
     ],

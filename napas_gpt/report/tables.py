@@ -20,8 +20,15 @@ def _fmt(v: Any) -> str:
 
 
 def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
-    head = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
-    return head + "".join("| " + " | ".join(_fmt(r.get(c)) for c in columns) + " |\n" for r in rows)
+    """A markdown table of ``rows`` (dicts) in ``columns``; a ``|`` in a name or value is
+    escaped, so it cannot split a cell."""
+    head = "| " + " | ".join(_cell(c) for c in columns) + " |\n|" + "---|" * len(columns) + "\n"
+    body = "".join("| " + " | ".join(_cell(_fmt(r.get(c))) for c in columns) + " |\n" for r in rows)
+    return head + body
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|")
 
 
 def csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:

@@ -40,3 +40,12 @@ def test_no_runs_or_bad_json_is_one_line(tmp_path):
     (tmp_path / "metrics.json").write_text("{not json")
     with pytest.raises(NapasError, match="metrics.json: not valid JSON"):
         collect_metrics(tmp_path)
+
+
+def test_a_pipe_in_a_name_or_value_does_not_split_a_cell():
+    """Every row keeps one cell per column when a kernel name or a column holds ``|``."""
+    text = markdown_table([{"kernel": "rbf|periodic", "a|b": 1.0}], ["kernel", "a|b"])
+    head, rule, row = text.splitlines()
+    unescaped = [line.replace("\\|", "") for line in (head, rule, row)]
+    assert [line.count("|") for line in unescaped] == [3, 3, 3]
+    assert "rbf\\|periodic" in row and "a\\|b" in head
