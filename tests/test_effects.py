@@ -426,9 +426,6 @@ GRADCHECK = [
 ]
 
 
-# ActuatorDelay floors float(tau / Ts) of a trainable delay (the whole samples carry no
-# gradient); torch warns about that conversion.
-@pytest.mark.filterwarnings("ignore:Converting a tensor with requires_grad=True:UserWarning")
 @pytest.mark.parametrize("effect, values", GRADCHECK, ids=[e.name for e, _ in GRADCHECK])
 def test_gradients_of_the_trainable_parameters_and_the_signals(effect, values):
     """torch.autograd.gradcheck (float64) of the output w.r.t. the trainable parameters

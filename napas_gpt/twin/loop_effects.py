@@ -134,7 +134,9 @@ class ActuatorDelay(DynamicEffect):
         n_samples = u.shape[1]
         # scale multiplies the returned difference, not tau (see forward).
         samples = self.delay / state.ts
-        whole = int(math.floor(float(samples)))
+        # The whole samples are an index, not differentiable; the fraction carries the
+        # gradient of a trainable delay (detached here so torch does not warn on float()).
+        whole = int(math.floor(float(torch.as_tensor(samples).detach())))
         fraction = samples - whole
         k = torch.arange(n_samples)
         # Before the first sample the command is taken as constant (stage at rest).
