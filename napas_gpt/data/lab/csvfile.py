@@ -40,7 +40,13 @@ def read_csv(path: Path) -> tuple[dict[str, Any], str]:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise NapasError(f"{path}: cannot read CSV file ({err})") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    # The file's line numbers of what is kept, for errors that point at the line to look at.
+    numbered = [
+        (k + 1, ln)
+        for k, ln in enumerate(text.splitlines())
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
+    lines = [ln for _, ln in numbered]
     if len(lines) < 2:
         raise NapasError(f"{path}: CSV file needs a header row and data rows")
     try:
@@ -58,23 +64,28 @@ def read_csv(path: Path) -> tuple[dict[str, Any], str]:
         if values.shape[1] != len(header):
             raise ValueError("width")
     except ValueError:
-        values = _slow(path, rows, header)
+        values = _slow(path, rows, header, [k for k, _ in numbered])
     tree = {name: values[:, j : j + 1].copy() for j, name in enumerate(header)}
     return tree, f"CSV ({'tab' if delimiter == chr(9) else repr(delimiter)}-separated)"
 
 
-def _slow(path: Path, rows: list[list[str]], header: list[str]) -> np.ndarray:
+def _slow(
+    path: Path, rows: list[list[str]], header: list[str], line_numbers: list[int]
+) -> np.ndarray:
+    """The cells one by one: empty cells are NaN, a bad cell is an error naming the file's
+    line (``line_numbers``: of each row, comments and blank lines counted) and column."""
     values = np.empty((len(rows) - 1, len(header)))
     for i, row in enumerate(rows[1:]):
+        line = line_numbers[i + 1]
         if len(row) != len(header):
             raise NapasError(
-                f"{path}: CSV row {i + 2} has {len(row)} fields, the header has {len(header)}"
+                f"{path}: CSV row {line} has {len(row)} fields, the header has {len(header)}"
             )
         for j, cell in enumerate(row):
             try:
                 values[i, j] = _number(cell)
             except ValueError:
                 raise NapasError(
-                    f"{path}: CSV row {i + 2}, column '{header[j]}': {cell.strip()!r} is not a number"
+                    f"{path}: CSV row {line}, column '{header[j]}': {cell.strip()!r} is not a number"
                 ) from None
     return values

@@ -95,9 +95,27 @@ def read_mat(path: Path) -> tuple[dict[str, Any], str, Any]:
     tree: dict[str, Any] = {}
     for name, value in raw.items():
         if isinstance(value, MatlabOpaque):
-            # scipy files a top-level object under 'None' and keeps its name in s0
-            var, cls = _opaque_class(value)
-            tree[var or name] = ObjectNode(cls)
-        elif not name.startswith("__"):
+            continue  # every top-level object: below
+        if not name.startswith("__"):
             tree[name] = _node(value)
+    if any(isinstance(value, MatlabOpaque) for value in raw.values()):
+        for value in _top_level_objects(path):
+            var, cls = _opaque_class(value)
+            tree[var or "None"] = ObjectNode(cls)
     return tree, "MATLAB v7", None
+
+
+def _top_level_objects(path: Path) -> list[Any]:
+    """Every top-level MATLAB object of a v5/v7 file, each read from its own variable.
+
+    scipy's ``loadmat`` files a top-level object under the key ``'None'`` (its name is in
+    the object's ``s0``), so of several -- To Workspace blocks saving timeseries -- only
+    the last survives; split into one-variable files, each is read on its own.
+    """
+    with open(path, "rb") as stream, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        objects = []
+        for _, part in scipy.io.matlab.varmats_from_mat(stream):
+            raw = scipy.io.loadmat(part, squeeze_me=False, struct_as_record=True)
+            objects += [v for v in raw.values() if isinstance(v, MatlabOpaque)]
+    return objects

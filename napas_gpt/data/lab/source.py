@@ -227,11 +227,11 @@ class SourceFile:
         primary = [n for n in names if n in self.signals and "." not in n and "(" not in n]
         shown = (primary or names)[:limit]
         more = len(primary or names) - len(shown)
-        text = ", ".join(shown) + (f", ... ({more} more)" if more > 0 else "")
+        parts = [", ".join(shown) + (f", ... ({more} more)" if more > 0 else "")] if shown else []
         if self.objects:
             objs = ", ".join(f"{n} ({c})" for n, c in list(self.objects.items())[:3])
-            text += f"; MATLAB objects it cannot read: {objs}"
-        return text or "no numeric variables"
+            parts.append(f"MATLAB objects it cannot read: {objs}")
+        return "; ".join(parts) or "no numeric variables"
 
     def layouts(self) -> list[str]:
         return sorted({s.layout for s in self.signals.values()} - {FIELD})

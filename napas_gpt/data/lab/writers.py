@@ -11,6 +11,8 @@ Layout builders: :func:`simulink_struct` (To Workspace, Structure With Time),
 
 from __future__ import annotations
 
+import csv
+import io
 import itertools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -222,7 +224,9 @@ def save_csv(path: str | Path, columns: Mapping[str, Any], delimiter: str = ",")
     """Save named columns (each T values) as CSV with one header row, full precision."""
     names = list(columns)
     data = np.column_stack([np.asarray(columns[n], dtype=np.float64).reshape(-1) for n in names])
-    lines = [delimiter.join(names)]
+    header = io.StringIO()  # quoted where a name holds the delimiter or a quote
+    csv.writer(header, delimiter=delimiter, lineterminator="").writerow(names)
+    lines = [header.getvalue()]
     lines += [delimiter.join(f"{v:.17g}" for v in row) for row in data]
     path = Path(path)
     with atomic_path(path) as tmp:
