@@ -31,6 +31,8 @@ def _number(text: str) -> float:
     text = text.strip()
     if text == "" or text.lower() in ("nan", "na"):
         return float("nan")
+    if "_" in text:  # Python's float() reads '1_000' as 1000; a logger's CSV does not mean that
+        raise ValueError(text)
     return float(text)
 
 

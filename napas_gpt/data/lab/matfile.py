@@ -42,7 +42,10 @@ def is_mat73(path: Path) -> bool:
 def _opaque_class(value: Any) -> tuple[str | None, str]:
     """(variable name, class) of a scipy ``MatlabOpaque`` (``s0`` name, ``s1`` type system
     ``MCOS``, ``s2`` class)."""
-    fields = [value[0][k] for k in ("s0", "s1", "s2")] if value.size else []
+    try:  # the field names are scipy's (< 1.18; later releases may name them otherwise)
+        fields = [value[0][k] for k in ("s0", "s1", "s2")] if value.size else []
+    except (KeyError, ValueError, IndexError, TypeError):
+        return None, "object"
     texts = [f.decode("latin1") if isinstance(f, bytes) else str(f) for f in fields]
     if len(texts) == 3:
         return (texts[0] or None), texts[2] or texts[1] or "object"

@@ -193,3 +193,10 @@ def test_error_row_is_the_files_line_after_comments(tmp_path):
     path = tmp_path / "c.csv"
     path.write_text("# exported by ControlDesk\n# units: mm\nt,q\n0,1\n1,oops\n")
     assert "CSV row 5, column 'q': 'oops' is not a number" in _error(path)
+
+
+def test_a_digit_separator_is_not_a_number(tmp_path):
+    """``1_000`` is text to a logger, although Python's ``float()`` reads it as 1000."""
+    path = tmp_path / "u.csv"
+    path.write_text("t,q\n0,1\n1,1_000\n")
+    assert "CSV row 3, column 'q': '1_000' is not a number" in _error(path)

@@ -15,9 +15,9 @@ import pytest
 import scipy
 import scipy.io
 import scipy.sparse
-from scipy.io.matlab import MatlabObject
+from scipy.io.matlab import MatlabObject, MatlabOpaque
 
-from napas_gpt.data.lab.matfile import V73_HEADER, is_mat73, read_mat
+from napas_gpt.data.lab.matfile import V73_HEADER, _opaque_class, is_mat73, read_mat
 from napas_gpt.data.lab.tree import LazyArray, ObjectNode
 from napas_gpt.errors import NapasError
 
@@ -303,3 +303,11 @@ def test_unreadable_file_is_one_line(tmp_path, content, expect):
         read_mat(path)
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith(f"{path}: ") and expect in msg, msg
+
+
+def test_an_object_with_other_field_names_is_still_an_object_node():
+    """scipy 1.18 renames the opaque fields (``_TypeSystem``, ``_Class``, ...): the reader
+    then cannot name the class, but it reports an object rather than a traceback."""
+    fields = [("_TypeSystem", "O"), ("_Class", "O"), ("_ObjectMetadata", "O")]
+    value = MatlabOpaque(np.array([(b"MCOS", b"timeseries", None)], dtype=fields))
+    assert _opaque_class(value) == (None, "object")
