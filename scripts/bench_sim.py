@@ -12,7 +12,8 @@ built with ``interconnect`` from the ZOH plant and the controller, ``append``-ed
 our exogenous signals (including our F_dist at the actual position, which it cannot compute
 itself); its z error is compared with ours as a cross-check.
 
-The last line is ``ratio ours/python-control: <x>`` (medians of the repeats).
+The two run interleaved, one of each per round; the last line is
+``ratio ours/python-control: <x>``, the median of the rounds' ratios.
 
     python scripts/bench_sim.py                       # makes a small predictor in a temp dir
     python scripts/bench_sim.py --predictor outputs/.../predictor.pt --repeats 7
@@ -99,8 +100,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0, help="trajectory length [s]")
     parser.add_argument("--fs", type=float, default=2000.0, help="sample rate [Hz]")
     parser.add_argument("--bandwidth", type=float, default=9.5, help="loop bandwidth [Hz]")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--pc-repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=9, help="interleaved rounds")
+    parser.add_argument("--pc-repeats", type=int, default=1, help="at least this many rounds")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--plant", choices=("twin", "lti"), default="twin")
     args = parser.parse_args()
@@ -128,8 +129,7 @@ def main() -> None:
         def ours():
             return simulate(trajectory, controller, plant, feedforward=predictor, seed=0)
 
-        ours()  # warm-up (lazy imports, allocator)
-        t_ours, result = median_time(ours, args.repeats)
+        result = ours()  # warm-up (lazy imports, allocator)
 
     # python-control on the same exogenous signals. It starts from the zero state, i.e. at
     # rest with the integrator empty: ours with initial_state="rest" is the same loop.
@@ -156,7 +156,18 @@ def main() -> None:
     def theirs():
         return control.forced_response(loop, times, inputs)
 
-    t_pc, response = median_time(theirs, args.pc_repeats)
+    # Interleaved, one of each per round: this host's speed drifts by up to 1.5x within a
+    # minute, so the ratio is the median of the rounds' ratios, not of two separate runs.
+    response = theirs()  # warm-up
+    rounds = max(args.repeats, args.pc_repeats)
+    t_ours_all, t_pc_all, ratios = [], [], []
+    for _ in range(rounds):
+        t_a, result = median_time(ours, 1)
+        t_b, response = median_time(theirs, 1)
+        t_ours_all.append(t_a)
+        t_pc_all.append(t_b)
+        ratios.append(t_a / t_b)
+    t_ours, t_pc = statistics.median(t_ours_all), statistics.median(t_pc_all)
     q_pc = response.outputs[0::2].T + reference0
     z_error_pc = rest.ref[0, :, 2].numpy() - q_pc[:, 2]
     z_error_ours = rest.true_error[0, :, 2].numpy()
@@ -173,16 +184,17 @@ def main() -> None:
         f"{predictor.meta.get('n_inducing')} inducing points (loaded in {1e3 * load_s:.0f} ms)"
     )
     print(
-        f"ours: {1e3 * t_ours:.1f} ms median of {args.repeats} ({result.info['method']}, "
+        f"ours: {1e3 * t_ours:.1f} ms median of {rounds} ({result.info['method']}, "
         f"{result.info['passes']} passes, {result.info['static_evaluations']} F_dist evaluation), "
         f"{trajectory.duration / t_ours:.0f}x faster than real time"
     )
     print(
         f"python-control forced_response ({loop.nstates} states): {1e3 * t_pc:.1f} ms median of "
-        f"{args.pc_repeats} (+ {1e3 * build_s:.0f} ms to build the loop)"
+        f"{rounds} (+ {1e3 * build_s:.0f} ms to build the loop)"
     )
     print(f"z error ours vs python-control (rest start): max rel. difference {mismatch:.2e}")
-    print(f"ratio ours/python-control: {t_ours / t_pc:.3f}")
+    print(f"per-round ratios (interleaved): {', '.join(f'{r:.3f}' for r in ratios)}")
+    print(f"ratio ours/python-control: {statistics.median(ratios):.3f}")
 
 
 if __name__ == "__main__":
