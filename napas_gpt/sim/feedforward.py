@@ -48,8 +48,11 @@ __all__ = [
 # Rows per call of a static disturbance model: large enough to amortise the per-call cost
 # of the effects, small enough that the twin's (rows x 2 x 256) field scratch stays in cache.
 STATIC_CHUNK = 2048
-# Rows per call of an exported predictor: (rows x M) temporaries, and a per-call overhead.
-PREDICTOR_CHUNK = 4096
+# Rows per call of an exported predictor: its (rows x M) kernel block is written by one
+# product and read by the exp and the weighting; at 512 rows (0.8 MB for M = 200) it stays
+# in the CPU cache between them, and the per-call overhead is still small. Each row's
+# result is the same for any chunk.
+PREDICTOR_CHUNK = 512
 
 #: What may be passed as feedforward augmentation for one experiment: None (rigid body
 #: only), "oracle", a predictor file path, a loaded predictor or a callable w -> F_hat.

@@ -86,6 +86,11 @@ class MagnetPitchRipple(StaticEffect):
         return f
 
 
+FIELD_BLOCK_ROWS = 256
+"""Rows of the magnet-inconsistency field evaluated per block: its (256, 2, 256) float64
+argument (1 MB) stays in the CPU's cache through the block's five passes."""
+
+
 class MagnetInconsistency(StaticEffect):
     r"""Magnet-to-magnet inconsistency: a smooth random spatial field (seeded).
 
@@ -146,37 +151,39 @@ class MagnetInconsistency(StaticEffect):
 
         One (rows, 2, n) argument tensor, updated in place: the arithmetic (and so every
         bit of the result) is that of the two fields evaluated one by one, with a third
-        of the memory traffic. This field is the costliest part of a closed-loop run, and
-        fresh multi-MB temporaries on every call cost as much again (page faults), so
-        without autograd it reuses two scratch tensors of this effect.
+        of the memory traffic. This field is the costliest part of a closed-loop run.
+        Without autograd it runs in blocks of :data:`FIELD_BLOCK_ROWS` rows through two
+        scratch tensors of this effect: a block's five passes then stay in the CPU cache
+        (a whole chunk's 8 MB do not), and no multi-MB temporaries are allocated (page
+        faults cost as much as the arithmetic). Each row's sum is the same either way.
         """
         shape = u.shape
         u, v = u.reshape(-1), v.reshape(-1)
+        scale = math.sqrt(2.0 / self.num_features)
         if torch.is_grad_enabled() and (u.requires_grad or v.requires_grad):
             arg = u[:, None, None] * self.freq_u
             arg.add_(v[:, None, None] * self.freq_v)
-        else:
-            arg, tmp = self._scratch(u)
-            torch.mul(u[:, None, None], self.freq_u, out=arg)
-            arg.add_(torch.mul(v[:, None, None], self.freq_v, out=tmp))
-        arg.add_(self.phase)
-        fields = math.sqrt(2.0 / self.num_features) * arg.cos_().sum(-1)
+            arg.add_(self.phase)
+            return (scale * arg.cos_().sum(-1)).reshape(shape + (2,))
+        fields = u.new_empty((u.shape[0], 2))
+        arg_block, tmp_block = self._scratch(u)
+        for start in range(0, u.shape[0], FIELD_BLOCK_ROWS):
+            uu, vv = u[start : start + FIELD_BLOCK_ROWS], v[start : start + FIELD_BLOCK_ROWS]
+            arg, tmp = arg_block[: uu.shape[0]], tmp_block[: uu.shape[0]]
+            torch.mul(uu[:, None, None], self.freq_u, out=arg)
+            arg.add_(torch.mul(vv[:, None, None], self.freq_v, out=tmp))
+            arg.add_(self.phase)
+            torch.mul(arg.cos_().sum(-1), scale, out=fields[start : start + uu.shape[0]])
         return fields.reshape(shape + (2,))
 
     def _scratch(self, like: Tensor) -> tuple[Tensor, Tensor]:
-        """Two (rows, 2, n) scratch tensors for ``like``'s rows, dtype and device."""
-        rows = like.shape[0]
+        """Two (FIELD_BLOCK_ROWS, 2, n) scratch tensors for ``like``'s dtype and device."""
         held = self._scratch_pair
-        if (
-            held is None
-            or held[0].shape[0] < rows
-            or held[0].dtype != like.dtype
-            or (held[0].device != like.device)
-        ):
-            size = (rows,) + tuple(self.freq_u.shape)
+        if held is None or held[0].dtype != like.dtype or held[0].device != like.device:
+            size = (FIELD_BLOCK_ROWS,) + tuple(self.freq_u.shape)
             held = (like.new_empty(size), like.new_empty(size))
             self._scratch_pair = held
-        return held[0][:rows], held[1][:rows]
+        return held
 
     def force(self, w: Tensor) -> Tensor:
         u, v = translator_in_coil_frame(w[..., :2], w[..., 2:])
