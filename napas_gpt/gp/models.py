@@ -201,9 +201,14 @@ class DisturbanceGP(StandardisedModel, gpytorch.models.ExactGP):
             )
             with torch.no_grad():
                 self.linear.offset.zero_()
-        self.likelihood.noise = max(
-            noise_fraction * y_var,
-            2 * self.likelihood.noise_covar.raw_noise_constraint.lower_bound.item(),
+        # A tensor, not a Python float: gpytorch's noise setter would round a float
+        # through float32 (the start would then be 0.05 var(y) to only ~1e-8).
+        self.likelihood.noise = torch.tensor(
+            max(
+                noise_fraction * y_var,
+                2 * self.likelihood.noise_covar.raw_noise_constraint.lower_bound.item(),
+            ),
+            dtype=DTYPE,
         )
 
     def posterior_mean(self) -> PosteriorMean:

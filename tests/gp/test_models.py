@@ -227,8 +227,8 @@ def test_initialize_from_physics_sets_the_documented_values(kernel):
     np.testing.assert_allclose(h["rbf_lengthscale_physical"][:2], [xy, xy], rtol=1e-12)
     np.testing.assert_allclose(h["rbf_lengthscale_standardized"][2:], np.full(6, 3.0), rtol=1e-12)
     assert h["outputscale_N2"] == pytest.approx(y_var, rel=1e-12)
-    # the noise setter of gpytorch's likelihood rounds a float through float32
-    assert h["noise_variance_N2"] == pytest.approx(0.1 * y_var, rel=1e-6)
+    # float64 all the way (gpytorch's setter would round a Python float through float32)
+    assert h["noise_variance_N2"] == pytest.approx(0.1 * y_var, rel=1e-12)
     if kernel == "linear_rbf_periodic":
         assert h["period_m"] == pytest.approx(0.03, rel=1e-12)
         assert h["periodic_lengthscale"] == pytest.approx(1.0, rel=1e-12)
@@ -245,7 +245,9 @@ def test_initial_noise_respects_the_lower_bound():
     w, y = dataset(seed=14)
     m = DisturbanceGP(w, y, "rbf", noise_lower_bound=1e-2)
     m.initialize_from_physics(pitch=PITCH, noise_fraction=1e-9)
-    assert float(m.noise_variance().detach()) == pytest.approx(2e-2, rel=1e-6)
+    bound = m.likelihood.noise_covar.raw_noise_constraint.lower_bound.item()
+    assert bound == pytest.approx(1e-2, rel=1e-7)  # gpytorch stores a float bound in float32
+    assert float(m.noise_variance().detach()) == pytest.approx(2 * bound, rel=1e-12)
 
 
 @pytest.mark.parametrize("pitch", [0.0, -0.027, float("nan"), float("inf")])
