@@ -100,10 +100,12 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0, help="trajectory length [s]")
     parser.add_argument("--fs", type=float, default=2000.0, help="sample rate [Hz]")
     parser.add_argument("--bandwidth", type=float, default=9.5, help="loop bandwidth [Hz]")
-    parser.add_argument("--repeats", type=int, default=9, help="interleaved rounds")
-    parser.add_argument("--pc-repeats", type=int, default=1, help="at least this many rounds")
+    parser.add_argument("--repeats", type=int, default=9)  # interleaved rounds
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--plant", choices=("twin", "lti"), default="twin")
+    # Earlier versions timed python-control separately; the option is kept so that the
+    # commands in docs/benchmarks.md still run (the rounds are --repeats now).
+    parser.add_argument("--pc-repeats", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -159,7 +161,7 @@ def main() -> None:
     # Interleaved, one of each per round: this host's speed drifts by up to 1.5x within a
     # minute, so the ratio is the median of the rounds' ratios, not of two separate runs.
     response = theirs()  # warm-up
-    rounds = max(args.repeats, args.pc_repeats)
+    rounds = max(args.repeats, 1)
     t_ours_all, t_pc_all, ratios = [], [], []
     for _ in range(rounds):
         t_a, result = median_time(ours, 1)

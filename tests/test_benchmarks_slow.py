@@ -31,7 +31,7 @@ def test_gap_benchmark_attributes_every_library_case():
 
 
 def test_closed_loop_engine_agrees_with_python_control():
-    lines = _run("bench_sim.py", "--repeats", "1", "--pc-repeats", "1", timeout=600)
+    lines = _run("bench_sim.py", "--repeats", "1", timeout=600)
     assert lines[-1].startswith("ratio ours/python-control: ")
     mismatch = next(line for line in lines if "max rel. difference" in line)
     assert float(mismatch.rsplit(" ", 1)[-1]) < 1e-8  # the same loop, to rounding

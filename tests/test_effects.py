@@ -11,22 +11,9 @@ import pytest
 import torch
 from torch.func import functional_call
 
+from napas_gpt import effects as fx
 from napas_gpt.constants import AXIS_NAMES
-from napas_gpt.effects import (
-    DTYPE,
-    DynamicEffect,
-    LoopState,
-    SensorEffect,
-    StaticEffect,
-    above,
-    axis_mask,
-    flag,
-    named_axes,
-    named_axis,
-    on_axis,
-    parse_axes,
-    parse_axis,
-)
+from napas_gpt.effects import DTYPE, DynamicEffect, LoopState, SensorEffect, StaticEffect
 from napas_gpt.errors import NapasError
 from napas_gpt.twin.loop_effects import (
     ActuatorDelay,
@@ -45,7 +32,7 @@ class Bump(StaticEffect):
 
     name = "bump"
     defaults = {"height": 2.0, "width": 0.01}
-    checks = {"width": above(0.0, " m")}
+    checks = {"width": fx.above(0.0, " m")}
 
     def force(self, w):
         return self.height * torch.exp(-((w[..., 0] / self.width) ** 2))
@@ -56,10 +43,10 @@ class Spring(DynamicEffect):
 
     name = "spring"
     defaults = {"stiffness": 100.0, "axes": "z"}
-    checks = {"axes": named_axes}
+    checks = {"axes": fx.named_axes}
 
     def force(self, state):
-        return -self.stiffness * state.position * axis_mask(self.axes, self.where)
+        return -self.stiffness * state.position * fx.axis_mask(self.axes, self.where)
 
 
 class Encoder(SensorEffect):
@@ -67,11 +54,11 @@ class Encoder(SensorEffect):
 
     name = "encoder"
     defaults = {"gain": 1e-3, "axis": "x"}
-    checks = {"axis": named_axis}
+    checks = {"axis": fx.named_axis}
 
     def measurement_error(self, state):
         values = self.gain * state.position[..., AXIS_NAMES.index(self.axis)]
-        return on_axis(values, self.axis, state.position)
+        return fx.on_axis(values, self.axis, state.position)
 
 
 class Broken(DynamicEffect):
@@ -448,12 +435,12 @@ def test_gradients_of_the_trainable_parameters_and_the_signals(effect, values):
 # ------------------------------------------------------------------ axis helpers and checks
 def test_parse_axes_accepts_all_names_and_indices():
     """'all', one name, names and (numpy) indices give sorted unique axis indices."""
-    assert parse_axes("all", "here") == (0, 1, 2, 3, 4, 5)
-    assert parse_axes("z", "here") == (2,)
-    assert parse_axes(["rz", "x", "x", 2], "here") == (0, 2, 5)
-    assert parse_axes(np.array([4, 1]), "here") == (1, 4)
-    assert parse_axes(("ry",), "here") == (4,)
-    assert parse_axis("rx", "here") == 3 and parse_axis(5, "here") == 5
+    assert fx.parse_axes("all", "here") == (0, 1, 2, 3, 4, 5)
+    assert fx.parse_axes("z", "here") == (2,)
+    assert fx.parse_axes(["rz", "x", "x", 2], "here") == (0, 2, 5)
+    assert fx.parse_axes(np.array([4, 1]), "here") == (1, 4)
+    assert fx.parse_axes(("ry",), "here") == (4,)
+    assert fx.parse_axis("rx", "here") == 3 and fx.parse_axis(5, "here") == 5
 
 
 @pytest.mark.parametrize(
@@ -471,23 +458,23 @@ def test_parse_axes_accepts_all_names_and_indices():
 )
 def test_parse_axes_errors_name_where_and_what(axes, message):
     with pytest.raises(NapasError) as err:
-        parse_axes(axes, "here")
+        fx.parse_axes(axes, "here")
     assert str(err.value).startswith(message)
 
 
 def test_parse_axis_wants_exactly_one():
     with pytest.raises(NapasError, match="^here: expected one axis of .*got 'all'$"):
-        parse_axis("all", "here")
+        fx.parse_axis("all", "here")
 
 
 def test_axis_mask_and_on_axis():
     """axis_mask is a float64 0/1 mask; on_axis puts (B, T) values into one column of a
     zero (B, T, 6) tensor, differentiably."""
-    mask = axis_mask(["x", "rz"], "here")
+    mask = fx.axis_mask(["x", "rz"], "here")
     assert mask.dtype == DTYPE and mask.tolist() == [1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     like = torch.ones(2, 3, 6, dtype=DTYPE)
     values = torch.arange(6, dtype=DTYPE).reshape(2, 3).requires_grad_(True)
-    out = on_axis(values, "ry", like)
+    out = fx.on_axis(values, "ry", like)
     assert out.shape == (2, 3, 6) and torch.equal(out[..., 4], values.detach())
     assert torch.count_nonzero(out[..., [0, 1, 2, 3, 5]]) == 0
     out.sum().backward()
@@ -497,7 +484,7 @@ def test_axis_mask_and_on_axis():
 def test_parameter_checks():
     """above's strict and inclusive bounds, its message with the unit; the name checks;
     flag."""
-    strict, inclusive = above(0.0, " s"), above(0.0, " s", inclusive=True)
+    strict, inclusive = fx.above(0.0, " s"), fx.above(0.0, " s", inclusive=True)
     assert strict(0.5, "tau", "where") == 0.5 and inclusive(0, "tau", "where") == 0.0
     with pytest.raises(NapasError, match=r"^where: tau must be > 0 s, got 0$"):
         strict(0, "tau", "where")
@@ -505,7 +492,7 @@ def test_parameter_checks():
         inclusive(-0.1, "tau", "where")
     with pytest.raises(NapasError, match="^where: tau must be finite"):
         strict(float("inf"), "tau", "where")
-    assert named_axes("all", "a", "w") == list(AXIS_NAMES)
-    assert named_axes([5, "x"], "a", "w") == ["x", "rz"]
-    assert named_axis(2, "a", "w") == "z"
-    assert flag(1, "f", "w") is True and flag(0, "f", "w") is False
+    assert fx.named_axes("all", "a", "w") == list(AXIS_NAMES)
+    assert fx.named_axes([5, "x"], "a", "w") == ["x", "rz"]
+    assert fx.named_axis(2, "a", "w") == "z"
+    assert fx.flag(1, "f", "w") is True and fx.flag(0, "f", "w") is False

@@ -4,13 +4,13 @@ without h5py, a MATLAB object; the script exits 2 with that line, never a traceb
 
 from __future__ import annotations
 
-import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from lab_helpers import random_grid, random_log, simulink_tree
+from mat_bytes import mcos, v5_file
 
 from napas_gpt.data.lab import read_grid, read_log
 from napas_gpt.data.lab.writers import save_csv, save_mat
@@ -151,24 +151,7 @@ def test_v73_file_without_h5py(tmp_path, sl, monkeypatch):
 def _mcos_mat(path: Path, name: str, classname: str) -> Path:
     """A v7 MAT-file holding one MCOS object (a timeseries, a Dataset) as MATLAB writes it:
     an mxOPAQUE element with the name, 'MCOS', the class and the object-reference matrix."""
-
-    def pad(b: bytes) -> bytes:
-        return b + b"\0" * (-len(b) % 8)
-
-    def elem(mtype: int, data: bytes) -> bytes:
-        return struct.pack("<II", mtype, len(data)) + pad(data)
-
-    def matrix(body: bytes) -> bytes:
-        return struct.pack("<II", 14, len(body)) + body
-
-    ref = np.array([0xDD000000, 2, 1, 1, 1, 1], dtype="<u4").tobytes()
-    inner = elem(6, struct.pack("<II", 13, 0)) + elem(5, struct.pack("<ii", 6, 1))
-    inner += elem(1, b"") + elem(6, ref)
-    body = elem(6, struct.pack("<II", 17, 0)) + elem(1, name.encode()) + elem(1, b"MCOS")
-    body += elem(1, classname.encode()) + matrix(inner)
-    header = b"MATLAB 5.0 MAT-file".ljust(116, b" ") + b"\0" * 8 + struct.pack("<H", 0x0100) + b"IM"
-    path.write_bytes(header + matrix(body))
-    return path
+    return v5_file(path, mcos(name, classname))
 
 
 def test_matlab_object_v7(tmp_path):

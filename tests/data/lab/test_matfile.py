@@ -7,7 +7,6 @@ apart by their header and handed to h5py."""
 
 from __future__ import annotations
 
-import struct
 import warnings
 
 import numpy as np
@@ -15,6 +14,7 @@ import pytest
 import scipy
 import scipy.io
 import scipy.sparse
+from mat_bytes import double, mcos, struct_, v5_file
 from scipy.io.matlab import MatlabObject, MatlabOpaque
 
 from napas_gpt.data.lab.matfile import V73_HEADER, _opaque_class, is_mat73, read_mat
@@ -29,52 +29,6 @@ def _loadmat(path) -> dict:
         warnings.simplefilter("ignore")
         raw = scipy.io.loadmat(str(path), squeeze_me=False, chars_as_strings=True)
     return {k: v for k, v in raw.items() if not k.startswith("__")}
-
-
-# ------------------------------------------------------------------ MATLAB's own bytes
-def _pad(b: bytes) -> bytes:
-    return b + b"\0" * (-len(b) % 8)
-
-
-def _elem(mtype: int, data: bytes) -> bytes:
-    return struct.pack("<II", mtype, len(data)) + _pad(data)
-
-
-def _matrix(body: bytes) -> bytes:
-    return struct.pack("<II", 14, len(body)) + body
-
-
-def _flags(cls: int) -> bytes:
-    return _elem(6, struct.pack("<II", cls, 0))
-
-
-def _mcos(name: str, classname: str) -> bytes:
-    """An mxOPAQUE element as MATLAB writes a timeseries / Dataset (MCOS) object: flags, the
-    variable name ('' in a struct field), 'MCOS', the class and the object-reference matrix."""
-    ref = np.array([0xDD000000, 2, 1, 1, 1, 1], dtype="<u4").tobytes()
-    inner = _flags(13) + _elem(5, struct.pack("<ii", 6, 1)) + _elem(1, b"") + _elem(6, ref)
-    body = _flags(17) + _elem(1, name.encode()) + _elem(1, b"MCOS") + _elem(1, classname.encode())
-    return _matrix(body + _matrix(inner))
-
-
-def _double(name: str, a: np.ndarray) -> bytes:
-    a = np.asarray(a, dtype="<f8")
-    dims = _elem(5, struct.pack("<" + "i" * a.ndim, *a.shape))
-    return _matrix(_flags(6) + dims + _elem(1, name.encode()) + _elem(9, a.tobytes(order="F")))
-
-
-def _struct(name: str, fields: dict[str, bytes]) -> bytes:
-    names = b"".join(k.encode().ljust(32, b"\0") for k in fields)
-    body = _flags(2) + _elem(5, struct.pack("<ii", 1, 1)) + _elem(1, name.encode())
-    return _matrix(
-        body + _elem(5, struct.pack("<i", 32)) + _elem(1, names) + b"".join(fields.values())
-    )
-
-
-def _v5_file(path, *elements: bytes):
-    header = b"MATLAB 5.0 MAT-file".ljust(116, b" ") + b"\0" * 8 + struct.pack("<H", 0x0100) + b"IM"
-    path.write_bytes(header + b"".join(elements))
-    return path
 
 
 # ------------------------------------------------------------------ tests
@@ -217,16 +171,16 @@ def test_undecodable_values_are_object_nodes(tmp_path):
     tree, _, _ = read_mat(path)
     assert tree["sp"] == ObjectNode("sparse")
     assert tree["res"]["ts"] == ObjectNode("timeseries") and tree["res"]["k"].tolist() == [[2.0]]
-    out = _v5_file(
+    out = v5_file(
         tmp_path / "mcos.mat",
-        _struct(
+        struct_(
             "out",
             {
-                "logsout": _mcos("", "Simulink.SimulationData.Dataset"),
-                "n": _double("", [[1.0, 2.0]]),
+                "logsout": mcos("", "Simulink.SimulationData.Dataset"),
+                "n": double("", [[1.0, 2.0]]),
             },
         ),
-        _double("tout", [[0.0], [0.5]]),
+        double("tout", [[0.0], [0.5]]),
     )
     tree, reader, _ = read_mat(out)
     assert reader == "MATLAB v7" and sorted(tree) == ["out", "tout"]
@@ -236,7 +190,7 @@ def test_undecodable_values_are_object_nodes(tmp_path):
 
 def test_top_level_object_keeps_its_variable_name(tmp_path):
     """scipy files a top-level MCOS object under 'None': the tree has it by its own name."""
-    path = _v5_file(tmp_path / "ts.mat", _double("t", [[0.0, 1.0]]), _mcos("q_ts", "timeseries"))
+    path = v5_file(tmp_path / "ts.mat", double("t", [[0.0, 1.0]]), mcos("q_ts", "timeseries"))
     tree, _, _ = read_mat(path)
     assert sorted(tree) == ["q_ts", "t"]  # no 'None'
     assert tree["q_ts"] == ObjectNode("timeseries") and tree["t"].tolist() == [[0.0, 1.0]]
@@ -245,11 +199,11 @@ def test_top_level_object_keeps_its_variable_name(tmp_path):
 def test_every_top_level_object_is_kept(tmp_path):
     """Two timeseries variables (To Workspace blocks with Save format 'Timeseries') are both
     in the tree, so a mapping naming either gets the object's re-export message."""
-    path = _v5_file(
+    path = v5_file(
         tmp_path / "two.mat",
-        _mcos("q_ts", "timeseries"),
-        _double("t", [[0.0, 1.0]]),
-        _mcos("f_ts", "timeseries"),
+        mcos("q_ts", "timeseries"),
+        double("t", [[0.0, 1.0]]),
+        mcos("f_ts", "timeseries"),
     )
     tree, _, _ = read_mat(path)
     assert tree.get("q_ts") == ObjectNode("timeseries")
