@@ -242,6 +242,13 @@ def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
                 "limit is the force m D2 s)"
             )
             verdict = f"named on {', '.join(named)}" if named else "not named"
+            if not named and true.get("above_nyquist_share", 0.0) >= 0.5:
+                verdict += (
+                    f"; at the path's speed it runs at {true['error_frequency_hz']:.2g} Hz, "
+                    f"above the {true['nyquist_hz']:.0f} Hz Nyquist frequency for "
+                    f"{100 * true['above_nyquist_share']:.0f} % of the moving time: sampled, "
+                    "it aliases to a wideband error"
+                )
         else:
             size = ", ".join(f"{a} {v:.2g}" for a, v in true["force_rms"].items())
             below = [

@@ -35,3 +35,21 @@ def test_each_preset_effect_gets_the_diagnosis_verdict():
         "not told apart from `gain_error`"
     )
     assert rows["`sensor_periodic_error`"] == "not named"
+
+
+def test_a_sensor_error_above_nyquist_is_placed_against_the_sample_rate():
+    """A periodic sensor error that the path's speed puts above the Nyquist frequency: the
+    row says at what frequency and for how much of the motion (why it is hard to see)."""
+    truth = {
+        "sensor_periodic_error": {
+            "measurement_amplitude": 1e-8,
+            "error_frequency_hz": 7270.0,
+            "above_nyquist_share": 0.97,
+            "nyquist_hz": 1000.0,
+        }
+    }
+    row = next(ln for ln in _preset_table(truth, _Report).splitlines() if ln.startswith("| `"))
+    assert row.split("|")[4].strip() == (
+        "not named; at the path's speed it runs at 7.3e+03 Hz, above the 1000 Hz Nyquist "
+        "frequency for 97 % of the moving time: sampled, it aliases to a wideband error"
+    )

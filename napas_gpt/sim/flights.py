@@ -122,7 +122,28 @@ def true_loop_forces(cfg: Mapping[str, Any], reference_signals: Any) -> dict[str
         if effect.enabled and effect.scale != 0.0:
             amplitude = float(effect.scale) * float(getattr(effect, "amplitude", math.nan))
             out[effect.name] = {"measurement_amplitude": amplitude}
+            out[effect.name].update(_aliasing(effect, reference_signals, controller.fs))
     return out
+
+
+def _aliasing(effect: Any, reference_signals: Any, fs: float) -> dict[str, float]:
+    """For a sensor error periodic in a source axis' position (period ``lambda`` [m]): its
+    frequency ``|v_src| / lambda`` [Hz] at the median moving speed, and the share of the
+    moving samples where it is above the Nyquist frequency ``fs / 2`` (there the sampled
+    error is indistinguishable from measurement noise). Empty for other sensor effects."""
+    period, source = getattr(effect, "period", None), getattr(effect, "source_axis", None)
+    if not period or source not in AXIS_NAMES:
+        return {}
+    speed = np.abs(np.asarray(reference_signals)[:, 6 + AXIS_NAMES.index(source)])
+    moving = speed[speed > 1e-9]
+    if moving.size == 0:
+        return {}
+    frequency = moving / float(period)
+    return {
+        "error_frequency_hz": float(np.median(frequency)),
+        "above_nyquist_share": float(np.mean(frequency > 0.5 * fs)),
+        "nyquist_hz": 0.5 * fs,
+    }
 
 
 #: The runs of :func:`fly_compensated`, in batch order.

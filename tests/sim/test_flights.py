@@ -12,8 +12,9 @@ from napas_gpt.export.compensation import CompensationSpec
 from napas_gpt.export.pipeline import export_all
 from napas_gpt.sim.compensation import eddy_terms
 from napas_gpt.sim.config import TrajectoryConfig
-from napas_gpt.sim.flights import fly_compensated, simulate_logs
+from napas_gpt.sim.flights import _aliasing, fly_compensated, simulate_logs
 from napas_gpt.testing import carrier_spec
+from napas_gpt.twin.loop_effects import SensorPeriodicError
 
 
 @pytest.fixture(scope="module")
@@ -69,3 +70,18 @@ def test_fly_compensated_flies_only_the_variants_asked(cfg, tmp_path):
     assert full["l2_x_comp"] < full["l2_x_gp"]  # the drag compensation acts on x
     with pytest.raises(NapasError, match="fly_compensated: variants"):
         fly_compensated(*args, variants=("nope",))
+
+
+def test_a_periodic_sensor_error_is_placed_against_the_nyquist_frequency():
+    """316.4 nm passed at 2.3 mm/s is 7.27 kHz: above the 1 kHz Nyquist frequency of a
+    2 kHz loop whenever the stage moves at that speed (here half the samples; the other
+    half at 0.1 mm/s is 316 Hz); a stage at rest gives nothing to compare."""
+    ref = np.zeros((400, 24))
+    ref[:200, 6 + 1] = 2.3e-3  # y velocity [m/s]
+    ref[200:, 6 + 1] = -1e-4
+    out = _aliasing(SensorPeriodicError(), ref, 2000.0)
+    assert out["nyquist_hz"] == 1000.0 and out["above_nyquist_share"] == 0.5
+    assert np.median(np.r_[np.full(200, 2.3e-3), np.full(200, 1e-4)]) / 316.4e-9 == (
+        pytest.approx(out["error_frequency_hz"])
+    )
+    assert _aliasing(SensorPeriodicError(), np.zeros((10, 24)), 2000.0) == {}
