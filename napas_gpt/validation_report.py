@@ -227,6 +227,28 @@ def validation_diagnosis(
     }
 
 
+def _ranked_but_small(effect: str, ranking: list[dict[str, Any]]) -> str:
+    """For an effect the diagnosis did not name: whether the ranking found it significant
+    anyway (with its fitted amplitude, for a periodic sensor error), and how small a share
+    of the held-out gap it explains on its axes: too small to be named beside the rest."""
+    row = next((r for r in ranking if r.get("effect") == effect), None)
+    if row is None or not row.get("significant"):
+        return ""
+    shares = {a: v for a, v in row.get("per_axis_explained_pct", {}).items() if v > 1e-9}
+    if not shares:
+        return ""
+    amplitudes = {k: v for k, v in row.get("params", {}).items() if k.startswith("amplitude_")}
+    fitted = ""
+    if amplitudes:
+        name = max(amplitudes, key=lambda k: abs(amplitudes[k]))
+        fitted = f", fitted {name} = {amplitudes[name]:.3g} m"
+    on = ", ".join(f"{v:.2g} % of the held-out gap on {a}" for a, v in shares.items())
+    return (
+        f"; significant in the ranking (z = {row['z_score']:.0f}{fitted}) but it explains "
+        f"only {on}, too little to be named beside the rest"
+    )
+
+
 def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
     """The machine preset's loop effects (ground truth along the diagnosed run) beside
     what the diagnosis says of each: named, below its detection limit, or not told apart."""
@@ -263,6 +285,8 @@ def _preset_table(truth: dict[str, dict[str, Any]], result: GapReport) -> str:
                 if below
                 else "not named, though above its detection limit (see the ranking)"
             )
+        if not named:
+            verdict += _ranked_but_small(effect, result.ranking)
         confused = [
             p["b"] if p["a"] == effect else p["a"] for p in pairs if effect in (p["a"], p["b"])
         ]

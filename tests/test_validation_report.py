@@ -5,6 +5,16 @@ from napas_gpt.validation_report import _preset_table
 
 
 class _Report:
+    ranking = [
+        {
+            "effect": "sensor_periodic_error",
+            "significant": True,
+            "z_score": 93.5,
+            "params": {"amplitude_1_z_from_y": 1.002e-8, "amplitude_1_z_from_x": 1e-11},
+            "per_axis_explained_pct": {"x": 1e-12, "z": 0.0616},
+        },
+        {"effect": "force_crosstalk", "significant": False, "z_score": -20.0},
+    ]
     details = {
         "per_axis": {"x": {"effects": ["eddy_damping"]}, "z": {"effects": []}},
         "detection_limits": {
@@ -34,7 +44,11 @@ def test_each_preset_effect_gets_the_diagnosis_verdict():
         "not named, though above its detection limit (see the ranking); "
         "not told apart from `gain_error`"
     )
-    assert rows["`sensor_periodic_error`"] == "not named"
+    assert rows["`sensor_periodic_error`"] == (
+        "not named; significant in the ranking (z = 94, fitted amplitude_1_z_from_y = 1e-08 m) "
+        "but it explains only 0.062 % of the held-out gap on z, too little to be named beside "
+        "the rest"
+    )
 
 
 def test_a_sensor_error_above_nyquist_is_placed_against_the_sample_rate():
@@ -49,7 +63,12 @@ def test_a_sensor_error_above_nyquist_is_placed_against_the_sample_rate():
         }
     }
     row = next(ln for ln in _preset_table(truth, _Report).splitlines() if ln.startswith("| `"))
-    assert row.split("|")[4].strip() == (
-        "not named; at the path's speed it runs at 7.3e+03 Hz, above the 1000 Hz Nyquist "
-        "frequency for 97 % of the moving time: sampled, it aliases to a wideband error"
+    assert (
+        row.split("|")[4]
+        .strip()
+        .startswith(
+            "not named; at the path's speed it runs at 7.3e+03 Hz, above the 1000 Hz Nyquist "
+            "frequency for 97 % of the moving time: sampled, it aliases to a wideband error; "
+            "significant in the ranking (z = 94"
+        )
     )
