@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.errors import NapasError
-from napas_gpt.export.compensation import CompensationSpec, reference_compensation
+from napas_gpt.export.compensation import REF_SIGNALS, CompensationSpec, reference_compensation
 from napas_gpt.sim.compensation import oracle_compensation
 from napas_gpt.sim.config import ControlConfig, SimConfig, TrajectoryConfig
 from napas_gpt.sim.control import StageController
@@ -130,11 +130,11 @@ def _aliasing(effect: Any, reference_signals: Any, fs: float) -> dict[str, float
     """For a sensor error periodic in a source axis' position (period ``lambda`` [m]): its
     frequency ``|v_src| / lambda`` [Hz] at the median moving speed, and the share of the
     moving samples where it is above the Nyquist frequency ``fs / 2`` (there the sampled
-    error is indistinguishable from measurement noise). Empty for other sensor effects."""
+    error aliases to a wideband one). Empty for other sensor effects."""
     period, source = getattr(effect, "period", None), getattr(effect, "source_axis", None)
     if not period or source not in AXIS_NAMES:
         return {}
-    speed = np.abs(np.asarray(reference_signals)[:, 6 + AXIS_NAMES.index(source)])
+    speed = np.abs(np.asarray(reference_signals)[:, REF_SIGNALS.index(f"vel_{source}")])
     moving = speed[speed > 1e-9]
     if moving.size == 0:
         return {}
