@@ -40,16 +40,28 @@ def is_mat73(path: Path) -> bool:
 
 
 def _opaque_class(value: Any) -> tuple[str | None, str]:
-    """(variable name, class) of a scipy ``MatlabOpaque`` (``s0`` name, ``s1`` type system
-    ``MCOS``, ``s2`` class)."""
-    try:  # the field names are scipy's (< 1.18; later releases may name them otherwise)
-        fields = [value[0][k] for k in ("s0", "s1", "s2")] if value.size else []
-    except (KeyError, ValueError, IndexError, TypeError):
+    """(variable name, class) of a scipy ``MatlabOpaque``.
+
+    scipy < 1.18 names the record's fields ``s0`` (variable name), ``s1`` (type system,
+    ``MCOS``) and ``s2`` (class); later releases name them otherwise (``_TypeSystem``,
+    ``_Class``, ...), so a field is also found by a name that says what it holds.
+    """
+    names = [str(n) for n in (getattr(getattr(value, "dtype", None), "names", None) or ())]
+    if not names or not getattr(value, "size", 0):
         return None, "object"
-    texts = [f.decode("latin1") if isinstance(f, bytes) else str(f) for f in fields]
-    if len(texts) == 3:
-        return (texts[0] or None), texts[2] or texts[1] or "object"
-    return None, "object"
+
+    def field(legacy: str, word: str) -> str:
+        key = legacy if legacy in names else next((n for n in names if word in n.lower()), None)
+        if key is None:
+            return ""
+        try:
+            f = value[0][key]
+        except (KeyError, ValueError, IndexError, TypeError):
+            return ""
+        return f.decode("latin1") if isinstance(f, bytes) else ("" if f is None else str(f))
+
+    var, cls, system = field("s0", "name"), field("s2", "class"), field("s1", "typesystem")
+    return (var or None), cls or system or "object"
 
 
 def _node(value: Any) -> Any:

@@ -259,9 +259,17 @@ def test_unreadable_file_is_one_line(tmp_path, content, expect):
     assert "\n" not in msg and msg.startswith(f"{path}: ") and expect in msg, msg
 
 
-def test_an_object_with_other_field_names_is_still_an_object_node():
+def test_an_object_with_other_field_names_keeps_its_class():
     """scipy 1.18 renames the opaque fields (``_TypeSystem``, ``_Class``, ...): the reader
-    then cannot name the class, but it reports an object rather than a traceback."""
+    finds the class by the field's name, and with no such field reports an object."""
     fields = [("_TypeSystem", "O"), ("_Class", "O"), ("_ObjectMetadata", "O")]
     value = MatlabOpaque(np.array([(b"MCOS", b"timeseries", None)], dtype=fields))
-    assert _opaque_class(value) == (None, "object")
+    assert _opaque_class(value) == (None, "timeseries")
+    odd = MatlabOpaque(np.array([(b"MCOS", None)], dtype=[("a", "O"), ("b", "O")]))
+    assert _opaque_class(odd) == (None, "object")
+
+
+def test_an_object_with_scipy_field_names_gives_its_variable_and_class():
+    fields = [("s0", "O"), ("s1", "O"), ("s2", "O")]
+    value = MatlabOpaque(np.array([(b"pos", b"MCOS", b"timeseries")], dtype=fields))
+    assert _opaque_class(value) == ("pos", "timeseries")
