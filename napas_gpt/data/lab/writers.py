@@ -89,17 +89,27 @@ def dspace_recorder(
     return {"Description": description, "X": xs, "Y": ys}
 
 
+def _struct_fields(elements: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The field names of a struct array: every element's, in first-seen order (MATLAB
+    gives all elements all fields; one an element lacks is ``[]`` there)."""
+    return list(dict.fromkeys(k for e in elements for k in e))
+
+
+#: What a struct array's element holds for a field it lacks: MATLAB's ``[]``.
+_EMPTY = np.zeros((0, 0))
+
+
 # ---------------------------------------------------------------------------- v7 (scipy)
 def _to_scipy(node: Any) -> Any:
     if isinstance(node, Mapping):
         return {k: _to_scipy(v) for k, v in node.items()}
     if isinstance(node, list):
         if node and all(isinstance(v, Mapping) for v in node):
-            names = list(node[0])
+            names = _struct_fields(node)
             arr = np.empty((1, len(node)), dtype=[(n, object) for n in names])
             for i, v in enumerate(node):
                 for n in names:
-                    arr[0, i][n] = _to_scipy(v[n])
+                    arr[0, i][n] = _to_scipy(v.get(n, _EMPTY))
             return arr
         cell = np.empty((1, len(node)), dtype=object)
         for i, v in enumerate(node):
@@ -149,10 +159,10 @@ class _H5Writer:
         if isinstance(node, list) and node and all(isinstance(v, Mapping) for v in node):
             g = parent.create_group(name)  # a 1 x k struct array: a reference per element
             g.attrs["MATLAB_class"] = np.bytes_("struct")
-            fields = list(node[0])
+            fields = _struct_fields(node)
             self._fields(g, fields)
             for k in fields:
-                refs = np.array([self._ref(v[k]) for v in node], dtype=h5py.ref_dtype)
+                refs = np.array([self._ref(v.get(k, _EMPTY)) for v in node], dtype=h5py.ref_dtype)
                 g.create_dataset(k, data=refs.reshape(len(node), 1))
             return g
         if isinstance(node, list):
@@ -173,7 +183,12 @@ class _H5Writer:
         arr = np.asarray(node)
         if arr.ndim < 2:
             arr = arr.reshape(-1, 1) if arr.ndim == 1 else arr.reshape(1, 1)
-        cls = "logical" if arr.dtype.kind == "b" else _H5_CLASS[arr.dtype.str[1:]]
+        cls = "logical" if arr.dtype.kind == "b" else _H5_CLASS.get(arr.dtype.str[1:])
+        if cls is None:
+            raise ValueError(
+                f"{name}: a {arr.dtype} array cannot be written to a v7.3 file here "
+                f"(real numbers, integers and logicals only)"
+            )
         if arr.size == 0:
             ds = parent.create_dataset(name, data=np.array(arr.shape, dtype=np.uint64))
             ds.attrs["MATLAB_empty"] = np.uint8(1)

@@ -243,6 +243,31 @@ def test_v73_structs_struct_arrays_and_cells(tmp_path):
         assert len(set(names)) == len(names)  # every element its own dataset
 
 
+def test_struct_array_fields_are_every_elements(tmp_path):
+    """A field only a later element has is still a field of the struct array (MATLAB gives
+    every element every field): ``[]`` where an element lacks it, in v7 and v7.3."""
+    h5py = pytest.importorskip("h5py")
+    tree = {"arr": [{"a": 1.0}, {"a": 2.0, "late": np.arange(3.0)}]}
+    m = _load(save_mat(tmp_path / "v7.mat", tree))
+    arr = m["arr"]
+    assert arr.dtype.names == ("a", "late")
+    assert arr[0, 0]["late"].size == 0 and arr[0, 1]["late"][:, 0].tolist() == [0.0, 1.0, 2.0]
+    with h5py.File(save_mat(tmp_path / "v73.mat", tree, "7.3"), "r") as f:
+        g = f["arr"]
+        assert _fields(g) == ["a", "late"]
+        first, second = (f[g["late"][k, 0]] for k in range(2))
+        assert first.attrs["MATLAB_empty"] == 1 and second[()].tolist() == [[0.0, 1.0, 2.0]]
+
+
+def test_v73_refuses_a_complex_array_by_name(tmp_path):
+    """A dtype the v7.3 writer has no MATLAB class for is a one-line ValueError naming the
+    variable, not a KeyError, and leaves no file."""
+    pytest.importorskip("h5py")
+    with pytest.raises(ValueError, match=r"^z: a complex128 array cannot be written"):
+        save_mat(tmp_path / "c.mat", {"z": np.ones(3) * 1j}, "7.3")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_v7_and_v73_agree_on_matlab_shapes(tmp_path):
     """The same tree has the same MATLAB shapes and values in both versions: loadmat's shape
     is h5py's reversed."""
