@@ -14,6 +14,32 @@ from typing import Any
 
 import numpy as np
 
+from napas_gpt.errors import NapasError
+
+
+def _file_mode(path: Path) -> int:
+    """The mode a new file gets from the umask (0o666 & ~umask), or an existing ``path``'s:
+    ``mkstemp`` makes its file 0o600, which would leave a lab's colleagues unable to read it."""
+    with contextlib.suppress(OSError):
+        return path.stat().st_mode & 0o7777
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _writable_target(path: Path) -> None:
+    """Create ``path``'s folder; one-line :class:`NapasError` where ``path`` cannot be a file."""
+    if path.is_dir():
+        raise NapasError(f"{path}: is a folder, not a file to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise NapasError(f"{path}: a part of its folder path is a file, not a folder") from None
+    except PermissionError:
+        raise NapasError(f"{path}: no permission to create its folder") from None
+    if not os.access(path.parent, os.W_OK):
+        raise NapasError(f"{path}: no permission to write in {path.parent}")
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
@@ -21,9 +47,11 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
 
     The temporary file lives in the same directory so the final ``os.replace`` is atomic
     on POSIX. On any exception the temporary file is removed and ``path`` is untouched.
+    The file gets the mode of the file it replaces, or the umask's. A ``path`` that is a
+    folder, or whose folder cannot be made, is a one-line :class:`NapasError`.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _writable_target(path)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent
     )
@@ -31,6 +59,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        with contextlib.suppress(OSError):  # a writer may have replaced the file itself
+            os.chmod(tmp_path, _file_mode(path))
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
