@@ -77,3 +77,20 @@ def nonnegative_number(value: Any, name: str, where: str) -> float:
     if not math.isfinite(number) or number < 0.0:
         raise NapasError(f"{where}: {name} must be >= 0 and finite, got {value!r}")
     return number
+
+
+def six_numbers(
+    values: Any,
+    name: str,
+    where: str,
+    check: Callable[[Any, str, str], float] = nonnegative_number,
+) -> tuple[float, ...]:
+    """Six numbers, one per axis (x, y, z and the three rotations), each passing ``check``
+    (default: finite and >= 0, as a standard deviation); else a one-line NapasError."""
+    try:
+        items = list(values)
+    except TypeError:
+        items = None
+    if items is None or len(items) != 6:
+        raise NapasError(f"{where}: {name} must be a list of 6 numbers, got {values!r}")
+    return tuple(check(v, f"{name}[{i}]", where) for i, v in enumerate(items))

@@ -12,6 +12,7 @@ from napas_gpt.errors import (
     finite_number,
     nonnegative_number,
     positive_number,
+    six_numbers,
 )
 
 
@@ -49,3 +50,15 @@ def test_number_validators_name_what_and_where(check, value, message):
     with pytest.raises(NapasError, match="^sim.rate: " + message.replace("(", "\\(")):
         check(value, "rate", "sim.rate")
     assert check("2.5", "rate", "sim.rate") == 2.5
+
+
+def test_six_numbers_checks_the_count_and_each_value():
+    assert six_numbers([0, 1, 2, 3, 4, "5"], "std", "twin.sensors") == (0, 1, 2, 3, 4, 5)
+    with pytest.raises(NapasError, match=r"^twin.sensors: std must be a list of 6 numbers"):
+        six_numbers([1.0, 2.0], "std", "twin.sensors")
+    with pytest.raises(NapasError, match=r"^twin.sensors: std must be a list of 6 numbers"):
+        six_numbers(3.0, "std", "twin.sensors")
+    with pytest.raises(NapasError, match=r"^twin.sensors: std\[2\] must be >= 0"):
+        six_numbers([0, 0, -1, 0, 0, 0], "std", "twin.sensors")
+    with pytest.raises(NapasError, match=r"^m: masses\[0\] must be positive"):
+        six_numbers([0] * 6, "masses", "m", positive_number)

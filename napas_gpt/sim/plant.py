@@ -31,7 +31,6 @@ does not know the twin, so the gap's nominal model carries no twin code.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -39,9 +38,9 @@ from typing import Any, Protocol
 import numpy as np
 from torch import Tensor
 
-from napas_gpt.constants import AXIS_NAMES, GRAVITY, NAPAS_MASSES
+from napas_gpt.constants import GRAVITY, NAPAS_MASSES
 from napas_gpt.effects import DynamicEffect, Effect, SensorEffect
-from napas_gpt.errors import NapasError, finite_number
+from napas_gpt.errors import NapasError, finite_number, positive_number, six_numbers
 
 __all__ = ["DriftModel", "RigidBodyPlant", "StaticDisturbance"]
 
@@ -57,20 +56,6 @@ class DriftModel(Protocol):
     ) -> np.ndarray:
         """Pose trajectory (len(t) x 6) [m, rad] at times ``t`` [s]."""
         ...
-
-
-def _as_six(values: Any, name: str, where: str, *, positive: bool = False) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in values)
-    except TypeError:
-        raise NapasError(f"{where}: {name} must be a list of 6 numbers, got {values!r}") from None
-    if len(out) != len(AXIS_NAMES) or not all(math.isfinite(v) for v in out):
-        raise NapasError(f"{where}: {name} must be 6 finite numbers, got {values!r}")
-    if positive and not all(v > 0 for v in out):
-        raise NapasError(f"{where}: {name} must be > 0, got {values!r}")
-    if not positive and not all(v >= 0 for v in out):
-        raise NapasError(f"{where}: {name} must be >= 0, got {values!r}")
-    return out
 
 
 @dataclass
@@ -100,10 +85,10 @@ class RigidBodyPlant:
 
     def __post_init__(self) -> None:
         where = "RigidBodyPlant"
-        self.masses = _as_six(self.masses, "masses", where, positive=True)
+        self.masses = six_numbers(self.masses, "masses", where, positive_number)
         self.gravity = finite_number(self.gravity, "gravity", where)
-        self.position_noise = _as_six(self.position_noise, "position_noise", where)
-        self.pose_noise = _as_six(self.pose_noise, "pose_noise", where)
+        self.position_noise = six_numbers(self.position_noise, "position_noise", where)
+        self.pose_noise = six_numbers(self.pose_noise, "pose_noise", where)
         self.effects = list(self.effects)
         for effect in self.effects:
             if not isinstance(effect, (DynamicEffect, SensorEffect)):

@@ -124,8 +124,12 @@ class MagnetInconsistency(StaticEffect):
         super().__init__(**switches)
         if not length > 0:
             raise NapasError(f"effect {self.name}: length must be > 0 m, got {length}")
-        g = torch.Generator().manual_seed(int(seed))
         n = int(num_features)
+        if n < 1 or n != num_features:
+            raise NapasError(
+                f"effect {self.name}: num_features must be a whole number >= 1, got {num_features}"
+            )
+        g = torch.Generator().manual_seed(int(seed))
         # Random Fourier features of a squared-exponential field: frequencies ~ N(0, 1/l^2).
         self.register_buffer(
             "freq", torch.randn(2, n, 2, generator=g, dtype=torch.float64) / length

@@ -8,6 +8,7 @@ with measurement noise, together with the estimated coil/metrology pose.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,10 @@ from napas_gpt.data.dataset import INPUT_NAMES, GridDataset
 # Re-exported for callers that still import it from here (tests/twin); its home is data.
 from napas_gpt.errors import NapasError
 from napas_gpt.twin.plant import Twin
+
+#: A grid of more points (all repetitions) is refused: at 1e7 the arrays alone are ~1 GB,
+#: and a mistyped step (1e-9 m) would run out of memory.
+MAX_GRID_POINTS = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,18 @@ class GridSpec:
     dwell: float = 1.5
     serpentine: bool = True
 
+    def _count(self, lo: float, hi: float, axis: str) -> int:
+        """Points on one axis: as many steps as fit in [lo, hi] (a last point never past
+        ``hi``), the quotient floored with a 1e-9 slack so 0.01..0.1 at 2 mm gives 46
+        points despite float drift."""
+        steps = (hi - lo) / self.step
+        if steps < 1.0 - 1e-9:
+            raise NapasError(
+                f"grid.step {self.step} m is larger than the {axis} span {hi - lo:.6g} m: "
+                "the grid would be one point per row"
+            )
+        return int(math.floor(min(steps, 1e12) + 1e-9)) + 1
+
     def points(self) -> np.ndarray:
         """Grid points (P x 2) in scan order."""
         if not self.step > 0:
@@ -44,9 +61,17 @@ class GridSpec:
             raise NapasError("grid: need x_max > x_min and y_max > y_min")
         if self.repetitions < 1:
             raise NapasError(f"grid.repetitions must be >= 1, got {self.repetitions}")
-        # Round the count so 0.01..0.1 at 2 mm gives 46 points, immune to float drift.
-        nx = int(round((self.x_max - self.x_min) / self.step)) + 1
-        ny = int(round((self.y_max - self.y_min) / self.step)) + 1
+        if not self.dwell >= 0:
+            raise NapasError(f"grid.dwell must be >= 0 s, got {self.dwell}")
+        nx, ny = (
+            self._count(lo, hi, a)
+            for lo, hi, a in ((self.x_min, self.x_max, "x"), (self.y_min, self.y_max, "y"))
+        )
+        if nx * ny * self.repetitions > MAX_GRID_POINTS:
+            raise NapasError(
+                f"grid: {nx} x {ny} points x {self.repetitions} repetitions at step "
+                f"{self.step} m is over {MAX_GRID_POINTS:.0e} points: is the step in m?"
+            )
         xs = self.x_min + self.step * np.arange(nx)
         ys = self.y_min + self.step * np.arange(ny)
         rows = []
@@ -64,6 +89,8 @@ def grid_experiment(
     ``offsets`` (repetitions x 6) fixes the per-repetition air-mount offsets (tests use it);
     by default they are drawn from the twin's drift model.
     """
+    if int(seed) < 0 or int(seed) != seed:
+        raise NapasError(f"grid experiment: seed must be a whole number >= 0, got {seed}")
     rng = np.random.default_rng(seed)
     xy = grid.points()
     p = len(xy)

@@ -21,7 +21,13 @@ from torch import Tensor
 
 from napas_gpt.constants import GRAVITY, NAPAS_INERTIAS, NAPAS_MASS
 from napas_gpt.effects import Effect, StaticEffect
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import (
+    NapasError,
+    finite_number,
+    nonnegative_number,
+    positive_number,
+    six_numbers,
+)
 
 
 @dataclass
@@ -37,6 +43,15 @@ class AirMountDrift:
     within_std: tuple[float, ...] = (1e-6, 1e-6, 0.7e-6, 1e-6, 1e-6, 2e-6)
     correlation_time: float = 900.0
     nominal: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        where = "twin.drift"
+        self.between_std = six_numbers(self.between_std, "between_std", where)
+        self.within_std = six_numbers(self.within_std, "within_std", where)
+        self.nominal = six_numbers(self.nominal, "nominal", where, finite_number)
+        self.correlation_time = positive_number(
+            self.correlation_time, "correlation_time [s]", where
+        )
 
     def sample(
         self, t: np.ndarray, rng: np.random.Generator, offset: np.ndarray | None = None
@@ -91,6 +106,12 @@ class Sensors:
     pose_noise: tuple[float, ...] = (0.1e-6, 0.1e-6, 0.1e-6, 0.2e-6, 0.2e-6, 0.2e-6)
     force_noise: float = 0.34
     position_noise: float = 5e-9
+
+    def __post_init__(self) -> None:
+        where = "twin.sensors"
+        self.pose_noise = six_numbers(self.pose_noise, "pose_noise", where)
+        self.force_noise = nonnegative_number(self.force_noise, "force_noise [N]", where)
+        self.position_noise = nonnegative_number(self.position_noise, "position_noise [m]", where)
 
 
 @dataclass

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from napas_gpt.data.statistics import repeat_deviation
+from napas_gpt.errors import NapasError
 from napas_gpt.twin.config import twin_config
 from napas_gpt.twin.grid import GridSpec, grid_experiment
 from napas_gpt.twin.plant import build_twin
@@ -18,6 +19,26 @@ def test_paper_grid_has_46_points_per_axis():
     pts = GridSpec().points()
     assert pts.shape == (46 * 46, 2)
     assert pts.min() == pytest.approx(0.01) and pts.max() == pytest.approx(0.1)
+
+
+def test_a_step_that_does_not_divide_the_span_stays_inside_the_box():
+    """0.09 m at 4 mm is 22.5 steps: 23 points per axis up to 0.098 m, none past x_max."""
+    pts = GridSpec(step=0.004).points()
+    assert pts.shape == (23 * 23, 2) and pts.max() == pytest.approx(0.098)
+
+
+@pytest.mark.parametrize(
+    ("spec", "expect"),
+    [
+        (GridSpec(step=0.5), "grid.step 0.5 m is larger than the x span"),
+        (GridSpec(step=1e-9), "points: is the step in m?"),
+        (GridSpec(dwell=-1.0), "grid.dwell must be >= 0 s"),
+    ],
+)
+def test_a_grid_that_cannot_be_run_is_one_line(spec, expect):
+    with pytest.raises(NapasError, match=expect) as err:
+        spec.points()
+    assert "\n" not in str(err.value)
 
 
 def test_calibration_matches_paper(twin):
@@ -101,3 +122,8 @@ def test_full_stroke_run_config(compose_config):
     assert (mc.name, mc.selection, mc.num_inducing, mc.selection_points) == ("sgpr", "sgpr", 500, 0)
     assert mc.sparse_points >= 61206
     assert cfg.data.n_train == compose_config("train").data.n_train
+
+
+def test_a_negative_seed_is_one_line(twin):
+    with pytest.raises(NapasError, match=r"^grid experiment: seed must be a whole number >= 0"):
+        grid_experiment(twin, GridSpec(step=0.03, repetitions=1), seed=-1)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from napas_gpt.twin.effects import FrameCoupling, MagnetPitchRipple, TiltTrend
+from napas_gpt.errors import NapasError
+from napas_gpt.twin.effects import FrameCoupling, MagnetInconsistency, MagnetPitchRipple, TiltTrend
 
 
 def test_ripple_shifts_with_coil_pose():
@@ -38,3 +39,9 @@ def test_effect_switches_and_scale():
     assert torch.allclose(
         FrameCoupling(gap_stiffness=1.0, x_stiffness=0, y_stiffness=0)(w), w[:, 4]
     )
+
+
+@pytest.mark.parametrize("n", [0, -3, 2.5])
+def test_inconsistency_needs_a_whole_number_of_features(n):
+    with pytest.raises(NapasError, match="magnet_inconsistency: num_features must be a whole"):
+        MagnetInconsistency(num_features=n)

@@ -65,3 +65,20 @@ def test_bad_effect_target_is_one_line_error(twin_cfg):
     cfg = OmegaConf.merge(twin_cfg, {"effects": {"oops": {"_target_": "no.such.module.Effect"}}})
     with pytest.raises(NapasError, match="twin.effects.oops"):
         build_twin(cfg)
+
+
+@pytest.mark.parametrize(
+    ("override", "expect"),
+    [
+        ("drift.correlation_time=0", "twin.drift: correlation_time [s] must be positive"),
+        ("drift.between_std=[1e-6,0]", "twin.drift: between_std must be a list of 6 numbers"),
+        ("sensors.pose_noise=[1,2]", "twin.sensors: pose_noise must be a list of 6 numbers"),
+        ("sensors.force_noise=-1", "twin.sensors: force_noise [N] must be >= 0"),
+        ("sensors.position_noise=nan", "twin.sensors: position_noise [m] must be >= 0"),
+    ],
+)
+def test_a_bad_drift_or_sensor_setting_is_one_line_naming_it(twin_cfg, override, expect):
+    cfg = OmegaConf.merge(twin_cfg, OmegaConf.from_dotlist([override]))
+    with pytest.raises(NapasError) as err:
+        build_twin(cfg)
+    assert str(err.value).startswith(expect) and "\n" not in str(err.value)
