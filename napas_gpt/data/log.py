@@ -17,7 +17,8 @@ name       shape   meaning
 =========  ======  ==========================================================================
 
 The tracking error is ``ref - q``. NaN samples are allowed (dropouts) and reported by
-:func:`nan_segments`; nothing is silently interpolated.
+:func:`nan_segments` (but not a channel that is NaN throughout, nor Inf anywhere);
+nothing is silently interpolated.
 """
 
 from __future__ import annotations
@@ -96,6 +97,21 @@ def validate_log(log: ClosedLoopLog) -> None:
             )
     if not np.all(np.isfinite(log.t)):
         raise NapasError(f"{where}: 't' has non-finite values")
+    for name in LOG_CHANNELS[1:]:
+        a = getattr(log, name)
+        inf = np.isinf(a)
+        if inf.any():
+            row, col = (int(i) for i in np.argwhere(inf)[0])
+            raise NapasError(
+                f"{where}: '{name}' has {int(inf.sum())} infinite value(s), the first at "
+                f"sample {row} column {col + 1} (NaN marks a dropout; Inf is no measurement)"
+            )
+        dead = np.flatnonzero(np.isnan(a).all(axis=0))
+        if len(dead):
+            raise NapasError(
+                f"{where}: '{name}' column(s) {[int(c) + 1 for c in dead]} are NaN in every "
+                "sample (an unmapped or dead channel, not a dropout)"
+            )
     if "sample_rate" not in log.meta:
         raise NapasError(f"{where}: meta has no 'sample_rate' (Hz)")
     fs = float(log.meta["sample_rate"])

@@ -27,3 +27,28 @@ def test_window_keeps_the_samples_and_times_in_it():
 def test_window_outside_the_log_is_a_one_line_error():
     with pytest.raises(NapasError, match=r"log.npz: the window \[5.0, 6.0\) s holds fewer"):
         _log().window(5.0, 6.0)
+
+
+def test_a_dropout_is_nan_but_inf_or_a_dead_channel_is_refused():
+    """NaN samples are dropouts (kept); an Inf sample or a column NaN throughout is an error
+    naming the channel, the column (1-based) and, for Inf, the first sample."""
+    rng = np.random.default_rng(0)
+    n, fs = 10, 100.0
+    t = np.arange(n) / fs
+
+    def make(q: np.ndarray) -> ClosedLoopLog:
+        chans = [rng.standard_normal((n, 6)) for _ in range(4)]
+        return ClosedLoopLog(t, chans[0], q, *chans[1:], meta={"sample_rate": fs}, source="l")
+
+    q = rng.standard_normal((n, 6))
+    q[3, 2] = np.nan
+    assert np.isnan(make(q).q[3, 2])
+    q[5, 4] = np.inf
+    with pytest.raises(
+        NapasError, match=r"^l: 'q' has 1 infinite value\(s\), the first at sample 5 column 5"
+    ):
+        make(q)
+    q = rng.standard_normal((n, 6))
+    q[:, 1] = np.nan
+    with pytest.raises(NapasError, match=r"^l: 'q' column\(s\) \[2\] are NaN in every sample"):
+        make(q)

@@ -36,7 +36,7 @@ from napas_gpt.data.lab.timebase import (
 )
 from napas_gpt.data.lab.units import column_factors, unit_label
 from napas_gpt.data.log import ClosedLoopLog
-from napas_gpt.errors import NapasError, positive_number
+from napas_gpt.errors import NapasError, finite_number, positive_number
 
 __all__ = ["ImportReport", "LabDataWarning", "import_file", "read_grid", "read_log"]
 
@@ -135,6 +135,36 @@ class _Part:
 #: Each mapped key's parts (None: absent from the file).
 _Parts = dict[str, list[_Part] | None]
 
+#: Time stamps beyond this [s] are clock times (epoch, a target's uptime): float64 steps
+#: there are quantised (2.4e-7 s at 1.7e9 s), so they are counted from the first one.
+CLOCK_TIME_S = 1e5
+
+
+@dataclass
+class _Clock:
+    """Raw time values -> s, every time vector of the file on one clock.
+
+    Clock time stamps (above :data:`CLOCK_TIME_S`) are counted from the first converted
+    vector's first sample, subtracted in the file's own unit before the scaling, so a
+    0.5 ms step of an epoch-ms stamp stays 0.5 ms (a median step of 0.49996 ms would make
+    the rate 2000.14 Hz); ``origin_s`` records it.
+    """
+
+    factor: float
+    origin: float | None = None
+
+    def seconds(self, raw: np.ndarray) -> np.ndarray:
+        raw = np.asarray(raw, dtype=np.float64)
+        if self.origin is None:
+            finite = raw[np.isfinite(raw)]
+            first = float(finite[0]) if finite.size else 0.0
+            self.origin = first if abs(first * self.factor) > CLOCK_TIME_S else 0.0
+        return to_si(raw - self.origin if self.origin else raw, self.factor)
+
+    @property
+    def origin_s(self) -> float:
+        return float(self.origin or 0.0) * self.factor
+
 
 # ------------------------------------------------------------------------ columns
 def _select(values: np.ndarray, columns: list[int] | None, where: str) -> np.ndarray:
@@ -143,6 +173,9 @@ def _select(values: np.ndarray, columns: list[int] | None, where: str) -> np.nda
     cols = list(columns)
     if any(c < 1 for c in cols):
         raise NapasError(f"{where}: columns are 1-based as in MATLAB, got {cols}")
+    if len(set(cols)) != len(cols):
+        twice = sorted({c for c in cols if cols.count(c) > 1})
+        raise NapasError(f"{where}: columns {cols} name column(s) {twice} more than once")
     if any(c > values.shape[1] for c in cols):
         raise NapasError(
             f"{where}: columns {cols} but the source has {values.shape[1]} column(s) "
@@ -182,11 +215,19 @@ def _arrange(values: np.ndarray, spec: SignalMapping, key: KeySpec, where: str) 
                 f"{where}: axes {axes} must name each of {names} once (missing {missing})"
             )
     factors = column_factors(spec.unit, [key.dims[i] for i in order], where)
-    scale = float(spec.scale)
+    scale = _scale(spec.scale, where)
     out = np.empty((values.shape[0], key.width))
     for j, (i, sign, factor) in enumerate(zip(order, signs, factors)):
         out[:, i] = to_si(values[:, j], sign * factor * scale)
     return out
+
+
+def _scale(value: Any, where: str) -> float:
+    """A mapping's ``scale``: a finite, non-zero factor."""
+    scale = finite_number(value, "scale", where)
+    if scale == 0.0:
+        raise NapasError(f"{where}: scale must be a finite non-zero factor, got {value!r}")
+    return scale
 
 
 def to_si(values: np.ndarray, gain: float) -> np.ndarray:
@@ -212,11 +253,13 @@ def _sources(spec: SignalMapping, where: str) -> list[str] | None:
 
 
 def _time_factor(cfg: Any, path: Path) -> float:
-    return column_factors(cfg.t.unit, ("time",), f"{path}: t")[0] * float(cfg.t.scale)
+    return column_factors(cfg.t.unit, ("time",), f"{path}: t")[0] * _scale(
+        cfg.t.scale, f"{path}: t"
+    )
 
 
 def _parts(
-    src: SourceFile, key: str, spec: SignalMapping, t_factor: float | None
+    src: SourceFile, key: str, spec: SignalMapping, clock: _Clock | None
 ) -> list[_Part] | None:
     """The parts of ``key``; None when it is absent (no source, or not in the file)."""
     names = _sources(spec, f"{src.path}: {key}")
@@ -233,22 +276,22 @@ def _parts(
                 f"{where}: not found (missing signal); the file has: {src.available()}"
             )
         values, time = sig.load(where)
-        if t_factor is not None and spec.time is not None:
-            time = _own_time(src, spec.time, where, t_factor)
-        elif time is not None and t_factor is not None:
-            time = to_si(time, t_factor)
+        if clock is not None and spec.time is not None:
+            time = _own_time(src, spec.time, where, clock)
+        elif time is not None and clock is not None:
+            time = clock.seconds(time)
         parts.append(_Part(name, values, time, sig.layout, sig.name))
     return parts
 
 
-def _own_time(src: SourceFile, name: str, where: str, t_factor: float) -> np.ndarray:
+def _own_time(src: SourceFile, name: str, where: str, clock: _Clock) -> np.ndarray:
     sig = src.find(name, f"{where} (its time '{name}')")
     if sig is None:
         raise NapasError(f"{where}: its time vector '{name}' is not in the file: {src.available()}")
     values, _ = sig.load(f"{where} (its time '{name}')")
     if values.shape[1] != 1:
         raise NapasError(f"{where}: its time '{name}' has {values.shape[1]} columns, needs 1")
-    return to_si(values[:, 0], t_factor)
+    return clock.seconds(values[:, 0])
 
 
 def _describe(parts: list[_Part], spec: SignalMapping) -> str:
@@ -292,6 +335,7 @@ def _default(
             f"{report.path}: {key}: {why} and it has no default (missing signal; map it with "
             f"{key}.source)"
         )
+    finite_number(spec.default, "default", f"{report.path}: {key}")
     report.warn(
         report.defaulted,
         f"{key}: {why}; filled with its default {spec.default:g} ({key}.default)",
@@ -313,7 +357,7 @@ def _mapped(
 
 
 # ------------------------------------------------------------------------ logs
-def _time_base(src: SourceFile, cfg: Any, parts: _Parts, t_factor: float) -> tuple[np.ndarray, str]:
+def _time_base(src: SourceFile, cfg: Any, parts: _Parts, clock: _Clock) -> tuple[np.ndarray, str]:
     if cfg.t.source is not None:
         names = _sources(cfg.t, f"{src.path}: t")
         assert names is not None
@@ -327,14 +371,14 @@ def _time_base(src: SourceFile, cfg: Any, parts: _Parts, t_factor: float) -> tup
             )
         values, time = sig.load(where)
         if time is not None and cfg.t.columns is None:
-            return to_si(time, t_factor), f"'{names[0]}' (its time vector)"
+            return clock.seconds(time), f"'{names[0]}' (its time vector)"
         values = _select(values, cfg.t.columns, where)
         if values.shape[1] != 1:
             raise NapasError(
                 f"{where}: a time vector has 1 column, this has {values.shape[1]} "
                 f"(wrong dimensions; pick one with t.columns)"
             )
-        return to_si(values[:, 0], t_factor), f"'{names[0]}'"
+        return clock.seconds(values[:, 0]), f"'{names[0]}'"
     timed = [p for ps in parts.values() if ps for p in ps if p.time is not None]
     if not timed:
         raise NapasError(
@@ -439,13 +483,23 @@ def _columns_on_base(
 
 def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
     path = src.path
-    t_factor = _time_factor(cfg, path)
+    max_gap = finite_number(cfg.max_gap_samples, "max_gap_samples", str(path))
+    if max_gap < 1.0:
+        raise NapasError(
+            f"{path}: max_gap_samples must be >= 1 (sample periods), got {cfg.max_gap_samples}"
+        )
+    clock = _Clock(_time_factor(cfg, path))
     keys = KEYS["log"][1:]
-    parts = {k.name: _parts(src, k.name, getattr(cfg, k.name), t_factor) for k in keys}
-    base_raw, base_name = _time_base(src, cfg, parts, t_factor)
+    parts = {k.name: _parts(src, k.name, getattr(cfg, k.name), clock) for k in keys}
+    base_raw, base_name = _time_base(src, cfg, parts, clock)
+    if clock.origin_s:
+        report.notes.append(
+            f"t: clock time stamps, counted from the first one ({clock.origin_s:.15g} s, "
+            "meta.time_origin_s)"
+        )
     report.sources["t"] = base_name
-    check_time(base_raw, f"{path}: time base {base_name}", float(cfg.max_gap_samples))
-    _put_on_time_base(report, parts, base_raw, base_name, float(cfg.max_gap_samples))
+    check_time(base_raw, f"{path}: time base {base_name}", max_gap)
+    _put_on_time_base(report, parts, base_raw, base_name, max_gap)
     file_meta = _file_meta(src, cfg.meta_source)
     rate = cfg.sample_rate if cfg.sample_rate is not None else file_meta.get("sample_rate")
     fs = median_rate(base_raw) if rate is None else positive_number(rate, "sample_rate", str(path))
@@ -463,6 +517,8 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
     base_meta.setdefault("units", {"t": "s", "pose": "m, rad", "wrench": "N, N m"})
     meta = _meta(src, cfg, report, base_meta)
     meta["sample_rate"] = fs
+    if clock.origin_s:
+        meta["time_origin_s"] = clock.origin_s
     return ClosedLoopLog(t=base, meta=meta, source=str(path), **arrays)
 
 

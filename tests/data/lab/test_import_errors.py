@@ -239,3 +239,48 @@ def test_script_bad_input_is_one_line(tmp_path, monkeypatch, capsys, sl):
         code == 2
         and "mapping 'no_such_lab': no conf/data/{log,grid}_mapping/no_such_lab.yaml" in err
     )
+
+
+@pytest.mark.parametrize(
+    ("change", "expect"),
+    [
+        (lambda c: setattr(c.q, "scale", 0.0), "for q: scale must be a finite non-zero factor"),
+        (lambda c: setattr(c.q, "scale", float("nan")), "for q: scale must be finite"),
+        (lambda c: setattr(c.q, "scale", float("inf")), "for q: scale must be finite"),
+        (lambda c: setattr(c.t, "scale", 0.0), "t: scale must be a finite non-zero factor"),
+        (
+            lambda c: setattr(c.f_fb, "columns", [1, 1, 2, 3, 4, 5]),
+            "columns [1, 1, 2, 3, 4, 5] name column(s) [1] more than once",
+        ),
+        (lambda c: setattr(c, "max_gap_samples", 0.0), "max_gap_samples must be >= 1"),
+        (
+            lambda c: (setattr(c.q_cm, "source", None), setattr(c.q_cm, "default", float("nan"))),
+            "q_cm: default must be finite",
+        ),
+    ],
+)
+def test_a_mapping_setting_that_cannot_be_used(tmp_path, sl, change, expect):
+    """A scale of 0 / NaN / Inf, a column taken twice, a gap limit under one sample and a
+    NaN default are one line naming the setting (were a ZeroDivisionError, a log of Inf,
+    or silently accepted)."""
+    from napas_gpt.data.lab.mapping import resolve_mapping
+
+    _, tree = sl
+    cfg = resolve_mapping("simulink_example", "log").config("log")
+    change(cfg)
+    assert expect in _error(save_mat(tmp_path / "a.mat", tree), cfg)
+
+
+def test_clock_time_stamps_keep_their_rate(tmp_path):
+    """Epoch-ms time stamps (1.7e12 ms): counted from the first one, a 2 kHz log is read at
+    2000 Hz exactly with its steps intact (was 2000.14 Hz from float64-quantised steps), and
+    the origin is kept in meta."""
+    from lab_helpers import csv_columns
+
+    log = random_log()
+    cols = csv_columns(log)
+    cols["time"] = 1.7e12 + np.round(cols["time"] * 2.0) / 2.0
+    got, _ = read_log(save_csv(tmp_path / "a.csv", cols), "csv_example")
+    assert got.sample_rate == log.sample_rate and got.t[0] == 0.0
+    np.testing.assert_allclose(np.diff(got.t), 1.0 / log.sample_rate, rtol=1e-12)
+    assert got.meta["time_origin_s"] == pytest.approx(1.7e9)
