@@ -30,7 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from napas_gpt.data.dataset import read_named, write_arrays
+from napas_gpt.data.dataset import (
+    MAX_PLAUSIBLE_POSE,
+    MAX_PLAUSIBLE_POSITION_M,
+    read_named,
+    write_arrays,
+)
 from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.errors import NapasError
 
@@ -112,6 +117,7 @@ def validate_log(log: ClosedLoopLog) -> None:
                 f"{where}: '{name}' column(s) {[int(c) + 1 for c in dead]} are NaN in every "
                 "sample (an unmapped or dead channel, not a dropout)"
             )
+    _check_scales(log, where)
     if "sample_rate" not in log.meta:
         raise NapasError(f"{where}: meta has no 'sample_rate' (Hz)")
     fs = float(log.meta["sample_rate"])
@@ -120,6 +126,27 @@ def validate_log(log: ClosedLoopLog) -> None:
     dt = np.diff(log.t)
     if np.any(np.abs(dt - 1.0 / fs) > 1e-6 / fs + 1e-9):
         raise NapasError(f"{where}: 't' is not uniformly sampled at meta.sample_rate={fs:g} Hz")
+
+
+def _check_scales(log: ClosedLoopLog, where: str) -> None:
+    """Positions beyond a stage's stroke or a pose beyond air-mount scale are a unit error
+    (mm or um read as m), stopped here rather than simulated as metres of travel."""
+    for name in ("ref", "q"):
+        xyz = np.abs(getattr(log, name)[:, :3])
+        top = float(np.nanmax(xyz)) if np.isfinite(xyz).any() else 0.0
+        if top > MAX_PLAUSIBLE_POSITION_M:
+            raise NapasError(
+                f"{where}: '{name}' x, y, z reach {top:g}; positions must be in metres (this "
+                "looks like mm or um: check the unit)"
+            )
+    pose = np.abs(log.q_cm)
+    top = float(np.nanmax(pose)) if np.isfinite(pose).any() else 0.0
+    if top > MAX_PLAUSIBLE_POSE:
+        col = int(np.nanargmax(np.nanmax(pose, axis=0))) + 1
+        raise NapasError(
+            f"{where}: 'q_cm' column {col} (coil/metrology pose) reaches {top:g}; the pose must "
+            "be in m / rad at air-mount scale (um, urad): check units and column order"
+        )
 
 
 def nan_segments(log: ClosedLoopLog) -> list[tuple[int, int]]:

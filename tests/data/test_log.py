@@ -10,8 +10,11 @@ from napas_gpt.errors import NapasError
 def _log(n: int = 10, fs: float = 100.0) -> ClosedLoopLog:
     rng = np.random.default_rng(0)
     t = np.arange(n) / fs
-    chans = [rng.standard_normal((n, 6)) for _ in range(5)]
-    return ClosedLoopLog(t, *chans, meta={"sample_rate": fs}, source="log.npz")
+    # Positions and pose at the stage's scales (m, and um at the air mounts).
+    ref, q, q_cm, f_fb, f_ff = (rng.standard_normal((n, 6)) for _ in range(5))
+    return ClosedLoopLog(
+        t, 0.01 * ref, 0.01 * q, 1e-6 * q_cm, f_fb, f_ff, meta={"sample_rate": fs}, source="log.npz"
+    )
 
 
 def test_window_keeps_the_samples_and_times_in_it():
@@ -37,10 +40,10 @@ def test_a_dropout_is_nan_but_inf_or_a_dead_channel_is_refused():
     t = np.arange(n) / fs
 
     def make(q: np.ndarray) -> ClosedLoopLog:
-        chans = [rng.standard_normal((n, 6)) for _ in range(4)]
-        return ClosedLoopLog(t, chans[0], q, *chans[1:], meta={"sample_rate": fs}, source="l")
+        ref, q_cm, f_fb, f_ff = (rng.standard_normal((n, 6)) for _ in range(4))
+        return ClosedLoopLog(t, 0.01 * ref, q, 1e-6 * q_cm, f_fb, f_ff, {"sample_rate": fs}, "l")
 
-    q = rng.standard_normal((n, 6))
+    q = 0.01 * rng.standard_normal((n, 6))
     q[3, 2] = np.nan
     assert np.isnan(make(q).q[3, 2])
     q[5, 4] = np.inf
@@ -48,7 +51,23 @@ def test_a_dropout_is_nan_but_inf_or_a_dead_channel_is_refused():
         NapasError, match=r"^l: 'q' has 1 infinite value\(s\), the first at sample 5 column 5"
     ):
         make(q)
-    q = rng.standard_normal((n, 6))
+    q = 0.01 * rng.standard_normal((n, 6))
     q[:, 1] = np.nan
     with pytest.raises(NapasError, match=r"^l: 'q' column\(s\) \[2\] are NaN in every sample"):
         make(q)
+
+
+@pytest.mark.parametrize(
+    ("channel", "scale", "expect"),
+    [
+        ("q", 50.0, "'q' x, y, z reach 5"),
+        ("ref", 50.0, "'ref' x, y, z reach 5"),
+        ("q_cm", 0.1, "'q_cm' column"),
+    ],
+)
+def test_positions_in_mm_or_a_pose_off_air_mount_scale_are_refused(channel, scale, expect):
+    n, fs = 10, 100.0
+    chans = {k: np.zeros((n, 6)) for k in ("ref", "q", "q_cm", "f_fb", "f_ff")}
+    chans[channel][:, 0] = scale
+    with pytest.raises(NapasError, match="^l: " + expect):
+        ClosedLoopLog(np.arange(n) / fs, **chans, meta={"sample_rate": fs}, source="l")
