@@ -94,3 +94,15 @@ def six_numbers(
     if items is None or len(items) != 6:
         raise NapasError(f"{where}: {name} must be a list of 6 numbers, got {values!r}")
     return tuple(check(v, f"{name}[{i}]", where) for i, v in enumerate(items))
+
+
+def whole_number(value: Any, name: str, where: str) -> int:
+    """A whole number >= 0 (a seed, a count): numpy's generators refuse negative seeds, and
+    a fractional one would be truncated silently; else a one-line NapasError."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and number >= 0 and number == int(number)):
+        raise NapasError(f"{where}: {name} must be a whole number >= 0, got {value!r}")
+    return int(number)

@@ -11,12 +11,16 @@ from collections.abc import Iterator
 
 import torch
 
+from napas_gpt.errors import whole_number
+
 __all__ = ["torch_threads"]
 
 
 @contextlib.contextmanager
 def torch_threads(count: int) -> Iterator[None]:
-    """Run with ``count`` torch intra-op threads (0: unchanged), restoring the setting."""
+    """Run with ``count`` torch intra-op threads (0: unchanged), restoring the setting.
+    A negative or fractional count is a one-line NapasError."""
+    count = whole_number(count, "threads", "the thread count")
     previous = torch.get_num_threads()
     if count > 0:
         torch.set_num_threads(int(count))

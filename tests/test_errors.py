@@ -62,3 +62,12 @@ def test_six_numbers_checks_the_count_and_each_value():
         six_numbers([0, 0, -1, 0, 0, 0], "std", "twin.sensors")
     with pytest.raises(NapasError, match=r"^m: masses\[0\] must be positive"):
         six_numbers([0] * 6, "masses", "m", positive_number)
+
+
+def test_whole_number_for_seeds_and_counts():
+    from napas_gpt.errors import whole_number
+
+    assert whole_number(3, "seed", "sim") == 3 and whole_number("4", "seed", "sim") == 4
+    for bad in (-1, 1.5, "abc", None, math.inf):
+        with pytest.raises(NapasError, match=r"^sim: seed must be a whole number >= 0"):
+            whole_number(bad, "seed", "sim")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,11 +188,15 @@ def read_arrays(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise NapasError(f"{path}: file not found")
+    if path.is_dir():
+        raise NapasError(f"{path}: is a folder, not a .npz or .mat file")
     suffix = path.suffix.lower()
     if suffix == ".mat":
         return _read_mat(path)
     if suffix != ".npz":
         raise NapasError(f"{path}: unsupported file type '{suffix}' (use .npz or .mat)")
+    if not zipfile.is_zipfile(path):
+        raise NapasError(f"{path}: not an .npz file (no zip archive: truncated, or another format)")
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}

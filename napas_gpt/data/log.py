@@ -37,7 +37,7 @@ from napas_gpt.data.dataset import (
     write_arrays,
 )
 from napas_gpt.data.signals import mask_to_runs
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, positive_number
 
 LOG_CHANNELS = ("t", "ref", "q", "q_cm", "f_fb", "f_ff")
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -120,9 +120,7 @@ def validate_log(log: ClosedLoopLog) -> None:
     _check_scales(log, where)
     if "sample_rate" not in log.meta:
         raise NapasError(f"{where}: meta has no 'sample_rate' (Hz)")
-    fs = float(log.meta["sample_rate"])
-    if not fs > 0:
-        raise NapasError(f"{where}: meta.sample_rate must be > 0 Hz, got {fs}")
+    fs = positive_number(log.meta["sample_rate"], "meta.sample_rate [Hz]", where)
     dt = np.diff(log.t)
     if np.any(np.abs(dt - 1.0 / fs) > 1e-6 / fs + 1e-9):
         raise NapasError(f"{where}: 't' is not uniformly sampled at meta.sample_rate={fs:g} Hz")

@@ -53,7 +53,7 @@ import torch
 
 from napas_gpt import __version__
 from napas_gpt.data.statistics import CLAMP_FACTOR
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, positive_number, whole_number
 from napas_gpt.export.c_export import compile_c_predictor, find_c_compiler, write_c_predictor
 from napas_gpt.export.compensation import CompensationSpec, reference_compensation
 from napas_gpt.export.from_gp import check_spec_trained, spec_from_exact
@@ -498,11 +498,18 @@ def export_all(
             an artifact that fails its parity check.
     """
     fmts = _check_formats(formats)
+    seed = whole_number(seed, "check.seed", "export check")
+    rtol = positive_number(rtol, "check.rtol", "export check")
     if source_kind not in ("auto", "spec", "run"):
         raise NapasError(f"source_kind must be 'auto', 'spec' or 'run', got {source_kind!r}")
     spec, source = _source(spec_or_path, source_kind, clamp_factor)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise NapasError(
+            f"{out}: the export folder is a file (or under one), not a folder"
+        ) from None
     manifest_path = out / MANIFEST_NAME
     if manifest_path.exists():
         manifest_path.unlink()

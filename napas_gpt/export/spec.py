@@ -387,6 +387,8 @@ def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile
     the file. The caller closes the returned archive.
     """
     path = Path(path)
+    if path.is_dir():
+        raise NapasError(f"{what} {path} is a folder, not a file")
     if not path.is_file():
         raise NapasError(f"{what} {path} does not exist")
     try:
@@ -407,7 +409,13 @@ def open_checked_zip(path: str | os.PathLike[str], what: str) -> zipfile.ZipFile
 def load_spec(path: str | os.PathLike[str]) -> PredictorSpec:
     """Read a spec written by :func:`save_spec` (``weights_only=True``: no code is run)."""
     path = Path(path)
-    open_checked_zip(path, "predictor spec file").close()
+    with open_checked_zip(path, "predictor spec file") as zf:
+        scripted = any("/code/" in name or name.endswith("constants.pkl") for name in zf.namelist())
+    if scripted:
+        raise NapasError(
+            f"predictor spec file {path} is an exported TorchScript predictor (predictor.pt), "
+            "not a predictor_spec.pt: give the training run's predictor_spec.pt or its folder"
+        )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, bad pickle, disallowed global ...

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.data.signals import mask_to_runs
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, nonnegative_number, positive_number
 from napas_gpt.gap.config import GapConfig, SplitSection
 from napas_gpt.gap.equivalent_force import Gap, compute_gap
 from napas_gpt.gap.fit import PartData
@@ -64,12 +64,17 @@ def split_mask(
     n = len(phase)
     mask = np.ones(n, dtype=bool)
     if cfg.mode == "tail":
-        cut = _split_index(phase, float(cfg.heldout_fraction))
+        fraction = positive_number(cfg.heldout_fraction, "heldout_fraction", "gap.split")
+        if fraction >= 1.0:
+            raise NapasError(
+                f"gap.split: heldout_fraction must be between 0 and 1, got {cfg.heldout_fraction}"
+            )
+        cut = _split_index(phase, fraction)
         mask[cut:] = False
         return mask, {"mode": "tail", "cut_sample": cut, "cut_time_s": cut / fs}
     if cfg.mode != "blocks":
         raise NapasError(f"gap.split.mode must be 'blocks' or 'tail', got {cfg.mode!r}")
-    block = max(int(round(float(cfg.block_s) * fs)), 1)
+    block = max(int(round(positive_number(cfg.block_s, "block_s [s]", "gap.split") * fs)), 1)
     index = np.arange(n) // block
     mask = ~np.isin(index % 5, (1, 3))
     return mask, {"mode": "blocks", "block_s": block / fs, "heldout_blocks": "2 of every 5"}
@@ -105,6 +110,13 @@ class Parts:
     test: PartData | None = None
 
 
+def _same_samples(a: ClosedLoopLog, b: ClosedLoopLog) -> bool:
+    """The same measurements (position and feedback force), so no independent test at all."""
+    return a.q.shape == b.q.shape and all(
+        np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True) for k in ("q", "f_fb")
+    )
+
+
 def _log_part(log: ClosedLoopLog, model: SimModel, cfg: GapConfig) -> LogPart:
     signals = signals_from_log(log, model.masses, cfg.sim.pose_lowpass_hz)
     gap = compute_gap(log, resimulate(log, model, (), signals), model.masses)
@@ -118,6 +130,12 @@ def replay_parts(
     cfg: GapConfig,
 ) -> Parts:
     """Gaps of the logs against the nominal model, and the training / held-out parts."""
+    if heldout_log is not None and _same_samples(real_log, heldout_log):
+        raise NapasError(
+            f"heldout {heldout_log.source}: holds the same samples as the real log "
+            f"{real_log.source}; a held-out log must be another flight (leave heldout out "
+            "to hold out a part of the real log)"
+        )
     fs = real_log.sample_rate
     min_seg = max(int(round(float(cfg.min_segment_s) * fs)), MIN_SEGMENT_SAMPLES)
     real = _log_part(real_log, model, cfg)
@@ -132,7 +150,7 @@ def replay_parts(
         held_runs = mask_to_runs(held.gap.valid, min_seg)
         split = {"mode": "second log", "heldout_source": heldout_log.source}
     test_runs: list[tuple[int, int]] = []
-    test_block = float(cfg.split.test_block_s)
+    test_block = nonnegative_number(cfg.split.test_block_s, "test_block_s [s]", "gap.split")
     if test_block > 0:
         rank_runs, test_runs = alternate_runs(held_runs, int(round(test_block * fs)), min_seg)
         shortest = min(sum(b - a for a, b in r) for r in (rank_runs, test_runs))

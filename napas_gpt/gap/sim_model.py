@@ -217,13 +217,14 @@ def _match_controller(
         return found, "identified", fit
     log_meta = ControllerMeta.from_dict(raw, where)
     form = log_meta.coefficient_form
+    if not math.isclose(log_meta.fs, log.sample_rate, rel_tol=1e-9):
+        what = f"the coefficients ({form}) are" if form else "its design settings give a controller"
+        raise NapasError(
+            f"{where}: meta.controller.fs {log_meta.fs:g} Hz differs from the log's "
+            f"sample_rate {log.sample_rate:g} Hz (a resampled log?); {what} discrete at the "
+            "rate the controller ran, so the log must be at that rate"
+        )
     if form is not None:
-        if not math.isclose(log_meta.fs, log.sample_rate, rel_tol=1e-9):
-            raise NapasError(
-                f"{where}: meta.controller.fs {log_meta.fs:g} Hz differs from the log's "
-                f"sample_rate {log.sample_rate:g} Hz; the coefficients ({form}) are discrete "
-                "at the rate the controller ran, so the log must be at that rate"
-            )
         given = LTIStageController.from_meta(log_meta, masses, where)
         fit = controller_fit(given, log)
         if strict:

@@ -32,7 +32,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.data.log import save_log
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, positive_number, whole_number
 from napas_gpt.io import atomic_write_json
 
 # pyplot through the figures module, which selects the file-only Agg backend first.
@@ -270,7 +270,7 @@ def run_validation(
     traj_cfg = config_section(cfg, "trajectory", TrajectoryConfig)
     ctrl_cfg = config_section(cfg, "control", ControlConfig)
     sim_cfg = config_section(cfg, "sim", SimConfig)
-    seed = int(cfg.get("seed", 0) or 0)
+    seed = whole_number(cfg.get("seed", 0) or 0, "seed", "run_validation")
     twin = build_twin(cfg["twin"])
     controller = build_controller(ctrl_cfg)
     trajectory = build_trajectory(traj_cfg, ctrl_cfg.fs)
@@ -423,6 +423,7 @@ def speed_sweep(
 ) -> list[dict[str, float]]:
     """Uncompensated z-error metrics vs scan speed ``vmax`` [m/s] (other bounds as given)."""
     sim = sim or SimConfig()
+    speeds = [positive_number(v, f"speed_sweep[{i}] [m/s]", "sim") for i, v in enumerate(speeds)]
     plant = sim_plant(twin, sim)
     rows = []
     for speed in speeds:

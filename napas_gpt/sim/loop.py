@@ -45,7 +45,7 @@ from torch import Tensor
 
 from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.effects import DTYPE
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, whole_number
 from napas_gpt.sim.control import StageController, controller_meta
 from napas_gpt.sim.feedforward import (
     FeedforwardSpec,
@@ -122,7 +122,7 @@ def _exogenous(
     for b in range(batch):
         # Separate streams per experiment (and per purpose) so that e.g. a different
         # feedforward never changes the noise a run sees.
-        stream = np.random.SeedSequence([int(seed), 0 if shared_noise else b])
+        stream = np.random.SeedSequence([seed, 0 if shared_noise else b])
         drift_rng, noise_rng, pose_rng = (np.random.default_rng(s) for s in stream.spawn(3))
         offset = None if offsets is None else offsets[b]
         q_true = _air_mount_motion(plant, reference.t, drift_rng, offset)
@@ -345,6 +345,7 @@ def simulate(
             f"{where}: reference sampled at {1 / ref.ts:g} Hz but the controller runs at "
             f"{controller.fs:g} Hz"
         )
+    seed = whole_number(seed, "seed", where)
     specs = preload_predictors(_batch_specs(feedforward, compensation, ref, batch, where))
     exogenous = _exogenous(
         ref,
@@ -372,6 +373,6 @@ def simulate(
         reference0=exogenous.ref[:, 0],
     )
     solution = solve(problem, options, where)
-    info = _run_info(solution, int(seed), options, ff_info, comp_info)
+    info = _run_info(solution, seed, options, ff_info, comp_info)
     labels = [feedforward_label(s) for s in specs]
     return _simulation_result(ref, controller, exogenous, problem, solution, labels, info, ff_info)

@@ -16,7 +16,7 @@ import numpy as np
 from napas_gpt.data.dataset import INPUT_NAMES, GridDataset
 
 # Re-exported for callers that still import it from here (tests/twin); its home is data.
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, whole_number
 from napas_gpt.twin.plant import Twin
 
 #: A grid of more points (all repetitions) is refused: at 1e7 the arrays alone are ~1 GB,
@@ -89,9 +89,7 @@ def grid_experiment(
     ``offsets`` (repetitions x 6) fixes the per-repetition air-mount offsets (tests use it);
     by default they are drawn from the twin's drift model.
     """
-    if int(seed) < 0 or int(seed) != seed:
-        raise NapasError(f"grid experiment: seed must be a whole number >= 0, got {seed}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(whole_number(seed, "seed", "grid experiment"))
     xy = grid.points()
     p = len(xy)
     t = grid.dwell * np.arange(p)

@@ -113,6 +113,18 @@ def test_pickled_npz_is_refused(tmp_path):
         load_dataset(p)
 
 
+def test_a_text_file_or_a_folder_named_npz_says_what_it_is(tmp_path):
+    """Not 'pickled objects' (numpy's fallback for a non-zip file) nor 'unsupported type'."""
+    text = tmp_path / "text.npz"
+    text.write_text("hello")
+    with pytest.raises(NapasError, match=r"text.npz: not an .npz file \(no zip archive"):
+        load_dataset(text)
+    folder = tmp_path / "folder.npz"
+    folder.mkdir()
+    with pytest.raises(NapasError, match=r"folder.npz: is a folder, not a .npz or .mat file"):
+        load_dataset(folder)
+
+
 def test_paper_split(small_dataset):
     sp = paper_split(small_dataset, n_train=500, seed=0)
     assert len(sp.train) == 500 and sp.val_experiment == 2

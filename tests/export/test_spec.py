@@ -110,3 +110,29 @@ def test_field_for_other_kernel_rejected() -> None:
 def test_spec_file_loads_with_plain_torch(artifacts: dict[str, Path]) -> None:
     raw = torch.load(io.BytesIO(artifacts["spec"].read_bytes()), weights_only=True)
     assert PredictorSpec.from_dict(raw).n_inducing == 20
+
+
+def test_a_folder_given_as_an_archive_is_called_a_folder(tmp_path):
+    from napas_gpt.export.spec import open_checked_zip
+
+    with pytest.raises(NapasError, match=r"^predictor file .* is a folder, not a file$"):
+        open_checked_zip(tmp_path, "predictor file")
+    with pytest.raises(NapasError, match=r"does not exist$"):
+        open_checked_zip(tmp_path / "missing.pt", "predictor file")
+
+
+def test_a_torchscript_predictor_given_as_a_spec_says_so(tmp_path):
+    """An easy mix-up (predictor.pt for predictor_spec.pt): one line, not torch's
+    weights_only advice."""
+    import zipfile
+
+    from napas_gpt.export.spec import load_spec
+
+    path = tmp_path / "predictor.pt"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("archive/data.pkl", b"")
+        zf.writestr("archive/code/__torch__/m.py", b"")
+    with pytest.raises(
+        NapasError, match="is an exported TorchScript predictor .*not a predictor_spec"
+    ):
+        load_spec(path)

@@ -45,3 +45,28 @@ def test_alternate_runs_deal_blocks_and_drop_short_pieces():
     assert first == [(0, 100), (200, 250)] and second == [(100, 200), (300, 400)]
     first, second = alternate_runs([(0, 250)], block=100, min_samples=60)
     assert first == [(0, 100)] and second == [(100, 200)]  # the 50-sample tail is dropped
+
+
+@pytest.mark.parametrize(
+    ("split", "expect"),
+    [
+        (SplitSection(mode="tail", heldout_fraction=1.5), "heldout_fraction must be between 0"),
+        (SplitSection(mode="tail", heldout_fraction=-0.2), "heldout_fraction must be positive"),
+        (SplitSection(block_s=-1.0), "block_s \\[s\\] must be positive"),
+    ],
+)
+def test_a_split_setting_out_of_range_is_one_line_naming_it(split, expect):
+    """A fraction of 1.5 wrapped round to hold out 50 % silently; a negative one or a
+    negative block blamed the log's length."""
+    with pytest.raises(NapasError, match="^gap.split: " + expect):
+        split_mask(np.ones(100, dtype=np.int8), FS, split)
+
+
+def test_a_heldout_log_with_the_real_logs_samples_is_refused(quick_case):
+    """The same flight as held-out data would make every 'held-out' figure in-sample."""
+    from napas_gpt.gap.parts import replay_parts
+
+    case = quick_case("eddy_damping")
+    real = case.train
+    with pytest.raises(NapasError, match="holds the same samples as the real log"):
+        replay_parts(real, real, None, None)  # type: ignore[arg-type]

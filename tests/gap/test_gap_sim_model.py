@@ -92,3 +92,16 @@ def test_zoh_average_and_second_difference_are_the_plant_relation(controller):
     force = trace.f_fb + trace.f_ff - model.gravity_wrench
     lhs = mass_second_difference(trace.y, MASSES, 1 / controller.fs)
     assert np.allclose(lhs[2:], zoh_average(force)[2:], atol=1e-8)
+
+
+def test_design_settings_at_another_rate_than_the_log_are_refused(controller):
+    """A log resampled away from the rate its controller ran at (10 kHz, controller 2 kHz)
+    was replayed with a controller redesigned at 10 kHz, and the diagnosis changed."""
+    meta = controller_meta(controller).to_dict()
+    log = synthetic_log(controller, meta={"controller": {**meta, "fs": 10000.0}})
+    with pytest.raises(
+        NapasError,
+        match=r"meta.controller.fs 10000 Hz differs from the log's "
+        r"sample_rate 2000 Hz \(a resampled log\?\); its design settings",
+    ):
+        build_sim_model({"fs": 2000.0}, log)

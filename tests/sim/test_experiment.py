@@ -124,6 +124,11 @@ def test_bad_input(cfg, tmp_path):
         run_validation({}, tmp_path, None)
     with pytest.raises(NapasError, match="does not exist"):
         run_validation(cfg, tmp_path, tmp_path / "nope.pt")
+    for seed in ("abc", -5, 1.5):
+        with pytest.raises(NapasError, match="run_validation: seed must be a whole number >= 0"):
+            run_validation(OmegaConf.merge(cfg, {"seed": seed}), tmp_path, None)
+    with pytest.raises(NapasError, match=r"^sim: speed_sweep\[1\] \[m/s\] must be positive"):
+        run_validation(OmegaConf.merge(cfg, {"sim": {"speed_sweep": [0.01, -1.0]}}), tmp_path, None)
 
 
 def test_config_composes_and_switches_loop_effects(tmp_path):
