@@ -270,11 +270,10 @@ def _parts(
         where = f"{src.path}: signal '{name}' for {key}"
         sig = src.find(name, where)
         if sig is None:
-            if spec.default is not None and len(names) == 1:
+            why = src.unreadable(name)
+            if why is None and spec.default is not None and len(names) == 1:
                 return None
-            raise NapasError(
-                f"{where}: not found (missing signal); the file has: {src.available()}"
-            )
+            raise NapasError(_missing(src, name, where))
         values, time = sig.load(where)
         if clock is not None and spec.time is not None:
             time = _own_time(src, spec.time, where, clock)
@@ -282,6 +281,15 @@ def _parts(
             time = clock.seconds(time)
         parts.append(_Part(name, values, time, sig.layout, sig.name))
     return parts
+
+
+def _missing(src: SourceFile, name: str, where: str) -> str:
+    """The one-line error for a source that names no signal: present but unreadable (what
+    it is), or absent (what the file has)."""
+    why = src.unreadable(name)
+    if why is not None:
+        return f"{where}: {why}"
+    return f"{where}: not found (missing signal); the file has: {src.available()}"
 
 
 def _own_time(src: SourceFile, name: str, where: str, clock: _Clock) -> np.ndarray:
@@ -366,9 +374,7 @@ def _time_base(src: SourceFile, cfg: Any, parts: _Parts, clock: _Clock) -> tuple
         where = f"{src.path}: signal '{names[0]}' for t"
         sig = src.find(names[0], where)
         if sig is None:
-            raise NapasError(
-                f"{where}: not found (missing signal); the file has: {src.available()}"
-            )
+            raise NapasError(_missing(src, names[0], where))
         values, time = sig.load(where)
         if time is not None and cfg.t.columns is None:
             return clock.seconds(time), f"'{names[0]}' (its time vector)"

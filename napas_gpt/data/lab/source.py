@@ -222,6 +222,31 @@ class SourceFile:
                 raise NapasError(object_message(where, name, cls))
         return None
 
+    def unreadable(self, source: str) -> str | None:
+        """Why ``source``, which names no signal, is still in the file: what its struct path
+        reaches (a cell, text, an empty struct, a missing field); None if it is not there."""
+        steps = [s for s in re.split(r"[.(]", str(source).strip()) if s]
+        if not steps or steps[0] not in self.tree:
+            return None
+        node: Any = self.tree[steps[0]]
+        here = steps[0]
+        for step in steps[1:]:
+            key = step.rstrip(")")
+            if isinstance(node, dict) and key in node:
+                node, here = node[key], f"{here}.{key}"
+            elif isinstance(node, list) and key.isdigit() and 1 <= int(key) <= len(node):
+                node, here = node[int(key) - 1], f"{here}({key})"
+            else:
+                fields = ", ".join(list(node)[:8]) if isinstance(node, dict) else ""
+                return f"'{here}' is in the file but has no '{key}'" + (
+                    f" (its fields: {fields})" if fields else f" (it is {_kind(node)})"
+                )
+        # A Simulink struct (time, signals) that yields no signal: say what its values are.
+        for key in ("signals", "values"):
+            if isinstance(node, dict) and key in node:
+                node, here = node[key], f"{here}.{key}"
+        return f"'{here}' is in the file but is {_kind(node)}, not a numeric signal"
+
     def available(self, limit: int = 12) -> str:
         names = list(self.signals) + [a for a in self.aliases if a not in self.signals]
         primary = [n for n in names if n in self.signals and "." not in n and "(" not in n]
@@ -246,6 +271,20 @@ class SourceFile:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _kind(node: Any) -> str:
+    """What a tree node is, in MATLAB's words."""
+    if isinstance(node, dict):
+        return f"a struct with fields {', '.join(list(node)[:8])}" if node else "an empty struct"
+    if isinstance(node, list):
+        return f"a cell of {len(node)} element(s)"
+    if isinstance(node, str):
+        return "text (char)"
+    if isinstance(node, ObjectNode):
+        return f"a MATLAB {node.classname} object"
+    shape = "x".join(str(d) for d in shape_of(node)) if hasattr(node, "shape") else "?"
+    return f"an empty or non-numeric array ({shape})"
 
 
 def object_message(where: str, name: str, cls: str) -> str:

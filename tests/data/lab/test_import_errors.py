@@ -284,3 +284,27 @@ def test_clock_time_stamps_keep_their_rate(tmp_path):
     assert got.sample_rate == log.sample_rate and got.t[0] == 0.0
     np.testing.assert_allclose(np.diff(got.t), 1.0 / log.sample_rate, rtol=1e-12)
     assert got.meta["time_origin_s"] == pytest.approx(1.7e9)
+
+
+@pytest.mark.parametrize(
+    ("change", "expect"),
+    [
+        (
+            lambda t: t["meas_pose"]["signals"].update(
+                values=[t["meas_pose"]["signals"]["values"]]
+            ),
+            "'meas_pose.signals.values' is in the file but is a cell of 1 element(s), not a numeric",
+        ),
+        (
+            lambda t: t["meas_pose"].update(signals={}),
+            "'meas_pose.signals' is in the file but is ",
+        ),
+        (lambda t: t.update(meas_pose="text"), "'meas_pose' is in the file but is text (char)"),
+    ],
+)
+def test_a_signal_in_the_file_but_unreadable_says_what_it_is(tmp_path, sl, change, expect):
+    """Not 'not found; the file has: ...' without the very variable the user sees."""
+    _, tree = sl
+    change(tree)
+    msg = _error(save_mat(tmp_path / "a.mat", tree), "simulink_example")
+    assert "signal 'meas_pose' for q: " + expect in msg, msg
