@@ -49,6 +49,9 @@ INPUT_UNITS: tuple[str, ...] = ("m", "m", "m", "m", "m", "rad", "rad", "rad")
 NUM_INPUTS = 8
 #: |x|, |y| above this (m) means the file is almost surely in mm: no planar stage is 1 m.
 MAX_PLAUSIBLE_POSITION_M = 1.0
+#: The fewest points a training pool or a validation repetition may have: a BFR needs a
+#: target that varies, a GP a few points per input.
+MIN_SPLIT_POINTS = 10
 #: pose entries above this (m or rad) are not air-mount motion; likely mm / mrad or wrong columns.
 MAX_PLAUSIBLE_POSE = 0.05
 
@@ -316,9 +319,10 @@ def paper_split(
         raise NapasError(f"data.val_experiment={val_e} is not in the dataset (has {exps})")
     val = np.nonzero(ds.experiment == val_e)[0]
     pool = np.nonzero(ds.experiment != val_e)[0]
-    if len(pool) == 0 or len(val) == 0:
+    if len(pool) < MIN_SPLIT_POINTS or len(val) < MIN_SPLIT_POINTS:
         raise NapasError(
-            f"{ds.source}: empty split (train pool {len(pool)}, validation {len(val)})"
+            f"{ds.source}: too small a split (train pool {len(pool)}, validation repetition "
+            f"{val_e}: {len(val)} point(s)); each needs >= {MIN_SPLIT_POINTS} for a fit and a BFR"
         )
     if n_train <= 0:
         raise NapasError(f"data.n_train must be > 0, got {n_train}")

@@ -70,6 +70,11 @@ def spatial_spectrum(
     v = fmap.values
     if np.isnan(v).mean() > 0.2:
         raise NapasError("force map has more than 20 % missing grid points; cannot take a 2D FFT")
+    if min(v.shape) < 4:
+        raise NapasError(
+            f"force map of {v.shape[1]} x {v.shape[0]} grid points is too small for a 2D FFT "
+            "(needs >= 4 x 4)"
+        )
     X, Y = np.meshgrid(fmap.x, fmap.y)
     ok = ~np.isnan(v)
     A = np.column_stack([np.ones(ok.sum()), X[ok], Y[ok]])

@@ -141,3 +141,10 @@ def test_empty_split_errors(small_dataset):
         paper_split(one)
     with pytest.raises(NapasError, match="n_train must be > 0"):
         paper_split(small_dataset, n_train=0)
+    # One point in the validation repetition: named, not 'BFR: validation target is constant'.
+    keep = (small_dataset.experiment != 2) | (np.cumsum(small_dataset.experiment == 2) == 1)
+    tiny = small_dataset.subset(keep)
+    with pytest.raises(
+        NapasError, match=r"validation repetition 2: 1 point\(s\)\); each needs >= 10"
+    ):
+        paper_split(tiny)
