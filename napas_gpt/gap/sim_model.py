@@ -235,10 +235,18 @@ def _match_controller(
                     f"differs from the sim's on axis {axis} by {100 * rel:.3g} % at "
                     f"{freq:.4g} Hz); set gap.sim.controller_mismatch=use_log"
                 )
+        worst = min(fit.values())
         notes.append(
             f"controller from the log's meta.controller ({form} coefficients, used as given; "
-            f"held-out fit to its error -> f_fb >= {min(fit.values()):.4g} %)"
+            f"held-out fit to its error -> f_fb >= {worst:.4g} %)"
         )
+        if worst < float(sim.identify_min_vaf):
+            # The equivalent-force gap does not need the controller, but every replay does.
+            notes.append(
+                f"WARNING: meta.controller reproduces the log's error -> f_fb to only "
+                f"{worst:.4g} % (< {float(sim.identify_min_vaf):g} %, gap.sim.identify_min_vaf): "
+                "the log was probably made with another controller or a changed meta"
+            )
         return given, f"meta.controller {form}", fit
     diffs = log_meta.differences(controller_meta(controller), names=("log", "sim"))
     if not diffs:

@@ -253,3 +253,22 @@ def test_diagnose_runs_at_the_logs_rate_with_an_identified_controller(notched):
     assert sim["controller"]["bandwidth_hz"] == pytest.approx(9.5, rel=0.01)  # crossover
     assert any("controller identified" in note for note in sim["notes"])
     assert report.top_effect == "none"  # nothing withheld
+
+
+def test_a_given_controller_that_does_not_fit_the_log_is_warned(notched):
+    """Coefficients with twice the gain of the controller that made the log: used as given
+    (the equivalent force does not need them), but said loudly, as an identified controller
+    below identify_min_vaf would be refused."""
+    raw = notched.log.meta["controller"]
+    doubled = {
+        **raw,
+        "sos": [
+            [[2 * c for c in sec[:3]] + list(sec[3:]) for sec in axis[:1]]
+            + [list(sec) for sec in axis[1:]]
+            for axis in raw["sos"]
+        ],
+    }
+    model = build_sim_model({}, _with_meta(notched.log, doubled))
+    assert any(n.startswith("WARNING: meta.controller reproduces") for n in model.notes)
+    plain = build_sim_model({}, notched.log)
+    assert not any(n.startswith("WARNING") for n in plain.notes)
