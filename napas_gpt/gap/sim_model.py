@@ -235,21 +235,15 @@ def _match_controller(
                     f"differs from the sim's on axis {axis} by {100 * rel:.3g} % at "
                     f"{freq:.4g} Hz); set gap.sim.controller_mismatch=use_log"
                 )
-        worst = min(fit.values())
         notes.append(
             f"controller from the log's meta.controller ({form} coefficients, used as given; "
-            f"held-out fit to its error -> f_fb >= {worst:.4g} %)"
+            f"held-out fit to its error -> f_fb >= {min(fit.values()):.4g} %)"
         )
-        if worst < float(sim.identify_min_vaf):
-            # The equivalent-force gap does not need the controller, but every replay does.
-            notes.append(
-                f"WARNING: meta.controller reproduces the log's error -> f_fb to only "
-                f"{worst:.4g} % (< {float(sim.identify_min_vaf):g} %, gap.sim.identify_min_vaf): "
-                "the log was probably made with another controller or a changed meta"
-            )
+        _warn_poor_fit(fit, float(sim.identify_min_vaf), notes)
         return given, f"meta.controller {form}", fit
     diffs = log_meta.differences(controller_meta(controller), names=("log", "sim"))
     if not diffs:
+        _warn_poor_fit(controller_fit(controller, log), float(sim.identify_min_vaf), notes)
         return controller, "sim", {}
     if strict:
         raise NapasError(
@@ -257,7 +251,22 @@ def _match_controller(
             "set gap.sim.controller to the log's settings or gap.sim.controller_mismatch=use_log"
         )
     notes.append(f"controller rebuilt from the log's meta.controller ({'; '.join(diffs)})")
-    return _rebuild_from_log(log_meta, masses, log.sample_rate, where), "log settings", {}
+    rebuilt = _rebuild_from_log(log_meta, masses, log.sample_rate, where)
+    _warn_poor_fit(controller_fit(rebuilt, log), float(sim.identify_min_vaf), notes)
+    return rebuilt, "log settings", {}
+
+
+def _warn_poor_fit(fit: dict[str, float], min_vaf: float, notes: list[str]) -> None:
+    """A WARNING note when the controller the log's meta names does not reproduce the
+    log's error -> f_fb: the equivalent-force gap does not need the controller, but every
+    replay does, and an identified controller this poor would be refused."""
+    worst_axis = min(fit, key=fit.get)
+    if fit[worst_axis] < min_vaf:
+        notes.append(
+            f"WARNING: the log's meta.controller reproduces its error -> f_fb to only "
+            f"{fit[worst_axis]:.4g} % on {worst_axis} (< {min_vaf:g} %, gap.sim.identify_min_vaf): "
+            "the log was probably made with another controller than its meta says"
+        )
 
 
 def build_sim_model(

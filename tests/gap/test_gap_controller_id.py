@@ -269,6 +269,22 @@ def test_a_given_controller_that_does_not_fit_the_log_is_warned(notched):
         ],
     }
     model = build_sim_model({}, _with_meta(notched.log, doubled))
-    assert any(n.startswith("WARNING: meta.controller reproduces") for n in model.notes)
+    assert any(n.startswith("WARNING: the log's meta.controller reproduces") for n in model.notes)
     plain = build_sim_model({}, notched.log)
     assert not any(n.startswith("WARNING") for n in plain.notes)
+
+
+def test_design_settings_that_do_not_fit_the_log_are_warned():
+    """A log flown with a 30 Hz design whose meta names the sim's 9.5 Hz settings: the sim's
+    design is used (the settings match it) but the report says it does not fit the data."""
+    traj = validation_move(
+        np.array([[0.02, 0.02], [0.05, 0.04]]), 1 / FS, lead_in=0.2, lead_out=0.5
+    )
+    plant = RigidBodyPlant(position_noise=(5e-9,) * 3 + (5e-8,) * 3)
+    log = simulate(traj, design_controller(30.0, fs=FS), plant, seed=0).to_log()
+    claimed = _with_meta(log, controller_meta(design_controller(fs=FS)).to_dict())
+    model = build_sim_model({"fs": FS}, claimed)
+    assert model.controller_source == "sim"
+    assert any(n.startswith("WARNING: the log's meta.controller reproduces") for n in model.notes)
+    honest = _with_meta(log, controller_meta(design_controller(30.0, fs=FS)).to_dict())
+    assert not any("WARNING" in n for n in build_sim_model({"fs": FS}, honest).notes)
