@@ -14,7 +14,9 @@ hydra:
     dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    # The job number only: the overrides are in <job>/.hydra/overrides.yaml and metrics.json
+    # (override names made paths too long for the file system, and split on a '/').
+    subdir: ${hydra.job.num}
   job:
     chdir: false
   callbacks:

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from napas_gpt import __version__
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, nonnegative_number, positive_number, whole_number
 from napas_gpt.gp.models import DTYPE, DisturbanceGP
 from napas_gpt.io import atomic_path, first_line
 from napas_gpt.progress import progress_bar
@@ -81,8 +81,32 @@ class TrainResult:
     warm_start_iterations: int = 0
 
 
+def check_train_config(cfg: TrainConfig | Any) -> None:
+    """One-line NapasErrors naming the ``train.*`` key for settings Adam cannot run with
+    (a step of 0 would "converge" on the untrained model and report its BFR)."""
+    where = "train"
+    positive_number(cfg.lr, "lr", where)
+    if whole_number(cfg.max_iter, "max_iter", where) < 1:
+        raise NapasError(f"{where}: max_iter must be >= 1 iteration, got {cfg.max_iter}")
+    whole_number(cfg.min_iter, "min_iter", where)  # above max_iter: max_iter iterations
+    if whole_number(cfg.window, "window", where) < 1:
+        raise NapasError(f"{where}: window must be >= 1 iteration, got {cfg.window}")
+    nonnegative_number(cfg.tol, "tol", where)
+    whole_number(cfg.checkpoint_every, "checkpoint_every (0: off)", where)
+    whole_number(cfg.seed, "seed", where)
+    if whole_number(cfg.warm_start_max_iter, "warm_start_max_iter", where) < 1:
+        raise NapasError(
+            f"{where}: warm_start_max_iter must be >= 1, got {cfg.warm_start_max_iter}"
+        )
+
+
 def resolve_device(name: str) -> torch.device:
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise NapasError(
+            f"train.device={name!r} is not a torch device (cpu, cuda, cuda:1, ...)"
+        ) from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise NapasError(
             f"train.device={name} but CUDA is not available on this machine (use train.device=cpu)"
@@ -103,6 +127,7 @@ def train_exact(
     Adam first runs on seeded random nested subsets, then continues on all points from
     there.
     """
+    check_train_config(cfg)
     n = model.train_z.shape[0]
     t0 = time.perf_counter()
     warm_iters = 0
@@ -130,7 +155,7 @@ def train_exact(
 
 def warm_start_stages(points: int | list[int] | tuple[int, ...], n: int) -> list[int]:
     """The warm-start subset sizes below ``n``, increasing (``0`` or ``[]``: none)."""
-    sizes = [points] if isinstance(points, int) else list(points)
+    sizes = [points] if isinstance(points, (int, float, str)) else list(points)
     for size in sizes:
         if isinstance(size, bool) or not isinstance(size, int) or size < 0:
             raise NapasError(

@@ -161,3 +161,42 @@ def test_staged_warm_start_counts_every_stage(small_dataset):
     # min_iter (15) > 4: no stage can stop early; both stages ran, then the full set.
     assert res.warm_start_iterations == 8 and res.iterations == 1
     assert m.train_z.shape[0] == 300  # the full training set is restored
+
+
+@pytest.mark.parametrize(
+    ("change", "expect"),
+    [
+        ({"lr": 0.0}, "train: lr must be positive"),
+        ({"lr": float("nan")}, "train: lr must be positive"),
+        ({"max_iter": 0}, "train: max_iter must be >= 1"),
+        ({"max_iter": -1}, "train: max_iter must be a whole number >= 0"),
+        ({"window": 0}, "train: window must be >= 1"),
+        ({"tol": float("nan")}, "train: tol must be >= 0"),
+        ({"checkpoint_every": -1}, "train: checkpoint_every \\(0: off\\) must be a whole number"),
+        ({"warm_start_max_iter": -1}, "train: warm_start_max_iter must be a whole number"),
+    ],
+)
+def test_settings_adam_cannot_run_with_are_one_line(change, expect):
+    """lr=0 or max_iter=0 'trained' nothing and reported the untrained model's BFR; a
+    negative lr was torch's traceback."""
+    from dataclasses import replace
+
+    from napas_gpt.gp.train import TrainConfig, check_train_config
+
+    with pytest.raises(NapasError, match="^" + expect):
+        check_train_config(replace(TrainConfig(), **change))
+    check_train_config(TrainConfig())
+
+
+def test_a_device_torch_does_not_know_is_one_line():
+    from napas_gpt.gp.train import resolve_device
+
+    with pytest.raises(NapasError, match="train.device='tpu' is not a torch device"):
+        resolve_device("tpu")
+
+
+def test_a_fractional_warm_start_size_is_one_line():
+    from napas_gpt.gp.train import warm_start_stages
+
+    with pytest.raises(NapasError, match="train.warm_start_points must be a non-negative integer"):
+        warm_start_stages(50.5, 1000)

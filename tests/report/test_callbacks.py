@@ -110,3 +110,48 @@ def test_train_config_registers_the_callback():
     targets = {name: c._target_ for name, c in cfg.hydra.callbacks.items()}
     assert targets == {"sweep_summary": "napas_gpt.report.callbacks.SweepSummary"}
     assert isinstance(instantiate(cfg.hydra.callbacks.sweep_summary), SweepSummary)
+
+
+def test_a_failed_job_is_listed_and_the_sweep_exits_2(sweep, capsys):
+    """A job that failed (its error.json, as scripts/train.py writes it in a sweep) is
+    listed under the table; the rest are summarized; the callback ends with exit code 2."""
+    from napas_gpt.report.tables import record_failed_job
+
+    failed = sweep / "3"
+    failed.mkdir()
+    record_failed_job(failed, ["train.lr=-1"], NapasError("train: lr must be positive"))
+    md, _, _ = summarize_sweep(sweep)
+    text = md.read_text()
+    assert len(text.split("\n\n")[0].splitlines()) == 2 + len(RUNS)
+    assert "1 job(s) failed:" in text and "- `3` (train.lr=-1): train: lr must be positive" in text
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep)}}})
+    with pytest.raises(SystemExit) as done:
+        SweepSummary().on_multirun_end(config)
+    assert done.value.code == 2 and "1 job(s) of the sweep failed" in capsys.readouterr().err
+
+
+def test_a_sweep_where_every_job_failed_still_gets_its_list(tmp_path):
+    from napas_gpt.report.tables import record_failed_job
+
+    record_failed_job(tmp_path / "0", [], NapasError("boom"))
+    outputs = summarize_sweep(tmp_path)
+    assert len(outputs) == 2 and "- `0` (no overrides): boom" in outputs[0].read_text()
+
+
+@pytest.mark.parametrize("content", ["{}", "[1, 2]", '{"kernel": "rbf"}'])
+def test_a_metrics_file_of_no_training_run_is_one_line(tmp_path, content):
+    job = tmp_path / "0"
+    job.mkdir()
+    (job / "metrics.json").write_text(content)
+    with pytest.raises(NapasError, match=r"0/metrics.json: not a run's metrics \((no|not a JSON)"):
+        summarize_sweep(tmp_path)
+
+
+def test_jobs_are_in_number_order():
+    """Job folders are the job number only (conf/train.yaml): 2 sorts before 10."""
+    from napas_gpt.report.tables import _natural
+
+    assert sorted(["10", "2", "1"], key=_natural) == ["1", "2", "10"]
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="train", return_hydra_config=True)
+    assert OmegaConf.to_container(cfg.hydra.sweep)["subdir"] == "${hydra.job.num}"
