@@ -187,7 +187,12 @@ def _adam(
     )
     for it in bar:
         opt.zero_grad(set_to_none=True)
-        loss = -model.marginal_log_likelihood()
+        try:
+            loss = -model.marginal_log_likelihood()
+        except NapasError:
+            if it == 0:  # the start itself: the data (or its scaling) is the problem
+                raise
+            loss = torch.tensor(math.nan)  # a step into a non-PD covariance: diverged
         value = float(loss.detach())
         if not math.isfinite(value):
             model.load_state_dict(last_good)
@@ -199,15 +204,16 @@ def _adam(
             )
         history.append(value)
         last_good = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        loss.backward()
-        opt.step()
-        bar.set_postfix(nll=f"{value:.4f}", refresh=False)
+        # Checkpoint the state just evaluated (finite), not the one Adam steps to next.
         if (
             checkpoint_path is not None
             and cfg.checkpoint_every
             and (it + 1) % cfg.checkpoint_every == 0
         ):
             save_checkpoint(model, checkpoint_path, extra=extra)
+        loss.backward()
+        opt.step()
+        bar.set_postfix(nll=f"{value:.4f}", refresh=False)
         if (
             it + 1 >= max(cfg.min_iter, cfg.window + 1)
             and history[-cfg.window - 1] - value < cfg.tol
@@ -217,7 +223,10 @@ def _adam(
     bar.close()
     # Adam took one more step after the last evaluated loss; report the final state honestly.
     with torch.no_grad():
-        final = float(-model.marginal_log_likelihood())
+        try:
+            final = float(-model.marginal_log_likelihood())
+        except NapasError:
+            final = math.nan
     if not math.isfinite(final):
         model.load_state_dict(last_good)
         final = history[-1]

@@ -200,3 +200,32 @@ def test_a_fractional_warm_start_size_is_one_line():
 
     with pytest.raises(NapasError, match="train.warm_start_points must be a non-negative integer"):
         warm_start_stages(50.5, 1000)
+
+
+def test_a_step_into_a_non_pd_covariance_is_divergence_not_bad_data(tmp_path, small_dataset):
+    """From iteration 1 on, a failed Cholesky is Adam's step (train.lr=1e3), reported as
+    divergence with the last good state kept; at iteration 0 it is the data's."""
+    sp = paper_split(small_dataset, n_train=100, seed=0)
+    m = DisturbanceGP(small_dataset.w[sp.train], small_dataset.y[sp.train], "rbf")
+    m.initialize_from_physics(pitch=0.027)
+    calls = {"n": 0}
+    orig = m.marginal_log_likelihood
+
+    def breaks_at_third():
+        calls["n"] += 1
+        if calls["n"] >= 3:
+            raise NapasError("covariance is not positive definite (mean diagonal nan)")
+        return orig()
+
+    m.marginal_log_likelihood = breaks_at_third
+    ckpt = tmp_path / "model.pt"
+    cfg = TrainConfig(max_iter=10, warm_start_points=0, progress=False, checkpoint_every=1)
+    with pytest.raises(
+        NapasError, match="training diverged: loss is nan at iteration 2.*smaller train.lr"
+    ):
+        train_exact(m, cfg, checkpoint_path=ckpt)
+    m2, _ = load_checkpoint(ckpt)
+    assert all(torch.isfinite(p).all() for p in m2.parameters())
+    calls["n"] = 10  # broken from the start: the data's error, unchanged
+    with pytest.raises(NapasError, match="covariance is not positive definite"):
+        train_exact(m, cfg)
