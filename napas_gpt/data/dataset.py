@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import scipy.io
 
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, whole_number
 from napas_gpt.io import atomic_path
 
 REQUIRED_KEYS = ("w", "fz", "fz_ff", "experiment")
@@ -326,7 +326,7 @@ def paper_split(
         )
     if n_train <= 0:
         raise NapasError(f"data.n_train must be > 0, got {n_train}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(whole_number(seed, "seed", "data"))
     train = np.sort(rng.choice(pool, size=min(n_train, len(pool)), replace=False))
     return Split(
         train=train,

@@ -16,7 +16,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from napas_gpt.data.statistics import CLAMP_FACTOR, DOMAIN_MARGIN_LENGTHSCALES
-from napas_gpt.errors import NapasError
+from napas_gpt.errors import NapasError, whole_number
 from napas_gpt.gp.selection import SELECTION_METHODS
 from napas_gpt.gp.train import TrainConfig
 
@@ -112,11 +112,18 @@ def model_config(cfg: DictConfig | dict[str, Any]) -> ModelConfig:
             )
         if mc.num_inducing is None:
             raise NapasError(f"model.num_inducing must be set for model {mc.name}")
+        if mc.sgpr_init not in SELECTION_METHODS or mc.sgpr_init == "sgpr":
+            valid = [m for m in SELECTION_METHODS if m != "sgpr"]
+            raise NapasError(f"model.sgpr_init={mc.sgpr_init!r}; valid: {', '.join(valid)}")
+        for key in ("n_candidates", "top_k"):
+            if whole_number(getattr(mc, key), key, "model") < 1:
+                raise NapasError(f"model: {key} must be >= 1, got {getattr(mc, key)}")
+        whole_number(mc.selection_points, "selection_points (0: no selection split)", "model")
     if mc.seed is None:
         data = _section(cfg, "data")
         if data.get("seed") is None:
             raise NapasError("model.seed is null and there is no data.seed to take it from")
-        mc.seed = int(data["seed"])
+        mc.seed = whole_number(data["seed"], "seed", "data")
     return mc
 
 

@@ -258,6 +258,11 @@ def _selection_data(
     """The selection split (module docstring): its indices, inputs and targets (None with
     fewer than 2 points, which ``random_best_of`` refuses)."""
     sel_idx = selection_split(ds, split, int(mc.selection_points), seed=int(cfg.data.seed) + 1)
+    if mc.selection == "random_best_of" and int(mc.selection_points) < 2:
+        raise NapasError(
+            "model.selection=random_best_of scores its subsets on a selection split: "
+            f"model.selection_points must be >= 2, got {mc.selection_points}"
+        )
     if mc.selection == "random_best_of" and len(sel_idx) < 2:
         raise NapasError(
             "model.selection=random_best_of needs a selection split, but the training "

@@ -78,3 +78,25 @@ def test_hand_made_configs_are_checked():
     with pytest.raises(NapasError, match="no data.seed"):
         model_config({"model": {"name": "sr"}})
     assert train_config({}) == TrainConfig()
+
+
+@pytest.mark.parametrize(
+    ("model", "expect"),
+    [
+        ({"sgpr_init": "foo"}, "model.sgpr_init='foo'; valid: "),
+        ({"sgpr_init": "sgpr"}, "model.sgpr_init='sgpr'; valid: "),
+        ({"top_k": 0}, "model: top_k must be >= 1"),
+        ({"n_candidates": -2}, "model: n_candidates must be a whole number"),
+        ({"selection_points": -5}, "model: selection_points \\(0: no selection split\\) must be"),
+    ],
+)
+def test_sparse_settings_are_checked_by_their_key(model, expect):
+    """A bad sgpr_init was reported as an 'unknown selection method'; top_k=0 and a negative
+    selection split were accepted."""
+    with pytest.raises(NapasError, match="^" + expect):
+        model_config({"model": {"name": "sgpr", **model}, "data": {"seed": 0}})
+
+
+def test_a_negative_data_seed_is_one_line():
+    with pytest.raises(NapasError, match="^data: seed must be a whole number >= 0"):
+        model_config({"model": {"name": "exact", "seed": None}, "data": {"seed": -1}})

@@ -146,3 +146,12 @@ def test_sparse_points_keep_the_exact_subsample_and_the_selection_split_apart(da
     assert np.array_equal(sparse_points(ds, split, 10, sel, seed=2), split.train)
     with pytest.raises(NapasError, match="sparse_points"):
         sparse_points(ds, split, 0, sel, seed=2)
+
+
+def test_random_best_of_without_a_selection_split_names_selection_points(tmp_path, data):
+    """Was: 'the training repetitions have no points left beyond data.n_train', with 300
+    points left; the cause is model.selection_points=0."""
+    ds, _ = data
+    cfg = run_cfg(num_inducing=10, selection="random_best_of", n_candidates=3, selection_points=0)
+    with pytest.raises(NapasError, match="model.selection_points must be >= 2, got 0"):
+        run_training(cfg, tmp_path / "run", ds)
