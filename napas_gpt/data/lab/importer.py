@@ -27,6 +27,7 @@ from napas_gpt.data.lab.mapping import (
 )
 from napas_gpt.data.lab.source import SourceFile, open_source
 from napas_gpt.data.lab.timebase import (
+    Clock,
     check_time,
     interpolate,
     is_uniform,
@@ -34,7 +35,7 @@ from napas_gpt.data.lab.timebase import (
     same_time,
     uniform_base,
 )
-from napas_gpt.data.lab.units import column_factors, unit_label
+from napas_gpt.data.lab.units import column_factors, to_si, unit_label
 from napas_gpt.data.log import ClosedLoopLog
 from napas_gpt.errors import NapasError, finite_number, positive_number
 
@@ -135,36 +136,6 @@ class _Part:
 #: Each mapped key's parts (None: absent from the file).
 _Parts = dict[str, list[_Part] | None]
 
-#: Time stamps beyond this [s] are clock times (epoch, a target's uptime): float64 steps
-#: there are quantised (2.4e-7 s at 1.7e9 s), so they are counted from the first one.
-CLOCK_TIME_S = 1e5
-
-
-@dataclass
-class _Clock:
-    """Raw time values -> s, every time vector of the file on one clock.
-
-    Clock time stamps (above :data:`CLOCK_TIME_S`) are counted from the first converted
-    vector's first sample, subtracted in the file's own unit before the scaling, so a
-    0.5 ms step of an epoch-ms stamp stays 0.5 ms (a median step of 0.49996 ms would make
-    the rate 2000.14 Hz); ``origin_s`` records it.
-    """
-
-    factor: float
-    origin: float | None = None
-
-    def seconds(self, raw: np.ndarray) -> np.ndarray:
-        raw = np.asarray(raw, dtype=np.float64)
-        if self.origin is None:
-            finite = raw[np.isfinite(raw)]
-            first = float(finite[0]) if finite.size else 0.0
-            self.origin = first if abs(first * self.factor) > CLOCK_TIME_S else 0.0
-        return to_si(raw - self.origin if self.origin else raw, self.factor)
-
-    @property
-    def origin_s(self) -> float:
-        return float(self.origin or 0.0) * self.factor
-
 
 # ------------------------------------------------------------------------ columns
 def _select(values: np.ndarray, columns: list[int] | None, where: str) -> np.ndarray:
@@ -230,18 +201,6 @@ def _scale(value: Any, where: str) -> float:
     return scale
 
 
-def to_si(values: np.ndarray, gain: float) -> np.ndarray:
-    """``values * gain``; a gain of 1 / integer (mm, um, ms, ...) divides by the integer,
-    which is exact whenever the SI value is representable ((x * 1e3) / 1e3 == x far more
-    often than (x * 1e3) * 1e-3 == x)."""
-    if gain == 1.0:
-        return values
-    inverse = round(1.0 / gain)
-    if inverse != 0 and abs(1.0 / gain - inverse) <= 1e-9 * abs(inverse):
-        return values / float(inverse)
-    return values * gain
-
-
 def _sources(spec: SignalMapping, where: str) -> list[str] | None:
     src = spec.source
     if src is None:
@@ -259,7 +218,7 @@ def _time_factor(cfg: Any, path: Path) -> float:
 
 
 def _parts(
-    src: SourceFile, key: str, spec: SignalMapping, clock: _Clock | None
+    src: SourceFile, key: str, spec: SignalMapping, clock: Clock | None
 ) -> list[_Part] | None:
     """The parts of ``key``; None when it is absent (no source, or not in the file)."""
     names = _sources(spec, f"{src.path}: {key}")
@@ -292,7 +251,7 @@ def _missing(src: SourceFile, name: str, where: str) -> str:
     return f"{where}: not found (missing signal); the file has: {src.available()}"
 
 
-def _own_time(src: SourceFile, name: str, where: str, clock: _Clock) -> np.ndarray:
+def _own_time(src: SourceFile, name: str, where: str, clock: Clock) -> np.ndarray:
     sig = src.find(name, f"{where} (its time '{name}')")
     if sig is None:
         raise NapasError(f"{where}: its time vector '{name}' is not in the file: {src.available()}")
@@ -365,7 +324,7 @@ def _mapped(
 
 
 # ------------------------------------------------------------------------ logs
-def _time_base(src: SourceFile, cfg: Any, parts: _Parts, clock: _Clock) -> tuple[np.ndarray, str]:
+def _time_base(src: SourceFile, cfg: Any, parts: _Parts, clock: Clock) -> tuple[np.ndarray, str]:
     if cfg.t.source is not None:
         names = _sources(cfg.t, f"{src.path}: t")
         assert names is not None
@@ -494,7 +453,7 @@ def _read_log(src: SourceFile, cfg: Any, report: ImportReport) -> ClosedLoopLog:
         raise NapasError(
             f"{path}: max_gap_samples must be >= 1 (sample periods), got {cfg.max_gap_samples}"
         )
-    clock = _Clock(_time_factor(cfg, path))
+    clock = Clock(_time_factor(cfg, path))
     keys = KEYS["log"][1:]
     parts = {k.name: _parts(src, k.name, getattr(cfg, k.name), clock) for k in keys}
     base_raw, base_name = _time_base(src, cfg, parts, clock)

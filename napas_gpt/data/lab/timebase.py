@@ -5,15 +5,28 @@ A time vector must be finite and strictly increasing, and may not skip more than
 index (0-based, and MATLAB's 1-based). Signals on another time vector (another dSPACE raster,
 a decimated To Workspace block) are linearly interpolated onto the base, and a base that is
 not uniformly sampled is replaced by a uniform one; both with a warning, never silently.
+Clock time stamps (epoch, a target's uptime) are counted from the first one (:class:`Clock`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from napas_gpt.data.lab.units import to_si
 from napas_gpt.errors import NapasError
 
-__all__ = ["check_time", "median_rate", "is_uniform", "same_time", "uniform_base", "interpolate"]
+__all__ = [
+    "CLOCK_TIME_S",
+    "Clock",
+    "check_time",
+    "interpolate",
+    "is_uniform",
+    "median_rate",
+    "same_time",
+    "uniform_base",
+]
 
 
 def check_time(t: np.ndarray, where: str, max_gap: float) -> None:
@@ -71,3 +84,34 @@ def interpolate(values: np.ndarray, t_from: np.ndarray, t_to: np.ndarray) -> np.
     for j in range(values.shape[1]):
         out[:, j] = np.interp(t_to, t_from, values[:, j])
     return out
+
+
+#: Time stamps beyond this [s] are clock times (epoch, a target's uptime): float64 steps
+#: there are quantised (2.4e-7 s at 1.7e9 s), so they are counted from the first one.
+CLOCK_TIME_S = 1e5
+
+
+@dataclass
+class Clock:
+    """Raw time values -> s, every time vector of the file on one clock.
+
+    Clock time stamps (above :data:`CLOCK_TIME_S`) are counted from the first converted
+    vector's first sample, subtracted in the file's own unit before the scaling, so a
+    0.5 ms step of an epoch-ms stamp stays 0.5 ms (a median step of 0.49996 ms would make
+    the rate 2000.14 Hz); ``origin_s`` records it.
+    """
+
+    factor: float
+    origin: float | None = None
+
+    def seconds(self, raw: np.ndarray) -> np.ndarray:
+        raw = np.asarray(raw, dtype=np.float64)
+        if self.origin is None:
+            finite = raw[np.isfinite(raw)]
+            first = float(finite[0]) if finite.size else 0.0
+            self.origin = first if abs(first * self.factor) > CLOCK_TIME_S else 0.0
+        return to_si(raw - self.origin if self.origin else raw, self.factor)
+
+    @property
+    def origin_s(self) -> float:
+        return float(self.origin or 0.0) * self.factor

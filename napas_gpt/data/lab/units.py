@@ -19,9 +19,11 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from napas_gpt.errors import NapasError
 
-__all__ = ["UNITS", "parse_unit", "column_factors", "unit_label"]
+__all__ = ["UNITS", "column_factors", "parse_unit", "to_si", "unit_label"]
 
 LENGTH, ANGLE, FORCE, TORQUE, TIME, NONE = "length", "angle", "force", "torque", "time", "none"
 SI_NAMES = {LENGTH: "m", ANGLE: "rad", FORCE: "N", TORQUE: "N*m", TIME: "s", NONE: "1"}
@@ -137,3 +139,15 @@ def _a(dim: str) -> str:
 
 def _dims_text(dims: Sequence[str]) -> str:
     return " and ".join(dict.fromkeys(dims)) + " columns"
+
+
+def to_si(values: np.ndarray, gain: float) -> np.ndarray:
+    """``values * gain``; a gain of 1 / integer (mm, um, ms, ...) divides by the integer,
+    which is exact whenever the SI value is representable ((x * 1e3) / 1e3 == x far more
+    often than (x * 1e3) * 1e-3 == x)."""
+    if gain == 1.0:
+        return values
+    inverse = round(1.0 / gain)
+    if inverse != 0 and abs(1.0 / gain - inverse) <= 1e-9 * abs(inverse):
+        return values / float(inverse)
+    return values * gain

@@ -168,3 +168,20 @@ def _sl() -> dict:
     out = OmegaConf.to_container(OmegaConf.structured(cfg))
     out.pop("sample_rate")
     return out
+
+
+def test_a_clock_counts_clock_time_stamps_from_the_first_in_the_files_unit():
+    """1.7e12 ms with 0.5 ms steps: (raw - first) / 1000 keeps every step at 0.5 ms; times
+    of an ordinary log (starting at 5 s) are left as they are."""
+    from napas_gpt.data.lab.timebase import Clock
+
+    clock = Clock(1e-3)
+    raw = 1.7e12 + 0.5 * np.arange(2001)
+    t = clock.seconds(raw)
+    assert t[0] == 0.0 and np.all(np.abs(np.diff(t) - 5e-4) < 1e-15)
+    assert clock.origin_s == 1.7e9
+    other = clock.seconds(raw[10:])  # every later vector on the same clock
+    assert other[0] == t[10]
+    plain = Clock(1.0)
+    assert np.array_equal(plain.seconds(5.0 + np.arange(3.0)), 5.0 + np.arange(3.0))
+    assert plain.origin_s == 0.0
