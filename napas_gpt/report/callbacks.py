@@ -9,7 +9,6 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from napas_gpt.io import atomic_write_text
 from napas_gpt.report.figures import plot_ablation
 from napas_gpt.report.tables import collect_failures, collect_metrics, write_tables
 
@@ -36,23 +35,30 @@ def summarize_sweep(sweep_dir: str | Path) -> tuple[Path, ...]:
     sweep) are listed under the table with their overrides and error; with no finished job
     there is no figure.
     """
-    sweep_dir = Path(sweep_dir)
+    return _summarize(Path(sweep_dir))[0]
+
+
+def _summarize(sweep_dir: Path) -> tuple[tuple[Path, ...], list[dict[str, Any]]]:
+    """:func:`summarize_sweep`'s files, and the failed jobs it listed."""
     failures = collect_failures(sweep_dir) if sweep_dir.is_dir() else []
     rows = collect_metrics(
         sweep_dir, allow_empty=bool(failures), required=("kernel", "model", "bfr_val")
     )
-    md, cs = write_tables(rows, SWEEP_COLUMNS, sweep_dir / "summary")
-    if failures:
-        lines = [f"\n{len(failures)} job(s) failed:\n"] + [
+    footer = "".join(
+        [f"\n{len(failures)} job(s) failed:\n\n"]
+        + [
             f"- `{Path(f['run_dir']).name}` ({' '.join(f['overrides']) or 'no overrides'}): "
-            f"{f['error']}"
+            f"{f['error']}\n"
             for f in failures
         ]
-        atomic_write_text(md, md.read_text() + "\n".join(lines) + "\n")
+        if failures
+        else []
+    )
+    md, cs = write_tables(rows, SWEEP_COLUMNS, sweep_dir / "summary", md_footer=footer)
     if not rows:
-        return md, cs
+        return (md, cs), failures
     png = plot_ablation(rows, sweep_dir / "summary_bfr.png", ceiling=rows[0].get("bfr_ceiling"))
-    return md, cs, png
+    return (md, cs, png), failures
 
 
 class SweepSummary(Callback):
@@ -60,12 +66,11 @@ class SweepSummary(Callback):
     failed job it says which, and the sweep exits with code 2."""
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        md = summarize_sweep(config.hydra.sweep.dir)[0]
-        print(f"sweep summary: {md}")
-        failures = collect_failures(config.hydra.sweep.dir)
+        paths, failures = _summarize(Path(config.hydra.sweep.dir))
+        print(f"sweep summary: {paths[0]}")
         if failures:
             print(
-                f"error: {len(failures)} job(s) of the sweep failed (listed in {md})",
+                f"error: {len(failures)} job(s) of the sweep failed (listed in {paths[0]})",
                 file=sys.stderr,
             )
             sys.exit(2)

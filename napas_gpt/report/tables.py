@@ -109,9 +109,10 @@ def collect_failures(root: str | Path) -> list[dict[str, Any]]:
 
 
 def write_tables(
-    rows: Sequence[dict[str, Any]], columns: Sequence[str], stem: str | Path
+    rows: Sequence[dict[str, Any]], columns: Sequence[str], stem: str | Path, md_footer: str = ""
 ) -> tuple[Path, Path]:
+    """``<stem>.md`` (the table, then ``md_footer``) and ``<stem>.csv``, each atomically."""
     stem = Path(stem)
-    md = atomic_write_text(stem.with_suffix(".md"), markdown_table(rows, columns))
+    md = atomic_write_text(stem.with_suffix(".md"), markdown_table(rows, columns) + md_footer)
     cs = atomic_write_text(stem.with_suffix(".csv"), csv_text(rows, columns))
     return md, cs
