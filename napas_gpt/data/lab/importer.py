@@ -229,8 +229,7 @@ def _parts(
         where = f"{src.path}: signal '{name}' for {key}"
         sig = src.find(name, where)
         if sig is None:
-            why = src.unreadable(name)
-            if why is None and spec.default is not None and len(names) == 1:
+            if src.unreadable(name) is None and spec.default is not None and len(names) == 1:
                 return None
             raise NapasError(_missing(src, name, where))
         values, time = sig.load(where)
