@@ -8,12 +8,15 @@ most every :data:`LOG_INTERVAL_S` seconds, and postfix updates never force a red
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator, MutableMapping
+from contextlib import contextmanager
 from typing import Any, TextIO
 
 from tqdm.auto import tqdm
 
-__all__ = ["LOG_INTERVAL_S", "progress_bar"]
+from napas_gpt.timing import timed
+
+__all__ = ["LOG_INTERVAL_S", "StageLog", "progress_bar"]
 
 #: Seconds between redraws when the output is not a terminal.
 LOG_INTERVAL_S = 10.0
@@ -39,3 +42,43 @@ def progress_bar(
         mininterval=interval,
         maxinterval=max(interval, 10.0),
     )
+
+
+class StageLog:
+    """One line per stage of a long job whose stages are not loops (no bar to draw):
+    ``diagnose [2/6] attribution ...`` when a stage starts and ``... 12.3 s`` when it ends,
+    so a run on a long log shows where it is instead of going silent for minutes.
+
+    Lines go to ``file`` (default stderr), flushed; ``enabled=False``: silent.
+    """
+
+    def __init__(
+        self, job: str, total: int, *, enabled: bool = True, file: TextIO | None = None
+    ) -> None:
+        self.job, self.total, self.enabled = job, int(total), bool(enabled)
+        self.file = file
+        self.done = 0
+
+    def _print(self, text: str) -> None:
+        stream = sys.stderr if self.file is None else self.file
+        print(text, file=stream, flush=True)
+
+    @contextmanager
+    def stage(
+        self, name: str, record: MutableMapping[str, float] | None = None, key: str = ""
+    ) -> Iterator[None]:
+        """Report the stage ``name`` around the block; its wall-clock seconds also go to
+        ``record[key]`` (as :func:`napas_gpt.timing.timed`, also on error)."""
+        self.done += 1
+        prefix = f"{self.job} [{self.done}/{self.total}] {name}"
+        if self.enabled:
+            self._print(f"{prefix} ...")
+        seconds: dict[str, float] = {}
+        try:
+            with timed(seconds, "s"):
+                yield
+        finally:
+            if record is not None:
+                record[key or name] = seconds["s"]
+            if self.enabled:
+                self._print(f"{prefix} {seconds['s']:.1f} s")

@@ -49,7 +49,7 @@ def main(cfg: DictConfig) -> None:
     predictor = gap_cfg.sim.get("predictor")
     if predictor:
         gap_cfg.sim.predictor = to_absolute_path(str(predictor))
-    report = diagnose(real, heldout, gap_cfg)
+    report = diagnose(real, heldout, gap_cfg, progress=bool(cfg.get("progress", True)))
     write_report(report, out)
     print(
         f"top effect: {report.top_effect} (selected: {', '.join(report.selected) or 'none'}); "

@@ -1,11 +1,14 @@
-"""Tests of napas_gpt.progress: a bar written to a file redraws rarely, on a tty often."""
+"""Tests of napas_gpt.progress: a bar written to a file redraws rarely, on a tty often;
+a stage log prints a start and an end line per stage and records its seconds."""
 
 from __future__ import annotations
 
 import io
 import time
 
-from napas_gpt.progress import LOG_INTERVAL_S, progress_bar
+import pytest
+
+from napas_gpt.progress import LOG_INTERVAL_S, StageLog, progress_bar
 
 
 class _Tty(io.StringIO):
@@ -33,3 +36,23 @@ def test_disabled_bar_writes_nothing():
     stream = io.StringIO()
     bar = progress_bar(range(5), desc="fit", enabled=False, file=stream)
     assert list(bar) == list(range(5)) and stream.getvalue() == ""
+
+
+def test_stage_log_prints_each_stage_and_records_its_time():
+    stream, record = io.StringIO(), {}
+    stages = StageLog("job", 2, file=stream)
+    with stages.stage("first", record, "first_s"):
+        time.sleep(0.02)
+    with pytest.raises(RuntimeError), stages.stage("second", record):
+        raise RuntimeError("stage failed")
+    lines = stream.getvalue().splitlines()
+    assert lines[0] == "job [1/2] first ..." and lines[1].startswith("job [1/2] first ")
+    assert lines[1].endswith(" s") and lines[2] == "job [2/2] second ..." and len(lines) == 4
+    assert record["first_s"] >= 0.02 and "second" in record  # also timed on error
+
+
+def test_disabled_stage_log_writes_nothing_but_still_times():
+    stream, record = io.StringIO(), {}
+    with StageLog("job", 1, enabled=False, file=stream).stage("only", record, "k"):
+        pass
+    assert stream.getvalue() == "" and record["k"] >= 0.0

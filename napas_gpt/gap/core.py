@@ -56,7 +56,7 @@ from napas_gpt.gap.selection import Attribution, attribute, rejudge
 from napas_gpt.gap.shrink import shrink
 from napas_gpt.gap.sim_model import StaticModel, build_sim_model, check_log
 from napas_gpt.gap.terms import Candidate
-from napas_gpt.timing import timed
+from napas_gpt.progress import StageLog
 
 __all__ = [
     "GapReport",
@@ -169,6 +169,7 @@ def diagnose(
     *,
     static_model: StaticModel | None = None,
     candidates: list[Candidate] | None = None,
+    progress: bool = False,
 ) -> GapReport:
     """Diagnose the sim-to-real gap of ``real_log`` (module docstring).
 
@@ -181,6 +182,8 @@ def diagnose(
         static_model: the learned static disturbance ``w (T x 8) -> F_z (T,)`` [N] as a
             plant term of the sim (overrides ``sim.predictor``).
         candidates: the candidate library (overrides ``config.candidates``).
+        progress: print a line to stderr as each stage starts and ends (a long log takes
+            minutes: the time grows about linearly with its samples).
 
     Raises:
         NapasError: bad logs (channels, lengths, NaN beyond 50 %, sample rate, controller),
@@ -201,11 +204,12 @@ def diagnose(
         for cand in library:
             if isinstance(cand, StaticMapError):
                 cand.attach(model.static_model)
-    with timed(timing, "replay_s"):
+    stages = StageLog("diagnose", 6, enabled=progress)
+    with stages.stage("replay", timing, "replay_s"):
         parts = replay_parts(real_log, heldout_log, model, cfg)
-    with timed(timing, "attribution_s"), single_threaded_blas():
+    with stages.stage("attribution", timing, "attribution_s"), single_threaded_blas():
         result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
-    with timed(timing, "resimulation_s"):
+    with stages.stage("re-simulation", timing, "resimulation_s"):
         after = shrink(parts, result, model, cfg)
         result = rejudge(
             result,
@@ -214,16 +218,16 @@ def diagnose(
             "stable machine has)",
             after.accepted,
         )
-    with timed(timing, "detection_s"):
+    with stages.stage("detection limits", timing, "detection_s"):
         limits = detection_limits(
             library,
             result.single_nonlinear,
             parts.test or parts.heldout,
             float(result.settings["z_critical"]),
         )
-    with timed(timing, "localization_s"):
+    with stages.stage("localization", timing, "localization_s"):
         loc, force_display_real, real_segments = localize_real(parts, result, cfg)
-    with timed(timing, "discrepancy_s"):
+    with stages.stage("discrepancy model", timing, "discrepancy_s"):
         discrepancy_fits = discrepancy(parts, result, int(cfg.attribution.bootstrap.seed))
     timing["total_s"] = time.perf_counter() - t_start
 

@@ -14,6 +14,10 @@ from napas_gpt.constants import AXIS_NAMES
 from napas_gpt.errors import NapasError
 from napas_gpt.sim.trajectory import DEFAULT_STAGE_RANGE, Phase, Trajectory
 
+#: |z reference| above this [m] is a unit error (mm or um read as m): a maglev translator
+#: levitates within millimetres of its nominal airgap.
+MAX_Z_REFERENCE_M = 0.01
+
 __all__ = ["Reference", "as_reference"]
 
 N_AXES = len(AXIS_NAMES)
@@ -125,6 +129,12 @@ class Reference:
                 raise NapasError(f"{where}: reference {name} has non-finite values")
         if np.any(np.abs(np.diff(self.t) - self.ts) > 1e-9 * max(self.ts, 1.0)):
             raise NapasError(f"{where}: reference t is not uniformly sampled at ts={self.ts:g} s")
+        z_top = float(np.max(np.abs(self.pos[..., 2])))
+        if z_top > MAX_Z_REFERENCE_M:
+            raise NapasError(
+                f"{where}: reference z reaches {z_top:g} m (trajectory.z_reference is the "
+                f"levitation offset from the nominal airgap, in m: at most {MAX_Z_REFERENCE_M:g})"
+            )
         (xmin, xmax), (ymin, ymax) = stage_range
         x, y = self.pos[..., 0], self.pos[..., 1]
         if x.min() < xmin or x.max() > xmax or y.min() < ymin or y.max() > ymax:

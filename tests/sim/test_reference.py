@@ -44,6 +44,10 @@ def test_a_batch_of_standstills_and_the_jerk_it_derives(path):
     assert np.allclose(no_jerk.signals()[:, 18], np.gradient(path.acc[:, 0], TS))
 
 
+def test_a_levitation_offset_of_millimetres_is_accepted(path):
+    as_reference(path, -0.002, "sim").validate("sim")
+
+
 @pytest.mark.parametrize(
     "change, match",
     [
@@ -52,6 +56,8 @@ def test_a_batch_of_standstills_and_the_jerk_it_derives(path):
         (lambda r: {"t": r.t * 1.5}, "not uniformly sampled"),
         (lambda r: {"pos": r.pos + np.r_[0.2, 0, 0, 0, 0, 0]}, "leaves the stage range"),
         (lambda r: {"ts": 0.0}, "ts must be > 0"),
+        # 0.5 mm of levitation offset written as 0.5 (mm read as m)
+        (lambda r: {"pos": r.pos + np.r_[0, 0, 0.5, 0, 0, 0]}, "reference z reaches 0.5 m"),
     ],
 )
 def test_bad_references_are_one_line(path, change, match):
