@@ -158,7 +158,9 @@ def test_diagnose_script(tmp_path, controller):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "top effect: none" in done.stdout  # rigid body + noise: no gap
     # progress on stderr: a start and an end line for each of the six stages
-    assert done.stderr.count("diagnose [") == 12 and "diagnose [6/6] discrepancy model" in done.stderr
+    assert (
+        done.stderr.count("diagnose [") == 12 and "diagnose [6/6] discrepancy model" in done.stderr
+    )
     data = json.loads((out / "gap_report.json").read_text())
     assert data["top_effect"] == "none" and data["data"]["split"]["mode"] == "second log"
     assert data["localization"]["by_space"]["bin_size"] == 0.004
