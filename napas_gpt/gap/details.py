@@ -24,6 +24,7 @@ from napas_gpt.gap.localize import (
 )
 from napas_gpt.gap.noise import NoiseModel
 from napas_gpt.gap.parts import Parts
+from napas_gpt.gap.payload import payload_weight_finding
 from napas_gpt.gap.selection import Attribution
 from napas_gpt.gap.shrink import Shrink
 from napas_gpt.gap.signals import Signals
@@ -138,9 +139,13 @@ def _effects_share(verdicts: Any) -> float:
     return float(total / verdicts.gap_energy) if verdicts.gap_energy > 0 else 0.0
 
 
-def generic_findings(result: Attribution, signals: Signals) -> list[dict[str, Any]]:
+def generic_findings(
+    result: Attribution, signals: Signals, gravity: float | None = None
+) -> list[dict[str, Any]]:
     """The generic terms' findings on each axis their verdict lists (the fitted term's rms
-    along the real log [N, N m] and its share of the axis' test gap [%])."""
+    along the real log [N, N m] and its share of the axis' test gap [%]); with ``gravity``
+    [m/s^2] also the payload's weight check of the z constant force
+    (:mod:`napas_gpt.gap.payload`)."""
     assert result.verdicts is not None
     fitted = {f.name: f for f in result.accepted}
     out = []
@@ -157,7 +162,8 @@ def generic_findings(result: Attribution, signals: Signals) -> list[dict[str, An
             finding = cand.finding(a, f.theta[cols], signals, finding_rms(force))
             finding["share_pct"] = v.shares_pct.get(name, 0.0)
             out.append(finding)
-    return out
+    weight = None if gravity is None else payload_weight_finding(out, signals.masses[2], gravity)
+    return out + ([weight] if weight is not None else [])
 
 
 def _local_map_finding(axis: str, result: Attribution, share: float) -> dict[str, Any]:
@@ -198,7 +204,7 @@ def report_details(
     return {
         "decision": result.decision,
         "per_axis": _per_axis(verdicts),
-        "generic_findings": generic_findings(result, parts.real.signals),
+        "generic_findings": generic_findings(result, parts.real.signals, model.gravity),
         "partial_effects": list(verdicts.partial),
         "effects_explained_pct": _effects_share(verdicts),
         "alternatives": _alternatives(result),

@@ -349,9 +349,11 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
     )
     findings = d.get("generic_findings", [])
     lines += _section("### Generic findings (not library effects)")
-    lines += [f"- {f['text']} ({f['share_pct']:.0f} % of the axis' gap)" for f in findings] or [
-        "- none"
-    ]
+    lines += [
+        f"- {f['text']}"
+        + (f" ({f['share_pct']:.0f} % of the axis' gap)" if "share_pct" in f else "")
+        for f in findings
+    ] or ["- none"]
     boot = d.get("bootstrap", {})
     freq = {k: v for k, v in boot.get("selection_frequency", {}).items() if v > 0}
     if freq:

@@ -42,3 +42,18 @@ def test_parameters_within_two_errors_are_flagged():
     assert text.endswith("c = 2")
     held = format_parameters({"d": -1.6e-11}, {"d": float("inf")})
     assert held == "d = 0 (held at 0, *not identified*)"
+
+
+def test_a_finding_without_a_share_is_listed_as_it_reads(ripple_report):
+    import copy
+
+    from napas_gpt.gap.report import markdown
+
+    report = copy.deepcopy(ripple_report)
+    report.details["generic_findings"] = [
+        {"term": "offset", "axis": "z", "text": "constant force on z, -2.71 N", "share_pct": 99.0},
+        {"term": "payload_weight", "axis": "z", "text": "it is that weight"},
+    ]
+    text = markdown(report)
+    assert "- constant force on z, -2.71 N (99 % of the axis' gap)" in text
+    assert "- it is that weight\n" in text
