@@ -281,6 +281,14 @@ def main_misspecified(args: argparse.Namespace) -> None:
     median = float(np.median([r.diag_s for r in results])) if results else math.nan
     print(f"diagnosis time: median {median:.1f} s, slowest {worst:.1f} s")
     sc = mis.scores(results)
+    projections = [r.projection for r in results if r.projection]
+    if projections:
+        print(
+            "cross-axis crosstalk (k F cos(2 pi x / p)): share of its z force a constant "
+            f"crosstalk represents, R^2 of the fit on the training log "
+            f"{np.median([p['train'] for p in projections]):.3f}, of that fit on the held-out "
+            f"log {np.median([p['transfer'] for p in projections]):.3f} (median over its runs)"
+        )
     print(
         "library cases whose truth the report says it cannot tell from the per-log map and "
         f"offset (not counted as top-1): {sc['top1_cannot_tell']:.3f}"

@@ -127,6 +127,8 @@ class MisResult:
     missing_effects: list[str] = field(default_factory=list)
     #: Candidates the report says it cannot tell from the per-log map and offset.
     cannot_tell: list[str] = field(default_factory=list)
+    #: Cases with the cross-axis crosstalk: :func:`crosstalk_projection` of its logs.
+    projection: dict[str, float] = field(default_factory=dict)
 
 
 def _logs(
@@ -153,6 +155,32 @@ def _logs(
         log.source = f"<{name} seed {seed} {'train' if i == 0 else 'heldout'}>"
         logs.append(log)
     return logs[0], logs[1], learned, missing
+
+
+def crosstalk_projection(train: ClosedLoopLog, held: ClosedLoopLog) -> dict[str, float]:
+    """How much of the cross-axis crosstalk's z force the library's constant crosstalk
+    ``k_x F_x + k_y F_y`` can represent along these logs: ``train`` is the R^2 of its least-
+    squares fit on the training log, ``transfer`` the R^2 of that fit on the held-out log.
+    The twin's force is evaluated from the logged command and position (its defaults, as
+    the case uses them); an upper bound on what ``force_crosstalk`` can be credited with."""
+    effect = misspecified_effects.CrossAxisCrosstalk()
+    k = 2.0 * np.pi / effect.pitch
+
+    def columns_and_force(log: ClosedLoopLog) -> tuple[np.ndarray, np.ndarray]:
+        u, q = log.f_fb + log.f_ff, log.q
+        fz = effect.gain * (
+            u[:, 0] * np.cos(k * q[:, 0] + effect.phase_x)
+            + u[:, 1] * np.cos(k * q[:, 1] + effect.phase_y)
+        )
+        return u[:, :2], fz
+
+    def r2(x: np.ndarray, f: np.ndarray, theta: np.ndarray) -> float:
+        return float(1.0 - np.sum((f - x @ theta) ** 2) / np.sum(f**2))
+
+    x_tr, f_tr = columns_and_force(train)
+    theta = np.linalg.lstsq(x_tr, f_tr, rcond=None)[0]
+    x_he, f_he = columns_and_force(held)
+    return {"train": r2(x_tr, f_tr, theta), "transfer": r2(x_he, f_he, theta)}
 
 
 def run_case(args: tuple[str, int, str, bool]) -> MisResult:
@@ -183,6 +211,9 @@ def run_case(args: tuple[str, int, str, bool]) -> MisResult:
         sim_s=t_sim,
         missing_effects=missing,
         cannot_tell=[p["a"] for p in report.details["confusion_pairs"] if p.get("nuisance")],
+        projection=crosstalk_projection(train, held)
+        if "cross_axis_crosstalk" in CASES[name].effects
+        else {},
     )
 
 
