@@ -28,7 +28,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["MAX_XY_DISAGREEMENT", "WEIGHT_TOLERANCE", "payload_weight_finding"]
+__all__ = [
+    "MAX_XY_DISAGREEMENT",
+    "WEIGHT_TOLERANCE",
+    "gain_error_reading",
+    "payload_weight_finding",
+]
 
 #: Largest |dm_x - dm_y| / max(|dm_x|, |dm_y|) for which x and y see one payload.
 MAX_XY_DISAGREEMENT = 0.25
@@ -90,4 +95,23 @@ def payload_weight_finding(
         "explained_by_weight": abs(rest) <= tolerance,
         "gain_error_equivalent": relative,
         "tolerance_n": tolerance,
+        "gravity_force_n": mass_z * gravity,
     }
+
+
+def gain_error_reading(finding: dict[str, Any]) -> str:
+    """What a ``payload_weight`` finding says of a z force-constant error, which the logs
+    cannot tell from a z offset (the ``gain_error ~ static_map_per_log+offset`` pair): the
+    size it would have, or the bound within which the payload's weight leaves it."""
+    mg = float(finding["gravity_force_n"])
+    if finding["explained_by_weight"]:
+        bound = 100.0 * float(finding["tolerance_n"]) / mg
+        return (
+            "the z constant force is the payload's weight, so a z force-constant error is "
+            f"within +-{bound:.2g} % of m g (unless a z offset cancels it)"
+        )
+    rest = float(finding["beyond_weight_n"])
+    return (
+        f"beyond the payload's weight the z constant force is {rest:+.3g} N: a z "
+        f"force-constant error of {100.0 * rest / mg:+.2g} % of m g, or a z offset of that size"
+    )

@@ -15,6 +15,7 @@ from napas_gpt.data.signals import mask_to_runs
 from napas_gpt.gap.core import GapReport
 from napas_gpt.gap.local_map import LOCAL_MAP_NAME
 from napas_gpt.gap.noise import segment_psd
+from napas_gpt.gap.payload import gain_error_reading
 from napas_gpt.io import atomic_write_json, atomic_write_text
 from napas_gpt.report.figures import plt, save_figure
 
@@ -368,11 +369,13 @@ def _md_verdicts(report: GapReport, d: dict[str, Any]) -> list[str]:
             "named only beyond the map shows a lower frequency than its evidence.)"
         )
     pairs = d.get("confusion_pairs", [])
+    weight = next((f for f in findings if f.get("term") == "payload_weight"), None)
     lines += _section("### Confounded pairs (whitened signature correlation > 0.9)")
     lines += [
         f"- `{p['a']}` ~ `{p['b']}`: {p['correlation']:+.3f}"
         + (
-            " (not searched beyond them: these logs cannot tell it from them)"
+            " (not searched beyond them: these logs cannot tell it from them"
+            + (f"; {gain_error_reading(weight)})" if weight and p["a"] == "gain_error" else ")")
             if p.get("nuisance")
             else ""
         )

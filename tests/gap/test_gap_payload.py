@@ -55,3 +55,16 @@ def test_no_payload_check_without_an_agreeing_payload_and_a_z_force(dm_x, dm_y, 
 def test_no_mass_error_on_y_means_no_check():
     findings = [f for f in _findings(0.28, 0.28, -2.7) if f["axis"] != "y"]
     assert payload_weight_finding(findings, M, G) is None
+
+
+def test_the_gain_error_reading_gives_its_size_or_its_bound():
+    from napas_gpt.gap.payload import gain_error_reading
+
+    beyond = payload_weight_finding(_findings(0.282, 0.282, -0.282 * G + 0.01 * M * G), M, G)
+    assert gain_error_reading(beyond).startswith(
+        "beyond the payload's weight the z constant force is +0.922 N: a z force-constant "
+        "error of +1 % of m g"
+    )
+    weight = payload_weight_finding(_findings(0.284, 0.280, -2.71), M, G)
+    # tolerance: 10 % of the 2.77 N weight = 0.277 N, 0.30 % of m g = 92.2 N
+    assert "within +-0.3 % of m g" in gain_error_reading(weight)

@@ -52,8 +52,19 @@ def test_a_finding_without_a_share_is_listed_as_it_reads(ripple_report):
     report = copy.deepcopy(ripple_report)
     report.details["generic_findings"] = [
         {"term": "offset", "axis": "z", "text": "constant force on z, -2.71 N", "share_pct": 99.0},
-        {"term": "payload_weight", "axis": "z", "text": "it is that weight"},
+        {
+            "term": "payload_weight",
+            "axis": "z",
+            "text": "it is that weight",
+            "explained_by_weight": True,
+            "tolerance_n": 0.277,
+            "gravity_force_n": 92.2,
+        },
+    ]
+    report.details["confusion_pairs"] = [
+        {"a": "gain_error", "b": "static_map_per_log+offset", "correlation": 1.0, "nuisance": True}
     ]
     text = markdown(report)
     assert "- constant force on z, -2.71 N (99 % of the axis' gap)" in text
+    assert "cannot tell it from them; the z constant force is the payload's weight" in text
     assert "- it is that weight\n" in text
