@@ -303,6 +303,7 @@ def add_uncertainty(
     for axis, ci in unc.get("per_axis_explained_ci", {}).items():
         details["per_axis"][axis]["explained_ci"] = ci
     named = [c.name for c in library if c.kind != GENERIC_KIND]
+    confounded = _mark_confounded(limits, details["confusion_pairs"], list(result.local_map))
     details["detection_limits"] = limits
     for axis, limit in axis_limits(limits, named).items():
         entry = details["per_axis"][axis]
@@ -310,6 +311,29 @@ def add_uncertainty(
         if entry["verdict"] == "none" and limit is not None:
             unit = "N" if axis in ("x", "y", "z") else "N m"
             entry["note"] = f"nothing above {limit:.2g} {unit} rms on {axis}"
+            if confounded.get(axis):
+                entry["note"] += (
+                    f", but {', '.join(confounded[axis])} cannot be told from the per-log map "
+                    "and offset at any size"
+                )
+
+
+def _mark_confounded(
+    limits: dict[str, Any], pairs: Sequence[dict[str, Any]], map_axes: Sequence[str]
+) -> dict[str, list[str]]:
+    """Mark (in place) the detection limits of the candidates the per-log map and offset
+    absorb (``nuisance`` pairs) on the map's axes with ``confounded_with``: their limit is
+    what a log without a map error could show, not what this one can; per axis, their names."""
+    out: dict[str, list[str]] = {}
+    for pair in pairs:
+        if not pair.get("nuisance"):
+            continue
+        for axis in map_axes:
+            entry = limits.get(pair["a"], {}).get(axis)
+            if entry is not None:
+                entry["confounded_with"] = pair["b"]
+                out.setdefault(axis, []).append(pair["a"])
+    return out
 
 
 def report_arrays(

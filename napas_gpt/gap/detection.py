@@ -157,13 +157,17 @@ def axis_limits(
     limits: Mapping[str, Mapping[str, Mapping[str, Any]]], named: Sequence[str]
 ) -> dict[str, float | None]:
     """Per axis, the largest observable limit of the ``named`` candidates: "no library
-    effect above X on this axis" (None: no named candidate observable there)."""
+    effect above X on this axis" (None: no named candidate observable there). An entry
+    marked ``confounded_with`` (absorbed by the per-log map and offset) has no limit on
+    this log and is left out."""
     out: dict[str, float | None] = {}
     for axis in AXIS_NAMES:
         values = [
             limits[n][axis]["force_rms_limit"]
             for n in named
-            if axis in limits.get(n, {}) and limits[n][axis]["observable"]
+            if axis in limits.get(n, {})
+            and limits[n][axis]["observable"]
+            and "confounded_with" not in limits[n][axis]
         ]
         out[axis] = float(max(values)) if values else None
     return out

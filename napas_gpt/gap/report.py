@@ -397,12 +397,15 @@ def _md_limits(report: GapReport, d: dict[str, Any]) -> list[str]:
                 cells.append("")
             elif not e["observable"]:
                 cells.append("unobservable")
+            elif "confounded_with" in e:
+                cells.append("confounded")
             else:
                 cells.append(f"{e['force_rms_limit']:.2g}")
         lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
     lines.append(
         "\n(N on x, y, z and N m on rx, ry, rz: a term of this rms has a 50 % chance to pass "
-        "the selection's threshold; *unobservable*: the loop and whitening leave no signature.)"
+        "the selection's threshold; *unobservable*: the loop and whitening leave no signature; "
+        "*confounded*: the per-log map and offset absorb it here, at any size.)"
     )
     disc = d.get("discrepancy", {})
     lines += _section("## Discrepancy model of what stays unexplained")

@@ -59,3 +59,14 @@ def test_a_tracked_away_sensor_offset_is_unobservable(part):
     assert limits["offset"]["z"]["observable"] is True
     per_axis = axis_limits(limits, ["sensor_offset", "offset"])
     assert per_axis["z"] == limits["offset"]["z"]["force_rms_limit"] and per_axis["x"] is None
+
+
+def test_axis_limit_leaves_out_a_candidate_the_per_log_map_absorbs():
+    entry = {"force_rms_limit": 0.001, "observable": True}
+    limits = {
+        "eddy_damping": {"z": dict(entry, force_rms_limit=0.002)},
+        "gain_error": {"z": dict(entry, force_rms_limit=0.05, confounded_with="map+offset")},
+    }
+    assert axis_limits(limits, ["eddy_damping", "gain_error"])["z"] == 0.002
+    del limits["gain_error"]["z"]["confounded_with"]
+    assert axis_limits(limits, ["eddy_damping", "gain_error"])["z"] == 0.05
