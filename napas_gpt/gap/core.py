@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -53,9 +53,9 @@ from napas_gpt.gap.parts import (
     replay_parts,
 )
 from napas_gpt.gap.selection import Attribution, attribute, rejudge
-from napas_gpt.gap.shrink import shrink
+from napas_gpt.gap.shrink import RUNAWAY_GROWTH, Shrink, shrink
 from napas_gpt.gap.sim_model import StaticModel, build_sim_model, check_log
-from napas_gpt.gap.terms import Candidate
+from napas_gpt.gap.terms import Candidate, OnAxes, acting_axes
 from napas_gpt.progress import StageLog
 
 __all__ = [
@@ -162,6 +162,75 @@ def localize_real(
     return loc, force_display, segments
 
 
+#: Why a named effect is taken off the axes where the re-simulated gap grows with it.
+RUNAWAY_REASON = (
+    f"re-simulated with it, the gap on these axes grows to more than {RUNAWAY_GROWTH:g} times "
+    "the gap without it (a fit to the loop's own response, not a force); the attribution ran "
+    "again without it there"
+)
+
+
+def _without(library: list[Candidate], removed: dict[str, list[str]]) -> list[Candidate]:
+    """``library`` with each candidate of ``removed`` (name -> axis names) restricted to its
+    other axes."""
+    out: list[Candidate] = []
+    for cand in library:
+        axes = removed.get(cand.name)
+        if not axes:
+            out.append(cand)
+            continue
+        keep = [a for a in acting_axes(cand) if AXIS_NAMES[a] not in axes]
+        if keep:
+            out.append(OnAxes(cand, keep))
+    return out
+
+
+def _attribute_and_resimulate(
+    library: list[Candidate], parts: Parts, model: Any, cfg: GapConfig, timing: dict[str, float]
+) -> tuple[Attribution, Shrink]:
+    """Attribution and re-simulation; while a named effect makes the re-simulated gap run
+    away on some axes (:data:`~napas_gpt.gap.shrink.RUNAWAY_GROWTH`), the attribution runs
+    again without it there, so the other terms are fitted without it too (a generic offset
+    fitted beside a -90 % z gain error holds +82 N). Effects with which the loop diverges
+    are taken off their axes (:func:`~napas_gpt.gap.selection.rejudge`). ``timing``
+    gains the seconds of both, summed over the runs."""
+    removed: dict[str, list[str]] = {}
+    timing["attribution_s"] = timing["resimulation_s"] = 0.0
+    while True:
+        start = time.perf_counter()
+        with single_threaded_blas():
+            result = attribute(
+                library, parts.train, parts.heldout, cfg.attribution, test=parts.test
+            )
+        middle = time.perf_counter()
+        after = shrink(parts, result, model, cfg)
+        timing["attribution_s"] += middle - start
+        timing["resimulation_s"] += time.perf_counter() - middle
+        if not after.runaway:
+            break
+        for name, axes in after.runaway.items():
+            removed.setdefault(name, []).extend(axes)
+        library = _without(library, after.runaway)
+    after.detail["dropped_runaway"] = removed
+    result = replace(
+        result,
+        steps=result.steps
+        + [
+            {"candidate": n, "stage": "re-simulation", "accepted": False, "axes": a}
+            | {"reason": RUNAWAY_REASON}
+            for n, a in removed.items()
+        ],
+    )
+    result = rejudge(
+        result,
+        after.dropped,
+        "the sim's closed loop diverges with it on these axes (fitted values that no "
+        "stable machine has)",
+        after.accepted,
+    )
+    return result, after
+
+
 def diagnose(
     real_log: ClosedLoopLog,
     heldout_log: ClosedLoopLog | None = None,
@@ -204,20 +273,11 @@ def diagnose(
         for cand in library:
             if isinstance(cand, StaticMapError):
                 cand.attach(model.static_model)
-    stages = StageLog("diagnose", 6, enabled=progress)
+    stages = StageLog("diagnose", 5, enabled=progress)
     with stages.stage("replay", timing, "replay_s"):
         parts = replay_parts(real_log, heldout_log, model, cfg)
-    with stages.stage("attribution", timing, "attribution_s"), single_threaded_blas():
-        result = attribute(library, parts.train, parts.heldout, cfg.attribution, test=parts.test)
-    with stages.stage("re-simulation", timing, "resimulation_s"):
-        after = shrink(parts, result, model, cfg)
-        result = rejudge(
-            result,
-            after.dropped,
-            "the sim's closed loop diverges with it on these axes (fitted values that no "
-            "stable machine has)",
-            after.accepted,
-        )
+    with stages.stage("attribution and re-simulation"):
+        result, after = _attribute_and_resimulate(library, parts, model, cfg, timing)
     with stages.stage("detection limits", timing, "detection_s"):
         limits = detection_limits(
             library,

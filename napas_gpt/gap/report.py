@@ -294,6 +294,12 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
             "sim's closed loop diverges (no stable machine has them; they fit a response of "
             "the loop, not a force)"
         )
+    for name, axes in (d["shrink"].get("dropped_runaway") or {}).items():
+        lines.append(
+            f"- `{name}` is not named on {', '.join(axes)}: re-simulated with its fitted values "
+            "the gap there grows to more than twice the gap without it (the machine flew this "
+            "log: the fit follows the loop's own response, not a force)"
+        )
     if d.get("alternatives"):
         lines.append(
             f"- also nearly as consistent with the held-out data (alone) as `{report.selected[0]}`: "

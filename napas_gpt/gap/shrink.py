@@ -54,6 +54,8 @@ class Shrink:
     has_after: bool
     #: Named effect -> the axes it was taken off because the sim's loop diverges with it.
     dropped: dict[str, list[str]] = field(default_factory=dict)
+    #: Named effect -> the axes it was taken off because the re-simulated gap grows with it.
+    runaway: dict[str, list[str]] = field(default_factory=dict)
     #: The accepted terms as re-simulated (restricted where ``dropped`` says).
     accepted: list[FittedCandidate] = field(default_factory=list)
 
@@ -78,41 +80,93 @@ def _shrink_by(
     return out
 
 
+#: A named effect with which the re-simulated gap's rms above the noise floor on an axis
+#: grows to more than this many times the gap without any term is taken off that axis:
+#: the machine flew this log, and a fitted term that makes the sim's closed loop disagree
+#: with it more than no term at all is a fit to the loop's own response, not a force (a
+#: z gain error of -90 % that "explains" what the integrator holds, through f_fb).
+RUNAWAY_GROWTH = 2.0
+
+
+def _runaway_axes(
+    held: LogPart, gap_after: Gap, segments: list[tuple[int, int]], result: Attribution
+) -> list[int]:
+    """Axes whose re-simulated excess energy (test part) exceeds ``RUNAWAY_GROWTH**2`` times
+    the excess without any term by more than ``z_critical`` of the noise energy's std."""
+    _, before = _whitened_after(held, held.gap, segments, result)
+    _, after = _whitened_after(held, gap_after, segments, result)
+    z = float(result.settings["z_critical"])
+    limit = RUNAWAY_GROWTH**2 * np.maximum(before.excess(), 0.0) + z * before.noise_std
+    return [a for a in range(len(AXIS_NAMES)) if after.excess()[a] > limit[a]]
+
+
+def _take_off(
+    accepted: list[FittedCandidate], axes: list[int], signals: Any, record: dict[str, list[str]]
+) -> bool:
+    """Take the last selected named effect acting on ``axes`` off them (in place, noted in
+    ``record``: effect -> axis names); False if no named effect acts there."""
+    i = _last_named_on(accepted, axes)
+    if i is None:
+        return False
+    f = accepted[i]
+    keep = [a for a in acting_axes(f.candidate) if a not in axes]
+    record.setdefault(f.name, []).extend(
+        AXIS_NAMES[a] for a in acting_axes(f.candidate) if a in axes
+    )
+    if keep:
+        accepted[i] = _restricted(f, keep, signals)
+    else:
+        del accepted[i]
+    return True
+
+
+@dataclass
+class _Resimulated:
+    gap: Gap
+    terms: list[Any]
+    #: Named effect -> axes taken off because the loop diverges with it there.
+    diverging: dict[str, list[str]]
+    #: Named effect -> axes taken off because the gap grows with it there (RUNAWAY_GROWTH).
+    runaway: dict[str, list[str]]
+    #: Why the shrink is not computable (the loop diverges with no named effect left).
+    diverged: str | None
+    accepted: list[FittedCandidate]
+
+
 def _resimulate_stable(
-    held: LogPart, result: Attribution, model: SimModel
-) -> tuple[Gap, list[Any], dict[str, list[str]], str | None, list[FittedCandidate]]:
-    """The held-out gap re-simulated with the accepted terms: ``(gap_after, terms, dropped,
-    diverged)``.
+    held: LogPart,
+    result: Attribution,
+    model: SimModel,
+    segments: list[tuple[int, int]] | None = None,
+) -> _Resimulated:
+    """The held-out gap re-simulated with the accepted terms.
 
     The machine ran stably, so fitted terms with which the sim's closed loop diverges are
     no model of it (a z damping of 5e4 N s/m fitted to the tracking-error motion that the
-    map's error itself causes). On the axes that run away, the named effects are taken
-    off, the last selected first, until the loop is stable (``dropped``: effect -> axes);
-    if it still diverges with none there, the shrink is not computable (``diverged`` says
-    why, ``terms`` is empty).
+    map's error itself causes); nor are terms with which the re-simulated gap on an axis
+    grows far beyond the gap without any term (:data:`RUNAWAY_GROWTH`, on the test
+    ``segments``; None: not checked). On those axes the named effects are taken off, the last selected first,
+    until neither happens; if the loop still diverges with none there, the shrink is not
+    computable (``diverged`` says why, ``terms`` is empty).
     """
     accepted = list(result.accepted)
-    dropped: dict[str, list[str]] = {}
+    diverging: dict[str, list[str]] = {}
+    runaway: dict[str, list[str]] = {}
     for _ in range(len(accepted) * len(AXIS_NAMES) + 1):
         terms = [f.effect(held.signals) for f in accepted]
         try:
             trace = resimulate(held.log, model, terms, held.signals)
-            return compute_gap(held.log, trace, model.masses), terms, dropped, None, accepted
         except LoopDiverged as exc:
             axes = [AXIS_NAMES.index(a) for a in exc.axes]
-            i = _last_named_on(accepted, axes)
-            if i is None:
-                return held.gap, [], dropped, str(exc), accepted
-            f = accepted[i]
-            keep = [a for a in acting_axes(f.candidate) if a not in axes]
-            dropped.setdefault(f.name, []).extend(
-                AXIS_NAMES[a] for a in acting_axes(f.candidate) if a in axes
-            )
-            if keep:
-                accepted[i] = _restricted(f, keep, held.signals)
-            else:
-                del accepted[i]
-    return held.gap, [], dropped, None, accepted
+            if not _take_off(accepted, axes, held.signals, diverging):
+                return _Resimulated(held.gap, [], diverging, runaway, str(exc), accepted)
+            continue
+        gap = compute_gap(held.log, trace, model.masses)
+        grown = _runaway_axes(held, gap, segments, result) if terms and segments else []
+        if grown and _take_off(accepted, grown, held.signals, runaway):
+            continue
+        return _Resimulated(gap, terms, diverging, runaway, None, accepted)
+    return _Resimulated(held.gap, [], diverging, runaway, None, accepted)
 
 
 def _restricted(f: FittedCandidate, axes: list[int], signals: Any) -> FittedCandidate:
@@ -200,7 +254,9 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
     (on the test part)."""
     held, test = parts.held, parts.test or parts.heldout
     # Every accepted term: the named effects were fitted jointly with the generic ones.
-    gap_after, terms, dropped, diverged, accepted = _resimulate_stable(held, result, model)
+    resim = _resimulate_stable(held, result, model, test.segments)
+    gap_after, terms, dropped, diverged = resim.gap, resim.terms, resim.diverging, resim.diverged
+    accepted = resim.accepted
     after, stats_after = _whitened_after(held, gap_after, test.segments, result)
     excess_after = float(max(stats_after.excess().sum(), 0.0))
     # What "100 %" can mean: a remaining gap of 2 sigma of the noise energy is not
@@ -227,6 +283,7 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
         "heldout_gap_energy_after": excess_after,
         "not_computable": diverged,
         "dropped_unstable": dropped,
+        "dropped_runaway": resim.runaway,
         "per_axis": _per_axis_shrink(
             (result.heldout_stats, stats_after),
             (rms_before, rms_after),
@@ -252,5 +309,6 @@ def shrink(parts: Parts, result: Attribution, model: SimModel, cfg: GapConfig) -
         force_after=fd_after,
         has_after=bool(terms),
         dropped=dropped,
+        runaway=resim.runaway,
         accepted=accepted,
     )

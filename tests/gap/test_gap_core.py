@@ -157,9 +157,9 @@ def test_diagnose_script(tmp_path, controller):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "top effect: none" in done.stdout  # rigid body + noise: no gap
-    # progress on stderr: a start and an end line for each of the six stages
+    # progress on stderr: a start and an end line for each of the five stages
     assert (
-        done.stderr.count("diagnose [") == 12 and "diagnose [6/6] discrepancy model" in done.stderr
+        done.stderr.count("diagnose [") == 10 and "diagnose [5/5] discrepancy model" in done.stderr
     )
     data = json.loads((out / "gap_report.json").read_text())
     assert data["top_effect"] == "none" and data["data"]["split"]["mode"] == "second log"
@@ -173,3 +173,28 @@ def test_diagnose_script_without_real_is_a_one_line_error(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode != 0
     assert "real" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.filterwarnings("ignore:replay.*did not contract:RuntimeWarning")
+def test_a_fit_that_makes_the_resimulated_gap_run_away_names_no_effect(bench, monkeypatch):
+    """The magnet ripple withheld on a back-and-forth line of one pitch (27 mm): the ripple
+    cannot be told from the map there, and a z gain error of about -92 % fits what the
+    integrator holds (through f_fb), with an offset of +85 N beside it. Re-simulated, that
+    gap grew 80-fold (shrink -7711 %) and `gain_error` was named; now the attribution runs
+    again without it on z."""
+
+    def one_pitch_lines(quick):
+        def line(y):
+            points = np.array([[0.03, y], [0.057, y], [0.03, y]])
+            return bench.xy_path(points, 0.02, 0.5, 10.0, 500.0, bench.TS, dwell=0.3,
+                                 lead_in=0.3, lead_out=0.3)  # fmt: skip
+
+        return line(0.05), line(0.07)
+
+    monkeypatch.setattr(bench, "trajectories", one_pitch_lines)
+    case = bench.make_case("magnet_pitch_ripple", seed=0)
+    r = diagnose(case.train, case.heldout, static_model=case.learned)
+    assert "gain_error" not in r.selected and r.shrink_pct > 0.0
+    assert r.details["shrink"]["dropped_runaway"] == {"gain_error": ["z"]}
+    step = [s for s in r.details["selection_steps"] if s.get("stage") == "re-simulation"]
+    assert step and "the attribution ran again without it" in step[0]["reason"]

@@ -52,8 +52,9 @@ def test_an_unstable_term_is_taken_off_the_axes_that_run_away(held):
     (part, model) = held
     result = SimpleNamespace(accepted=[LOAD, _eddy(20.0, 1e6)])
     with pytest.warns(RuntimeWarning, match="did not contract"):
-        gap, terms, dropped, diverged, accepted = _resimulate_stable(part, result, model)
-    assert dropped == {"eddy_damping": ["z"]} and diverged is None and len(terms) == 2
+        resim = _resimulate_stable(part, result, model)
+    gap, terms, dropped, accepted = resim.gap, resim.terms, resim.diverging, resim.accepted
+    assert dropped == {"eddy_damping": ["z"]} and resim.diverged is None and len(terms) == 2
     load, kept = accepted
     assert load is LOAD
     assert isinstance(kept.candidate, OnAxes) and 2 not in kept.candidate.axes
@@ -63,5 +64,5 @@ def test_an_unstable_term_is_taken_off_the_axes_that_run_away(held):
     assert np.all(np.isfinite(gap.force[np.isfinite(part.gap.force)]))
     # A stable set is re-simulated as it is.
     stable = SimpleNamespace(accepted=[LOAD, _eddy(20.0, 40.0)])
-    _, terms, dropped, diverged, accepted = _resimulate_stable(part, stable, model)
-    assert dropped == {} and diverged is None and accepted == stable.accepted
+    resim = _resimulate_stable(part, stable, model)
+    assert resim.diverging == {} and resim.diverged is None and resim.accepted == stable.accepted
