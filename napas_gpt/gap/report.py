@@ -21,6 +21,7 @@ from napas_gpt.gap.report_figures import (
     plot_spectrum,
     plot_xy_map,
 )
+from napas_gpt.gap.shrink import RUNAWAY_GROWTH
 from napas_gpt.io import atomic_write_json, atomic_write_text
 
 __all__ = ["format_parameters", "markdown", "verdict_markdown", "write_report"]
@@ -143,8 +144,9 @@ def _md_summary(report: GapReport, d: dict[str, Any]) -> list[str]:
     for name, axes in (d["shrink"].get("dropped_runaway") or {}).items():
         lines.append(
             f"- `{name}` is not named on {', '.join(axes)}: re-simulated with its fitted values "
-            "the gap there grows to more than twice the gap without it (the machine flew this "
-            "log: the fit follows the loop's own response, not a force)"
+            f"the gap there grows to more than {RUNAWAY_GROWTH:g} times the gap without it (the "
+            "machine flew this log: the fit follows the loop's own response, not a force); the "
+            "attribution ran again without it there"
         )
     if d.get("alternatives"):
         lines.append(

@@ -415,14 +415,13 @@ def _settings(cfg: AttributionSection, noise: NoiseModel) -> dict[str, Any]:
 def rejudge(
     result: Attribution,
     rejected: Mapping[str, Sequence[str]],
-    reason: str | Mapping[str, str],
+    reason: str,
     accepted: Sequence[FittedCandidate],
 ) -> Attribution:
     """``result`` with the named effects of ``rejected`` (name -> axis names) no longer
-    named on those axes, for ``reason`` (one for all, or name -> reason; a step records
-    it), and ``accepted`` (the terms restricted accordingly) as its accepted terms; the
-    per-axis verdicts and what derives from them are judged again on the same test-part
-    contributions."""
+    named on those axes, for ``reason`` (a step records it), and ``accepted`` (the terms
+    restricted accordingly) as its accepted terms; the per-axis verdicts and what derives
+    from them are judged again on the same test-part contributions."""
     if not rejected or result.verdicts is None or result.contributions is None:
         return result
     verdicts = axis_verdicts(
@@ -436,7 +435,7 @@ def rejudge(
     every.update({f.name: f for f in accepted})
     steps = result.steps + [
         {"candidate": n, "stage": "re-simulation", "accepted": False, "axes": list(a)}
-        | {"reason": reason if isinstance(reason, str) else reason[n]}
+        | {"reason": reason}
         for n, a in rejected.items()
     ]
     return replace(

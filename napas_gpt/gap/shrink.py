@@ -145,9 +145,11 @@ def _resimulate_stable(
     no model of it (a z damping of 5e4 N s/m fitted to the tracking-error motion that the
     map's error itself causes); nor are terms with which the re-simulated gap on an axis
     grows far beyond the gap without any term (:data:`RUNAWAY_GROWTH`, on the test
-    ``segments``; None: not checked). On those axes the named effects are taken off, the last selected first,
-    until neither happens; if the loop still diverges with none there, the shrink is not
-    computable (``diverged`` says why, ``terms`` is empty).
+    ``segments``; None: not checked). On those axes the named effects are taken off, the
+    last selected first, until neither happens; if the loop still diverges with none
+    there, the shrink is not computable (``diverged`` says why, ``terms`` is empty). The
+    diagnosis then attributes again without a run-away effect
+    (:mod:`napas_gpt.gap.core`), so the terms fitted beside it are refitted too.
     """
     accepted = list(result.accepted)
     diverging: dict[str, list[str]] = {}
