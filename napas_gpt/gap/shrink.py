@@ -89,11 +89,15 @@ RUNAWAY_GROWTH = 2.0
 
 
 def _runaway_axes(
-    held: LogPart, gap_after: Gap, segments: list[tuple[int, int]], result: Attribution
+    held: LogPart,
+    gap_after: Gap,
+    segments: list[tuple[int, int]],
+    result: Attribution,
+    before: PartStats,
 ) -> list[int]:
     """Axes whose re-simulated excess energy (test part) exceeds ``RUNAWAY_GROWTH**2`` times
-    the excess without any term by more than ``z_critical`` of the noise energy's std."""
-    _, before = _whitened_after(held, held.gap, segments, result)
+    the excess without any term (``before``) by more than ``z_critical`` of the noise
+    energy's std."""
     _, after = _whitened_after(held, gap_after, segments, result)
     z = float(result.settings["z_critical"])
     limit = RUNAWAY_GROWTH**2 * np.maximum(before.excess(), 0.0) + z * before.noise_std
@@ -154,6 +158,7 @@ def _resimulate_stable(
     accepted = list(result.accepted)
     diverging: dict[str, list[str]] = {}
     runaway: dict[str, list[str]] = {}
+    before = _whitened_after(held, held.gap, segments, result)[1] if segments else None
     for _ in range(len(accepted) * len(AXIS_NAMES) + 1):
         terms = [f.effect(held.signals) for f in accepted]
         try:
@@ -164,7 +169,11 @@ def _resimulate_stable(
                 return _Resimulated(held.gap, [], diverging, runaway, str(exc), accepted)
             continue
         gap = compute_gap(held.log, trace, model.masses)
-        grown = _runaway_axes(held, gap, segments, result) if terms and segments else []
+        grown = (
+            _runaway_axes(held, gap, segments, result, before)
+            if terms and segments and before is not None
+            else []
+        )
         if grown and _take_off(accepted, grown, held.signals, runaway):
             continue
         return _Resimulated(gap, terms, diverging, runaway, None, accepted)
